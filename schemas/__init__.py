@@ -1,0 +1,1 @@
+"""classmap.schemas: wire messages (pydantic v2) and their msgpack codec."""

@@ -1,0 +1,1 @@
+"""classmap.services: the `classmap` command line, router, context-map and policy services."""

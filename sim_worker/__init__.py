@@ -1,0 +1,1 @@
+"""classmap.sim_worker: MuJoCo mazes as Gymnasium environments and the worker that drives them."""
