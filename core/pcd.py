@@ -1,0 +1,866 @@
+"""Principal Component Decomposition (PCD): MDL clustering by CHOP and MERGE.
+
+The estimator follows ``shared/design/pcd.md``:
+
+1. **CHOP, grow then prune.** Starting from the whole data set, every
+   collection is cut by a hyperplane perpendicular to one of its covariance
+   eigenvectors, at the position that minimises the description length (DL) of
+   the two sides (``cutscan.cut_scan``, all collections of a level at once),
+   down to a minimum piece size. The tree is then pruned bottom-up: a subtree is
+   kept only where the total DL of its leaves is below its root's DL, each node
+   coded by the cheapest covariance family (full, diagonal in its parent's
+   eigenbasis, spherical) with the exact discretised-Gaussian code.
+2. **Hard reassignment.** A few rounds of: each point to the piece (among its
+   neighbours' pieces) that codes it in the fewest bits, then refit.
+3. **MERGE, fragment repair.** Two adjacent pieces are merged while one
+   Gaussian describes their union in fewer bits than the two apart.
+4. **MERGE, non-convex linking.** Pieces are linked by how dense the data stays
+   across their common boundary, relative to the pieces' own density
+   (mutual-reachability distances of the points' k-nearest-neighbour graph).
+   The links form a hierarchy over the pieces; collections are chosen from it
+   by their stability across link strengths (excess of mass, as HDBSCAN chooses
+   clusters from its density tree), so no single threshold decides.
+
+All statistics are weighted float64 sufficient statistics (weight, Σx, Σxxᵀ), so
+a compressed data set (weighted points with their own scatter) decomposes like
+the raw one.
+"""
+from __future__ import annotations
+
+import heapq
+import inspect
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .cutscan import cut_scan
+from .dl import (
+    FAMILIES,
+    LOG2_2PI,
+    LOG2E,
+    exact_point_codes,
+    family_eigenvalues,
+    floored,
+    gaussian_data_dl,
+    membership_dl,
+    model_dl,
+)
+
+__all__ = ["PCD", "default_epsilon", "validate_points"]
+
+
+# --------------------------------------------------------------------------- input checks
+
+def validate_points(X, sample_weight=None, point_scatter=None, min_points: int = 1, name: str = "X"):
+    """Check and convert inputs; raise ValueError saying what is wrong."""
+    if X is None:
+        raise ValueError(f"{name} is None; expected a 2-D array of shape (n_samples, n_features)")
+    try:
+        X = np.asarray(X, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be numeric: {exc}") from None
+    if X.ndim != 2:
+        raise ValueError(
+            f"{name} must be 2-D (n_samples, n_features); got {X.ndim}-D with shape {X.shape}"
+            + (" (use X.reshape(-1, 1) for a single feature)" if X.ndim == 1 else ""))
+    n, d = X.shape
+    if n == 0:
+        raise ValueError(f"{name} is empty: it has 0 samples")
+    if d == 0:
+        raise ValueError(f"{name} has 0 features")
+    if n < min_points:
+        raise ValueError(f"{name} has {n} samples; at least {min_points} are needed")
+    bad = ~np.isfinite(X)
+    if bad.any():
+        rows = np.flatnonzero(bad.any(axis=1))
+        raise ValueError(f"{name} contains NaN or Inf in {len(rows)} row(s), first at row {rows[0]}")
+    if sample_weight is None:
+        w = np.ones(n)
+    else:
+        w = np.asarray(sample_weight, dtype=np.float64)
+        if w.ndim != 1 or w.shape[0] != n:
+            raise ValueError(f"sample_weight must have shape ({n},) to match {name}; got {w.shape}")
+        if not np.all(np.isfinite(w)):
+            raise ValueError("sample_weight contains NaN or Inf")
+        if (w < 0).any():
+            raise ValueError(f"sample_weight must be non-negative; {int((w < 0).sum())} negative value(s)")
+        if w.sum() <= 0:
+            raise ValueError("sample_weight sums to zero: nothing to decompose")
+    S = None
+    if point_scatter is not None:
+        S = np.asarray(point_scatter, dtype=np.float64)
+        if S.shape != (n, d, d):
+            raise ValueError(f"point_scatter must have shape ({n}, {d}, {d}); got {S.shape}")
+        if not np.all(np.isfinite(S)):
+            raise ValueError("point_scatter contains NaN or Inf")
+    return X, w, S
+
+
+def default_epsilon(X: np.ndarray) -> np.ndarray:
+    """The resolution the data shows: per dimension, the median gap between
+    consecutive distinct values.
+
+    For measured data this recovers the instrument's quantum (0.1 cm for iris);
+    for continuous data it is the typical spacing of the sample, far below any
+    cluster's spread. A constant dimension gets 1.
+    """
+    eps = np.ones(X.shape[1])
+    for j in range(X.shape[1]):
+        u = np.unique(X[:, j])
+        if len(u) > 1:
+            eps[j] = float(np.median(np.diff(u)))
+    return eps
+
+
+# --------------------------------------------------------------------------- statistics
+
+def weighted_stats(Z, w, S=None):
+    """Weight, mean and covariance (with the points' own scatter) of a point set."""
+    W = float(w.sum())
+    mean = (w @ Z) / W
+    D = Z - mean
+    M = (D * w[:, None]).T @ D
+    if S is not None:
+        M = M + S.sum(axis=0)
+    return W, mean, M / W
+
+
+@dataclass
+class Piece:
+    """One Gaussian piece: sufficient statistics and its coding family."""
+
+    weight: float
+    mean: np.ndarray
+    cov: np.ndarray
+    family: str = "full"
+    basis: np.ndarray | None = None  # axes of the diagonal family
+
+    def code_params(self):
+        """(rotation, variances) with which the piece codes points."""
+        d = len(self.mean)
+        if self.family == "full":
+            lam, V = np.linalg.eigh(self.cov)
+            return V, floored(lam)
+        if self.family == "diag":
+            V = np.eye(d) if self.basis is None else self.basis
+            return V, floored(family_eigenvalues(self.cov, "diag", V))
+        lam = family_eigenvalues(self.cov, "spherical")
+        return np.eye(d), floored(lam)
+
+
+def best_family(W, cov, n_total, families, basis):
+    """Cheapest covariance family (closed form data + model) for one piece."""
+    d = cov.shape[0]
+    best = (np.inf, "full")
+    for family in families:
+        lam = family_eigenvalues(cov, family, basis if family == "diag" else None)
+        cost = float(gaussian_data_dl(W, lam) + model_dl(W, n_total, d, family))
+        if cost < best[0]:
+            best = (cost, family)
+    return best
+
+
+# --------------------------------------------------------------------------- the estimator
+
+@dataclass
+class _Node:
+    idx: np.ndarray
+    depth: int
+    parent_basis: np.ndarray | None
+    W: float = 0.0
+    mean: np.ndarray | None = None
+    cov: np.ndarray | None = None
+    V: np.ndarray | None = None
+    children: tuple | None = None
+    cut: tuple | None = None  # (axis index, threshold in node's eigen coordinates)
+    leaf_dl: float = np.inf
+    family: str = "full"
+    best_dl: float = np.inf
+    keep_split: bool = False
+
+
+@dataclass
+class Step:
+    """One step of the decomposition history (for drawing and inspection)."""
+
+    kind: str  # "chop", "reassign", "repair", "link", "collection"
+    detail: dict = field(default_factory=dict)
+
+
+class PCD:
+    """Principal Component Decomposition: non-parametric MDL clustering.
+
+    Parameters
+    ----------
+    epsilon : float, array of shape (n_features,) or None
+        Resolution of each input dimension (the width of a code bin). ``None``
+        derives it from the data (:func:`default_epsilon`, the median gap between
+        consecutive distinct values per dimension); a scalar applies to every dimension.
+        The result barely depends on it: ε only floors the variances at ε²/12.
+    min_piece_size : float or None
+        Smallest weight a CHOP piece may have; ``None`` means ``max(d + 2, 8)``.
+    min_cluster_size : float or None
+        Smallest weight a linked collection must have to be chosen on its own;
+        ``None`` means ``max(2·min_piece_size, 1% of the total weight)``.
+    n_neighbors : int
+        Neighbours per point in the k-nearest-neighbour graph that defines which
+        pieces are adjacent and how dense their boundary is.
+    n_reassign : int
+        Rounds of hard reassignment after CHOP.
+    link : bool
+        Link pieces into non-convex collections (step 4). ``False`` stops after
+        fragment repair, so every collection is one Gaussian.
+    families : tuple of str
+        Covariance families a piece may choose by DL.
+    max_pieces : int
+        CHOP stops growing pieces lighter than ``total weight / max_pieces``,
+        which bounds the work on very large inputs.
+    progress : callable or None
+        Called as ``progress(stage, done, total)`` during long fits.
+    """
+
+    def __init__(self, epsilon=None, *, min_piece_size=None, min_cluster_size=None, n_neighbors=10,
+                 n_reassign=5, link=True, families=FAMILIES, max_pieces=4096, progress=None):
+        self.epsilon = epsilon
+        self.min_piece_size = min_piece_size
+        self.min_cluster_size = min_cluster_size
+        self.n_neighbors = n_neighbors
+        self.n_reassign = n_reassign
+        self.link = link
+        self.families = families
+        self.max_pieces = max_pieces
+        self.progress = progress
+
+    # ---------------------------------------------------------------- sklearn plumbing
+    @classmethod
+    def _param_names(cls):
+        sig = inspect.signature(cls.__init__)
+        return [p for p in sig.parameters if p != "self"]
+
+    def get_params(self, deep=True):
+        return {name: getattr(self, name) for name in self._param_names()}
+
+    def set_params(self, **params):
+        valid = set(self._param_names())
+        for key, value in params.items():
+            if key not in valid:
+                raise ValueError(f"invalid parameter {key!r} for PCD; valid: {sorted(valid)}")
+            setattr(self, key, value)
+        return self
+
+    def __repr__(self):
+        default = PCD.__new__(PCD)
+        PCD.__init__(default)
+        changed = {k: v for k, v in self.get_params().items()
+                   if not (np.array_equal(v, getattr(default, k)) if isinstance(v, np.ndarray)
+                           else v == getattr(default, k))}
+        return "PCD(" + ", ".join(f"{k}={v!r}" for k, v in changed.items()) + ")"
+
+    def _report(self, stage, done, total):
+        if self.progress is not None:
+            self.progress(stage, done, total)
+
+    def _check_params(self):
+        if self.n_neighbors is None or int(self.n_neighbors) < 1:
+            raise ValueError(f"n_neighbors must be a positive integer; got {self.n_neighbors!r}")
+        if int(self.n_reassign) < 0:
+            raise ValueError(f"n_reassign must be >= 0; got {self.n_reassign!r}")
+        for f in self.families:
+            if f not in FAMILIES:
+                raise ValueError(f"unknown covariance family {f!r}; expected a subset of {FAMILIES}")
+        if not self.families:
+            raise ValueError("families must name at least one covariance family")
+        if int(self.max_pieces) < 1:
+            raise ValueError(f"max_pieces must be >= 1; got {self.max_pieces!r}")
+
+    def _resolve_epsilon(self, X):
+        base = default_epsilon(X)
+        if self.epsilon is None:
+            return base
+        eps = np.asarray(self.epsilon, dtype=np.float64)
+        if eps.ndim == 0:
+            if not np.isfinite(eps) or eps <= 0:
+                raise ValueError(f"epsilon must be positive and finite; got {self.epsilon!r}")
+            return np.full(X.shape[1], float(eps))
+        if eps.shape != (X.shape[1],):
+            raise ValueError(f"epsilon must be a scalar or have shape ({X.shape[1]},); got {eps.shape}")
+        if not np.all(np.isfinite(eps)) or (eps <= 0).any():
+            raise ValueError("epsilon must be positive and finite in every dimension")
+        return eps.copy()
+
+    # ---------------------------------------------------------------- fit
+    def fit(self, X, y=None, sample_weight=None, point_scatter=None):
+        """Decompose ``X`` (n_samples, n_features), optionally weighted.
+
+        ``point_scatter`` (n, d, d): each weighted point's own scatter about its
+        mean, for points that stand for several raw points.
+        """
+        self._check_params()
+        X, w, S = validate_points(X, sample_weight, point_scatter)
+        n, d = X.shape
+        positive = w > 0
+        if positive.sum() < 2:
+            raise ValueError(f"X has {int(positive.sum())} point(s) with positive weight; at least 2 are needed")
+        self.n_features_in_ = d
+        self.epsilon_ = self._resolve_epsilon(X)
+        self.center_ = (w @ X) / w.sum()
+        Z = (X - self.center_) / self.epsilon_
+        Sz = None if S is None else S / np.outer(self.epsilon_, self.epsilon_)
+        N = float(w.sum())
+        m_min = float(self.min_piece_size) if self.min_piece_size is not None else float(max(d + 2, 8))
+        if m_min <= 0:
+            raise ValueError(f"min_piece_size must be positive; got {self.min_piece_size!r}")
+        self.min_piece_size_ = m_min
+        history: list[Step] = []
+
+        piece_of = self._chop(Z, w, Sz, N, m_min, history)
+        self._report("knn graph", 0, 1)
+        neighbors, distances = self._knn(Z, w)
+        self._report("knn graph", 1, 1)
+        piece_of, pieces = self._reassign(Z, w, Sz, N, m_min, piece_of, neighbors, history)
+        piece_of, pieces = self._repair(Z, w, Sz, N, piece_of, pieces, neighbors, history)
+        if self.link and len(pieces) > 1:
+            collection_of_piece = self._link(Z, w, N, piece_of, pieces, neighbors, distances, m_min, history)
+        else:
+            collection_of_piece = np.arange(len(pieces))
+        self._store(Z, w, Sz, N, piece_of, pieces, collection_of_piece, history)
+        return self
+
+    def fit_predict(self, X, y=None, sample_weight=None, point_scatter=None):
+        return self.fit(X, sample_weight=sample_weight, point_scatter=point_scatter).labels_
+
+    # ---------------------------------------------------------------- CHOP
+    def _node_stats(self, node, Z, w, S, families, N):
+        idx = node.idx
+        node.W, node.mean, node.cov = weighted_stats(Z[idx], w[idx], None if S is None else S[idx])
+        lam, V = np.linalg.eigh(node.cov)
+        node.V = V[:, ::-1]  # decreasing eigenvalue order
+        _, node.family = best_family(node.W, node.cov, N, families, node.parent_basis)
+
+    def _node_exact_dl(self, node, Z, w, S, N):
+        piece = Piece(node.W, node.mean, node.cov, node.family, node.parent_basis)
+        return self._exact_piece_dl(piece, Z[node.idx], w[node.idx], None if S is None else S[node.idx], N)
+
+    def _exact_piece_dl(self, piece, Zp, wp, Sp, N):
+        V, lam = piece.code_params()
+        Y = (Zp - piece.mean) @ V
+        sdiag = None if Sp is None else np.einsum("ji,njk,ki->ni", V, Sp, V)
+        data = float(exact_point_codes(Y, lam, sdiag, wp).sum())
+        d = len(piece.mean)
+        return data + float(model_dl(piece.weight, N, d, piece.family)) + float(membership_dl(piece.weight, N))
+
+    def _chop(self, Z, w, S, N, m_min, history):
+        n, d = Z.shape
+        families = tuple(self.families)
+        grow_floor = max(2.0 * m_min, N / float(self.max_pieces))
+        root = _Node(idx=np.flatnonzero(w > 0), depth=0, parent_basis=None)
+        self._node_stats(root, Z, w, S, families, N)
+        nodes = [root]
+        frontier = [root]
+        level = 0
+        while frontier:
+            self._report("chop", level, None)
+            splittable = [nd for nd in frontier if nd.W >= grow_floor and len(nd.idx) >= 2]
+            next_frontier = []
+            if splittable:
+                # Project each collection onto its eigenvectors; scan all at once.
+                Ys, offsets, sdiags = [], [0], []
+                for nd in splittable:
+                    Ys.append((Z[nd.idx] - nd.mean) @ nd.V)
+                    if S is not None:
+                        sdiags.append(np.einsum("ji,njk,ki->ni", nd.V, S[nd.idx], nd.V))
+                    offsets.append(offsets[-1] + len(nd.idx))
+                Y = np.concatenate(Ys)
+                res = cut_scan(Y, np.concatenate([w[nd.idx] for nd in splittable]), np.asarray(offsets),
+                               N, m_min, np.concatenate(sdiags) if S is not None else None)
+                for j, nd in enumerate(splittable):
+                    k = int(np.argmin(res.cost[j]))
+                    if not np.isfinite(res.cost[j, k]):
+                        continue
+                    t = float(res.threshold[j, k])
+                    y = Ys[j][:, k]
+                    left, right = nd.idx[y <= t], nd.idx[y > t]
+                    nd.cut = (k, t)
+                    kids = []
+                    for part in (left, right):
+                        child = _Node(idx=part, depth=nd.depth + 1, parent_basis=nd.V)
+                        self._node_stats(child, Z, w, S, families, N)
+                        kids.append(child)
+                        nodes.append(child)
+                    nd.children = tuple(kids)
+                    next_frontier.extend(kids)
+            frontier = next_frontier
+            level += 1
+        # Prune bottom-up: keep a split only where its leaves code shorter than its root.
+        for nd in sorted(nodes, key=lambda x: -x.depth):
+            nd.leaf_dl = self._node_exact_dl(nd, Z, w, S, N)
+            if nd.children is None:
+                nd.best_dl = nd.leaf_dl
+            else:
+                split_dl = nd.children[0].best_dl + nd.children[1].best_dl
+                nd.keep_split = split_dl < nd.leaf_dl
+                nd.best_dl = min(split_dl, nd.leaf_dl)
+        piece_of = np.full(n, -1, dtype=np.int64)
+        count = 0
+        stack = [root]
+        while stack:
+            nd = stack.pop()
+            if nd.children is not None and nd.keep_split:
+                axis = nd.V[:, nd.cut[0]]
+                history.append(Step("chop", {
+                    "depth": nd.depth, "weight": nd.W, "axis": nd.cut[0],
+                    # the cut plane in input coordinates: normal·x = offset
+                    "normal": axis / self.epsilon_,
+                    "offset": float(nd.cut[1] + nd.mean @ axis + (self.center_ / self.epsilon_) @ axis),
+                    "dl_before": nd.leaf_dl, "dl_after": nd.best_dl,
+                    "members": nd.idx,
+                }))
+                stack.extend(nd.children[::-1])
+            else:
+                piece_of[nd.idx] = count
+                count += 1
+        self.chop_tree_size_ = len(nodes)
+        return piece_of
+
+    # ---------------------------------------------------------------- kNN graph
+    def _knn(self, Z, w):
+        n = len(Z)
+        k = min(int(self.n_neighbors), n - 1)
+        tree = cKDTree(Z)
+        dist, nb = tree.query(Z, k=k + 1)
+        return nb[:, 1:].astype(np.int64), dist[:, 1:]
+
+    # ---------------------------------------------------------------- reassignment
+    def _fit_pieces(self, Z, w, S, N, piece_of, bases, families):
+        K = int(piece_of.max()) + 1
+        pieces = []
+        for p in range(K):
+            idx = np.flatnonzero(piece_of == p)
+            if len(idx) == 0 or w[idx].sum() <= 0:
+                pieces.append(None)
+                continue
+            W, mean, cov = weighted_stats(Z[idx], w[idx], None if S is None else S[idx])
+            basis = bases[p] if bases is not None else None
+            _, family = best_family(W, cov, N, families, basis)
+            pieces.append(Piece(W, mean, cov, family, basis))
+        return pieces
+
+    @staticmethod
+    def _codes(Zs, ws, Ss, piece, N):
+        """Bits to code each point with ``piece`` (closed form, incl. membership)."""
+        V, lam = piece.code_params()
+        Y = (Zs - piece.mean) @ V
+        maha = (Y * Y / lam).sum(axis=1)
+        if Ss is not None:
+            maha = maha + np.einsum("ji,njk,ki->n", V / lam, Ss, V) / np.maximum(ws, 1e-300)
+        d = len(piece.mean)
+        return -np.log2(piece.weight / N) + 0.5 * (d * LOG2_2PI + np.log2(lam).sum() + LOG2E * maha)
+
+    def _reassign(self, Z, w, S, N, m_min, piece_of, neighbors, history):
+        families = tuple(self.families)
+        bases = None
+        pieces = self._fit_pieces(Z, w, S, N, piece_of, bases, families)
+        n = len(Z)
+        for it in range(int(self.n_reassign)):
+            self._report("reassign", it, int(self.n_reassign))
+            cand = np.concatenate([piece_of[:, None], piece_of[neighbors]], axis=1)
+            best = np.full(n, np.inf)
+            new = piece_of.copy()
+            for p in np.unique(cand):
+                pc = pieces[p]
+                if pc is None:
+                    continue
+                rows = np.flatnonzero((cand == p).any(axis=1))
+                c = self._codes(Z[rows], w[rows], None if S is None else S[rows], pc, N)
+                better = c < best[rows]
+                best[rows[better]] = c[better]
+                new[rows[better]] = p
+            # Pieces left lighter than the minimum dissolve into their neighbours.
+            weight = np.bincount(new, weights=w, minlength=len(pieces))
+            light = (weight > 0) & (weight < m_min)
+            changed = int((new != piece_of).sum())
+            if light.any():
+                for p in np.flatnonzero(light):
+                    pieces[p] = None
+                rows = np.flatnonzero(light[new])
+                best[rows] = np.inf
+                for p in np.unique(cand[rows]):
+                    pc = pieces[p]
+                    if pc is None:
+                        continue
+                    sub = rows[(cand[rows] == p).any(axis=1)]
+                    c = self._codes(Z[sub], w[sub], None if S is None else S[sub], pc, N)
+                    better = c < best[sub]
+                    best[sub[better]] = c[better]
+                    new[sub[better]] = p
+                stuck = rows[~np.isfinite(best[rows])]
+                if len(stuck):  # no neighbouring piece survived: keep the old piece
+                    new[stuck] = piece_of[stuck]
+            piece_of = self._relabel(new)
+            pieces = self._fit_pieces(Z, w, S, N, piece_of, None, families)
+            history.append(Step("reassign", {"round": it, "moved": changed, "pieces": len(pieces)}))
+            if changed == 0 and not light.any():
+                break
+        return piece_of, pieces
+
+    @staticmethod
+    def _relabel(labels):
+        _, inv = np.unique(labels, return_inverse=True)
+        return inv.astype(np.int64)
+
+    # ---------------------------------------------------------------- MERGE 1: fragment repair
+    def _adjacent_pairs(self, piece_of, neighbors):
+        a = np.repeat(piece_of, neighbors.shape[1])
+        b = piece_of[neighbors.ravel()]
+        m = a != b
+        pairs = np.stack([np.minimum(a[m], b[m]), np.maximum(a[m], b[m])], axis=1)
+        if len(pairs) == 0:
+            return np.zeros((0, 2), dtype=np.int64), np.zeros(0, dtype=np.int64)
+        uniq, counts = np.unique(pairs, axis=0, return_counts=True)
+        return uniq, counts
+
+    def _piece_cost(self, piece, N):
+        d = len(piece.mean)
+        lam = family_eigenvalues(piece.cov, piece.family, piece.basis if piece.family == "diag" else None)
+        return float(gaussian_data_dl(piece.weight, lam) + model_dl(piece.weight, N, d, piece.family)
+                     + membership_dl(piece.weight, N))
+
+    def _union(self, a: Piece, b: Piece, N):
+        W = a.weight + b.weight
+        mean = (a.weight * a.mean + b.weight * b.mean) / W
+        da, db = a.mean - mean, b.mean - mean
+        cov = (a.weight * (a.cov + np.outer(da, da)) + b.weight * (b.cov + np.outer(db, db))) / W
+        _, family = best_family(W, cov, N, tuple(f for f in self.families if f != "diag"), None)
+        return Piece(W, mean, cov, family, None)
+
+    def _repair(self, Z, w, S, N, piece_of, pieces, neighbors, history):
+        pairs, _ = self._adjacent_pairs(piece_of, neighbors)
+        alive = [p is not None for p in pieces]
+        cost = [self._piece_cost(p, N) if p is not None else 0.0 for p in pieces]
+        adj: dict[int, set] = {i: set() for i in range(len(pieces))}
+        for i, j in pairs:
+            adj[int(i)].add(int(j))
+            adj[int(j)].add(int(i))
+        heap = []
+
+        def push(i, j):
+            u = self._union(pieces[i], pieces[j], N)
+            delta = self._piece_cost(u, N) - cost[i] - cost[j]
+            if delta < 0:
+                heapq.heappush(heap, (delta, i, j))
+
+        for i, j in pairs:
+            push(int(i), int(j))
+        parent = list(range(len(pieces)))
+        merges = 0
+        while heap:
+            delta, i, j = heapq.heappop(heap)
+            if not (alive[i] and alive[j]):
+                continue
+            u = self._union(pieces[i], pieces[j], N)
+            new_delta = self._piece_cost(u, N) - cost[i] - cost[j]
+            if abs(new_delta - delta) > 1e-9 * max(1.0, abs(delta)):
+                continue  # stale entry
+            # i absorbs j
+            pieces[i], cost[i] = u, self._piece_cost(u, N)
+            alive[j], pieces[j] = False, None
+            parent[j] = i
+            adj[i] |= adj[j]
+            adj[i] -= {i, j}
+            for k in adj[j]:
+                adj[k].discard(j)
+                if k != i:
+                    adj[k].add(i)
+            adj[j] = set()
+            merges += 1
+            history.append(Step("repair", {"a": i, "b": j, "dl_delta": float(delta)}))
+            for k in adj[i]:
+                if alive[k]:
+                    push(min(i, k), max(i, k))
+
+        def find(x):
+            while parent[x] != x:
+                parent[x] = parent[parent[x]]
+                x = parent[x]
+            return x
+
+        roots = np.array([find(p) for p in range(len(pieces))])
+        piece_of = self._relabel(roots[piece_of])
+        pieces = self._fit_pieces(Z, w, S, N, piece_of, None, tuple(self.families))
+        return piece_of, pieces
+
+    # ---------------------------------------------------------------- MERGE 2: linking
+    def _link(self, Z, w, N, piece_of, pieces, neighbors, distances, m_min, history):
+        K = len(pieces)
+        k = neighbors.shape[1]
+        # Weighted core distance: distance at which the neighbourhood holds k units of weight.
+        cum = w[:, None] + np.cumsum(w[neighbors], axis=1)
+        reach = np.argmax(cum >= min(k, cum[:, -1].min()), axis=1)
+        core = distances[np.arange(len(Z)), reach]
+        # Each piece's own density scale: the weighted median core distance of its points.
+        ref = np.empty(K)
+        for p in range(K):
+            idx = np.flatnonzero(piece_of == p)
+            c = core[idx]
+            o = np.argsort(c)
+            cw = np.cumsum(w[idx][o])
+            ref[p] = c[o][np.searchsorted(cw, 0.5 * cw[-1])]
+        # Mutual reachability of every kNN edge that crosses between two pieces.
+        a = np.repeat(np.arange(len(Z)), k)
+        b = neighbors.ravel()
+        pa, pb = piece_of[a], piece_of[b]
+        cross = pa != pb
+        a, b, pa, pb = a[cross], b[cross], pa[cross], pb[cross]
+        mrd = np.maximum(np.maximum(core[a], core[b]), distances.ravel()[cross])
+        lo, hi = np.minimum(pa, pb), np.maximum(pa, pb)
+        strength = {}
+        if len(lo):
+            pairs = np.unique(np.stack([lo, hi], axis=1), axis=0)
+            members = [np.flatnonzero(piece_of == p) for p in range(K)]
+            order = np.lexsort((mrd, hi, lo))
+            slo, shi, smrd = lo[order], hi[order], mrd[order]
+            first = np.ones(len(slo), dtype=bool)
+            first[1:] = (slo[1:] != slo[:-1]) | (shi[1:] != shi[:-1])
+            counts = np.diff(np.r_[np.flatnonzero(first), len(slo)])
+            self._link_features = []
+            for (i0, c) in zip(np.flatnonzero(first), counts):
+                li, hj = int(slo[i0]), int(shi[i0])
+                knn_ratio = min(1.0, min(ref[li], ref[hj]) / max(smrd[i0], 1e-300))
+                q = smrd[i0:i0 + c]
+                knn_med = min(1.0, min(ref[li], ref[hj]) / max(q[min(len(q) - 1, 2)], 1e-300))
+                dip = self._dip_strength(Z, w, members[li], members[hj], pieces[li], pieces[hj])
+                self._link_features.append((li, hj, knn_ratio, knn_med, dip, int(c),
+                                            pieces[li].weight, pieces[hj].weight))
+                strength[(li, hj)] = self._combine(knn_med, dip)
+        for (i, j), s in strength.items():
+            history.append(Step("link", {"a": i, "b": j, "strength": s}))
+        weights = np.array([p.weight for p in pieces])
+        mcs = (float(self.min_cluster_size) if self.min_cluster_size is not None
+               else max(2.0 * m_min, 0.01 * N))
+        return select_collections(K, strength, weights, mcs)
+
+    _combine = staticmethod(lambda knn, dip: knn * dip)
+
+    @staticmethod
+    def _dip_strength(Z, w, ia, ib, pa, pb, grid=48):
+        """How little the density dips between two pieces, in (0, 1].
+
+        Both pieces' points are projected on their discriminant direction
+        ``(Σa + Σb)⁻¹ (μb − μa)``; a weighted Gaussian kernel density (Silverman's
+        bandwidth) of the projections is evaluated between the two projected
+        means. The strength is the lowest density there over the lower of the two
+        densities at the means: 1 where the data runs on across the boundary (two
+        pieces of one band), near 0 where a gap separates them.
+        """
+        delta = pb.mean - pa.mean
+        try:
+            u = np.linalg.solve(pa.cov + pb.cov, delta)
+        except np.linalg.LinAlgError:
+            u = delta
+        norm = np.linalg.norm(u)
+        if not np.isfinite(norm) or norm == 0:
+            return 1.0
+        u = u / norm
+        idx = np.concatenate([ia, ib])
+        t = Z[idx] @ u
+        wt = w[idx]
+        W = wt.sum()
+        mu = (wt @ t) / W
+        sd = np.sqrt(max((wt @ (t - mu) ** 2) / W, 1e-300))
+        q25, q75 = np.percentile(t, [25, 75])
+        spread = min(sd, (q75 - q25) / 1.34) if q75 > q25 else sd
+        h = 0.9 * spread * W ** (-0.2)
+        if h <= 0:
+            return 1.0
+        ma, mb = pa.mean @ u, pb.mean @ u
+        g = np.linspace(ma, mb, grid)
+        dens = (wt[None, :] * np.exp(-0.5 * ((g[:, None] - t[None, :]) / h) ** 2)).sum(axis=1)
+        top = min(dens[0], dens[-1])
+        if top <= 0:
+            return 0.0
+        return float(min(1.0, dens.min() / top))
+
+    # ---------------------------------------------------------------- results
+    def _store(self, Z, w, S, N, piece_of, pieces, collection_of_piece, history):
+        collection_of_piece = self._relabel(collection_of_piece)
+        K = len(pieces)
+        d = Z.shape[1]
+        eps = self.epsilon_
+        self.piece_labels_ = piece_of
+        self.piece_collection_ = collection_of_piece
+        self.labels_ = collection_of_piece[piece_of]
+        self.n_clusters_ = int(collection_of_piece.max()) + 1 if K else 0
+        self.n_pieces_ = K
+        self.piece_weights_ = np.array([p.weight for p in pieces])
+        self.piece_means_ = np.array([p.mean * eps + self.center_ for p in pieces])
+        self.piece_covariances_ = np.array([p.cov * np.outer(eps, eps) for p in pieces])
+        self.piece_families_ = [p.family for p in pieces]
+        self._pieces = pieces
+        self._log2_total = float(np.log2(N))
+        self.total_weight_ = N
+        piece_dl = np.empty(K)
+        for p in range(K):
+            idx = np.flatnonzero(piece_of == p)
+            piece_dl[p] = self._exact_piece_dl(pieces[p], Z[idx], w[idx], None if S is None else S[idx], N)
+        self.piece_description_lengths_ = piece_dl
+        self.collection_description_lengths_ = np.bincount(collection_of_piece, weights=piece_dl,
+                                                           minlength=self.n_clusters_)
+        self.description_length_ = float(piece_dl.sum())
+        # Reference: one Gaussian for everything (what CHOP started from).
+        W, mean, cov = weighted_stats(Z, w, S)
+        self.null_description_length_ = self._exact_piece_dl(Piece(W, mean, cov, "full"), Z, w, S, N)
+        for c in range(self.n_clusters_):
+            members = np.flatnonzero(collection_of_piece == c)
+            history.append(Step("collection", {"collection": c, "pieces": members.tolist(),
+                                               "weight": float(self.piece_weights_[members].sum()),
+                                               "dl": float(self.collection_description_lengths_[c])}))
+        self.history_ = history
+
+    def _check_fitted(self):
+        if not hasattr(self, "labels_"):
+            raise ValueError("this PCD instance is not fitted yet; call fit() first")
+
+    def piece_codes(self, X):
+        """Bits to code each row of ``X`` with each piece: shape (n, n_pieces)."""
+        self._check_fitted()
+        X, _, _ = validate_points(X)
+        if X.shape[1] != self.n_features_in_:
+            raise ValueError(f"X has {X.shape[1]} features; this PCD was fitted with {self.n_features_in_}")
+        Z = (X - self.center_) / self.epsilon_
+        out = np.empty((len(Z), len(self._pieces)))
+        for p, piece in enumerate(self._pieces):
+            out[:, p] = self._codes(Z, np.ones(len(Z)), None, piece, self.total_weight_)
+        return out
+
+    def predict(self, X):
+        """Collection of the piece that codes each row of ``X`` in the fewest bits."""
+        codes = self.piece_codes(X)
+        return self.piece_collection_[np.argmin(codes, axis=1)]
+
+
+def select_collections(K: int, strength: dict, weights: np.ndarray, min_cluster_size: float,
+                       allow_single_cluster: bool = False) -> np.ndarray:
+    """Choose collections of pieces from the hierarchy of their links.
+
+    Links are added strongest first (a maximum spanning forest, i.e. a
+    dendrogram over pieces with levels in (0, 1]). Walking it from the top, a
+    split counts only where both sides weigh at least ``min_cluster_size``;
+    lighter parts fall out of the collection at that level. A collection's
+    stability is Σ weight × (level it leaves − level it was born at), a piece
+    staying to level 1 (its own inside is fully connected). Collections are
+    chosen bottom-up by excess of mass: children replace their parent when their
+    summed stability is larger. Pieces that fell out join the collection they
+    fell from.
+    """
+    # Kruskal, strongest link first.
+    parent = list(range(K))
+    node_weight = list(weights.astype(float))
+    children: dict[int, tuple[int, int, float]] = {}
+    comp = list(range(K))  # union-find root -> dendrogram node
+
+    def find(x):
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    next_id = K
+    for (i, j), s in sorted(strength.items(), key=lambda kv: -kv[1]):
+        ri, rj = find(i), find(j)
+        if ri == rj:
+            continue
+        ni, nj = comp[ri], comp[rj]
+        children[next_id] = (ni, nj, s)
+        node_weight.append(node_weight[ni] + node_weight[nj])
+        parent[rj] = ri
+        comp[ri] = next_id
+        next_id += 1
+    tops = sorted({comp[find(i)] for i in range(K)})
+
+    def leaves(node):
+        out, stack = [], [node]
+        while stack:
+            x = stack.pop()
+            if x < K:
+                out.append(x)
+            else:
+                a, b, _ = children[x]
+                stack.extend((a, b))
+        return out
+
+    # Condense: each condensed cluster = (birth level, its dendrogram node); walk down.
+    clusters = []  # dicts: birth, stability, kids (condensed ids), pieces (all pieces it holds)
+    fell_from = np.full(K, -1)
+
+    def grow(node, birth):
+        cid = len(clusters)
+        clusters.append({"birth": birth, "stability": 0.0, "kids": [], "pieces": leaves(node)})
+        cur = node
+        while True:
+            if cur < K:  # a single piece stays to level 1
+                clusters[cid]["stability"] += node_weight[cur] * (1.0 - birth)
+                return cid
+            a, b, s = children[cur]
+            wa, wb = node_weight[a], node_weight[b]
+            if wa >= min_cluster_size and wb >= min_cluster_size:
+                clusters[cid]["stability"] += (wa + wb) * (s - birth)
+                clusters[cid]["kids"] = [grow(a, s), grow(b, s)]
+                return cid
+            if wa < min_cluster_size and wb < min_cluster_size:
+                clusters[cid]["stability"] += (wa + wb) * (s - birth)
+                for p in leaves(cur):
+                    fell_from[p] = cid
+                return cid
+            small, big = (a, b) if wa < wb else (b, a)
+            clusters[cid]["stability"] += node_weight[small] * (s - birth)
+            for p in leaves(small):
+                fell_from[p] = cid
+            cur = big
+
+    top_ids = [grow(t, 0.0) for t in tops]
+
+    def choose(cid):
+        c = clusters[cid]
+        if not c["kids"]:
+            return c["stability"], [cid]
+        total, chosen = 0.0, []
+        for kid in c["kids"]:
+            s, ch = choose(kid)
+            total += s
+            chosen += ch
+        if total > c["stability"]:
+            return total, chosen
+        return c["stability"], [cid]
+
+    selected = []
+    for t in top_ids:
+        kids = clusters[t]["kids"]
+        if len(top_ids) == 1 and kids and not allow_single_cluster:
+            # As HDBSCAN's default: one connected piece graph with a real split
+            # is not taken whole; its best sub-collections are.
+            for kid in kids:
+                selected += choose(kid)[1]
+        else:
+            selected += choose(t)[1]
+    label = np.full(K, -1)
+    for lab, cid in enumerate(selected):
+        label[clusters[cid]["pieces"]] = lab
+    # Pieces that fell out above every selected cluster: give them the selected
+    # cluster reached through their strongest links.
+    unlabeled = np.flatnonzero(label < 0)
+    if len(unlabeled):
+        links = sorted(strength.items(), key=lambda kv: -kv[1])
+        changed = True
+        while changed and (label < 0).any():
+            changed = False
+            for (i, j), _ in links:
+                if label[i] < 0 <= label[j]:
+                    label[i] = label[j]
+                    changed = True
+                elif label[j] < 0 <= label[i]:
+                    label[j] = label[i]
+                    changed = True
+        rest = np.flatnonzero(label < 0)
+        label[rest] = label.max() + 1 + np.arange(len(rest))
+    return label
