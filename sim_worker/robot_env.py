@@ -305,9 +305,13 @@ class ColorMazeEnv(gym.Env):
         self.rays = RayRing(world.model, world.geom_color, num_rays, max_range, spec.lidar_height)
         self.data = world.new_data()
         k = self.rays.num_rays
-        lo = np.concatenate([[-self.maze.width_m / 2, -self.maze.height_m / 2, -1.0, -1.0, -np.inf, -np.inf],
+        # Speeds are bounded (and clipped in _observe) well above the Burger's limits, which only a
+        # collision transient could exceed.
+        self._speed_bounds = (4.0 * spec.max_speed, 4.0 * spec.max_turn_rate)
+        vb, wb = self._speed_bounds
+        lo = np.concatenate([[-self.maze.width_m / 2, -self.maze.height_m / 2, -1.0, -1.0, -vb, -wb],
                              np.zeros(k), np.zeros(k)])
-        hi = np.concatenate([[self.maze.width_m / 2, self.maze.height_m / 2, 1.0, 1.0, np.inf, np.inf],
+        hi = np.concatenate([[self.maze.width_m / 2, self.maze.height_m / 2, 1.0, 1.0, vb, wb],
                              np.full(k, self.rays.max_range), np.full(k, NUM_COLORS - 1)])
         self.observation_space = spaces.Box(lo, hi, dtype=np.float64)
         if action_type == "discrete":
@@ -333,7 +337,8 @@ class ColorMazeEnv(gym.Env):
         x, y, th, v, w = self.world.pose_velocity(self.data)
         dist, colors = self.rays.cast(self.data, x, y, th)
         obs = np.empty(self.observation_space.shape, dtype=np.float64)
-        obs[:6] = (x, y, math.cos(th), math.sin(th), v, w)
+        vb, wb = self._speed_bounds
+        obs[:6] = (x, y, math.cos(th), math.sin(th), min(max(v, -vb), vb), min(max(w, -wb), wb))
         k = self.rays.num_rays
         obs[6:6 + k] = dist
         obs[6 + k:] = colors
