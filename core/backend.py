@@ -1,0 +1,78 @@
+"""Which compute backend runs PCD's hot path: the numpy reference or warp kernels.
+
+warp is optional at import time: ``classmap.core`` imports without it (and
+without a GPU). Everything here imports warp lazily, once, and remembers a
+failure instead of raising it again and again.
+"""
+from __future__ import annotations
+
+DEVICES = ("auto", "cpu", "cuda")
+
+_warp_module = None
+_warp_error: Exception | None = None
+
+
+def import_warp():
+    """Return the initialised ``warp`` module; ImportError (with the cause) if it cannot load."""
+    global _warp_module, _warp_error
+    if _warp_module is not None:
+        return _warp_module
+    if _warp_error is not None:
+        raise ImportError(f"warp-lang is not usable here: {_warp_error}") from _warp_error
+    try:
+        import warp as wp  # noqa: PLC0415 - lazy on purpose: core must import without warp
+
+        # No banner or per-module compile lines on stdout: services log through their own channels.
+        if hasattr(wp, "LOG_WARNING"):
+            wp.config.log_level = wp.LOG_WARNING
+        else:  # older warp
+            wp.config.quiet = True
+        wp.init()
+    except Exception as exc:  # broken installs raise more than ImportError (OSError, RuntimeError)
+        _warp_error = exc
+        raise ImportError(f"warp-lang is not usable here: {exc}") from exc
+    _warp_module = wp
+    return wp
+
+
+def warp_available() -> bool:
+    """True when warp imports and initialises (its CPU device is then always there)."""
+    try:
+        import_warp()
+    except ImportError:
+        return False
+    return True
+
+
+def cuda_available() -> bool:
+    """True when warp sees at least one CUDA device."""
+    if not warp_available():
+        return False
+    return import_warp().get_cuda_device_count() > 0
+
+
+def resolve_device(device: str = "auto") -> str:
+    """Map a user's device choice to ``"cpu"`` or ``"cuda"``.
+
+    ``"auto"`` takes CUDA when warp sees a CUDA device, else CPU (also when warp
+    is missing). ``"cuda"`` without a CUDA device is an error, not a silent
+    fallback: asking for the GPU and getting the CPU would only show up as a
+    mysteriously slow run.
+    """
+    if not isinstance(device, str) or device not in DEVICES:
+        raise ValueError(f"device must be one of {DEVICES}, got {device!r}")
+    if device == "cpu":
+        return "cpu"
+    if device == "cuda":
+        if not cuda_available():
+            why = "warp-lang is not usable here" if not warp_available() else "warp sees no CUDA device"
+            raise ValueError(f"device='cuda' was requested but {why}")
+        return "cuda"
+    return "cuda" if cuda_available() else "cpu"
+
+
+def warp_device(device: str = "auto"):
+    """The ``warp.Device`` for a device choice (``"cpu"`` is warp's CPU device here)."""
+    wp = import_warp()
+    resolved = resolve_device(device)
+    return wp.get_device("cuda:0" if resolved == "cuda" else "cpu")

@@ -1,0 +1,669 @@
+"""CHOP's cut scan as warp kernels: the same contract as ``cutscan.cut_scan``.
+
+Level-synchronous: every collection of one CHOP level, and several eigen-axes
+at once, go through one set of launches; nothing loops over collections.
+Per batch of axes the pipeline is
+
+1. keys: each (axis, point) pair gets its float64 projection (``-0.0`` made
+   ``+0.0``, as numpy's comparisons see them); one stable radix sort by that
+   key, then, where there is more than one (axis, collection) segment, a
+   second stable radix sort by the segment id over only the bits it needs.
+   Two stable sorts give exactly ``np.lexsort((y, seg))``'s order, ties kept
+   in input order.
+2. gather: the weight and the projection of each sorted row, stored densely.
+3. chunk sums: the sorted rows are cut into chunks that never straddle a
+   segment; one thread per (chunk, group of 8 axes) sums ``w``, ``w·y`` and
+   ``w·y² + s`` (first pass over the points).
+4. chunk prefix: a two-level exclusive scan of the chunk sums (float64).
+5. cost: one thread per (chunk, group) walks its rows again, carrying the
+   prefix moments (second pass), and evaluates the diagonal-Gaussian DL of both
+   sides at every row; with more than 8 axes each group writes its part of the
+   log-determinant term and a combine kernel adds them.
+6. segmented argmin: the first minimum per segment, by two rounds of atomic
+   minima (cost, then row index), which is deterministic.
+
+Prefix sums restart per segment by subtracting the prefix at the segment's
+first chunk, as the numpy reference does; the float64 error this adds is
+eps times the mass before the segment, the same order as the reference's own.
+
+Inputs may be numpy arrays or warp arrays already on the target device (then
+nothing is copied). Bad inputs raise ValueError; non-finite or absurdly large
+values found by the kernels raise ValueError after the scan.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .backend import import_warp, resolve_device
+from .cutscan import CutScanResult
+from .dl import LOG2_2PIE, VAR_FLOOR
+
+wp = import_warp()
+wp.set_module_options({"enable_backward": False})  # no gradients needed; backward codegen fails for vec writes
+
+GROUP = 8  # eigen-axes per thread in the moment kernels (registers: 6 vectors of 8 float64)
+MAX_ABS = 1.0e150  # larger projections overflow w·y² in float64
+ROWS_PER_BATCH = 1 << 24  # (axis, point) rows sorted together; bounds the scratch memory
+
+_F64 = wp.float64
+_LOG2_2PIE = wp.constant(wp.float64(LOG2_2PIE))
+_VAR_FLOOR = wp.constant(wp.float64(VAR_FLOOR))
+_TINY = wp.constant(wp.float64(1.0e-300))
+_HUGE = wp.constant(wp.float64(MAX_ABS))
+_INF = wp.constant(wp.float64(math.inf))
+_vec8 = wp.types.vector(length=GROUP, dtype=wp.float64)
+
+BAD_Y, BAD_W, BAD_S = 1, 2, 4
+
+
+@wp.func
+def _log2_prod4(a: wp.float64, b: wp.float64, c: wp.float64, e: wp.float64):
+    # One log per 4 variances; variances are floored at 1/12 so only overflow can hit.
+    p = a * b * c * e
+    if p < wp.float64(1.0e300):
+        return wp.log2(p)
+    return wp.log2(a) + wp.log2(b) + wp.log2(c) + wp.log2(e)
+
+
+@wp.func
+def _side_base(W: wp.float64, d: int, n_total: wp.float64):
+    # DL of one side except its log-determinant term (see cutscan.side_cost).
+    Wc = wp.max(W, _TINY)
+    return (W * (wp.float64(0.5) * wp.float64(d) * _LOG2_2PIE) - W * wp.log2(Wc / n_total)
+            + wp.float64(d) * wp.log2(wp.max(W, wp.float64(1.0))) + wp.float64(0.5) * wp.log2(n_total))
+
+
+@wp.func
+def _prefix(excl: wp.array2d(dtype=wp.float64), bx: wp.array2d(dtype=wp.float64), c: int, col: int, B: int):
+    return excl[c, col] + bx[c // B, col]
+
+
+@wp.kernel
+def _keys_kernel(Y: wp.array2d(dtype=wp.float64), k0: int, n: int,
+                 keys: wp.array(dtype=wp.float64), vals: wp.array(dtype=wp.int32)):
+    t = wp.tid()
+    a = t // n
+    i = t - a * n
+    y = Y[i, k0 + a]
+    if y == wp.float64(0.0):
+        y = wp.float64(0.0)  # -0.0 == +0.0 for numpy's lexsort: one key for both
+    keys[t] = y
+    vals[t] = t
+
+
+@wp.kernel
+def _segkey_kernel(vals: wp.array(dtype=wp.int32), offsets: wp.array(dtype=wp.int32), n_seg: int, n: int,
+                   keys: wp.array(dtype=wp.int32)):
+    r = wp.tid()
+    v = vals[r]
+    a = v // n
+    i = v - a * n
+    lo = int(0)
+    hi = n_seg
+    while hi - lo > 1:  # last segment whose start is <= i (empty segments repeat offsets)
+        mid = (lo + hi) // 2
+        if offsets[mid] <= i:
+            lo = mid
+        else:
+            hi = mid
+    keys[r] = a * n_seg + lo
+
+
+@wp.kernel
+def _gather_kernel(vals: wp.array(dtype=wp.int32), n: int, Y: wp.array2d(dtype=wp.float64), k0: int,
+                   w: wp.array(dtype=wp.float64), idx: wp.array(dtype=wp.int32),
+                   sw: wp.array(dtype=wp.float64), sy: wp.array(dtype=wp.float64),
+                   flags: wp.array(dtype=wp.int32)):
+    r = wp.tid()
+    v = vals[r]
+    a = v // n
+    i = v - a * n
+    idx[r] = i
+    wi = w[i]
+    if not (wi >= wp.float64(0.0) and wi < _INF):
+        wp.atomic_or(flags, 0, BAD_W)
+    sw[r] = wi
+    sy[r] = Y[i, k0 + a]
+
+
+@wp.kernel
+def _chunk_sums_kernel(Y: wp.array2d(dtype=wp.float64), S: wp.array2d(dtype=wp.float64), has_s: int,
+                       idx: wp.array(dtype=wp.int32), sw: wp.array(dtype=wp.float64),
+                       ch_start: wp.array(dtype=wp.int32), ch_end: wp.array(dtype=wp.int32), d: int,
+                       sums: wp.array2d(dtype=wp.float64), flags: wp.array(dtype=wp.int32)):
+    c, g = wp.tid()
+    s1 = _vec8()
+    s2 = _vec8()
+    sW = wp.float64(0.0)
+    bad = int(0)
+    for r in range(ch_start[c], ch_end[c]):
+        i = idx[r]
+        wr = sw[r]
+        sW += wr
+        for q in range(GROUP):
+            j = g * GROUP + q
+            if j < d:
+                y = Y[i, j]
+                if not (wp.abs(y) <= _HUGE):
+                    bad = bad | BAD_Y
+                wy = wr * y
+                m2 = wy * y
+                if has_s != 0:
+                    sv = S[i, j]
+                    if not (wp.abs(sv) <= _HUGE):
+                        bad = bad | BAD_S
+                    m2 = m2 + sv
+                s1[q] = s1[q] + wy
+                s2[q] = s2[q] + m2
+    if bad != 0:
+        wp.atomic_or(flags, 0, bad)
+    if g == 0:
+        sums[c, 0] = sW
+    for q in range(GROUP):
+        j = g * GROUP + q
+        if j < d:
+            sums[c, 1 + j] = s1[q]
+            sums[c, 1 + d + j] = s2[q]
+
+
+@wp.kernel
+def _block_scan_kernel(sums: wp.array2d(dtype=wp.float64), n_chunks: int, B: int,
+                       excl: wp.array2d(dtype=wp.float64), btot: wp.array2d(dtype=wp.float64)):
+    b, col = wp.tid()
+    run = wp.float64(0.0)
+    for c in range(b * B, wp.min(b * B + B, n_chunks)):
+        excl[c, col] = run
+        run = run + sums[c, col]
+    btot[b, col] = run
+
+
+@wp.kernel
+def _block_carry_kernel(btot: wp.array2d(dtype=wp.float64), n_blocks: int, bx: wp.array2d(dtype=wp.float64)):
+    col = wp.tid()
+    run = wp.float64(0.0)
+    for b in range(n_blocks):
+        bx[b, col] = run
+        run = run + btot[b, col]
+
+
+@wp.kernel
+def _cost_kernel(Y: wp.array2d(dtype=wp.float64), S: wp.array2d(dtype=wp.float64), has_s: int,
+                 idx: wp.array(dtype=wp.int32), sw: wp.array(dtype=wp.float64), sy: wp.array(dtype=wp.float64),
+                 ch_start: wp.array(dtype=wp.int32), ch_end: wp.array(dtype=wp.int32),
+                 ch_first: wp.array(dtype=wp.int32), ch_last: wp.array(dtype=wp.int32),
+                 ch_vend: wp.array(dtype=wp.int32),
+                 sums: wp.array2d(dtype=wp.float64), excl: wp.array2d(dtype=wp.float64),
+                 bx: wp.array2d(dtype=wp.float64), B: int, d: int, n_groups: int,
+                 n_total: wp.float64, min_weight: wp.float64,
+                 partial: wp.array2d(dtype=wp.float64),
+                 ch_cost: wp.array(dtype=wp.float64), ch_row: wp.array(dtype=wp.int32),
+                 ch_lw: wp.array(dtype=wp.float64)):
+    c, g = wp.tid()
+    f = ch_first[c]
+    last = ch_last[c]
+    vend = ch_vend[c]
+    pf = _prefix(excl, bx, f, 0, B)
+    LW = _prefix(excl, bx, c, 0, B) - pf
+    TW = _prefix(excl, bx, last, 0, B) + sums[last, 0] - pf
+    L1 = _vec8()
+    L2 = _vec8()
+    T1 = _vec8()
+    T2 = _vec8()
+    for q in range(GROUP):
+        j = g * GROUP + q
+        if j < d:
+            p1 = _prefix(excl, bx, f, 1 + j, B)
+            L1[q] = _prefix(excl, bx, c, 1 + j, B) - p1
+            T1[q] = _prefix(excl, bx, last, 1 + j, B) + sums[last, 1 + j] - p1
+            p2 = _prefix(excl, bx, f, 1 + d + j, B)
+            L2[q] = _prefix(excl, bx, c, 1 + d + j, B) - p2
+            T2[q] = _prefix(excl, bx, last, 1 + d + j, B) + sums[last, 1 + d + j] - p2
+    best = _INF
+    best_row = int(-1)
+    best_lw = wp.float64(0.0)
+    one = wp.float64(1.0)
+    half = wp.float64(0.5)
+    for r in range(ch_start[c], ch_end[c]):
+        i = idx[r]
+        wr = sw[r]
+        LW = LW + wr
+        RW = TW - LW
+        LWc = wp.max(LW, _TINY)
+        RWc = wp.max(RW, _TINY)
+        vl = _vec8(one, one, one, one, one, one, one, one)
+        vr = _vec8(one, one, one, one, one, one, one, one)
+        for q in range(GROUP):
+            j = g * GROUP + q
+            if j < d:
+                y = Y[i, j]
+                wy = wr * y
+                m2 = wy * y
+                if has_s != 0:
+                    m2 = m2 + S[i, j]
+                L1[q] = L1[q] + wy
+                L2[q] = L2[q] + m2
+                ml = L1[q] / LWc
+                vl[q] = wp.max(L2[q] / LWc - ml * ml, _VAR_FLOOR)
+                mr = (T1[q] - L1[q]) / RWc
+                vr[q] = wp.max((T2[q] - L2[q]) / RWc - mr * mr, _VAR_FLOOR)
+        sl = _log2_prod4(vl[0], vl[1], vl[2], vl[3]) + _log2_prod4(vl[4], vl[5], vl[6], vl[7])
+        sr = _log2_prod4(vr[0], vr[1], vr[2], vr[3]) + _log2_prod4(vr[4], vr[5], vr[6], vr[7])
+        part = half * (LW * sl) + half * (RW * sr)
+        if n_groups > 1:
+            partial[r, g] = part
+        else:
+            ok = r + 1 < vend
+            if ok:
+                ok = sy[r + 1] > sy[r] and LW >= min_weight and RW >= min_weight
+            if ok:
+                cost = part + _side_base(LW, d, n_total) + _side_base(RW, d, n_total)
+                if cost < best:
+                    best = cost
+                    best_row = r
+                    best_lw = LW
+    if n_groups == 1:
+        ch_cost[c] = best
+        ch_row[c] = best_row
+        ch_lw[c] = best_lw
+
+
+@wp.kernel
+def _combine_kernel(sw: wp.array(dtype=wp.float64), sy: wp.array(dtype=wp.float64),
+                    ch_start: wp.array(dtype=wp.int32), ch_end: wp.array(dtype=wp.int32),
+                    ch_first: wp.array(dtype=wp.int32), ch_last: wp.array(dtype=wp.int32),
+                    ch_vend: wp.array(dtype=wp.int32),
+                    sums: wp.array2d(dtype=wp.float64), excl: wp.array2d(dtype=wp.float64),
+                    bx: wp.array2d(dtype=wp.float64), B: int, d: int, n_groups: int,
+                    n_total: wp.float64, min_weight: wp.float64, partial: wp.array2d(dtype=wp.float64),
+                    ch_cost: wp.array(dtype=wp.float64), ch_row: wp.array(dtype=wp.int32),
+                    ch_lw: wp.array(dtype=wp.float64)):
+    c = wp.tid()
+    f = ch_first[c]
+    last = ch_last[c]
+    vend = ch_vend[c]
+    pf = _prefix(excl, bx, f, 0, B)
+    LW = _prefix(excl, bx, c, 0, B) - pf
+    TW = _prefix(excl, bx, last, 0, B) + sums[last, 0] - pf
+    best = _INF
+    best_row = int(-1)
+    best_lw = wp.float64(0.0)
+    for r in range(ch_start[c], ch_end[c]):
+        LW = LW + sw[r]  # same order of additions as the cost kernel: the same LW bit for bit
+        RW = TW - LW
+        ok = r + 1 < vend
+        if ok:
+            ok = sy[r + 1] > sy[r] and LW >= min_weight and RW >= min_weight
+        if ok:
+            cost = _side_base(LW, d, n_total) + _side_base(RW, d, n_total)
+            for g in range(n_groups):
+                cost = cost + partial[r, g]
+            if cost < best:
+                best = cost
+                best_row = r
+                best_lw = LW
+    ch_cost[c] = best
+    ch_row[c] = best_row
+    ch_lw[c] = best_lw
+
+
+@wp.kernel
+def _seg_min_kernel(ch_cost: wp.array(dtype=wp.float64), ch_vseg: wp.array(dtype=wp.int32),
+                    seg_cost: wp.array(dtype=wp.float64)):
+    c = wp.tid()
+    cost = ch_cost[c]
+    if cost < _INF:
+        wp.atomic_min(seg_cost, ch_vseg[c], cost)
+
+
+@wp.kernel
+def _seg_row_kernel(ch_cost: wp.array(dtype=wp.float64), ch_row: wp.array(dtype=wp.int32),
+                    ch_vseg: wp.array(dtype=wp.int32), seg_cost: wp.array(dtype=wp.float64),
+                    seg_row: wp.array(dtype=wp.int32)):
+    c = wp.tid()
+    v = ch_vseg[c]
+    cost = ch_cost[c]
+    if cost < _INF and cost == seg_cost[v]:
+        wp.atomic_min(seg_row, v, ch_row[c])  # first minimum: the lowest sorted row among equal costs
+
+
+@wp.kernel
+def _write_kernel(ch_cost: wp.array(dtype=wp.float64), ch_row: wp.array(dtype=wp.int32),
+                  ch_lw: wp.array(dtype=wp.float64), ch_vseg: wp.array(dtype=wp.int32),
+                  seg_row: wp.array(dtype=wp.int32), sy: wp.array(dtype=wp.float64), n_seg: int, k0: int,
+                  out_cost: wp.array2d(dtype=wp.float64), out_thr: wp.array2d(dtype=wp.float64),
+                  out_lw: wp.array2d(dtype=wp.float64)):
+    c = wp.tid()
+    v = ch_vseg[c]
+    row = ch_row[c]
+    if ch_cost[c] < _INF and row == seg_row[v]:
+        a = v // n_seg
+        s = v - a * n_seg
+        out_cost[s, k0 + a] = ch_cost[c]
+        out_thr[s, k0 + a] = wp.float64(0.5) * (sy[row] + sy[row + 1])
+        out_lw[s, k0 + a] = ch_lw[c]
+
+
+@wp.kernel
+def _project_kernel(X: wp.array2d(dtype=wp.float64), means: wp.array2d(dtype=wp.float64),
+                    V: wp.array3d(dtype=wp.float64), offsets: wp.array(dtype=wp.int32), n_seg: int, D: int,
+                    Y: wp.array2d(dtype=wp.float64)):
+    i, k = wp.tid()
+    lo = int(0)
+    hi = n_seg
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if offsets[mid] <= i:
+            lo = mid
+        else:
+            hi = mid
+    acc = wp.float64(0.0)
+    for j in range(D):
+        acc = acc + (X[i, j] - means[lo, j]) * V[lo, j, k]
+    Y[i, k] = acc
+
+
+@wp.kernel
+def _project_scatter_kernel(Sfull: wp.array3d(dtype=wp.float64), V: wp.array3d(dtype=wp.float64),
+                            offsets: wp.array(dtype=wp.int32), n_seg: int, D: int,
+                            S: wp.array2d(dtype=wp.float64)):
+    i, k = wp.tid()
+    lo = int(0)
+    hi = n_seg
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if offsets[mid] <= i:
+            lo = mid
+        else:
+            hi = mid
+    acc = wp.float64(0.0)
+    for j in range(D):
+        row = wp.float64(0.0)
+        for m in range(D):
+            row = row + Sfull[i, j, m] * V[lo, m, k]
+        acc = acc + V[lo, j, k] * row
+    S[i, k] = acc
+
+
+# ----------------------------------------------------------------------------------------------
+# host side
+
+
+def _as_device_array(a, shape, name, device, dtype=None):
+    """A float64 (or ``dtype``) warp array on ``device``: warp arrays pass through, numpy is copied."""
+    dtype = dtype or wp.float64
+    if isinstance(a, wp.array):
+        if a.dtype != dtype:
+            raise ValueError(f"{name} must have dtype {dtype.__name__}, got {a.dtype.__name__}")
+        if tuple(a.shape) != tuple(shape):
+            raise ValueError(f"{name} must have shape {tuple(shape)}, got {tuple(a.shape)}")
+        if a.device != device:
+            raise ValueError(f"{name} is on {a.device}, the scan runs on {device}")
+        if not a.is_contiguous:
+            raise ValueError(f"{name} must be contiguous")
+        return a
+    npdt = np.float64 if dtype == wp.float64 else np.int32
+    try:
+        arr = np.ascontiguousarray(np.asarray(a, dtype=npdt))
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be numeric: {exc}") from exc
+    if arr.shape != tuple(shape):
+        raise ValueError(f"{name} must have shape {tuple(shape)}, got {arr.shape}")
+    return wp.array(arr, dtype=dtype, device=device)
+
+
+def _shape_of(a, name):
+    if isinstance(a, wp.array):
+        return tuple(a.shape)
+    try:
+        return np.shape(a)
+    except Exception as exc:  # ragged input
+        raise ValueError(f"{name} is not an array: {exc}") from exc
+
+
+def _check_offsets(offsets, n):
+    try:
+        off = np.asarray(offsets.numpy() if isinstance(offsets, wp.array) else offsets)
+    except Exception as exc:
+        raise ValueError(f"offsets is not an array: {exc}") from exc
+    if off.ndim != 1 or off.size < 1:
+        raise ValueError("offsets must be a 1-D array of n_collections + 1 row indices")
+    if not np.issubdtype(off.dtype, np.integer):
+        if not np.all(np.isfinite(off)) or np.any(off != np.round(off)):
+            raise ValueError("offsets must be integers")
+    off = off.astype(np.int64)
+    if off[0] != 0 or off[-1] != n:
+        raise ValueError(f"offsets must start at 0 and end at n = {n}, got {off[0]} .. {off[-1]}")
+    if np.any(np.diff(off) < 0):
+        raise ValueError("offsets must be non-decreasing")
+    return off
+
+
+def _check_scalar(x, name, positive=False):
+    try:
+        v = float(x)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be a number, got {x!r}") from exc
+    if not math.isfinite(v) or (positive and v <= 0):
+        raise ValueError(f"{name} must be finite{' and > 0' if positive else ''}, got {x!r}")
+    return v
+
+
+def _chunk_table(off, n, n_axes, chunk):
+    """Chunks of at most ``chunk`` sorted rows that never straddle an (axis, collection) segment."""
+    n_seg = len(off) - 1
+    lens = np.tile(np.diff(off), n_axes)
+    vstart = (np.repeat(np.arange(n_axes, dtype=np.int64) * n, n_seg) + np.tile(off[:-1], n_axes))
+    counts = -(-lens // chunk)
+    first = np.concatenate(([0], np.cumsum(counts)[:-1])).astype(np.int64)
+    n_chunks = int(counts.sum())
+    vseg = np.repeat(np.arange(len(lens), dtype=np.int64), counts)
+    within = np.arange(n_chunks, dtype=np.int64) - first[vseg]
+    start = vstart[vseg] + within * chunk
+    vend = vstart[vseg] + lens[vseg]
+    end = np.minimum(start + chunk, vend)
+    tab = {"start": start, "end": end, "first": first[vseg], "last": first[vseg] + counts[vseg] - 1,
+           "vend": vend, "vseg": vseg}
+    return n_chunks, {k: v.astype(np.int32) for k, v in tab.items()}
+
+
+def _pick_sizes(m, n_groups, is_cuda):
+    """Rows per chunk and chunks per scan block: enough threads to fill an H100, few serial steps."""
+    if is_cuda:
+        target = max(m * n_groups // 262144, 1)
+        chunk = int(min(256, max(8, 1 << (target.bit_length() - 1))))
+    else:
+        chunk = 256  # warp's CPU device runs threads one after another: fewer, longer chunks
+    return chunk
+
+
+def warp_cut_scan(Y, weights, offsets, n_total: float, min_weight: float, scatter_diag=None,
+                  device: str = "auto") -> CutScanResult:
+    """Best cut per (collection, axis) of projected points, on warp's CPU or CUDA device.
+
+    Same arguments and result as :func:`classmap.core.cutscan.cut_scan` (see its
+    docstring), plus ``device``. ``Y`` (n, d), ``weights`` (n,) and
+    ``scatter_diag`` (n, d) may be numpy arrays or float64 warp arrays already
+    on the device. Returns numpy arrays of shape (n_collections, d).
+    """
+    dev = _device(device)
+    shp = _shape_of(Y, "Y")
+    if len(shp) != 2:
+        raise ValueError(f"Y must be 2-D (n points, d axes), got shape {shp}")
+    n, d = int(shp[0]), int(shp[1])
+    Yd = _as_device_array(Y, (n, d), "Y", dev)
+    wd = _as_device_array(weights, (n,), "weights", dev)
+    Sd = None if scatter_diag is None else _as_device_array(scatter_diag, (n, d), "scatter_diag", dev)
+    return _scan(Yd, wd, Sd, offsets, n_total, min_weight, dev)
+
+
+def warp_project_and_scan(X, weights, offsets, means, eigvecs, n_total: float, min_weight: float,
+                          scatter=None, device: str = "auto", return_projection: bool = False):
+    """Project every collection's points on its own eigenvectors on the device, then scan.
+
+    ``X`` (n, D) points in resolution units, contiguous per collection
+    (``offsets``); ``means`` (n_collections, D); ``eigvecs`` (n_collections, D, K)
+    with eigenvectors in columns (K ≤ D axes are scanned). ``scatter`` is either
+    (n, K), each point's scatter already along the axes, or (n, D, D), each
+    point's own scatter matrix, projected here. With ``return_projection`` the
+    projected points (a numpy (n, K) array) come back too, to split by the cut.
+    """
+    dev = _device(device)
+    shp = _shape_of(X, "X")
+    if len(shp) != 2:
+        raise ValueError(f"X must be 2-D (n points, D dimensions), got shape {shp}")
+    n, D = int(shp[0]), int(shp[1])
+    off = _check_offsets(offsets, n)
+    n_seg = len(off) - 1
+    vshp = _shape_of(eigvecs, "eigvecs")
+    if len(vshp) != 3 or vshp[0] != n_seg or vshp[1] != D or not 0 <= vshp[2] <= D:
+        raise ValueError(f"eigvecs must have shape ({n_seg}, {D}, K ≤ {D}), got {vshp}")
+    K = int(vshp[2])
+    Xd = _as_device_array(X, (n, D), "X", dev)
+    Md = _as_device_array(means, (n_seg, D), "means", dev)
+    Vd = _as_device_array(eigvecs, (n_seg, D, K), "eigvecs", dev)
+    wd = _as_device_array(weights, (n,), "weights", dev)
+    for name, arr in (("means", Md), ("eigvecs", Vd)):  # small: checked here; X is checked through Y
+        if arr.size and not np.all(np.isfinite(arr.numpy())):
+            raise ValueError(f"{name} contains NaN or infinity")
+    Yd = wp.empty((n, K), dtype=wp.float64, device=dev)
+    off32 = wp.array(off.astype(np.int32), dtype=wp.int32, device=dev)
+    if n and K:
+        wp.launch(_project_kernel, dim=(n, K), inputs=[Xd, Md, Vd, off32, n_seg, D, Yd], device=dev)
+    Sd = None
+    if scatter is not None:
+        sshp = _shape_of(scatter, "scatter")
+        if len(sshp) == 2:
+            Sd = _as_device_array(scatter, (n, K), "scatter", dev)
+        elif len(sshp) == 3:
+            Sf = _as_device_array(scatter, (n, D, D), "scatter", dev)
+            Sd = wp.empty((n, K), dtype=wp.float64, device=dev)
+            if n and K:
+                wp.launch(_project_scatter_kernel, dim=(n, K), inputs=[Sf, Vd, off32, n_seg, D, Sd], device=dev)
+        else:
+            raise ValueError(f"scatter must be (n, K) or (n, D, D), got shape {sshp}")
+    result = _scan(Yd, wd, Sd, off, n_total, min_weight, dev)
+    if return_projection:
+        return result, Yd.numpy()
+    return result
+
+
+def _device(device):
+    resolved = resolve_device(device)
+    return wp.get_device("cuda:0" if resolved == "cuda" else "cpu")
+
+
+def _scan(Yd, wd, Sd, offsets, n_total, min_weight, dev) -> CutScanResult:
+    n, d = int(Yd.shape[0]), int(Yd.shape[1])
+    off = _check_offsets(offsets, n)
+    n_total = _check_scalar(n_total, "n_total", positive=True)
+    min_weight = _check_scalar(min_weight, "min_weight")
+    n_seg = len(off) - 1
+    cost = np.full((n_seg, d), np.inf)
+    threshold = np.zeros((n_seg, d))
+    left_weight = np.zeros((n_seg, d))
+    if n == 0 or d == 0 or n_seg == 0:
+        return CutScanResult(cost, threshold, left_weight)
+    if n >= 2**31 // 2:
+        raise ValueError(f"at most {2**30 - 1} points per scan, got {n}")
+    is_cuda = dev.is_cuda
+    n_groups = -(-d // GROUP)
+    axes_per_batch = max(1, min(d, ROWS_PER_BATCH // n))
+    out_cost = wp.full((n_seg, d), math.inf, dtype=wp.float64, device=dev)
+    out_thr = wp.zeros((n_seg, d), dtype=wp.float64, device=dev)
+    out_lw = wp.zeros((n_seg, d), dtype=wp.float64, device=dev)
+    flags = wp.zeros(1, dtype=wp.int32, device=dev)
+    off32 = wp.array(off.astype(np.int32), dtype=wp.int32, device=dev)
+    has_s = 0 if Sd is None else 1
+    S_arg = Sd if Sd is not None else wp.zeros((1, 1), dtype=wp.float64, device=dev)
+    ncol = 1 + 2 * d
+    m_max = axes_per_batch * n
+    keys = wp.empty(2 * m_max, dtype=wp.float64, device=dev)
+    vals = wp.empty(2 * m_max, dtype=wp.int32, device=dev)
+    segkeys = wp.empty(2 * m_max, dtype=wp.int32, device=dev) if (n_seg > 1 or axes_per_batch > 1) else None
+    idx = wp.empty(m_max, dtype=wp.int32, device=dev)
+    sw = wp.empty(m_max, dtype=wp.float64, device=dev)
+    sy = wp.empty(m_max, dtype=wp.float64, device=dev)
+    partial = (wp.empty((m_max, n_groups), dtype=wp.float64, device=dev) if n_groups > 1
+               else wp.empty((1, 1), dtype=wp.float64, device=dev))
+    tables = {}
+    for k0 in range(0, d, axes_per_batch):
+        A = min(axes_per_batch, d - k0)
+        m = A * n
+        if A not in tables:
+            chunk = _pick_sizes(m, n_groups, is_cuda)
+            n_chunks, tab = _chunk_table(off, n, A, chunk)
+            B = max(8, int(math.isqrt(max(n_chunks, 1))))
+            n_blocks = -(-n_chunks // B)
+            dt = {k: wp.array(v, dtype=wp.int32, device=dev) for k, v in tab.items()}
+            scratch = {"sums": wp.empty((n_chunks, ncol), dtype=wp.float64, device=dev),
+                       "excl": wp.empty((n_chunks, ncol), dtype=wp.float64, device=dev),
+                       "btot": wp.empty((n_blocks, ncol), dtype=wp.float64, device=dev),
+                       "bx": wp.empty((n_blocks, ncol), dtype=wp.float64, device=dev),
+                       "ch_cost": wp.empty(n_chunks, dtype=wp.float64, device=dev),
+                       "ch_row": wp.empty(n_chunks, dtype=wp.int32, device=dev),
+                       "ch_lw": wp.empty(n_chunks, dtype=wp.float64, device=dev),
+                       "seg_cost": wp.empty(A * n_seg, dtype=wp.float64, device=dev),
+                       "seg_row": wp.empty(A * n_seg, dtype=wp.int32, device=dev)}
+            tables[A] = (n_chunks, B, n_blocks, dt, scratch)
+        n_chunks, B, n_blocks, dt, sc = tables[A]
+        # 1. sort by (segment, projection): projection first, then a stable sort by segment id
+        wp.launch(_keys_kernel, dim=m, inputs=[Yd, k0, n, keys, vals], device=dev)
+        wp.utils.radix_sort_pairs(keys, vals, m)
+        n_vseg = A * n_seg
+        if n_vseg > 1:
+            wp.launch(_segkey_kernel, dim=m, inputs=[vals, off32, n_seg, n, segkeys], device=dev)
+            wp.utils.radix_sort_pairs(segkeys, vals, m, 0, int(n_vseg - 1).bit_length())
+        # 2. dense sorted weights and projections
+        wp.launch(_gather_kernel, dim=m, inputs=[vals, n, Yd, k0, wd, idx, sw, sy, flags], device=dev)
+        if n_chunks == 0:
+            continue
+        # 3-4. chunk moments and their prefix
+        wp.launch(_chunk_sums_kernel, dim=(n_chunks, n_groups),
+                  inputs=[Yd, S_arg, has_s, idx, sw, dt["start"], dt["end"], d, sc["sums"], flags], device=dev)
+        wp.launch(_block_scan_kernel, dim=(n_blocks, ncol), inputs=[sc["sums"], n_chunks, B, sc["excl"], sc["btot"]],
+                  device=dev)
+        wp.launch(_block_carry_kernel, dim=ncol, inputs=[sc["btot"], n_blocks, sc["bx"]], device=dev)
+        # 5. DL at every cut, first minimum per chunk
+        common = [dt["start"], dt["end"], dt["first"], dt["last"], dt["vend"], sc["sums"], sc["excl"], sc["bx"],
+                  B, d, n_groups, wp.float64(n_total), wp.float64(min_weight), partial,
+                  sc["ch_cost"], sc["ch_row"], sc["ch_lw"]]
+        wp.launch(_cost_kernel, dim=(n_chunks, n_groups), inputs=[Yd, S_arg, has_s, idx, sw, sy] + common,
+                  device=dev)
+        if n_groups > 1:
+            wp.launch(_combine_kernel, dim=n_chunks, inputs=[sw, sy] + common, device=dev)
+        # 6. segmented argmin (first minimum), then the outputs
+        sc["seg_cost"].fill_(math.inf)
+        sc["seg_row"].fill_(2**31 - 1)
+        wp.launch(_seg_min_kernel, dim=n_chunks, inputs=[sc["ch_cost"], dt["vseg"], sc["seg_cost"]], device=dev)
+        wp.launch(_seg_row_kernel, dim=n_chunks,
+                  inputs=[sc["ch_cost"], sc["ch_row"], dt["vseg"], sc["seg_cost"], sc["seg_row"]], device=dev)
+        wp.launch(_write_kernel, dim=n_chunks,
+                  inputs=[sc["ch_cost"], sc["ch_row"], sc["ch_lw"], dt["vseg"], sc["seg_row"], sy, n_seg, k0,
+                          out_cost, out_thr, out_lw], device=dev)
+    bad = int(flags.numpy()[0])
+    if bad:
+        what = [name for bit, name in ((BAD_Y, "Y, the projected points (NaN, infinity or |y| > 1e150)"),
+                                       (BAD_W, "weights (negative, NaN or infinity)"),
+                                       (BAD_S, "scatter_diag (NaN, infinity or |s| > 1e150)")) if bad & bit]
+        raise ValueError("invalid values in " + " and ".join(what))
+    return CutScanResult(out_cost.numpy(), out_thr.numpy(), out_lw.numpy())
+
+
+def batched_eigh(covs):
+    """Eigen-decomposition of many small symmetric matrices at once (host, numpy's batched LAPACK).
+
+    ``covs`` (m, D, D) → eigenvalues (m, D) in decreasing order and eigenvectors
+    (m, D, D) in matching columns, the order CHOP scans them in. Measured in
+    bench/gpu_cutscan.py: for the matrix sizes PCD meets (D ≤ 64, thousands of
+    collections per level) this costs milliseconds, below a device Jacobi
+    kernel's launch-and-copy overhead at small m.
+    """
+    c = np.asarray(covs, dtype=np.float64)
+    if c.ndim != 3 or c.shape[1] != c.shape[2]:
+        raise ValueError(f"covs must have shape (m, D, D), got {c.shape}")
+    if not np.all(np.isfinite(c)):
+        raise ValueError("covs contains NaN or infinity")
+    lam, vec = np.linalg.eigh(c)
+    return lam[:, ::-1].copy(), vec[:, :, ::-1].copy()
