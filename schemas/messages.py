@@ -1,0 +1,401 @@
+"""Wire messages: pydantic v2 models, one msgpack codec.
+
+Every message is a msgpack map with two envelope fields, ``kind`` (the message
+type) and ``schema_version``, plus the model's fields. Arrays travel as a
+3-element msgpack array ``[dtype, shape, bytes]``: ``dtype`` a numpy type string
+(``"<f4"``, ``"<f8"``, ``"<i8"``, ``"|b1"`` ...; little-endian), ``shape`` a list of
+ints and ``bytes`` the C-order buffer. A message that does not decode, does not
+validate, or holds NaN/Inf raises `MessageError` (a ValueError) whose ``reason``
+says why; nothing is half-accepted.
+"""
+from __future__ import annotations
+
+import math
+from typing import Annotated, Any, ClassVar, Literal
+
+import msgpack
+import numpy as np
+from pydantic import (
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    PlainSerializer,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
+
+from .keys import check_name
+
+SCHEMA_VERSION = 1
+
+# Little-endian fixed-size types only: every binding can read them without a
+# numpy-specific parser.
+ALLOWED_DTYPES = frozenset(
+    {"<f4", "<f8", "<i1", "<i2", "<i4", "<i8", "<u2", "<u4", "<u8", "|i1", "|u1", "|b1"}
+)
+MAX_ARRAY_BYTES = 256 * 1024 * 1024
+
+
+class MessageError(ValueError):
+    """A message was rejected as a whole; ``reason`` is a short human-readable why."""
+
+    def __init__(self, reason: str):
+        super().__init__(reason)
+        self.reason = reason
+
+
+# ---------------------------------------------------------------- arrays
+
+def array_to_wire(arr: np.ndarray) -> list:
+    """ndarray -> [dtype, shape, bytes] (little-endian, C order)."""
+    arr = np.asarray(arr)
+    if arr.dtype.byteorder == ">":
+        arr = arr.astype(arr.dtype.newbyteorder("<"))
+    arr = np.ascontiguousarray(arr)
+    dtype = arr.dtype.str
+    if dtype not in ALLOWED_DTYPES:
+        raise ValueError(f"dtype {dtype} cannot go on the wire; use one of {sorted(ALLOWED_DTYPES)}")
+    return [dtype, list(arr.shape), arr.tobytes()]
+
+
+def array_from_wire(value: Any) -> np.ndarray:
+    """[dtype, shape, bytes] -> read-only ndarray view (no copy); ndarrays pass."""
+    if isinstance(value, np.ndarray):
+        return value
+    if isinstance(value, (list, tuple)) and len(value) == 3 and isinstance(value[0], str):
+        dtype, shape, data = value
+        if dtype not in ALLOWED_DTYPES:
+            raise ValueError(f"array dtype {dtype!r} not allowed (allowed: {sorted(ALLOWED_DTYPES)})")
+        if not isinstance(shape, (list, tuple)) or not all(
+            isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in shape
+        ):
+            raise ValueError(f"array shape {shape!r} must be a list of non-negative ints")
+        if not isinstance(data, (bytes, bytearray, memoryview)):
+            raise ValueError("array data must be bytes")
+        dt = np.dtype(dtype)
+        expected = math.prod(shape) * dt.itemsize
+        if expected > MAX_ARRAY_BYTES:
+            raise ValueError(f"array of {expected} bytes exceeds the {MAX_ARRAY_BYTES} byte limit")
+        if len(data) != expected:
+            raise ValueError(f"array of shape {list(shape)} {dtype} needs {expected} bytes, got {len(data)}")
+        return np.frombuffer(data, dtype=dt).reshape(shape)
+    if isinstance(value, (list, tuple, int, float)):
+        # Python-side convenience (never produced by encode()).
+        return np.asarray(value)
+    raise ValueError("expected an array as [dtype, shape, bytes]")
+
+
+NDArray = Annotated[
+    np.ndarray,
+    BeforeValidator(array_from_wire),
+    PlainSerializer(array_to_wire, when_used="always"),
+]
+
+
+def _float2d(a: np.ndarray, name: str) -> np.ndarray:
+    if a.ndim != 2:
+        raise ValueError(f"{name} must be 2-D (n, dims), got shape {a.shape}")
+    if a.shape[0] < 1 or a.shape[1] < 1:
+        raise ValueError(f"{name} is empty (shape {a.shape})")
+    if a.dtype.kind not in "fiu":
+        raise ValueError(f"{name} must be numeric, got {a.dtype}")
+    if a.dtype.kind == "f" and not np.isfinite(a).all():
+        raise ValueError(f"{name} holds NaN or Inf")
+    return a
+
+
+def _vector(a: np.ndarray, name: str, n: int, kinds: str) -> np.ndarray:
+    if a.shape != (n,):
+        raise ValueError(f"{name} must have shape ({n},), got {a.shape}")
+    if a.dtype.kind not in kinds:
+        raise ValueError(f"{name} has dtype {a.dtype}, expected kind {kinds!r}")
+    if a.dtype.kind == "f" and not np.isfinite(a).all():
+        raise ValueError(f"{name} holds NaN or Inf")
+    return a
+
+
+# ---------------------------------------------------------------- models
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", arbitrary_types_allowed=True)
+
+
+class Message(_Model):
+    KIND: ClassVar[str] = ""
+    schema_version: int = SCHEMA_VERSION
+
+
+_WorkerId = Annotated[str, BeforeValidator(lambda v: check_name(v, "worker id"))]
+
+
+class DimensionSpec(_Model):
+    name: str = Field(min_length=1, max_length=128)
+    kind: Literal["continuous", "circular", "categorical"] = "continuous"
+    resolution: float = Field(gt=0, allow_inf_nan=False)
+    n_categories: int | None = Field(default=None, ge=1)
+    categories: list[str] | None = None  # optional names; values are their indices 0..n-1
+
+    @model_validator(mode="after")
+    def _categories(self):
+        if self.categories is not None:
+            if self.n_categories is None:
+                self.n_categories = len(self.categories)
+            elif self.n_categories != len(self.categories):
+                raise ValueError(f"dimension {self.name!r}: n_categories {self.n_categories} but "
+                                 f"{len(self.categories)} category names")
+        if self.kind == "categorical" and self.n_categories is None:
+            raise ValueError(f"categorical dimension {self.name!r} needs n_categories or categories")
+        return self
+
+
+class SpaceDeclaration(Message):
+    """What a worker declares before its first batch: the map's state and action space."""
+
+    KIND: ClassVar[str] = "space"
+    map: str
+    sender: _WorkerId
+    dims: list[DimensionSpec] = Field(min_length=1, max_length=4096)
+    actions: list[str] = Field(min_length=1, max_length=4096)
+
+    @field_validator("actions")
+    @classmethod
+    def _unique(cls, v):
+        if len(set(v)) != len(v):
+            raise ValueError("action names must be unique")
+        return v
+
+    def same_space(self, other: "SpaceDeclaration") -> bool:
+        return self.dims == other.dims and self.actions == other.actions
+
+
+class EpisodeSummary(_Model):
+    length: int = Field(ge=1)
+    episode_return: float = Field(allow_inf_nan=False)
+    success: bool = False
+
+
+class TransitionBatch(Message):
+    """n transitions <s, a, s', r, done> of one worker, numbered by ``seq``.
+
+    ``seq`` counts the worker's batches from 0; ``first_unacked`` is the lowest
+    seq the worker still holds (everything below was acknowledged), so a map that
+    restarted without them knows they are not a gap; ``sent_before`` is the number
+    of transitions in this worker's batches before this one.
+    """
+
+    KIND: ClassVar[str] = "transitions"
+    worker: _WorkerId
+    seq: int = Field(ge=0)
+    first_unacked: int = Field(ge=0)
+    sent_before: int = Field(ge=0)
+    states: NDArray
+    actions: NDArray
+    next_states: NDArray
+    rewards: NDArray
+    done: NDArray
+    episodes: list[EpisodeSummary] = Field(default_factory=list, max_length=100000)
+    sent_at: float = Field(default=0.0, allow_inf_nan=False)
+
+    @model_validator(mode="after")
+    def _shapes(self):
+        if self.first_unacked > self.seq:
+            raise ValueError(f"first_unacked {self.first_unacked} > seq {self.seq}")
+        s = _float2d(self.states, "states")
+        n = s.shape[0]
+        ns = _float2d(self.next_states, "next_states")
+        if ns.shape != s.shape:
+            raise ValueError(f"next_states shape {ns.shape} != states shape {s.shape}")
+        a = _vector(self.actions, "actions", n, "iu")
+        if a.size and a.min() < 0:
+            raise ValueError("actions must be >= 0")
+        _vector(self.rewards, "rewards", n, "fiu")
+        _vector(self.done, "done", n, "bui")
+        return self
+
+    @property
+    def n(self) -> int:
+        return int(self.states.shape[0])
+
+
+class Ack(Message):
+    """Published by the map to ``acks/<worker>``: every seq <= acked_through is applied."""
+
+    KIND: ClassVar[str] = "ack"
+    worker: _WorkerId
+    acked_through: int = Field(ge=-1)
+    missing: list[int] = Field(default_factory=list)  # seqs the map knows it lacks
+
+
+class LookupRequest(Message):
+    KIND: ClassVar[str] = "lookup"
+    states: NDArray
+    worker: _WorkerId | None = None  # if set, the reply says how far its batches are applied
+
+    @model_validator(mode="after")
+    def _check(self):
+        _float2d(self.states, "states")
+        return self
+
+
+class LookupReply(Message):
+    KIND: ClassVar[str] = "lookup_reply"
+    contexts: NDArray
+    margins: NDArray
+    signatures: NDArray
+    version: int
+    n_transitions: int
+    applied_through: int | None = None
+
+
+class ActRequest(Message):
+    KIND: ClassVar[str] = "act"
+    states: NDArray
+    mode: Literal["explore", "exploit"] = "explore"
+    worker: _WorkerId | None = None
+
+    @model_validator(mode="after")
+    def _check(self):
+        _float2d(self.states, "states")
+        return self
+
+
+class ActReply(Message):
+    KIND: ClassVar[str] = "act_reply"
+    actions: NDArray
+    map_version: int
+    policy: str
+
+
+class WorkerIngest(_Model):
+    """Per-worker ingest counters kept by the map service."""
+
+    received_batches: int = 0
+    applied_batches: int = 0
+    applied_transitions: int = 0
+    duplicate_batches: int = 0
+    missing_batches: int = 0  # gaps still open (seqs not yet seen)
+    rejected: int = 0
+    last_reject_reason: str | None = None
+    acked_through: int = -1
+    sent_transitions: int = 0  # as reported by the worker's latest batch
+    episodes: int = 0
+    live: bool = False
+
+
+class Stats(Message):
+    KIND: ClassVar[str] = "stats"
+    map: str
+    declared: bool
+    version: int = 0
+    n_contexts: int = 0
+    contexts_per_action: list[int] = Field(default_factory=list)
+    memory_bytes: int = 0
+    transitions_applied: int = 0
+    transitions_received: int = 0
+    batches_applied: int = 0
+    ingest_rate: float = 0.0  # transitions applied per second, recent window
+    workers: dict[str, WorkerIngest] = Field(default_factory=dict)
+    rejected_total: int = 0
+    rejected_by_sender: dict[str, int] = Field(default_factory=dict)
+    recent_reject_reasons: list[str] = Field(default_factory=list)
+    episodes: int = 0
+    success_rate_last20: float | None = None
+    learning_curve: list[list[float]] = Field(default_factory=list)  # [transitions, episodes, success20]
+    refits: int = 0
+    last_refit_s: float = 0.0
+    pending_refit: bool = False
+    uptime_s: float = 0.0
+    space: SpaceDeclaration | None = None
+    map_stats: dict[str, Any] = Field(default_factory=dict)
+
+
+class Health(Message):
+    KIND: ClassVar[str] = "health"
+    service: str
+    ready: bool
+    detail: str = ""
+    pid: int = 0
+    uptime_s: float = 0.0
+    info: dict[str, Any] = Field(default_factory=dict)
+
+
+class MapVersion(Message):
+    KIND: ClassVar[str] = "map_version"
+    version: int
+    n_contexts: int
+    transitions_applied: int
+
+
+class SnapshotReply(Message):
+    KIND: ClassVar[str] = "snapshot"
+    version: int
+    n_transitions: int
+    space: SpaceDeclaration
+    snapshot: bytes  # ContextMap.snapshot(): format version + checksum inside
+    sample_states: NDArray  # a reservoir sample of ingested states, for plots
+
+
+class ErrorReply(Message):
+    KIND: ClassVar[str] = "error"
+    reason: str
+
+
+MESSAGE_TYPES: dict[str, type[Message]] = {
+    cls.KIND: cls
+    for cls in (
+        SpaceDeclaration, TransitionBatch, Ack, LookupRequest, LookupReply, ActRequest,
+        ActReply, Stats, Health, MapVersion, SnapshotReply, ErrorReply,
+    )
+}
+
+
+# ---------------------------------------------------------------- codec
+
+def encode(message: Message) -> bytes:
+    """Model -> msgpack bytes with the ``kind`` and ``schema_version`` envelope."""
+    if not isinstance(message, Message) or not message.KIND:
+        raise TypeError(f"not a classmap message: {type(message).__name__}")
+    body = message.model_dump()
+    body["kind"] = message.KIND
+    return msgpack.packb(body, use_bin_type=True)
+
+
+def _short(err: ValidationError) -> str:
+    parts = []
+    for e in err.errors()[:3]:
+        loc = ".".join(str(x) for x in e.get("loc", ())) or "message"
+        parts.append(f"{loc}: {e.get('msg', '')}")
+    more = "" if err.error_count() <= 3 else f" (+{err.error_count() - 3} more)"
+    return "; ".join(parts) + more
+
+
+def decode(data: Any, expected: type[Message] | tuple[type[Message], ...] | None = None) -> Message:
+    """msgpack bytes -> model; raises MessageError(reason) for anything invalid."""
+    if hasattr(data, "to_bytes"):  # zenoh.ZBytes
+        data = data.to_bytes()
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise MessageError(f"payload must be bytes, got {type(data).__name__}")
+    try:
+        body = msgpack.unpackb(data, raw=False, strict_map_key=True)
+    except Exception as exc:  # msgpack raises several unrelated types
+        raise MessageError(f"not msgpack: {type(exc).__name__}: {exc}") from None
+    if not isinstance(body, dict):
+        raise MessageError(f"message must be a msgpack map, got {type(body).__name__}")
+    kind = body.pop("kind", None)
+    version = body.get("schema_version")
+    if version != SCHEMA_VERSION:
+        raise MessageError(f"schema_version {version!r} is not {SCHEMA_VERSION}")
+    cls = MESSAGE_TYPES.get(kind) if isinstance(kind, str) else None
+    if cls is None:
+        raise MessageError(f"unknown message kind {kind!r}")
+    if expected is not None:
+        allowed = expected if isinstance(expected, tuple) else (expected,)
+        if cls not in allowed:
+            names = ", ".join(c.KIND for c in allowed)
+            raise MessageError(f"expected a {names} message, got {kind!r}")
+    try:
+        return cls.model_validate(body)
+    except ValidationError as exc:
+        raise MessageError(f"invalid {kind}: {_short(exc)}") from None

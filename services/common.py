@@ -1,0 +1,127 @@
+"""Shared service plumbing: queryable threads, replies, checkpoints, signals.
+
+Every zenoh handler here is a bounded FifoChannel drained by our own thread:
+zenoh callbacks never block and never call back into zenoh.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import tempfile
+import threading
+import time
+from typing import Any, Callable
+
+import numpy as np
+import zenoh
+
+from classmap.schemas import ErrorReply, Message, MessageError, encode
+
+log = logging.getLogger("classmap.services")
+
+
+def plain(obj: Any) -> Any:
+    """numpy scalars/arrays and tuples -> msgpack-friendly Python values."""
+    if isinstance(obj, dict):
+        return {str(k): plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [plain(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return obj.tolist() if obj.size <= 4096 else f"<array {obj.shape} {obj.dtype}>"
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, (str, int, float, bool, bytes)) or obj is None:
+        return obj
+    return str(obj)
+
+
+def reply_error(query: zenoh.Query, reason: str) -> None:
+    query.reply_err(encode(ErrorReply(reason=reason)))
+
+
+def serve_queryable(session: zenoh.Session, key: str, handle: Callable[[zenoh.Query], Message],
+                    stop: threading.Event, capacity: int = 256) -> threading.Thread:
+    """Declare a queryable; answer each query on a dedicated thread.
+
+    `handle(query)` returns the reply message; a MessageError/ValueError becomes an
+    error reply with its reason; any other exception is logged and answered too,
+    so one bad query never stops the service.
+    """
+    queryable = session.declare_queryable(key, zenoh.handlers.FifoChannel(capacity))
+
+    def loop():
+        while not stop.is_set():
+            try:
+                query = queryable.recv()
+            except Exception:  # channel closed: session closing
+                return
+            with query:  # the final reply is sent when the query is dropped
+                try:
+                    query.reply(key, encode(handle(query)))
+                except MessageError as exc:
+                    reply_error(query, exc.reason)
+                except ValueError as exc:
+                    reply_error(query, str(exc))
+                except Exception as exc:  # noqa: BLE001 - keep serving
+                    log.exception("query on %s failed", key)
+                    reply_error(query, f"internal error: {type(exc).__name__}: {exc}")
+
+    t = threading.Thread(target=loop, name=f"q:{key}", daemon=True)
+    t._queryable = queryable  # keep it declared as long as the thread lives
+    t.start()
+    return t
+
+
+def query_payload(query: zenoh.Query) -> bytes:
+    if query.payload is None:
+        raise MessageError("query carries no payload")
+    return query.payload.to_bytes()
+
+
+def atomic_write(path: str, data: bytes) -> None:
+    """Write to a temporary file in the same folder, fsync, then rename over `path`."""
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=folder)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def install_stop_signals(stop: threading.Event) -> None:
+    def _handler(signum, frame):
+        stop.set()
+
+    signal.signal(signal.SIGINT, _handler)
+    signal.signal(signal.SIGTERM, _handler)
+
+
+def wait_until_stopped(stop: threading.Event, every: float = 0.2, tick: Callable[[], None] | None = None) -> None:
+    while not stop.is_set():
+        stop.wait(every)
+        if tick is not None:
+            tick()
+
+
+class RateMeter:
+    """Transitions per second over a sliding window of (time, total) samples."""
+
+    def __init__(self, window_s: float = 5.0):
+        self.window_s = window_s
+        self.samples: list[tuple[float, int]] = []
+
+    def update(self, total: int) -> float:
+        now = time.monotonic()
+        self.samples.append((now, total))
+        while len(self.samples) > 2 and now - self.samples[0][0] > self.window_s:
+            self.samples.pop(0)
+        (t0, n0), (t1, n1) = self.samples[0], self.samples[-1]
+        return (n1 - n0) / (t1 - t0) if t1 > t0 else 0.0

@@ -1,0 +1,631 @@
+"""`classmap map`: the context-map service.
+
+Subscribes to `classmap/<map>/transitions/*`, validates every batch, applies it
+once (per-worker sequence numbers: duplicates are dropped, gaps are reported and
+filled by resends), acknowledges on `acks/<worker>`, and serves `declare`,
+`lookup`, `stats`, `snapshot` and `health` queryables. Re-decomposition
+(`ContextMap.refit`) runs in a separate process on a snapshot while ingest goes
+on; the transitions that arrived meanwhile are replayed onto the refitted map
+before it replaces the live one, so nothing is lost and ingest never waits for a
+refit. State is checkpointed (atomic write + rename) periodically and on SIGTERM.
+"""
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import os
+import threading
+import time
+from concurrent.futures import ProcessPoolExecutor
+from typing import Any, Callable
+
+import msgpack
+import numpy as np
+
+log = logging.getLogger("classmap.map")
+
+CHECKPOINT_FORMAT = "classmap-map-service/1"
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--connect", required=True, help="router endpoint, e.g. tcp/127.0.0.1:7447")
+    p.add_argument("--map", default="default", help="name of the shared map")
+    p.add_argument("--checkpoint", default=None, help="folder for checkpoints (restored at start)")
+    p.add_argument("--checkpoint-every", type=float, default=30.0, help="seconds between checkpoints")
+    p.add_argument("--max-points-per-action", type=int, default=2048)
+    p.add_argument("--refit-every", type=float, default=2.0, help="seconds between background refits")
+    p.add_argument("--refit-min-new", type=int, default=256, help="new transitions needed to refit")
+    p.add_argument("--refit-in", choices=["process", "thread", "off"], default="process")
+    p.add_argument("--seed", type=int, default=0)
+
+
+def _refit_snapshot(snapshot: bytes) -> bytes:
+    """Runs in the refit process: restore, re-decompose, return the new snapshot."""
+    from classmap.core.context_map import ContextMap
+
+    cmap = ContextMap.restore(snapshot)
+    cmap.refit()
+    return cmap.snapshot()
+
+
+def default_map_factory(space, max_points_per_action: int, seed: int):
+    """ContextMap for a SpaceDeclaration (core's own API; the service refits it itself)."""
+    from classmap.core.context_map import ContextMap
+    from classmap.core.spaces import Dimension, StateSpace
+
+    state_space = StateSpace(
+        dims=[Dimension(d.name, d.kind, d.resolution, d.n_categories) for d in space.dims],
+        actions=list(space.actions))
+    # refit_every is effectively off: refits are scheduled by the service, off the ingest path.
+    return ContextMap(state_space, max_points_per_action=max_points_per_action,
+                      refit_every=1 << 62, seed=seed)
+
+
+def default_map_restore(data: bytes):
+    from classmap.core.context_map import ContextMap
+
+    return ContextMap.restore(data)
+
+
+class WorkerLedger:
+    """Which of one worker's batch numbers are applied; idempotent ingest."""
+
+    def __init__(self):
+        from classmap.schemas import WorkerIngest
+
+        self.contiguous = -1  # every seq <= contiguous is applied (or was acked before)
+        self.above: set[int] = set()  # applied seqs beyond a gap
+        self.stats = WorkerIngest()
+
+    def is_new(self, seq: int, first_unacked: int) -> bool:
+        # The worker no longer holds seqs < first_unacked: they were acked, not lost.
+        if first_unacked - 1 > self.contiguous:
+            self.contiguous = first_unacked - 1
+            self.above = {s for s in self.above if s > self.contiguous}
+            self._advance()
+        return seq > self.contiguous and seq not in self.above
+
+    def mark_applied(self, seq: int) -> None:
+        if seq == self.contiguous + 1:
+            self.contiguous = seq
+            self._advance()
+        else:
+            self.above.add(seq)
+
+    def _advance(self) -> None:
+        while self.contiguous + 1 in self.above:
+            self.contiguous += 1
+            self.above.discard(self.contiguous)
+
+    def missing(self, limit: int = 64) -> list[int]:
+        if not self.above:
+            return []
+        top = max(self.above)
+        return [s for s in range(self.contiguous + 1, top) if s not in self.above][:limit]
+
+    def to_state(self) -> dict:
+        return {"contiguous": self.contiguous, "above": sorted(self.above),
+                "stats": self.stats.model_dump()}
+
+    @classmethod
+    def from_state(cls, state: dict) -> "WorkerLedger":
+        from classmap.schemas import WorkerIngest
+
+        led = cls()
+        led.contiguous = int(state["contiguous"])
+        led.above = set(int(s) for s in state["above"])
+        led.stats = WorkerIngest.model_validate(state["stats"])
+        led.stats.live = False
+        return led
+
+
+class MapService:
+    """The context-map service on an open zenoh session (see module docstring)."""
+
+    def __init__(self, session, map_name: str = "default", *, checkpoint_dir: str | None = None,
+                 checkpoint_every: float = 30.0, max_points_per_action: int = 2048,
+                 refit_every: float = 2.0, refit_min_new: int = 256, refit_in: str = "process",
+                 seed: int = 0, map_factory: Callable | None = None,
+                 map_restore: Callable | None = None, ingest_queue: int = 4096):
+        import zenoh
+
+        from classmap.schemas import MapKeys
+
+        self.session = session
+        self.keys = MapKeys(map_name)
+        self.map_name = map_name
+        self.checkpoint_path = (os.path.join(checkpoint_dir, f"{map_name}.map.ckpt")
+                                if checkpoint_dir else None)
+        self.checkpoint_every = checkpoint_every
+        self.max_points_per_action = max_points_per_action
+        self.refit_every = refit_every
+        self.refit_min_new = refit_min_new
+        self.refit_in = refit_in
+        self.seed = seed
+        self.map_factory = map_factory or default_map_factory
+        self.map_restore = map_restore or default_map_restore
+        self.started = time.monotonic()
+
+        self.lock = threading.RLock()  # guards cmap, space, ledgers, counters
+        self.space = None
+        self.cmap = None
+        self.ledgers: dict[str, WorkerLedger] = {}
+        self.rejected_by_sender: dict[str, int] = {}
+        self.recent_reasons: list[str] = []
+        self.transitions_applied = 0
+        self.transitions_received = 0
+        self.batches_applied = 0
+        self.episodes = 0
+        self.recent_success: list[bool] = []
+        self.learning_curve: list[list[float]] = []
+        self.refits = 0
+        self.last_refit_s = 0.0
+        self.added_since_refit = 0
+        self._replay: list[tuple] | None = None  # adds made while a refit runs
+        self._sample_states: np.ndarray | None = None  # reservoir for plots
+        self._sample_seen = 0
+        self._rng = np.random.default_rng(seed)
+        self._live: set[str] = set()
+        self._ack_publishers: dict[str, Any] = {}
+        self._rate_samples: list[tuple[float, int]] = []
+        self.stop = threading.Event()
+        self._pool = None
+
+        if self.checkpoint_path and os.path.exists(self.checkpoint_path):
+            self._restore_checkpoint(self.checkpoint_path)
+
+        from .common import serve_queryable
+
+        self._version_pub = session.declare_publisher(
+            self.keys.version, congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE)
+        self._sub = session.declare_subscriber(
+            self.keys.transitions_all, zenoh.handlers.FifoChannel(ingest_queue))
+        self._live_sub = session.liveliness().declare_subscriber(
+            self.keys.workers_all, zenoh.handlers.FifoChannel(1024), history=True)
+        self._threads = [
+            threading.Thread(target=self._ingest_loop, name="ingest", daemon=True),
+            threading.Thread(target=self._liveliness_loop, name="liveliness", daemon=True),
+            threading.Thread(target=self._background_loop, name="refit+checkpoint", daemon=True),
+        ]
+        for key, handler in ((self.keys.declare, self._on_declare),
+                             (self.keys.lookup, self._on_lookup),
+                             (self.keys.stats, self._on_stats),
+                             (self.keys.snapshot, self._on_snapshot),
+                             (self.keys.health("map"), self._on_health)):
+            self._threads.append(serve_queryable(session, key, handler, self.stop))
+        for t in self._threads[:3]:
+            t.start()
+
+    # ------------------------------------------------------------ ingest
+    def _reject(self, sender: str, reason: str) -> None:
+        with self.lock:
+            self.rejected_by_sender[sender] = self.rejected_by_sender.get(sender, 0) + 1
+            led = self.ledgers.get(sender)
+            if led is not None:
+                led.stats.rejected += 1
+                led.stats.last_reject_reason = reason
+            self.recent_reasons = (self.recent_reasons + [f"{sender}: {reason}"])[-20:]
+        log.info("rejected a batch from %s: %s", sender, reason)
+
+    def _check_batch(self, batch) -> None:
+        """Raise ValueError unless the batch fits the declared space."""
+        space = self.space
+        if space is None:
+            raise ValueError("no space declared on this map yet (declare before sending)")
+        dims = len(space.dims)
+        if batch.states.shape[1] != dims:
+            raise ValueError(f"states have {batch.states.shape[1]} dimensions, the map declares {dims}")
+        if int(batch.actions.max()) >= len(space.actions):
+            raise ValueError(f"action {int(batch.actions.max())} out of range: the map has "
+                             f"{len(space.actions)} actions")
+
+    def _ingest_loop(self) -> None:
+        from classmap.schemas import MessageError, TransitionBatch, decode
+
+        while not self.stop.is_set():
+            try:
+                first = self._sub.recv()
+            except Exception:  # channel closed: shutting down
+                return
+            samples = [first]
+            while len(samples) < 64:  # drain what is already queued: one add per group
+                s = self._sub.try_recv()
+                if s is None:
+                    break
+                samples.append(s)
+            good = []
+            for sample in samples:
+                sender = self.keys.last_chunk(sample.key_expr)
+                try:
+                    batch = decode(sample.payload, TransitionBatch)
+                    if batch.worker != sender:
+                        raise ValueError(f"worker id {batch.worker!r} differs from key {sender!r}")
+                    self._check_batch(batch)
+                except MessageError as exc:
+                    self._reject(sender, exc.reason)
+                    continue
+                except ValueError as exc:
+                    self._reject(sender, str(exc))
+                    continue
+                good.append(batch)
+            if good:
+                self._apply(good)
+
+    def _apply(self, batches) -> None:
+        touched: dict[str, WorkerLedger] = {}
+        with self.lock:
+            fresh = []
+            seen = set()
+            for b in batches:
+                led = self.ledgers.get(b.worker)
+                if led is None:
+                    led = self.ledgers[b.worker] = WorkerLedger()
+                    led.stats.live = b.worker in self._live
+                led.stats.received_batches += 1
+                self.transitions_received += b.n
+                touched[b.worker] = led
+                if not led.is_new(b.seq, b.first_unacked) or (b.worker, b.seq) in seen:
+                    led.stats.duplicate_batches += 1
+                    continue
+                seen.add((b.worker, b.seq))
+                fresh.append(b)
+            applied = self._add_all(fresh)
+            for b in applied:
+                led = self.ledgers[b.worker]
+                led.mark_applied(b.seq)
+                led.stats.applied_batches += 1
+                led.stats.applied_transitions += b.n
+                led.stats.sent_transitions = max(led.stats.sent_transitions, b.sent_before + b.n)
+                led.stats.episodes += len(b.episodes)
+                self.transitions_applied += b.n
+                self.batches_applied += 1
+                self._sample(b.states)
+                for ep in b.episodes:
+                    self.episodes += 1
+                    self.recent_success = (self.recent_success + [ep.success])[-20:]
+                    self._curve_point()
+            acks = []
+            for worker, led in touched.items():
+                led.stats.missing_batches = len(led.missing(limit=1 << 30))
+                led.stats.acked_through = led.contiguous
+                acks.append((worker, led.contiguous, led.missing()))
+        self._send_acks(acks)
+
+    def _add_all(self, batches):
+        """Add the batches to the map in one call; isolate the bad one if it refuses."""
+        if not batches:
+            return []
+        cols = [np.concatenate([getattr(b, f) for b in batches])
+                for f in ("states", "actions", "next_states", "rewards", "done")]
+        try:
+            self._add_arrays(*cols)
+            return batches
+        except ValueError:
+            pass
+        ok = []
+        for b in batches:
+            try:
+                self._add_arrays(b.states, b.actions, b.next_states, b.rewards, b.done)
+                ok.append(b)
+            except ValueError as exc:
+                self._reject(b.worker, f"map refused the batch: {exc}")
+        return ok
+
+    def _add_arrays(self, s, a, s2, r, d) -> None:
+        s = np.asarray(s, np.float64)
+        s2 = np.asarray(s2, np.float64)
+        a = np.asarray(a, np.int64)
+        r = np.asarray(r, np.float64)
+        d = np.asarray(d, bool)
+        self.cmap.add(s, a, s2, r, d)
+        self.added_since_refit += len(a)
+        if self._replay is not None:
+            self._replay.append((s, a, s2, r, d))
+
+    def _sample(self, states: np.ndarray, size: int = 4096) -> None:
+        """Reservoir sample of ingested states (for the report's context plot), vectorised."""
+        states = np.asarray(states, float)
+        if self._sample_states is None:
+            self._sample_states = np.zeros((0, states.shape[1]))
+        room = size - len(self._sample_states)
+        if room > 0:
+            self._sample_states = np.vstack([self._sample_states, states[:room]])
+            self._sample_seen += len(states[:room])
+            states = states[room:]
+        if len(states):
+            seen = self._sample_seen + np.arange(1, len(states) + 1)
+            slots = (self._rng.random(len(states)) * seen).astype(np.int64)
+            keep = slots < size
+            self._sample_states[slots[keep]] = states[keep]
+            self._sample_seen += len(states)
+
+    def _curve_point(self) -> None:
+        rate = float(np.mean(self.recent_success)) if self.recent_success else 0.0
+        self.learning_curve.append([float(self.transitions_applied), float(self.episodes), rate])
+        if len(self.learning_curve) > 4000:  # keep it bounded: drop every other point
+            self.learning_curve = self.learning_curve[::2]
+
+    def _send_acks(self, acks) -> None:
+        import zenoh
+
+        from classmap.schemas import Ack, encode
+
+        for worker, through, missing in acks:
+            pub = self._ack_publishers.get(worker)
+            if pub is None:
+                pub = self._ack_publishers[worker] = self.session.declare_publisher(
+                    self.keys.acks(worker), congestion_control=zenoh.CongestionControl.BLOCK,
+                    reliability=zenoh.Reliability.RELIABLE)
+            pub.put(encode(Ack(worker=worker, acked_through=through, missing=missing)))
+
+    def _liveliness_loop(self) -> None:
+        import zenoh
+
+        while not self.stop.is_set():
+            try:
+                sample = self._live_sub.recv()
+            except Exception:
+                return
+            worker = self.keys.last_chunk(sample.key_expr)
+            alive = sample.kind == zenoh.SampleKind.PUT
+            with self.lock:
+                (self._live.add if alive else self._live.discard)(worker)
+                if worker in self.ledgers:
+                    self.ledgers[worker].stats.live = alive
+
+    # ------------------------------------------------------------ refit, checkpoint
+    def _background_loop(self) -> None:
+        last_ckpt = time.monotonic()
+        last_refit = time.monotonic()
+        while not self.stop.wait(0.1):
+            now = time.monotonic()
+            if (self.refit_in != "off" and self.cmap is not None and now - last_refit >= self.refit_every
+                    and self.added_since_refit >= self.refit_min_new):
+                try:
+                    self.refit_now()
+                except Exception:  # noqa: BLE001 - a failed refit keeps the old map
+                    log.exception("refit failed; keeping the current map")
+                last_refit = time.monotonic()
+            if self.checkpoint_path and now - last_ckpt >= self.checkpoint_every:
+                self.write_checkpoint()
+                last_ckpt = now
+
+    def refit_now(self) -> bool:
+        """Refit a copy off the ingest path, replay what arrived meanwhile, swap. True if swapped."""
+        t0 = time.monotonic()
+        with self.lock:
+            if self.cmap is None:
+                return False
+            snap = self.cmap.snapshot()
+            old_version = self.cmap.version
+            self._replay = []
+            self.added_since_refit = 0
+        try:
+            if self.refit_in == "process":
+                if self._pool is None:
+                    # spawn, not fork: this process runs zenoh threads.
+                    self._pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
+                new_map = self.map_restore(self._pool.submit(_refit_snapshot, snap).result())
+            else:
+                new_map = self.map_restore(snap)
+                new_map.refit()
+            # Replay most of the backlog without the lock, the last few under it.
+            while True:
+                with self.lock:
+                    backlog, self._replay = self._replay, []
+                    if len(backlog) <= 4:
+                        for cols in backlog:
+                            new_map.add(*cols)
+                        self.cmap = new_map
+                        self._replay = None
+                        version = new_map.version
+                        break
+                for cols in backlog:
+                    new_map.add(*cols)
+        except BaseException:
+            with self.lock:
+                self._replay = None
+            raise
+        self.refits += 1
+        self.last_refit_s = time.monotonic() - t0
+        if version != old_version:
+            self._publish_version()
+        return True
+
+    def _publish_version(self) -> None:
+        from classmap.schemas import MapVersion, encode
+
+        with self.lock:
+            msg = MapVersion(version=int(self.cmap.version), n_contexts=int(self.cmap.n_contexts()),
+                             transitions_applied=self.transitions_applied)
+        self._version_pub.put(encode(msg))
+
+    def checkpoint_bytes(self) -> bytes:
+        with self.lock:
+            state = {
+                "format": CHECKPOINT_FORMAT,
+                "map": self.map_name,
+                "space": self.space.model_dump() if self.space else None,
+                "snapshot": self.cmap.snapshot() if self.cmap is not None else None,
+                "ledgers": {w: led.to_state() for w, led in self.ledgers.items()},
+                "rejected_by_sender": dict(self.rejected_by_sender),
+                "counters": {"transitions_applied": self.transitions_applied,
+                             "transitions_received": self.transitions_received,
+                             "batches_applied": self.batches_applied, "episodes": self.episodes,
+                             "refits": self.refits},
+                "recent_success": list(self.recent_success),
+                "learning_curve": self.learning_curve,
+                "sample_states": (None if self._sample_states is None
+                                  else [list(self._sample_states.shape), self._sample_states.tobytes()]),
+            }
+        return msgpack.packb(state, use_bin_type=True)
+
+    def write_checkpoint(self) -> None:
+        from .common import atomic_write
+
+        atomic_write(self.checkpoint_path, self.checkpoint_bytes())
+
+    def _restore_checkpoint(self, path: str) -> None:
+        from classmap.schemas import SpaceDeclaration
+
+        with open(path, "rb") as f:
+            state = msgpack.unpackb(f.read(), raw=False)
+        if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+            raise ValueError(f"{path} is not a {CHECKPOINT_FORMAT} checkpoint")
+        if state["space"] is not None:
+            self.space = SpaceDeclaration.model_validate(state["space"])
+        if state["snapshot"] is not None:
+            self.cmap = self.map_restore(state["snapshot"])
+        self.ledgers = {w: WorkerLedger.from_state(s) for w, s in state["ledgers"].items()}
+        self.rejected_by_sender = dict(state["rejected_by_sender"])
+        c = state["counters"]
+        self.transitions_applied = c["transitions_applied"]
+        self.transitions_received = c["transitions_received"]
+        self.batches_applied = c["batches_applied"]
+        self.episodes = c["episodes"]
+        self.refits = c["refits"]
+        self.recent_success = list(state["recent_success"])
+        self.learning_curve = list(state["learning_curve"])
+        if state["sample_states"] is not None:
+            shape, data = state["sample_states"]
+            self._sample_states = np.frombuffer(data, float).reshape(shape).copy()
+            self._sample_seen = len(self._sample_states)
+        log.info("restored %s: %d transitions, %d workers", path, self.transitions_applied, len(self.ledgers))
+
+    # ------------------------------------------------------------ queries
+    def _on_declare(self, query):
+        from classmap.schemas import SpaceDeclaration, decode
+
+        from .common import query_payload
+
+        space = decode(query_payload(query), SpaceDeclaration)
+        if space.map != self.map_name:
+            raise ValueError(f"declaration is for map {space.map!r}, this is {self.map_name!r}")
+        with self.lock:
+            if self.space is None:
+                cmap = self.map_factory(space, self.max_points_per_action, self.seed)
+                self.space, self.cmap = space, cmap
+                log.info("map %s declared by %s: %d dims, %d actions", self.map_name, space.sender,
+                         len(space.dims), len(space.actions))
+            elif not self.space.same_space(space):
+                raise ValueError(
+                    f"map {self.map_name!r} already holds a different space "
+                    f"({len(self.space.dims)} dims {[d.name for d in self.space.dims][:8]}, "
+                    f"actions {self.space.actions[:8]}); use another --map name")
+            return self.space
+
+    def _on_lookup(self, query):
+        from classmap.schemas import LookupReply, LookupRequest, decode
+
+        from .common import query_payload
+
+        req = decode(query_payload(query), LookupRequest)
+        with self.lock:
+            if self.cmap is None:
+                raise ValueError("no space declared on this map yet")
+            dims = len(self.space.dims)
+            if req.states.shape[1] != dims:
+                raise ValueError(f"states have {req.states.shape[1]} dimensions, the map declares {dims}")
+            res = self.cmap.lookup(np.asarray(req.states, np.float64))
+            applied = None
+            if req.worker is not None:
+                led = self.ledgers.get(req.worker)
+                applied = led.contiguous if led is not None else -1
+            return LookupReply(
+                contexts=np.asarray(res.contexts, np.int64), margins=np.asarray(res.margins, np.float64),
+                signatures=np.asarray(res.signatures, np.int64), version=int(self.cmap.version),
+                n_transitions=self.transitions_applied, applied_through=applied)
+
+    def stats(self):
+        from classmap.schemas import Stats
+
+        from .common import plain
+
+        with self.lock:
+            now = time.monotonic()
+            self._rate_samples.append((now, self.transitions_applied))
+            while len(self._rate_samples) > 2 and now - self._rate_samples[0][0] > 5.0:
+                self._rate_samples.pop(0)
+            (t0, n0), (t1, n1) = self._rate_samples[0], self._rate_samples[-1]
+            cm = self.cmap
+            per_action = []
+            map_stats: dict = {}
+            if cm is not None:
+                per_action = [int(cm.n_contexts(a)) for a in range(len(self.space.actions))]
+                map_stats = plain(cm.stats())
+            return Stats(
+                map=self.map_name, declared=self.space is not None,
+                version=int(cm.version) if cm is not None else 0,
+                n_contexts=int(cm.n_contexts()) if cm is not None else 0,
+                contexts_per_action=per_action,
+                memory_bytes=int(map_stats.get("memory_bytes", 0) or 0),
+                transitions_applied=self.transitions_applied,
+                transitions_received=self.transitions_received,
+                batches_applied=self.batches_applied,
+                ingest_rate=(n1 - n0) / (t1 - t0) if t1 > t0 else 0.0,
+                workers={w: led.stats.model_copy() for w, led in self.ledgers.items()},
+                rejected_total=sum(self.rejected_by_sender.values()),
+                rejected_by_sender=dict(self.rejected_by_sender),
+                recent_reject_reasons=list(self.recent_reasons),
+                episodes=self.episodes,
+                success_rate_last20=float(np.mean(self.recent_success)) if self.recent_success else None,
+                learning_curve=list(self.learning_curve),
+                refits=self.refits, last_refit_s=self.last_refit_s,
+                pending_refit=self._replay is not None,
+                uptime_s=now - self.started, space=self.space, map_stats=map_stats)
+
+    def _on_stats(self, query):
+        return self.stats()
+
+    def _on_snapshot(self, query):
+        from classmap.schemas import SnapshotReply
+
+        with self.lock:
+            if self.cmap is None:
+                raise ValueError("no space declared on this map yet")
+            sample = self._sample_states if self._sample_states is not None else np.zeros((0, len(self.space.dims)))
+            return SnapshotReply(version=int(self.cmap.version), n_transitions=self.transitions_applied,
+                                 space=self.space, snapshot=self.cmap.snapshot(),
+                                 sample_states=sample.copy())
+
+    def _on_health(self, query):
+        from classmap.schemas import Health
+
+        with self.lock:
+            return Health(service="map", ready=True, pid=os.getpid(),
+                          uptime_s=time.monotonic() - self.started,
+                          detail="serving" if self.space is not None else "waiting for a space declaration",
+                          info={"transitions_applied": self.transitions_applied,
+                                "version": int(self.cmap.version) if self.cmap is not None else 0})
+
+    def close(self) -> None:
+        self.stop.set()
+        if self.checkpoint_path:
+            try:
+                self.write_checkpoint()
+            except Exception:  # noqa: BLE001
+                log.exception("final checkpoint failed")
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)
+
+
+def run(args) -> int:
+    from classmap.sim_worker.client import open_session
+
+    from .common import install_stop_signals
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s map %(levelname)s %(message)s")
+    session = open_session(args.connect)
+    service = MapService(session, args.map, checkpoint_dir=args.checkpoint,
+                         checkpoint_every=args.checkpoint_every,
+                         max_points_per_action=args.max_points_per_action,
+                         refit_every=args.refit_every, refit_min_new=args.refit_min_new,
+                         refit_in=args.refit_in, seed=args.seed)
+    install_stop_signals(service.stop)
+    log.info("map %s serving on %s", args.map, args.connect)
+    while not service.stop.wait(0.5):
+        pass
+    service.close()
+    session.close()
+    return 0

@@ -1,0 +1,381 @@
+"""`classmap policy`: answers `classmap/<map>/policy/act` from a replica of the map.
+
+The service keeps a local replica of the context map (restored from the map's
+snapshot whenever a new version is published), so an act query costs one local
+lookup and an argmax, not a second network hop. The policy object is pluggable:
+anything with `act(states, mode) -> actions`, `observe(states, actions,
+next_states, rewards, done)` and `set_map(context_map)` (the learning agent
+drops in here). The built-in `CountPolicy` is model-based over signatures:
+counts of (signature, action) -> next signature and reward, value iteration on
+them, and R-max optimism for pairs tried fewer than `known_after` times in
+explore mode (so exploring is itself planned; ties go to the least-tried action).
+Transitions reach the policy through its own subscription, a RingChannel that
+drops the oldest batches when the policy falls behind: the map is the record of
+truth, the policy learns from what it can keep up with.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import threading
+import time
+from typing import Protocol
+
+import numpy as np
+
+log = logging.getLogger("classmap.policy")
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--connect", required=True, help="router endpoint, e.g. tcp/127.0.0.1:7447")
+    p.add_argument("--map", default="default", help="name of the shared map")
+    p.add_argument("--name", default=None, help="replica name for health (default: policy-<pid>)")
+    p.add_argument("--gamma", type=float, default=0.97)
+    p.add_argument("--known-after", type=int, default=3, help="trials after which a pair is known")
+    p.add_argument("--buffer", type=int, default=50000, help="transitions kept to relabel on new versions")
+    p.add_argument("--observe-max-rate", type=float, default=50000.0,
+                   help="transitions/s the policy learns from at most (the rest is skipped)")
+    p.add_argument("--seed", type=int, default=0)
+
+
+class Policy(Protocol):
+    name: str
+
+    def set_map(self, context_map) -> None: ...
+
+    def observe(self, states, actions, next_states, rewards, done) -> None: ...
+
+    def act(self, states, mode: str = "explore") -> np.ndarray: ...
+
+
+class _Model:
+    """Counts over the signatures of one map version (immutable once published to act)."""
+
+    def __init__(self, cmap, n_actions: int):
+        self.cmap = cmap
+        self.n_actions = n_actions
+        self.index: dict[int, int] = {}  # map signature id -> dense row
+        self.n_sa = np.zeros((0, n_actions))
+        self.r_sa = np.zeros((0, n_actions))
+        self.edges: dict[tuple[int, int, int], int] = {}  # (s, a, s' or -1 terminal) -> count
+        self.q_explore = np.zeros((0, n_actions))
+        self.q_exploit = np.zeros((0, n_actions))
+
+    def rows(self, signatures: np.ndarray, grow: bool) -> np.ndarray:
+        uniq, inv = np.unique(np.asarray(signatures, np.int64), return_inverse=True)
+        out = np.empty(len(uniq), np.int64)
+        for k, sig in enumerate(uniq.tolist()):
+            row = self.index.get(sig)
+            if row is None:
+                if not grow:
+                    row = -1
+                else:
+                    row = self.index[sig] = len(self.index)
+            out[k] = row
+        if grow and len(self.index) > len(self.n_sa):
+            extra = len(self.index) - len(self.n_sa)
+            self.n_sa = np.vstack([self.n_sa, np.zeros((extra, self.n_actions))])
+            self.r_sa = np.vstack([self.r_sa, np.zeros((extra, self.n_actions))])
+        return out[inv.reshape(-1)]
+
+    def signatures(self, states) -> np.ndarray:
+        if self.cmap is None:
+            return np.zeros(len(states), np.int64)  # no map yet: one abstract state
+        return np.asarray(self.cmap.lookup(np.asarray(states, np.float64)).signatures, np.int64)
+
+    def count(self, states, actions, next_states, rewards, done) -> None:
+        s = self.rows(self.signatures(states), grow=True)
+        s2 = self.rows(self.signatures(next_states), grow=True)
+        a = np.asarray(actions, np.int64)
+        s2 = np.where(np.asarray(done, bool), -1, s2)
+        np.add.at(self.n_sa, (s, a), 1.0)
+        np.add.at(self.r_sa, (s, a), np.asarray(rewards, float))
+        keys, counts = np.unique(np.stack([s, a, s2], 1), axis=0, return_counts=True)
+        for (i, j, k), c in zip(keys.tolist(), counts.tolist()):
+            self.edges[(i, j, k)] = self.edges.get((i, j, k), 0) + c
+
+    def plan(self, gamma: float, known_after: int, sweeps: int = 200, tol: float = 1e-6) -> None:
+        S, A = self.n_sa.shape
+        if S == 0:
+            return
+        n = np.maximum(self.n_sa, 1.0)
+        r_hat = self.r_sa / n
+        rmax = max(1.0, float(r_hat.max(initial=0.0)))
+        v_max = rmax / (1.0 - gamma)
+        if self.edges:
+            e = np.array([(i, j, k, c) for (i, j, k), c in self.edges.items()], np.float64)
+            src, act, dst, cnt = e[:, 0].astype(int), e[:, 1].astype(int), e[:, 2].astype(int), e[:, 3]
+        else:
+            src = act = dst = np.zeros(0, int)
+            cnt = np.zeros(0)
+        p = cnt / n[src, act]
+        flat = src * A + act
+        live = dst >= 0
+        unknown = self.n_sa < known_after
+        for optimistic in (True, False):
+            v = np.zeros(S + 1)  # v[S] is the terminal state: value 0
+            q = np.zeros((S, A))
+            for _ in range(sweeps):
+                future = np.bincount(flat[live], weights=p[live] * v[dst[live]], minlength=S * A)
+                q = r_hat + gamma * future.reshape(S, A)
+                if optimistic:
+                    q = np.where(unknown, v_max, q)
+                else:
+                    q = np.where(self.n_sa == 0, 0.0, q)
+                v_new = np.append(q.max(1), 0.0)
+                if np.max(np.abs(v_new - v)) < tol:
+                    v = v_new
+                    break
+                v = v_new
+            if optimistic:
+                self.q_explore = q
+            else:
+                self.q_exploit = q
+
+
+class CountPolicy:
+    """Model-based counts over map signatures with R-max exploration (see module docstring)."""
+
+    name = "counts-rmax"
+
+    def __init__(self, n_actions: int, gamma: float = 0.97, known_after: int = 3,
+                 buffer_size: int = 50000, seed: int = 0):
+        if n_actions < 1:
+            raise ValueError("n_actions must be >= 1")
+        self.n_actions = n_actions
+        self.gamma = gamma
+        self.known_after = known_after
+        self.buffer_size = buffer_size
+        self.rng = np.random.default_rng(seed)
+        self._model = _Model(None, n_actions)
+        self._lock = threading.Lock()  # serialises writers; act reads the published model
+        self._buffer: list[tuple] = []
+        self._buffered = 0
+        self._dirty = False
+        self.observed = 0
+
+    @property
+    def map_version(self) -> int:
+        cm = self._model.cmap
+        return int(cm.version) if cm is not None else 0
+
+    def set_map(self, context_map) -> None:
+        """New map version: relabel the kept transitions with its signatures, replan, publish."""
+        model = _Model(context_map, self.n_actions)
+        with self._lock:
+            buffer = list(self._buffer)
+        for cols in buffer:
+            model.count(*cols)
+        model.plan(self.gamma, self.known_after)
+        with self._lock:
+            self._model = model
+            self._dirty = False
+
+    def observe(self, states, actions, next_states, rewards, done) -> None:
+        cols = (np.asarray(states, float), np.asarray(actions, np.int64), np.asarray(next_states, float),
+                np.asarray(rewards, float), np.asarray(done, bool))
+        with self._lock:
+            self._model.count(*cols)
+            self._buffer.append(cols)
+            self._buffered += len(cols[1])
+            while self._buffered - len(self._buffer[0][1]) >= self.buffer_size:
+                self._buffered -= len(self._buffer.pop(0)[1])
+            self._dirty = True
+            self.observed += len(cols[1])
+
+    def replan(self) -> None:
+        with self._lock:
+            if not self._dirty:
+                return
+            self._dirty = False
+            self._model.plan(self.gamma, self.known_after)
+
+    def act(self, states, mode: str = "explore") -> np.ndarray:
+        if mode not in ("explore", "exploit"):
+            raise ValueError(f"mode must be 'explore' or 'exploit', got {mode!r}")
+        model = self._model
+        states = np.asarray(states, np.float64)
+        n = len(states)
+        rows = model.rows(model.signatures(states), grow=False)
+        q_table = model.q_explore if mode == "explore" else model.q_exploit
+        known = (rows >= 0) & (rows < len(q_table))
+        q = np.zeros((n, self.n_actions))
+        tries = np.zeros((n, self.n_actions))
+        if known.any():
+            q[known] = q_table[rows[known]]
+            tries[known] = model.n_sa[rows[known]]
+        # Ties (all-unknown rows included) go to the least-tried action, then at random.
+        score = q - 1e-6 * tries + 1e-9 * self.rng.random((n, self.n_actions))
+        return score.argmax(1).astype(np.int64)
+
+
+class PolicyService:
+    def __init__(self, session, map_name: str = "default", *, name: str | None = None,
+                 policy_factory=None, observe_max_rate: float = 50000.0, seed: int = 0):
+        import zenoh
+
+        from classmap.schemas import MapKeys
+
+        from .common import serve_queryable
+
+        self.session = session
+        self.keys = MapKeys(map_name)
+        self.name = name or f"policy-{os.getpid()}"
+        self.policy_factory = policy_factory or (lambda n_actions: CountPolicy(n_actions, seed=seed))
+        self.observe_max_rate = observe_max_rate
+        self.policy = None
+        self.space = None
+        self.started = time.monotonic()
+        self.stop = threading.Event()
+        self.acts = 0
+        self.skipped = 0
+        self.rejected = 0
+        self.map_version = 0
+        self._want_version = 0
+        self._refresh = threading.Event()
+        self._refresh.set()
+        self._versions = session.declare_subscriber(self.keys.version, zenoh.handlers.FifoChannel(64))
+        self._transitions = session.declare_subscriber(
+            self.keys.transitions_all, zenoh.handlers.RingChannel(32))
+        self._threads = [
+            threading.Thread(target=self._version_loop, name="versions", daemon=True),
+            threading.Thread(target=self._replica_loop, name="replica", daemon=True),
+            threading.Thread(target=self._observe_loop, name="observe", daemon=True),
+            threading.Thread(target=self._plan_loop, name="plan", daemon=True),
+        ]
+        for t in self._threads:
+            t.start()
+        self._threads.append(serve_queryable(session, self.keys.act, self._on_act, self.stop))
+        self._threads.append(serve_queryable(session, self.keys.health(self.name), self._on_health,
+                                             self.stop))
+
+    def _version_loop(self) -> None:
+        from classmap.schemas import MapVersion, MessageError, decode
+
+        while not self.stop.is_set():
+            try:
+                sample = self._versions.recv()
+            except Exception:
+                return
+            try:
+                msg = decode(sample.payload, MapVersion)
+            except MessageError:
+                continue
+            self._want_version = max(self._want_version, msg.version)
+            self._refresh.set()
+
+    def _replica_loop(self) -> None:
+        """Fetch the map's snapshot when a new version is announced (and until the first one)."""
+        from classmap.schemas import SnapshotReply
+        from classmap.sim_worker.client import RemoteError, query
+
+        from .map_service import default_map_restore
+
+        while not self.stop.is_set():
+            if not self._refresh.wait(1.0):
+                if self.policy is not None:
+                    continue
+            self._refresh.clear()
+            try:
+                snap = query(self.session, self.keys.snapshot, None, SnapshotReply, timeout=10.0)
+            except RemoteError:  # no space declared yet
+                snap = None
+            except Exception:  # noqa: BLE001
+                log.exception("snapshot fetch failed")
+                snap = None
+            if snap is None:
+                self.stop.wait(0.5)
+                self._refresh.set()
+                continue
+            if self.policy is None:
+                self.space = snap.space
+                self.policy = self.policy_factory(len(snap.space.actions))
+                log.info("policy %s for map %s: %d actions", self.name, self.keys.map, len(snap.space.actions))
+            if snap.version != self.map_version or self.policy.map_version == 0:
+                cmap = default_map_restore(snap.snapshot)
+                self.policy.set_map(cmap)
+                self.map_version = snap.version
+
+    def _observe_loop(self) -> None:
+        from classmap.schemas import MessageError, TransitionBatch, decode
+
+        budget_t = time.monotonic()
+        budget = 0.0
+        while not self.stop.is_set():
+            try:
+                sample = self._transitions.recv()
+            except Exception:
+                return
+            policy = self.policy
+            if policy is None:
+                continue
+            now = time.monotonic()
+            budget = min(self.observe_max_rate, budget + (now - budget_t) * self.observe_max_rate)
+            budget_t = now
+            try:
+                batch = decode(sample.payload, TransitionBatch)
+                if batch.states.shape[1] != len(self.space.dims) or batch.actions.max() >= policy.n_actions:
+                    raise ValueError("batch does not fit the map's space")
+            except (MessageError, ValueError):
+                self.rejected += 1
+                continue
+            if budget < batch.n:
+                self.skipped += batch.n
+                continue
+            budget -= batch.n
+            try:
+                policy.observe(batch.states, batch.actions, batch.next_states, batch.rewards, batch.done)
+            except ValueError:
+                self.rejected += 1
+
+    def _plan_loop(self) -> None:
+        while not self.stop.wait(0.2):
+            policy = self.policy
+            if policy is not None and hasattr(policy, "replan"):
+                policy.replan()
+
+    def _on_act(self, query):
+        from classmap.schemas import ActReply, ActRequest, decode
+
+        from .common import query_payload
+
+        req = decode(query_payload(query), ActRequest)
+        policy = self.policy
+        if policy is None:
+            raise ValueError("the policy has no map yet (no space declared)")
+        if req.states.shape[1] != len(self.space.dims):
+            raise ValueError(f"states have {req.states.shape[1]} dimensions, the map declares "
+                             f"{len(self.space.dims)}")
+        actions = policy.act(req.states, req.mode)
+        self.acts += 1
+        return ActReply(actions=np.asarray(actions, np.int64), map_version=self.map_version,
+                        policy=getattr(policy, "name", type(policy).__name__))
+
+    def _on_health(self, query):
+        from classmap.schemas import Health
+
+        policy = self.policy
+        return Health(service=self.name, ready=policy is not None, pid=os.getpid(),
+                      uptime_s=time.monotonic() - self.started,
+                      detail="serving" if policy is not None else "waiting for the map",
+                      info={"acts": self.acts, "map_version": self.map_version,
+                            "observed": getattr(policy, "observed", 0), "skipped": self.skipped,
+                            "rejected": self.rejected})
+
+
+def run(args) -> int:
+    from classmap.sim_worker.client import open_session
+
+    from .common import install_stop_signals
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s policy %(levelname)s %(message)s")
+    session = open_session(args.connect)
+    service = PolicyService(
+        session, args.map, name=args.name, observe_max_rate=args.observe_max_rate, seed=args.seed,
+        policy_factory=lambda n: CountPolicy(n, gamma=args.gamma, known_after=args.known_after,
+                                             buffer_size=args.buffer, seed=args.seed))
+    install_stop_signals(service.stop)
+    while not service.stop.wait(0.5):
+        pass
+    session.close()
+    return 0

@@ -1,0 +1,287 @@
+"""The zenoh client side of the protocol, as a robot would reuse it.
+
+Imports only `classmap.schemas`, numpy and zenoh. `MapClient` declares the
+space, publishes numbered transition batches (BLOCK + RELIABLE, after a matching
+subscriber exists), keeps every batch until the map acknowledges it and resends
+the unacknowledged ones after a reconnect or a silence, and asks the policy for
+actions with `ConsolidationMode.NONE` gets. Nothing here blocks inside a zenoh
+callback: acks and matching events go through FifoChannels to our own thread.
+"""
+from __future__ import annotations
+
+import json
+import threading
+import time
+from collections import OrderedDict
+from typing import Iterable, Sequence
+
+import numpy as np
+import zenoh
+
+from classmap.schemas import (
+    Ack,
+    ActReply,
+    ActRequest,
+    EpisodeSummary,
+    ErrorReply,
+    MapKeys,
+    MessageError,
+    SpaceDeclaration,
+    TransitionBatch,
+    check_name,
+    decode,
+    encode,
+)
+
+
+def zenoh_config(
+    mode: str = "client",
+    connect: str | Sequence[str] | None = None,
+    listen: str | Sequence[str] | None = None,
+) -> zenoh.Config:
+    """Explicit endpoints, no multicast scouting (it does not cross containers).
+
+    A client waits for its router forever (`connect/timeout_ms = -1`) instead of
+    failing when it starts first, and reconnects after a router restart.
+    """
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    if connect:
+        eps = [connect] if isinstance(connect, str) else list(connect)
+        conf.insert_json5("connect/endpoints", json.dumps(eps))
+        conf.insert_json5("connect/timeout_ms", "-1")
+    if listen:
+        eps = [listen] if isinstance(listen, str) else list(listen)
+        conf.insert_json5("listen/endpoints", json.dumps(eps))
+    return conf
+
+
+def open_session(connect: str | Sequence[str] | None = None, mode: str = "client",
+                 listen: str | Sequence[str] | None = None) -> zenoh.Session:
+    return zenoh.open(zenoh_config(mode=mode, connect=connect, listen=listen))
+
+
+class RemoteError(RuntimeError):
+    """A service answered a get with an error reply."""
+
+
+def _first_reply(replies, expected):
+    """First reply of a get: decoded message, RemoteError on an error reply, None if none came."""
+    for reply in replies:
+        if reply.ok is not None:
+            return decode(reply.ok.payload, expected)
+        err = reply.err
+        try:
+            reason = decode(err.payload, ErrorReply).reason
+        except MessageError:
+            reason = err.payload.to_bytes().decode("utf-8", "replace")
+        raise RemoteError(reason)
+    return None
+
+
+def query(session: zenoh.Session, key: str, payload: bytes | None, expected, timeout: float = 5.0):
+    """One get with ConsolidationMode.NONE (default consolidation waits for the timeout)."""
+    replies = session.get(
+        key, payload=payload, timeout=timeout,
+        consolidation=zenoh.ConsolidationMode.NONE,
+    )
+    return _first_reply(replies, expected)
+
+
+class MapClient:
+    """One worker's (or robot's) connection to a shared map.
+
+    Parameters: an open zenoh session, the map name, a worker id, how many
+    unacknowledged batches may be outstanding before `send` blocks (back
+    pressure instead of loss), and after how many seconds without an ack the
+    outstanding batches are resent.
+    """
+
+    def __init__(self, session: zenoh.Session, map_name: str, worker_id: str, *,
+                 max_unacked_batches: int = 256, resend_after_s: float = 2.0,
+                 act_timeout_s: float = 2.0, liveliness: bool = True):
+        self.session = session
+        self.keys = MapKeys(map_name)
+        self.worker_id = check_name(worker_id, "worker id")
+        self.max_unacked_batches = int(max_unacked_batches)
+        self.resend_after_s = float(resend_after_s)
+        self.next_seq = 0
+        self.sent_transitions = 0
+        self.sent_batches = 0
+        self.resent_batches = 0
+        self.acked_through = -1
+        self.policy_failures = 0
+        self._unacked: OrderedDict[int, bytes] = OrderedDict()
+        self._cond = threading.Condition()
+        self._last_progress = time.monotonic()
+        self._closed = False
+
+        self._publisher = session.declare_publisher(
+            self.keys.transitions(self.worker_id),
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE,
+        )
+        self._acks = session.declare_subscriber(
+            self.keys.acks(self.worker_id), zenoh.handlers.FifoChannel(1024))
+        self._matching = self._publisher.declare_matching_listener(zenoh.handlers.FifoChannel(64))
+        self._act = session.declare_querier(
+            self.keys.act, consolidation=zenoh.ConsolidationMode.NONE, timeout=act_timeout_s)
+        self._token = (session.liveliness().declare_token(self.keys.worker_token(self.worker_id))
+                       if liveliness else None)
+        self._threads = [
+            threading.Thread(target=self._ack_loop, name="acks", daemon=True),
+            threading.Thread(target=self._matching_loop, name="matching", daemon=True),
+        ]
+        for t in self._threads:
+            t.start()
+
+    # ---------------------------------------------------------- handshake
+    def declare_space(self, space: SpaceDeclaration, timeout: float = 60.0) -> SpaceDeclaration:
+        """Declare (or check) the map's space; retries until the map answers or timeout.
+
+        Raises RemoteError if the map holds a different space, TimeoutError if no map answered.
+        """
+        deadline = time.monotonic() + timeout
+        payload = encode(space)
+        while True:
+            reply = query(self.session, self.keys.declare, payload, SpaceDeclaration,
+                          timeout=min(2.0, max(0.1, deadline - time.monotonic())))
+            if reply is not None:
+                return reply
+            if time.monotonic() >= deadline:
+                raise TimeoutError(f"no context-map service answered on {self.keys.declare}")
+            time.sleep(0.1)
+
+    def wait_for_map(self, timeout: float | None = None) -> bool:
+        """Wait until the map's transition subscriber matches our publisher.
+
+        A put right after a subscriber appears is often lost while routes settle.
+        """
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while not self._publisher.matching_status.matching:
+            if self._closed or (deadline is not None and time.monotonic() >= deadline):
+                return False
+            time.sleep(0.01)
+        return True
+
+    # ---------------------------------------------------------- transitions
+    def send(self, states, actions, next_states, rewards, done,
+             episodes: Iterable[EpisodeSummary] = ()) -> int:
+        """Publish one batch; returns its seq. Raises ValueError (nothing sent) on bad input.
+
+        Blocks while `max_unacked_batches` batches wait for their ack.
+        """
+        with self._cond:
+            seq = self.next_seq
+            first_unacked = next(iter(self._unacked), seq)
+            batch = TransitionBatch(
+                worker=self.worker_id, seq=seq, first_unacked=first_unacked,
+                sent_before=self.sent_transitions,
+                states=np.asarray(states), actions=np.asarray(actions),
+                next_states=np.asarray(next_states), rewards=np.asarray(rewards),
+                done=np.asarray(done), episodes=list(episodes), sent_at=time.time(),
+            )
+        payload = encode(batch)
+        self._wait_for_room()
+        with self._cond:
+            self._unacked[seq] = payload
+            self.next_seq += 1
+            self.sent_transitions += batch.n
+            self.sent_batches += 1
+            if len(self._unacked) == 1:
+                self._last_progress = time.monotonic()
+        self.wait_for_map()
+        self._publisher.put(payload)
+        return seq
+
+    def put_raw(self, payload: bytes) -> None:
+        """Publish bytes as they are on this worker's key (tests of rejection use it)."""
+        self._publisher.put(payload)
+
+    def _wait_for_room(self) -> None:
+        with self._cond:
+            while len(self._unacked) >= self.max_unacked_batches and not self._closed:
+                self._cond.wait(0.1)
+                self._resend_if_stale_locked()
+
+    def _resend_if_stale_locked(self) -> None:
+        if self._unacked and time.monotonic() - self._last_progress > self.resend_after_s:
+            self._resend_locked()
+
+    def _resend_locked(self, only: Iterable[int] | None = None) -> None:
+        seqs = list(self._unacked) if only is None else [s for s in only if s in self._unacked]
+        self._last_progress = time.monotonic()
+        for s in seqs:
+            self._publisher.put(self._unacked[s])
+            self.resent_batches += 1
+
+    def maintain(self) -> None:
+        """Resend outstanding batches if the map has been silent too long (call in your loop)."""
+        with self._cond:
+            self._resend_if_stale_locked()
+
+    @property
+    def unacked(self) -> int:
+        with self._cond:
+            return len(self._unacked)
+
+    def flush(self, timeout: float = 10.0) -> bool:
+        """Wait until every batch is acknowledged (resending when silent); True if all were."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while self._unacked and time.monotonic() < deadline:
+                self._cond.wait(0.05)
+                self._resend_if_stale_locked()
+            return not self._unacked
+
+    def _ack_loop(self) -> None:
+        for sample in self._acks:
+            try:
+                ack = decode(sample.payload, Ack)
+            except MessageError:
+                continue
+            with self._cond:
+                if ack.acked_through > self.acked_through:
+                    self.acked_through = ack.acked_through
+                    self._last_progress = time.monotonic()
+                while self._unacked:
+                    s = next(iter(self._unacked))
+                    if s > self.acked_through:
+                        break
+                    del self._unacked[s]
+                if ack.missing:
+                    self._resend_locked(ack.missing)
+                self._cond.notify_all()
+
+    def _matching_loop(self) -> None:
+        for status in self._matching:
+            if status.matching:
+                # A map (re)appeared: whatever it has not acked may be lost; resend.
+                with self._cond:
+                    if self._unacked:
+                        self._resend_locked()
+
+    # ---------------------------------------------------------- actions
+    def act(self, states, mode: str = "explore") -> np.ndarray | None:
+        """Actions for a batch of states from the policy service; None if none answered."""
+        req = ActRequest(states=np.asarray(states), mode=mode, worker=self.worker_id)
+        try:
+            reply = _first_reply(self._act.get(payload=encode(req)), ActReply)
+        except (RemoteError, MessageError):
+            reply = None
+        if reply is None:
+            self.policy_failures += 1
+            return None
+        return np.asarray(reply.actions)
+
+    def close(self) -> None:
+        self._closed = True
+        with self._cond:
+            self._cond.notify_all()
+        for obj in (self._token, self._act, self._matching, self._acks, self._publisher):
+            if obj is not None:
+                try:
+                    obj.undeclare()
+                except Exception:  # already undeclared by a closing session
+                    pass
