@@ -46,6 +46,7 @@ wp.set_module_options({"enable_backward": False})  # no gradients needed; backwa
 GROUP = 8  # eigen-axes per thread in the moment kernels (registers: 6 vectors of 8 float64)
 MAX_ABS = 1.0e150  # larger projections overflow w·y² in float64
 ROWS_PER_BATCH = 1 << 24  # (axis, point) rows sorted together; bounds the scratch memory
+CPU_CHUNK = 256  # rows per chunk on warp's CPU device, whose threads run one after another
 
 _F64 = wp.float64
 _LOG2_2PIE = wp.constant(wp.float64(LOG2_2PIE))
@@ -474,7 +475,7 @@ def _pick_sizes(m, n_groups, is_cuda):
         target = max(m * n_groups // 262144, 1)
         chunk = int(min(256, max(8, 1 << (target.bit_length() - 1))))
     else:
-        chunk = 256  # warp's CPU device runs threads one after another: fewer, longer chunks
+        chunk = CPU_CHUNK
     return chunk
 
 

@@ -1,0 +1,235 @@
+"""The warp cut scan against the numpy reference (warp's CPU device here; CUDA where marked gpu)."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from classmap.core import backend
+from classmap.core.cutscan import cut_scan
+
+wp_cutscan = pytest.importorskip("classmap.core.warp_cutscan")
+warp_cut_scan = wp_cutscan.warp_cut_scan
+
+HAS_CUDA = backend.cuda_available()
+needs_cuda = pytest.mark.skipif(not HAS_CUDA, reason="no CUDA device visible to warp")
+
+
+def random_level(rng, d, sizes, ties=True, scatter=True, int_weights=True):
+    """A CHOP level: collections of the given sizes (empty and tiny ones too), centred per collection."""
+    n = int(sum(sizes))
+    offsets = np.concatenate(([0], np.cumsum(sizes))).astype(np.int64)
+    Y = rng.normal(size=(n, d)) * rng.uniform(0.5, 20.0, size=d)
+    if ties and n:
+        Y[::3, 0] = np.round(Y[::3, 0])  # repeated projections on axis 0
+        Y[1::4, -1] = np.round(Y[1::4, -1] / 4.0) * 4.0
+        Y[rng.random(n) < 0.1, d // 2] = -0.0  # -0.0 and +0.0 are one value for the order
+        Y[rng.random(n) < 0.1, d // 2] = 0.0
+    for a, b in zip(offsets[:-1], offsets[1:]):
+        if b > a:
+            Y[a:b] -= Y[a:b].mean(axis=0)
+    if int_weights:
+        w = rng.integers(1, 5, size=n).astype(np.float64)
+    else:
+        w = rng.uniform(0.2, 3.0, size=n)
+    S = rng.uniform(0.0, 0.4, size=(n, d)) if scatter else None
+    return Y, w, offsets, S
+
+
+def assert_same_cuts(ref, got):
+    fin = np.isfinite(ref.cost)
+    np.testing.assert_array_equal(fin, np.isfinite(got.cost))
+    np.testing.assert_allclose(got.cost[fin], ref.cost[fin], rtol=1e-9, atol=0)
+    np.testing.assert_array_equal(got.threshold, ref.threshold)
+    np.testing.assert_allclose(got.left_weight, ref.left_weight, rtol=1e-12, atol=1e-12)
+    assert np.all(got.threshold[~fin] == 0) and np.all(got.left_weight[~fin] == 0)
+
+
+@pytest.mark.parametrize("d", [1, 2, 3, 5, 8, 9, 12, 16])
+@pytest.mark.parametrize("scatter", [False, True])
+def test_matches_numpy_on_random_levels(d, scatter):
+    rng = np.random.default_rng(100 + d + 50 * scatter)
+    sizes = [0, 1, 2, 3, 17, 250, 0, 90, 600, 5]
+    Y, w, off, S = random_level(rng, d, sizes, scatter=scatter)
+    N, m_min = float(w.sum()) * 1.5, 3.0
+    ref = cut_scan(Y, w, off, N, m_min, S)
+    got = warp_cut_scan(Y, w, off, N, m_min, S, device="cpu")
+    assert_same_cuts(ref, got)
+    assert np.isfinite(ref.cost).sum() > 0  # the comparison covers real cuts, not only "no cut"
+
+
+@pytest.mark.parametrize("d", [4, 11])
+def test_many_chunks_blocks_and_axis_batches(monkeypatch, d):
+    # Tiny chunks and batches make one small input cross every chunk, scan-block and batch boundary.
+    monkeypatch.setattr(wp_cutscan, "CPU_CHUNK", 3)
+    monkeypatch.setattr(wp_cutscan, "ROWS_PER_BATCH", 900)
+    rng = np.random.default_rng(7 + d)
+    Y, w, off, S = random_level(rng, d, [40, 0, 1, 333, 7, 120], int_weights=False)
+    ref = cut_scan(Y, w, off, 700.0, 2.5, S)
+    got = warp_cut_scan(Y, w, off, 700.0, 2.5, S, device="cpu")
+    assert_same_cuts(ref, got)
+
+
+def test_single_collection_and_heavy_ties():
+    rng = np.random.default_rng(3)
+    Y = rng.integers(-4, 5, size=(2000, 6)).astype(np.float64)  # 9 distinct values per axis
+    w = np.ones(len(Y))
+    off = np.array([0, len(Y)])
+    ref = cut_scan(Y, w, off, 2000.0, 10.0)
+    got = warp_cut_scan(Y, w, off, 2000.0, 10.0, device="cpu")
+    assert_same_cuts(ref, got)
+    # every chosen threshold lies between two distinct grid values: ties are never split
+    assert np.all(np.abs(got.threshold - np.round(got.threshold)) == 0.5)
+
+
+def test_min_weight_forbids_every_cut():
+    rng = np.random.default_rng(4)
+    Y, w, off, _ = random_level(rng, 3, [5, 6, 0], scatter=False)
+    got = warp_cut_scan(Y, w, off, 100.0, 1e9, device="cpu")
+    assert np.all(np.isinf(got.cost)) and got.cost.shape == (3, 3)
+    assert np.all(got.threshold == 0) and np.all(got.left_weight == 0)
+
+
+def test_empty_inputs_give_empty_results():
+    got = warp_cut_scan(np.zeros((0, 4)), np.zeros(0), [0, 0, 0], 1.0, 1.0, device="cpu")
+    assert got.cost.shape == (2, 4) and np.all(np.isinf(got.cost))
+
+
+def test_warp_arrays_are_accepted_without_copies():
+    import warp as wp
+
+    rng = np.random.default_rng(5)
+    Y, w, off, S = random_level(rng, 7, [30, 44, 2])
+    ref = cut_scan(Y, w, off, 200.0, 2.0, S)
+    got = warp_cut_scan(wp.array(Y, dtype=wp.float64, device="cpu"), wp.array(w, dtype=wp.float64, device="cpu"),
+                        off, 200.0, 2.0, wp.array(S, dtype=wp.float64, device="cpu"), device="cpu")
+    assert_same_cuts(ref, got)
+    with pytest.raises(ValueError, match="dtype"):
+        warp_cut_scan(wp.array(Y.astype(np.float32), dtype=wp.float32, device="cpu"), w, off, 200.0, 2.0,
+                      device="cpu")
+
+
+def test_project_and_scan_matches_host_projection():
+    rng = np.random.default_rng(6)
+    D, K = 5, 4
+    sizes = [60, 0, 3, 45]
+    off = np.concatenate(([0], np.cumsum(sizes)))
+    n = off[-1]
+    X = rng.normal(size=(n, D)) * 4.0
+    w = rng.integers(1, 3, size=n).astype(np.float64)
+    A = rng.normal(size=(n, D, 2))
+    Sfull = 0.05 * A @ A.transpose(0, 2, 1)  # each point's own scatter matrix
+    means = np.stack([X[a:b].mean(0) if b > a else np.zeros(D) for a, b in zip(off[:-1], off[1:])])
+    covs = np.stack([np.cov(X[a:b].T) if b - a > 1 else np.eye(D) for a, b in zip(off[:-1], off[1:])])
+    lam, V = wp_cutscan.batched_eigh(covs)
+    V = V[:, :, :K]
+    seg = np.repeat(np.arange(len(sizes)), sizes)
+    Yref = np.einsum("nj,njk->nk", X - means[seg], V[seg])
+    Sref = np.einsum("njk,njm,nmk->nk", V[seg], Sfull, V[seg])
+    ref = cut_scan(Yref, w, off, float(w.sum()), 2.0, Sref)
+    got, Y = wp_cutscan.warp_project_and_scan(X, w, off, means, V, float(w.sum()), 2.0, scatter=Sfull,
+                                              device="cpu", return_projection=True)
+    np.testing.assert_allclose(Y, Yref, rtol=1e-12, atol=1e-12)
+    fin = np.isfinite(ref.cost)
+    np.testing.assert_array_equal(fin, np.isfinite(got.cost))
+    np.testing.assert_allclose(got.cost[fin], ref.cost[fin], rtol=1e-9)
+    # projections differ from the host's in the last bits, so thresholds agree to rounding
+    np.testing.assert_allclose(got.threshold, ref.threshold, rtol=1e-9, atol=1e-9)
+
+
+def test_batched_eigh_decreasing_and_exact():
+    rng = np.random.default_rng(8)
+    A = rng.normal(size=(20, 6, 6))
+    C = A @ A.transpose(0, 2, 1)
+    lam, V = wp_cutscan.batched_eigh(C)
+    assert np.all(np.diff(lam, axis=1) <= 0)
+    np.testing.assert_allclose(np.einsum("mij,mj,mkj->mik", V, lam, V), C, rtol=1e-10, atol=1e-10)
+    with pytest.raises(ValueError):
+        wp_cutscan.batched_eigh(np.ones((3, 2, 4)))
+
+
+@pytest.mark.parametrize("bad, match", [
+    (dict(Y=np.ones(5)), "2-D"),
+    (dict(weights=np.ones(4)), "shape"),
+    (dict(offsets=[0, 3]), "end at n"),
+    (dict(offsets=[0, 4, 2, 5]), "non-decreasing"),
+    (dict(offsets=[1, 5]), "start at 0"),
+    (dict(n_total=0.0), "n_total"),
+    (dict(n_total=float("nan")), "n_total"),
+    (dict(min_weight="x"), "min_weight"),
+    (dict(scatter_diag=np.ones((5, 3))), "shape"),
+    (dict(device="gpu"), "device"),
+])
+def test_bad_arguments_raise_value_error(bad, match):
+    args = dict(Y=np.arange(10.0).reshape(5, 2), weights=np.ones(5), offsets=[0, 2, 5], n_total=5.0,
+                min_weight=1.0, scatter_diag=None, device="cpu")
+    args.update(bad)
+    with pytest.raises(ValueError, match=match):
+        warp_cut_scan(**args)
+
+
+@pytest.mark.parametrize("field, value, match", [
+    ("Y", np.nan, "Y"), ("Y", np.inf, "Y"), ("Y", 1e200, "Y"),
+    ("w", -1.0, "weights"), ("w", np.nan, "weights"), ("S", np.nan, "scatter"),
+])
+def test_bad_values_found_by_the_kernels_raise_value_error(field, value, match):
+    Y, w, S = np.arange(12.0).reshape(6, 2), np.ones(6), np.zeros((6, 2))
+    {"Y": Y, "w": w, "S": S}[field].flat[3] = value
+    with pytest.raises(ValueError, match=match):
+        warp_cut_scan(Y, w, [0, 6], 6.0, 1.0, S, device="cpu")
+
+
+def test_resolve_device():
+    assert backend.resolve_device("cpu") == "cpu"
+    assert backend.resolve_device("auto") == ("cuda" if HAS_CUDA else "cpu")
+    for bad in ("gpu", "CUDA", None, 0):
+        with pytest.raises(ValueError):
+            backend.resolve_device(bad)
+    if not HAS_CUDA:
+        with pytest.raises(ValueError, match="CUDA"):
+            backend.resolve_device("cuda")
+
+
+def test_core_imports_and_resolves_without_warp():
+    # A real interpreter in which `import warp` fails: core must still import and pick the CPU.
+    code = ("import sys; sys.modules['warp'] = None\n"
+            "import classmap.core\n"
+            "from classmap.core.backend import resolve_device, warp_available\n"
+            "assert not warp_available() and resolve_device('auto') == 'cpu'\n"
+            "try:\n    resolve_device('cuda')\nexcept ValueError as e:\n    print('ok', e)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                         env={**os.environ, "PYTHONWARNINGS": "ignore"})
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.startswith("ok") and "not usable" in out.stdout
+
+
+@pytest.mark.gpu
+@needs_cuda
+@pytest.mark.parametrize("d", [1, 4, 9, 16])
+def test_cuda_matches_numpy(d):
+    rng = np.random.default_rng(200 + d)
+    Y, w, off, S = random_level(rng, d, [0, 1, 2, 40, 5000, 0, 777, 20000, 3])
+    ref = cut_scan(Y, w, off, float(w.sum()), 3.0, S)
+    got = warp_cut_scan(Y, w, off, float(w.sum()), 3.0, S, device="cuda")
+    assert_same_cuts(ref, got)
+
+
+@pytest.mark.gpu
+@needs_cuda
+def test_cuda_single_large_collection_and_project():
+    rng = np.random.default_rng(9)
+    n, D = 300_000, 12
+    X = rng.normal(size=(n, D)) * np.linspace(1, 30, D)
+    X[::5, 0] = np.round(X[::5, 0])
+    w = rng.integers(1, 3, size=n).astype(np.float64)
+    off = np.array([0, n])
+    mean = np.average(X, axis=0, weights=w)[None]
+    lam, V = wp_cutscan.batched_eigh(np.cov(X.T, aweights=w)[None])
+    Y = (X - mean) @ V[0]
+    ref = cut_scan(Y, w, off, float(w.sum()), 20.0)
+    assert_same_cuts(ref, warp_cut_scan(Y, w, off, float(w.sum()), 20.0, device="cuda"))
+    got = wp_cutscan.warp_project_and_scan(X, w, off, mean, V, float(w.sum()), 20.0, device="cuda")
+    np.testing.assert_allclose(got.cost, ref.cost, rtol=1e-9)
