@@ -379,3 +379,12 @@ def run(args) -> int:
         pass
     session.close()
     return 0
+
+
+if __name__ == "__main__":
+    import argparse
+    import sys
+
+    _parser = argparse.ArgumentParser(prog=f"classmap {__name__.rsplit('.', 1)[-1]}")
+    add_arguments(_parser)
+    sys.exit(run(_parser.parse_args()))
