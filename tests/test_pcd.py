@@ -1,0 +1,151 @@
+"""PCD: description lengths, CHOP, MERGE, the estimator API and bad input."""
+import numpy as np
+import pytest
+from scipy import integrate, stats
+
+from classmap.core import PCD
+from classmap.core.datasets import make_blobs, make_yinyang
+from classmap.core.dl import exact_point_codes, gaussian_data_dl, log2_bin_probability
+from classmap.services.pcd_demo import adjusted_rand
+
+
+def test_bin_probability_matches_numerical_integration():
+    for sigma in (0.3, 1.0, 7.5):
+        for y in (0.0, 0.4, 2.0, -3.3, 9.0):
+            p, _ = integrate.quad(lambda t: stats.norm.pdf(t, scale=sigma), y - 0.5, y + 0.5,
+                                  epsabs=1e-300, epsrel=1e-12)
+            assert log2_bin_probability(np.array(y), np.array(sigma)) == pytest.approx(np.log2(p), rel=1e-9)
+
+
+def test_bin_probability_is_finite_far_in_the_tails():
+    v = log2_bin_probability(np.array([60.0, -80.0]), np.array([1.0, 1.0]))
+    assert np.all(np.isfinite(v)) and np.all(v < -2000)
+
+
+def test_small_epsilon_closed_form_agrees_with_exact_code():
+    rng = np.random.default_rng(0)
+    lam = np.array([400.0, 90.0, 25.0])  # std 20, 9.5, 5 bins: small-ε regime
+    Y = rng.normal(size=(20000, 3)) * np.sqrt(lam)
+    cov = np.cov(Y.T, bias=True)
+    lam, V = np.linalg.eigh(cov)
+    exact = exact_point_codes((Y - Y.mean(0)) @ V, lam).sum()
+    closed = gaussian_data_dl(len(Y), lam)
+    assert exact == pytest.approx(closed, rel=2e-3)
+
+
+def test_one_gaussian_is_not_chopped():
+    rng = np.random.default_rng(1)
+    X = rng.multivariate_normal([0, 0], [[4, 1.5], [1.5, 1]], size=2000)
+    m = PCD().fit(X)
+    assert m.n_pieces_ == 1 and m.n_clusters_ == 1
+    assert m.description_length_ == pytest.approx(m.null_description_length_)
+
+
+def test_two_separated_gaussians_are_chopped_apart():
+    X, y = make_blobs(1200, centers=[[0, 0], [9, 3]], cluster_std=1.0, random_state=2)
+    m = PCD().fit(X)
+    assert m.n_clusters_ == 2
+    assert adjusted_rand(y, m.labels_) > 0.99
+    assert m.description_length_ < m.null_description_length_
+
+
+def test_severed_fragments_are_merged_back():
+    """Two halves of one Gaussian, cut through its middle, become one piece again."""
+    rng = np.random.default_rng(3)
+    X = rng.normal(size=(3000, 2)) * [3.0, 1.0]
+    m = PCD()
+    m.fit(X)  # sets epsilon_, center_ and the other fitted scales
+    Z = (X - m.center_) / m.epsilon_
+    w = np.ones(len(X))
+    halves = (X[:, 0] > 0.3).astype(np.int64)
+    pieces = m._fit_pieces(Z, w, None, float(len(X)), halves, None, m.families)
+    nb, _ = m._knn(Z, w)
+    piece_of, merged = m._repair(Z, w, None, float(len(X)), halves, pieces, nb, [])
+    assert len(merged) == 1 and set(piece_of) == {0}
+
+
+def test_yinyang_is_separated():
+    X, y = make_yinyang(1500, random_state=0)
+    assert adjusted_rand(y, PCD().fit(X).labels_) >= 0.95
+    # Over seeds the mean is lower (0.91 over 10 seeds, bench/RESULTS.md): a floor
+    # against regressions, not the target.
+    scores = [adjusted_rand(y, PCD().fit(X).labels_)
+              for X, y in (make_yinyang(1500, random_state=s) for s in range(2, 6))]
+    assert np.mean(scores) >= 0.85
+
+
+def test_compressed_data_decomposes_alike():
+    """Pairs of nearest points replaced by one weighted point with its own scatter."""
+    X, y = make_blobs(2000, centers=[[0, 0], [10, 0], [5, 8]], cluster_std=1.2, random_state=4)
+    order = np.lexsort((X[:, 1], X[:, 0], y))  # pair points within a cluster, in a fixed order
+    Xa, Xb = X[order[0::2]], X[order[1::2]]
+    means = (Xa + Xb) / 2
+    D = (Xa - Xb) / 2
+    scatter = 2 * np.einsum("ni,nj->nij", D, D)
+    full = PCD().fit(X)
+    comp = PCD().fit(means, sample_weight=np.full(len(means), 2.0), point_scatter=scatter)
+    assert comp.n_clusters_ == full.n_clusters_ == 3
+    assert adjusted_rand(y[order[0::2]], comp.labels_) > 0.98
+    # total weight and covariance are exact
+    assert comp.total_weight_ == pytest.approx(len(X))
+
+
+def test_estimator_api_and_determinism():
+    X, _ = make_blobs(600, centers=3, random_state=5)
+    m = PCD(n_neighbors=12)
+    assert m.get_params()["n_neighbors"] == 12
+    assert m.set_params(n_reassign=3) is m and m.n_reassign == 3
+    with pytest.raises(ValueError, match="invalid parameter"):
+        m.set_params(bogus=1)
+    labels = m.fit_predict(X)
+    again = PCD(n_neighbors=12, n_reassign=3).fit(X).labels_
+    assert np.array_equal(labels, again)
+    assert (m.predict(X) == labels).mean() > 0.97
+    assert m.piece_means_.shape == (m.n_pieces_, 2)
+    assert m.piece_covariances_.shape == (m.n_pieces_, 2, 2)
+    assert m.piece_weights_.sum() == pytest.approx(600)
+    assert m.piece_collection_.shape == (m.n_pieces_,)
+    assert m.description_length_ > 0
+    kinds = {s.kind for s in m.history_}
+    assert {"chop", "collection"} <= kinds
+    assert "PCD(" in repr(m)
+
+
+def test_epsilon_barely_matters_on_blobs():
+    X, y = make_blobs(1500, centers=4, cluster_std=1.0, random_state=6)
+    base = PCD().fit(X)
+    for scale in (0.1, 10.0):
+        m = PCD(epsilon=base.epsilon_ * scale).fit(X)
+        assert abs(adjusted_rand(y, m.labels_) - adjusted_rand(y, base.labels_)) <= 0.05
+
+
+@pytest.mark.parametrize("X, kwargs, message", [
+    (np.array([[0.0, 1.0], [np.nan, 2.0], [3.0, 4.0]]), {}, "NaN or Inf"),
+    (np.array([[0.0, 1.0], [np.inf, 2.0], [3.0, 4.0]]), {}, "NaN or Inf"),
+    (np.zeros((0, 2)), {}, "empty"),
+    (np.arange(5.0), {}, "2-D"),
+    (np.zeros((2, 2, 2)), {}, "2-D"),
+    (np.ones((4, 2)), {"sample_weight": -np.ones(4)}, "non-negative"),
+    (np.ones((4, 2)), {"sample_weight": np.ones(3)}, "shape"),
+    (np.ones((1, 2)), {}, "at least 2"),
+    ([["a", "b"], ["c", "d"]], {}, "numeric"),
+    (np.ones((4, 2)), {"point_scatter": np.ones((4, 2))}, "point_scatter"),
+])
+def test_bad_input_raises_clear_error(X, kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        PCD().fit(X, **kwargs)
+
+
+def test_bad_parameters_and_unfitted_use_raise():
+    X = np.random.default_rng(0).normal(size=(50, 2))
+    with pytest.raises(ValueError, match="epsilon"):
+        PCD(epsilon=-1.0).fit(X)
+    with pytest.raises(ValueError, match="epsilon"):
+        PCD(epsilon=[1.0, 2.0, 3.0]).fit(X)
+    with pytest.raises(ValueError, match="family"):
+        PCD(families=("cubic",)).fit(X)
+    with pytest.raises(ValueError, match="not fitted"):
+        PCD().predict(X)
+    m = PCD().fit(X)
+    with pytest.raises(ValueError, match="features"):
+        m.predict(np.ones((3, 5)))
