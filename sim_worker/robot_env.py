@@ -43,7 +43,7 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
-from .mazes import BENCHMARK_CELLS, COLOR_NAMES, NUM_COLORS, PALETTE, Maze, get_maze
+from .mazes import BENCHMARK_CELLS, NUM_COLORS, PALETTE, Maze, get_maze
 from .rays import WALL_GROUP, RayRing
 
 ROBOTS = ("kinematic", "wheeled")
@@ -444,7 +444,7 @@ class ColorMazeEnv(gym.Env):
         ]
         k = self.rays.num_rays
         dims += [{"name": f"ray{i}_dist", "kind": "continuous", "resolution": 0.01} for i in range(k)]
-        dims += [{"name": f"ray{i}_color", "kind": "categorical", "resolution": 1.0,
-                  "categories": list(COLOR_NAMES)} for i in range(k)]
+        # Colour values are palette indices, names in mazes.COLOR_NAMES (0 = nothing hit).
+        dims += [{"name": f"ray{i}_color", "kind": "categorical", "resolution": 1.0} for i in range(k)]
         actions = list(ACTION_NAMES) if self.action_type == "discrete" else ["v", "omega"]
         return {"dims": dims, "actions": actions}
