@@ -280,7 +280,6 @@ class MapService:
                 led.stats.episodes += len(b.episodes)
                 self.transitions_applied += b.n
                 self.batches_applied += 1
-                self._sample(b.states)
                 for ep in b.episodes:
                     self.episodes += 1
                     self.recent_success = (self.recent_success + [ep.success])[-20:]
@@ -300,6 +299,7 @@ class MapService:
                 for f in ("states", "actions", "next_states", "rewards", "done")]
         try:
             self._add_arrays(*cols)
+            self._sample(cols[0])
             return batches
         except ValueError:
             pass
@@ -307,6 +307,7 @@ class MapService:
         for b in batches:
             try:
                 self._add_arrays(b.states, b.actions, b.next_states, b.rewards, b.done)
+                self._sample(b.states)
                 ok.append(b)
             except ValueError as exc:
                 self._reject(b.worker, f"map refused the batch: {exc}")
@@ -323,22 +324,30 @@ class MapService:
         if self._replay is not None:
             self._replay.append((s, a, s2, r, d))
 
-    def _sample(self, states: np.ndarray, size: int = 4096) -> None:
-        """Reservoir sample of ingested states (for the report's context plot), vectorised."""
-        states = np.asarray(states, float)
+    def _sample(self, states: np.ndarray, size: int = 4096, per_call: int = 64) -> None:
+        """Reservoir sample of ingested states (for the report's context plot).
+
+        Once full, at most `per_call` rows of each applied group are offered, each
+        standing for n/per_call rows: cheap at any rate, close enough to uniform.
+        """
+        n = len(states)
         if self._sample_states is None:
             self._sample_states = np.zeros((0, states.shape[1]))
         room = size - len(self._sample_states)
         if room > 0:
-            self._sample_states = np.vstack([self._sample_states, states[:room]])
-            self._sample_seen += len(states[:room])
+            take = np.asarray(states[:room], float)
+            self._sample_states = np.vstack([self._sample_states, take])
+            self._sample_seen += len(take)
             states = states[room:]
-        if len(states):
-            seen = self._sample_seen + np.arange(1, len(states) + 1)
-            slots = (self._rng.random(len(states)) * seen).astype(np.int64)
+            n = len(states)
+        if n:
+            pick = self._rng.integers(0, n, size=min(n, per_call))
+            stride = n / len(pick)
+            seen = self._sample_seen + stride * np.arange(1, len(pick) + 1)
+            slots = (self._rng.random(len(pick)) * seen).astype(np.int64)
             keep = slots < size
-            self._sample_states[slots[keep]] = states[keep]
-            self._sample_seen += len(states)
+            self._sample_states[slots[keep]] = states[pick[keep]]
+            self._sample_seen += n
 
     def _curve_point(self) -> None:
         rate = float(np.mean(self.recent_success)) if self.recent_success else 0.0

@@ -240,6 +240,7 @@ def run(args) -> int:
         print(f"classmap up: router {endpoint}, map '{args.map}', {args.workers} workers on {args.env}; "
               f"report in {report_dir}", flush=True)
         next_print = time.monotonic()
+        t0 = time.monotonic()  # --duration counts from here: services up, workers launched
         while not stop["now"]:
             now = time.monotonic()
             if args.duration and now - t0 >= args.duration:

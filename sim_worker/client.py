@@ -100,7 +100,8 @@ class MapClient:
 
     def __init__(self, session: zenoh.Session, map_name: str, worker_id: str, *,
                  max_unacked_batches: int = 256, resend_after_s: float = 2.0,
-                 act_timeout_s: float = 2.0, liveliness: bool = True):
+                 act_timeout_s: float = 2.0, liveliness: bool = True,
+                 stop_event: threading.Event | None = None):
         self.session = session
         self.keys = MapKeys(map_name)
         self.worker_id = check_name(worker_id, "worker id")
@@ -116,6 +117,7 @@ class MapClient:
         self._cond = threading.Condition()
         self._last_progress = time.monotonic()
         self._closed = False
+        self._stop = stop_event or threading.Event()  # set it to end blocking waits early
 
         self._publisher = session.declare_publisher(
             self.keys.transitions(self.worker_id),
@@ -137,7 +139,8 @@ class MapClient:
             t.start()
 
     # ---------------------------------------------------------- handshake
-    def declare_space(self, space: SpaceDeclaration, timeout: float = 60.0) -> SpaceDeclaration:
+    def declare_space(self, space: SpaceDeclaration, timeout: float = 60.0,
+                      stop: threading.Event | None = None) -> SpaceDeclaration:
         """Declare (or check) the map's space; retries until the map answers or timeout.
 
         Raises RemoteError if the map holds a different space, TimeoutError if no map answered.
@@ -149,7 +152,7 @@ class MapClient:
                           timeout=min(2.0, max(0.1, deadline - time.monotonic())))
             if reply is not None:
                 return reply
-            if time.monotonic() >= deadline:
+            if time.monotonic() >= deadline or (stop is not None and stop.is_set()):
                 raise TimeoutError(f"no context-map service answered on {self.keys.declare}")
             time.sleep(0.1)
 
@@ -160,7 +163,8 @@ class MapClient:
         """
         deadline = None if timeout is None else time.monotonic() + timeout
         while not self._publisher.matching_status.matching:
-            if self._closed or (deadline is not None and time.monotonic() >= deadline):
+            if self._closed or self._stop.is_set() or (
+                    deadline is not None and time.monotonic() >= deadline):
                 return False
             time.sleep(0.01)
         return True
@@ -170,7 +174,9 @@ class MapClient:
              episodes: Iterable[EpisodeSummary] = ()) -> int:
         """Publish one batch; returns its seq. Raises ValueError (nothing sent) on bad input.
 
-        Blocks while `max_unacked_batches` batches wait for their ack.
+        Blocks while `max_unacked_batches` batches wait for their ack. With no map
+        subscribed the batch is only kept: the matching listener resends it when a
+        map appears (a put with no matching subscriber would just vanish).
         """
         with self._cond:
             seq = self.next_seq
@@ -191,8 +197,8 @@ class MapClient:
             self.sent_batches += 1
             if len(self._unacked) == 1:
                 self._last_progress = time.monotonic()
-        self.wait_for_map()
-        self._publisher.put(payload)
+        if self._publisher.matching_status.matching:
+            self._publisher.put(payload)
         return seq
 
     def put_raw(self, payload: bytes) -> None:
@@ -201,7 +207,8 @@ class MapClient:
 
     def _wait_for_room(self) -> None:
         with self._cond:
-            while len(self._unacked) >= self.max_unacked_batches and not self._closed:
+            while (len(self._unacked) >= self.max_unacked_batches and not self._closed
+                   and not self._stop.is_set()):
                 self._cond.wait(0.1)
                 self._resend_if_stale_locked()
 
@@ -230,7 +237,7 @@ class MapClient:
         """Wait until every batch is acknowledged (resending when silent); True if all were."""
         deadline = time.monotonic() + timeout
         with self._cond:
-            while self._unacked and time.monotonic() < deadline:
+            while self._unacked and time.monotonic() < deadline and not self._closed:
                 self._cond.wait(0.05)
                 self._resend_if_stale_locked()
             return not self._unacked

@@ -102,10 +102,11 @@ def run_worker(args, stop: threading.Event) -> dict:
         dims=[DimensionSpec(**d) for d in space_dict["dims"]], actions=list(space_dict["actions"]))
     rng = np.random.default_rng(args.seed)
     session = open_session(args.connect)  # waits for the router if it is not up yet
-    client = MapClient(session, args.map, worker_id, act_timeout_s=args.act_timeout)
+    client = MapClient(session, args.map, worker_id, act_timeout_s=args.act_timeout, stop_event=stop)
     summary = {"worker": worker_id, "env": args.env}
     try:
-        client.declare_space(space, timeout=float("inf") if not args.duration else max(args.duration, 5.0))
+        client.declare_space(space, timeout=float("inf") if not args.duration else max(args.duration, 5.0),
+                             stop=stop)
         client.wait_for_map(timeout=30.0)
         next_step_autoreset = str(getattr(envs, "metadata", {}).get("autoreset_mode", "NextStep")).lower() \
             .replace("_", "").endswith("nextstep")
@@ -158,7 +159,7 @@ def run_worker(args, stop: threading.Event) -> dict:
         if buf.n or episodes:
             if buf.n:
                 client.send(*buf.take(), episodes=episodes)
-        summary["all_acked"] = client.flush(timeout=10.0)
+        summary["all_acked"] = client.flush(timeout=15.0)
         summary.update(decisions=decisions, random_decisions=random_decisions)
     finally:
         summary.update(sent_transitions=client.sent_transitions, sent_batches=client.sent_batches,
@@ -178,7 +179,13 @@ def run(args) -> int:
 
     signal.signal(signal.SIGINT, _stop)
     signal.signal(signal.SIGTERM, _stop)
-    summary = run_worker(args, stop)
+    from classmap.sim_worker.client import RemoteError
+
+    try:
+        summary = run_worker(args, stop)
+    except (TimeoutError, RemoteError) as exc:
+        print(f"worker error: {exc}", file=sys.stderr, flush=True)
+        return 1
     line = json.dumps(summary)
     print(line, flush=True)
     if args.summary:

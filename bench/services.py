@@ -1,0 +1,366 @@
+"""Services benchmark on loopback, every number from one run side by side.
+
+    .venv/bin/python -m classmap.bench.services [--seconds 5] [--publishers 1 2 4] [--out FILE]
+
+1. ingest: P publisher processes send 256-transition batches (16-dim float32
+   states) as fast as the map's acknowledgements allow, through the real
+   protocol (`MapClient`: BLOCK + RELIABLE, seq numbers, acks); we report
+   transitions/s received and applied by the map service and the number lost,
+   next to P raw zenoh publishers putting the very same encoded bytes to a bare
+   Python subscriber (FifoChannel, no decode) in the same run.
+2. act latency: single-state and 64-state act queries paced at 1k queries/s
+   while one publisher ingests; p50/p99 (and idle, for reference).
+3. visibility: a probe batch's delay from put until a lookup on the map reports
+   it applied (`applied_through`), p50/p99, while one publisher ingests.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+
+import numpy as np
+
+DIMS = 16
+ACTIONS = 4
+BATCH = 256
+
+
+def _space(sender: str):
+    from classmap.schemas import DimensionSpec, SpaceDeclaration
+
+    return SpaceDeclaration(map="bench", sender=sender, actions=[f"a{i}" for i in range(ACTIONS)],
+                            dims=[DimensionSpec(name=f"s{i}", resolution=0.05) for i in range(DIMS)])
+
+
+def _batches(seed: int, k: int = 8):
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(k):
+        s = rng.normal(size=(BATCH, DIMS)).astype(np.float32)
+        out.append((s, rng.integers(0, ACTIONS, BATCH), s + 0.01 * rng.normal(size=s.shape).astype(np.float32),
+                    rng.normal(size=BATCH).astype(np.float32), rng.random(BATCH) < 0.01))
+    return out
+
+
+def publish_main(args) -> int:
+    """One publisher process: service mode (MapClient) or raw mode (bare puts)."""
+    import zenoh
+
+    from classmap.schemas import TransitionBatch, encode
+    from classmap.sim_worker.client import MapClient, open_session
+
+    session = open_session(args.connect)
+    data = _batches(hash(args.id) % 1000)
+    result = {"id": args.id, "mode": args.mode}
+    if args.mode == "raw":
+        pub = session.declare_publisher(f"bench/raw/{args.id}", congestion_control=zenoh.CongestionControl.BLOCK,
+                                        reliability=zenoh.Reliability.RELIABLE)
+        payloads = [encode(TransitionBatch(worker=args.id, seq=i, first_unacked=i, sent_before=0, states=s,
+                                           actions=a, next_states=s2, rewards=r, done=d))
+                    for i, (s, a, s2, r, d) in enumerate(data)]
+        while not pub.matching_status.matching:
+            time.sleep(0.01)
+        t0 = time.time()
+        n = 0
+        while time.time() - t0 < args.seconds:
+            pub.put(payloads[n % len(payloads)])
+            n += 1
+        result.update(sent_batches=n, t_start=t0, t_end=time.time(), payload_bytes=len(payloads[0]))
+    else:
+        client = MapClient(session, "bench", args.id, liveliness=False)
+        client.declare_space(_space(args.id), timeout=60)
+        client.wait_for_map(30)
+        t0 = time.time()
+        n = 0
+        while time.time() - t0 < args.seconds:
+            client.send(*data[n % len(data)])
+            n += 1
+        acked = client.flush(60)
+        result.update(sent_batches=n, sent_transitions=client.sent_transitions, all_acked=acked,
+                      resent_batches=client.resent_batches, t_start=t0, t_end=time.time())
+        client.close()
+    session.close()
+    print(json.dumps(result), flush=True)
+    return 0
+
+
+def rawsub_main(args) -> int:
+    import zenoh
+
+    from classmap.sim_worker.client import open_session
+
+    session = open_session(args.connect)
+    sub = session.declare_subscriber("bench/raw/**", zenoh.handlers.FifoChannel(4096))
+    ready = args.ready
+    open(ready, "w").close()
+    counts = {"messages": 0, "bytes": 0, "t_first": None, "t_last": None}
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *a: stop.set())
+    while not stop.is_set():
+        s = sub.try_recv()
+        if s is None:
+            time.sleep(0.0005)
+            continue
+        data = s.payload.to_bytes()  # the bytes a decoder would get, nothing more
+        now = time.time()
+        counts["t_first"] = counts["t_first"] or now
+        counts["t_last"] = now
+        counts["messages"] += 1
+        counts["bytes"] += len(data)
+    with open(args.result, "w") as f:
+        json.dump(counts, f)
+    session.close()
+    return 0
+
+
+# ------------------------------------------------------------------ orchestration
+
+def _module_cmd(*a):
+    return [sys.executable, "-m", "classmap.bench.services", *a]
+
+
+def _spawn(argv, log):
+    return subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=log, text=True, start_new_session=True,
+                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
+
+
+def _pct(xs, q):
+    return float(np.percentile(np.asarray(xs), q)) if len(xs) else float("nan")
+
+
+def run_bench(args) -> dict:
+    from classmap.schemas import ActReply, ActRequest, LookupReply, LookupRequest, MapKeys, Stats, encode
+    from classmap.services.up import free_endpoint, service_command
+    from classmap.sim_worker.client import MapClient, open_session, query
+
+    tmp = tempfile.mkdtemp(prefix="classmap-bench-")
+    log = open(os.path.join(tmp, "services.log"), "w")
+    endpoint = free_endpoint()
+    keys = MapKeys("bench")
+    procs = {}
+    results = {"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
+               "endpoint": endpoint, "seconds": args.seconds}
+    try:
+        procs["router"] = subprocess.Popen(service_command("router", "--listen", endpoint), stdout=log,
+                                           stderr=log, start_new_session=True)
+        session = open_session(endpoint)
+        procs["map"] = subprocess.Popen(service_command(
+            "map", "--connect", endpoint, "--map", "bench", "--refit-every", str(args.refit_every),
+            "--max-points-per-action", str(args.max_points)), stdout=log, stderr=log, start_new_session=True)
+        setup = MapClient(session, "bench", "bench-setup", liveliness=False)
+        setup.declare_space(_space("bench-setup"), timeout=60)
+
+        def stats():
+            return query(session, keys.stats, None, Stats, timeout=5.0)
+
+        ingest = []
+        for p in args.publishers:
+            # -- through the services
+            before = stats()
+            pubs = [_spawn(_module_cmd("publish", "--connect", endpoint, "--mode", "service",
+                                       "--id", f"svc-{p}-{i}", "--seconds", str(args.seconds)), log)
+                    for i in range(p)]
+            outs = [json.loads(pr.communicate(timeout=args.seconds + 120)[0].strip().splitlines()[-1])
+                    for pr in pubs]
+            after = stats()
+            t0 = min(o["t_start"] for o in outs)
+            t1 = max(o["t_end"] for o in outs)
+            sent = sum(o["sent_transitions"] for o in outs)
+            applied = sum(after.workers[o["id"]].applied_transitions for o in outs)
+            received = after.transitions_received - before.transitions_received
+            # -- raw zenoh, same bytes
+            ready = os.path.join(tmp, f"ready-{p}")
+            res_path = os.path.join(tmp, f"raw-{p}.json")
+            sub = subprocess.Popen(_module_cmd("rawsub", "--connect", endpoint, "--ready", ready,
+                                               "--result", res_path), stdout=log, stderr=log,
+                                   start_new_session=True)
+            deadline = time.monotonic() + 60
+            while not os.path.exists(ready) and time.monotonic() < deadline:
+                time.sleep(0.05)
+            raws = [_spawn(_module_cmd("publish", "--connect", endpoint, "--mode", "raw",
+                                       "--id", f"raw-{p}-{i}", "--seconds", str(args.seconds)), log)
+                    for i in range(p)]
+            routs = [json.loads(pr.communicate(timeout=args.seconds + 120)[0].strip().splitlines()[-1])
+                     for pr in raws]
+            time.sleep(0.5)
+            sub.send_signal(signal.SIGTERM)
+            sub.wait(30)
+            with open(res_path) as f:
+                raw = json.load(f)
+            raw_sent = sum(o["sent_batches"] for o in routs)
+            raw_rate = (raw["messages"] * BATCH / (raw["t_last"] - raw["t_first"])
+                        if raw["messages"] > 1 else 0.0)
+            row = {"publishers": p, "sent": sent, "received": received, "applied": applied,
+                   "lost": sent - applied, "all_acked": all(o["all_acked"] for o in outs),
+                   "resent_batches": sum(o["resent_batches"] for o in outs),
+                   "seconds": t1 - t0, "applied_per_s": applied / (t1 - t0),
+                   "received_per_s": received / (t1 - t0),
+                   "raw_per_s": raw_rate, "raw_sent": raw_sent * BATCH, "raw_received": raw["messages"] * BATCH,
+                   "payload_bytes": routs[0]["payload_bytes"]}
+            row["ratio_to_raw"] = row["applied_per_s"] / raw_rate if raw_rate else float("nan")
+            ingest.append(row)
+            print(json.dumps(row), flush=True)
+        results["ingest"] = ingest
+
+        # -- act latency and visibility while one publisher ingests
+        procs["policy"] = subprocess.Popen(service_command("policy", "--connect", endpoint, "--map", "bench",
+                                                           "--name", "policy"), stdout=log, stderr=log,
+                                           start_new_session=True)
+        querier_states = np.random.default_rng(5).normal(size=(64, DIMS))
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline:
+            try:
+                if query(session, keys.act, encode(ActRequest(states=querier_states[:1])), ActReply, 1.0):
+                    break
+            except Exception:  # noqa: BLE001 - policy not ready yet
+                time.sleep(0.2)
+        import zenoh
+
+        act_q = session.declare_querier(keys.act, consolidation=zenoh.ConsolidationMode.NONE, timeout=2.0)
+
+        def act_latencies(n_states: int, seconds: float, rate: float = 1000.0):
+            payload = encode(ActRequest(states=querier_states[:n_states], mode="explore"))
+            lat = []
+            failures = 0
+            t0 = time.perf_counter()
+            k = 0
+            while time.perf_counter() - t0 < seconds:
+                target = t0 + k / rate
+                while time.perf_counter() < target:
+                    pass
+                ts = time.perf_counter()
+                got = False
+                for reply in act_q.get(payload=payload):
+                    got = reply.ok is not None
+                    break
+                if got:
+                    lat.append(time.perf_counter() - ts)
+                else:
+                    failures += 1
+                k += 1
+            elapsed = time.perf_counter() - t0
+            return {"p50_ms": _pct(lat, 50) * 1e3, "p99_ms": _pct(lat, 99) * 1e3, "n": len(lat),
+                    "failures": failures, "achieved_qps": len(lat) / elapsed}
+
+        act = {"idle_single": act_latencies(1, 2.0), "idle_batch64": act_latencies(64, 2.0)}
+        load_seconds = 4 * args.act_seconds + 10
+        loader = _spawn(_module_cmd("publish", "--connect", endpoint, "--mode", "service", "--id", "load",
+                                    "--seconds", str(load_seconds)), log)
+        time.sleep(3.0)  # let the loader start publishing
+        before = stats()
+        act["ingest_single"] = act_latencies(1, args.act_seconds)
+        act["ingest_batch64"] = act_latencies(64, args.act_seconds)
+        mid = stats()
+        act["ingest_rate_during"] = (mid.transitions_applied - before.transitions_applied) / max(
+            1e-9, mid.uptime_s - before.uptime_s)
+        results["act"] = act
+        print(json.dumps(act), flush=True)
+
+        # -- visibility: put -> lookup says applied
+        probe = MapClient(session, "bench", "probe", liveliness=False)
+        probe.wait_for_map(10)
+        small = _batches(9, 1)[0]
+        delays = []
+        lookup_payload = encode(LookupRequest(states=querier_states[:1], worker="probe"))
+        t_end = time.monotonic() + args.act_seconds
+        while time.monotonic() < t_end:
+            t0 = time.perf_counter()
+            seq = probe.send(*[c[:16] for c in small])
+            while time.perf_counter() - t0 < 5.0:
+                r = query(session, keys.lookup, lookup_payload, LookupReply, timeout=2.0)
+                if r is not None and r.applied_through is not None and r.applied_through >= seq:
+                    delays.append(time.perf_counter() - t0)
+                    break
+            time.sleep(0.02)
+        results["visibility"] = {"p50_ms": _pct(delays, 50) * 1e3, "p99_ms": _pct(delays, 99) * 1e3,
+                                 "n": len(delays)}
+        print(json.dumps(results["visibility"]), flush=True)
+        loader.send_signal(signal.SIGTERM)
+        loader.wait(30)
+        final = stats()
+        results["map_final"] = {"transitions_applied": final.transitions_applied, "refits": final.refits,
+                                "last_refit_s": final.last_refit_s, "n_contexts": final.n_contexts,
+                                "memory_bytes": final.memory_bytes, "rejected": final.rejected_total}
+        probe.close()
+        setup.close()
+        session.close()
+    finally:
+        for name in ("policy", "map", "router"):
+            p = procs.get(name)
+            if p is not None and p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+                try:
+                    p.wait(30)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+        log.close()
+    results["log"] = os.path.join(tmp, "services.log")
+    return results
+
+
+def table(results: dict) -> str:
+    lines = [f"machine: {results['machine']}; {results['seconds']} s per ingest run; batches of {BATCH} "
+             f"transitions, {DIMS}-dim float32 states; loopback through one router", "",
+             "| publishers | applied/s (map) | received/s | raw zenoh/s (same bytes) | applied / raw | sent | "
+             "applied | lost |", "|---|---|---|---|---|---|---|---|"]
+    for r in results["ingest"]:
+        lines.append(f"| {r['publishers']} | {r['applied_per_s']:,.0f} | {r['received_per_s']:,.0f} | "
+                     f"{r['raw_per_s']:,.0f} | {r['ratio_to_raw']:.2f} | {r['sent']:,} | {r['applied']:,} | "
+                     f"{r['lost']} |")
+    a = results["act"]
+    lines += ["", "| act query | p50 ms | p99 ms | achieved q/s | failures |", "|---|---|---|---|---|"]
+    for k in ("idle_single", "idle_batch64", "ingest_single", "ingest_batch64"):
+        v = a[k]
+        lines.append(f"| {k.replace('_', ', ')} | {v['p50_ms']:.3f} | {v['p99_ms']:.3f} | "
+                     f"{v['achieved_qps']:,.0f} | {v['failures']} |")
+    lines.append(f"\ningest during the loaded act runs: {a['ingest_rate_during']:,.0f} transitions/s")
+    v = results["visibility"]
+    lines.append(f"visibility (put -> lookup reports it applied): p50 {v['p50_ms']:.1f} ms, "
+                 f"p99 {v['p99_ms']:.1f} ms over {v['n']} probes, under ingest")
+    m = results["map_final"]
+    lines.append(f"map at the end: {m['transitions_applied']:,} transitions, {m['refits']} refits "
+                 f"(last {m['last_refit_s']:.2f} s), {m['n_contexts']} contexts, {m['rejected']} rejected")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="classmap.bench.services")
+    sub = parser.add_subparsers(dest="cmd")
+    pub = sub.add_parser("publish")
+    pub.add_argument("--connect", required=True)
+    pub.add_argument("--mode", choices=["service", "raw"], required=True)
+    pub.add_argument("--id", required=True)
+    pub.add_argument("--seconds", type=float, default=5.0)
+    rs = sub.add_parser("rawsub")
+    rs.add_argument("--connect", required=True)
+    rs.add_argument("--ready", required=True)
+    rs.add_argument("--result", required=True)
+    parser.add_argument("--seconds", type=float, default=5.0)
+    parser.add_argument("--act-seconds", type=float, default=4.0)
+    parser.add_argument("--publishers", type=int, nargs="+", default=[1, 2, 4])
+    parser.add_argument("--refit-every", type=float, default=2.0)
+    parser.add_argument("--max-points", type=int, default=2048)
+    parser.add_argument("--out", default=None, help="also write the results as JSON here")
+    args = parser.parse_args(argv)
+    if args.cmd == "publish":
+        return publish_main(args)
+    if args.cmd == "rawsub":
+        return rawsub_main(args)
+    results = run_bench(args)
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(results, f, indent=1)
+    print(table(results))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,279 @@
+"""The services over a real zenoh router: real processes, real signals, 127.0.0.1 only.
+
+Each test module starts its own router on a random free port, so parallel runs
+do not collide. Loops are bounded by deadlines; no assertion is about time.
+"""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import msgpack
+import numpy as np
+import pytest
+
+from classmap.schemas import (
+    ActReply, ActRequest, DimensionSpec, Health, LookupReply, LookupRequest, MapKeys, SpaceDeclaration,
+    Stats, TransitionBatch, encode,
+)
+from classmap.services.up import free_endpoint, service_command
+from classmap.sim_worker.client import MapClient, RemoteError, open_session, query
+
+ENV = "PointMaze_UMaze-v3"  # real MuJoCo through the sim_worker adapter: 4 dims, 8 actions
+
+
+def start(kind, *args, log_dir):
+    log = open(os.path.join(log_dir, f"{kind}-{len(os.listdir(log_dir))}.log"), "wb")
+    return subprocess.Popen(service_command(kind, *args), stdout=log, stderr=subprocess.STDOUT,
+                            env=dict(os.environ, PYTHONUNBUFFERED="1"), start_new_session=True)
+
+
+def stop(proc, sig=signal.SIGTERM, timeout=20):
+    if proc.poll() is None:
+        proc.send_signal(sig)
+    try:
+        return proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        return proc.wait(5)
+
+
+def wait_until(predicate, timeout, what, every=0.1):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(every)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def stats_of(session, keys):
+    return query(session, keys.stats, None, Stats, timeout=3.0)
+
+
+def live(session, keys):
+    return sorted(keys.last_chunk(r.ok.key_expr)
+                  for r in session.liveliness().get(keys.workers_all, timeout=2.0) if r.ok is not None)
+
+
+def healthy(session, keys, service):
+    try:
+        h = query(session, keys.health(service), None, Health, timeout=1.0)
+    except RemoteError:
+        return False
+    return h is not None and h.ready
+
+
+@pytest.fixture(scope="module")
+def cluster(tmp_path_factory):
+    """router + map + policy processes on a free port; yields (endpoint, session, keys, dirs)."""
+    logs = str(tmp_path_factory.mktemp("logs"))
+    ckpt = str(tmp_path_factory.mktemp("ckpt"))
+    endpoint = free_endpoint()
+    keys = MapKeys("svc")
+    procs = {"router": start("router", "--listen", endpoint, "--map", "svc", log_dir=logs)}
+    session = open_session(endpoint)
+    wait_until(lambda: healthy(session, keys, "router"), 30, "router")
+    procs["map"] = start("map", "--connect", endpoint, "--map", "svc", "--refit-every", "1",
+                         "--checkpoint", ckpt, log_dir=logs)
+    procs["policy"] = start("policy", "--connect", endpoint, "--map", "svc", "--name", "policy",
+                            log_dir=logs)
+    wait_until(lambda: healthy(session, keys, "map"), 60, "map service")
+    yield {"endpoint": endpoint, "session": session, "keys": keys, "logs": logs, "ckpt": ckpt,
+           "procs": procs}
+    session.close()
+    for name in ("policy", "map", "router"):
+        stop(procs[name])
+
+
+def test_bad_messages_are_rejected_and_counted_while_good_ones_flow(cluster):
+    session, keys = cluster["session"], cluster["keys"]
+    space = SpaceDeclaration(map="svc", sender="probe", actions=[f"a{i}" for i in range(8)],
+                             dims=[DimensionSpec(name=n, resolution=0.01) for n in ("x", "y", "vx", "vy")])
+    client = MapClient(session, "svc", "probe", liveliness=False)
+    bad_client = MapClient(session, "svc", "vandal", liveliness=False)
+    try:
+        try:
+            client.declare_space(space, timeout=30)
+        except RemoteError:  # a worker of another test declared it first: the same space is fine
+            pass
+        assert client.declare_space(space, timeout=10).actions == space.actions
+        other = space.model_copy(update={"actions": ["only"]})
+        with pytest.raises(RemoteError, match="different space"):
+            client.declare_space(other, timeout=10)
+        assert client.wait_for_map(10) and bad_client.wait_for_map(10)
+        before = stats_of(session, keys)
+        rng = np.random.default_rng(1)
+        good = 0
+        n = 64
+        wrong_dim = TransitionBatch(worker="vandal", seq=0, first_unacked=0, sent_before=0,
+                                    states=np.zeros((n, 5)), actions=np.zeros(n, np.int64),
+                                    next_states=np.zeros((n, 5)), rewards=np.zeros(n), done=np.zeros(n, bool))
+        nan_body = wrong_dim.model_dump()
+        nan_body.update(kind="transitions", states=["<f8", [n, 4], np.full((n, 4), np.nan).tobytes()],
+                        next_states=["<f8", [n, 4], np.zeros((n, 4)).tobytes()])
+        bad_action = wrong_dim.model_copy(update={
+            "states": np.zeros((n, 4)), "next_states": np.zeros((n, 4)), "actions": np.full(n, 8)})
+        spoofed = wrong_dim.model_copy(update={"worker": "probe", "states": np.zeros((n, 4)),
+                                               "next_states": np.zeros((n, 4))})
+        bad_payloads = [b"\xc1not msgpack", msgpack.packb({"kind": "transitions"}), encode(wrong_dim),
+                        msgpack.packb(nan_body, use_bin_type=True), encode(bad_action), encode(spoofed)]
+        for i in range(30):
+            client.send(rng.normal(size=(n, 4)), rng.integers(0, 8, n), rng.normal(size=(n, 4)),
+                        np.zeros(n), np.zeros(n, bool))
+            good += n
+            if i < len(bad_payloads):
+                bad_client.put_raw(bad_payloads[i])
+        assert client.flush(20)
+        after = wait_until(lambda: (lambda s: s if s.rejected_by_sender.get("vandal", 0) -
+                                    before.rejected_by_sender.get("vandal", 0) >= len(bad_payloads) else None)(
+            stats_of(session, keys)), 20, "rejections counted")
+        assert after.rejected_by_sender["vandal"] - before.rejected_by_sender.get("vandal", 0) == len(bad_payloads)
+        probe = after.workers["probe"]
+        assert probe.applied_transitions == good == client.sent_transitions
+        assert probe.duplicate_batches == 0 and probe.missing_batches == 0
+        reasons = " | ".join(after.recent_reject_reasons)
+        for words in ("not msgpack", "4 dimensions", "NaN or Inf", "out of range", "differs from key"):
+            assert words in reasons
+        # queries with bad input get an error reply, and the service keeps answering
+        with pytest.raises(RemoteError, match="dimensions"):
+            query(session, keys.lookup, encode(LookupRequest(states=np.zeros((2, 3)))), LookupReply)
+        with pytest.raises(RemoteError, match="not msgpack"):
+            query(session, keys.lookup, b"\xc1", LookupReply)
+        reply = query(session, keys.lookup, encode(LookupRequest(states=np.zeros((3, 4)), worker="probe")),
+                      LookupReply)
+        assert reply.contexts.shape == (3, 8) and reply.applied_through == client.next_seq - 1
+        act = wait_until(lambda: _act(session, keys, np.zeros((5, 4))), 30, "policy answers")
+        assert act.actions.shape == (5,) and act.actions.max() < 8
+        with pytest.raises(RemoteError, match="dimensions"):
+            query(session, keys.act, encode(ActRequest(states=np.zeros((1, 7)))), ActReply)
+    finally:
+        client.close()
+        bad_client.close()
+
+
+def _act(session, keys, states):
+    try:
+        return query(session, keys.act, encode(ActRequest(states=states)), ActReply, timeout=2.0)
+    except RemoteError:
+        return None
+
+
+def test_duplicates_are_dropped_and_gaps_reported_then_filled(cluster):
+    session, keys = cluster["session"], cluster["keys"]
+    client = MapClient(session, "svc", "dupes", liveliness=False)
+    try:
+        assert client.wait_for_map(10)
+        n = 16
+        mk = lambda seq: encode(TransitionBatch(  # noqa: E731
+            worker="dupes", seq=seq, first_unacked=0, sent_before=seq * n, states=np.ones((n, 4)) * seq,
+            actions=np.zeros(n, np.int64), next_states=np.ones((n, 4)), rewards=np.zeros(n),
+            done=np.zeros(n, bool)))
+        for seq in (0, 1, 1, 0, 3, 4, 3):  # duplicates of 0, 1, 3; seq 2 missing
+            client.put_raw(mk(seq))
+        s = wait_until(lambda: (lambda st: st if "dupes" in st.workers and
+                                st.workers["dupes"].received_batches >= 7 else None)(stats_of(session, keys)),
+                       20, "dupes ingested")
+        w = s.workers["dupes"]
+        assert (w.applied_batches, w.duplicate_batches, w.missing_batches, w.acked_through) == (4, 3, 1, 1)
+        client.put_raw(mk(2))
+        w = wait_until(lambda: (lambda st: st.workers["dupes"] if st.workers["dupes"].applied_batches == 5
+                                else None)(stats_of(session, keys)), 20, "gap filled")
+        assert (w.missing_batches, w.acked_through, w.applied_transitions) == (0, 4, 5 * n)
+    finally:
+        client.close()
+
+
+def test_late_worker_is_used_killed_worker_disappears_sent_equals_received(cluster, tmp_path):
+    session, keys, endpoint, logs = cluster["session"], cluster["keys"], cluster["endpoint"], cluster["logs"]
+
+    def worker(name, seed):
+        return start("worker", "--connect", endpoint, "--map", "svc", "--env", ENV, "--envs", "2",
+                     "--id", name, "--batch", "64", "--seed", str(seed),
+                     "--summary", str(tmp_path / f"{name}.json"), log_dir=logs)
+
+    def applied(name):
+        s = stats_of(session, keys)
+        return s.workers[name].applied_transitions if s and name in s.workers else 0
+
+    first = worker("first", 1)
+    doomed = worker("doomed", 3)
+    wait_until(lambda: applied("first") > 0 and applied("doomed") > 0, 60, "first workers' transitions")
+    late = worker("late", 2)
+    wait_until(lambda: applied("late") > 0, 60, "the late worker's transitions")
+    assert {"first", "late", "doomed"} <= set(live(session, keys))
+    doomed.send_signal(signal.SIGKILL)
+    doomed.wait(10)
+    wait_until(lambda: "doomed" not in live(session, keys), 20, "the killed worker to vanish")
+    s = stats_of(session, keys)
+    assert not s.workers["doomed"].live and s.workers["first"].live and s.workers["late"].live
+    # the rest goes on
+    a0, b0 = applied("first"), applied("late")
+    wait_until(lambda: applied("first") > a0 and applied("late") > b0, 30, "the others to go on")
+    assert stop(first, signal.SIGINT) == 0 and stop(late, signal.SIGINT) == 0
+    final = stats_of(session, keys)
+    for name in ("first", "late"):
+        summary = json.loads((tmp_path / f"{name}.json").read_text())
+        w = final.workers[name]
+        assert summary["all_acked"] and summary["unacked_batches"] == 0
+        assert summary["sent_transitions"] == w.applied_transitions == w.sent_transitions > 0
+        assert w.duplicate_batches == 0 or summary["resent_batches"] > 0
+        assert w.missing_batches == 0
+        # the policy answered this worker (it is used, not just heard)
+        assert summary["decisions"] > summary["random_decisions"]
+    d = final.workers["doomed"]
+    assert d.missing_batches == 0 and d.applied_transitions == d.sent_transitions
+
+
+def test_map_restart_from_checkpoint_loses_nothing(cluster, tmp_path):
+    """SIGTERM checkpoints the map; the worker resends what was not acked once it is back."""
+    session, keys, endpoint, logs = cluster["session"], cluster["keys"], cluster["endpoint"], cluster["logs"]
+    procs = cluster["procs"]
+    name = "survivor"
+    w = start("worker", "--connect", endpoint, "--map", "svc", "--env", ENV, "--envs", "2", "--id", name,
+              "--batch", "32", "--summary", str(tmp_path / "s.json"), log_dir=logs)
+    wait_until(lambda: (lambda s: s and name in s.workers and s.workers[name].applied_transitions > 0)(
+        stats_of(session, keys)), 60, "survivor transitions")
+    assert stop(procs["map"], signal.SIGTERM) == 0
+    time.sleep(1.0)  # the worker keeps stepping and buffering while no map is there
+    procs["map"] = start("map", "--connect", endpoint, "--map", "svc", "--refit-every", "1",
+                         "--checkpoint", cluster["ckpt"], log_dir=logs)
+    wait_until(lambda: healthy(session, keys, "map"), 60, "map service back")
+    wait_until(lambda: (lambda s: s and s.workers[name].applied_transitions > 0 and
+                        s.workers[name].live)(stats_of(session, keys)), 30, "survivor back")
+    assert stop(w, signal.SIGINT) == 0
+    summary = json.loads((tmp_path / "s.json").read_text())
+    final = stats_of(session, keys).workers[name]
+    assert summary["sent_transitions"] == final.applied_transitions
+    assert final.missing_batches == 0
+
+
+def test_worker_started_before_its_router_waits_and_connects(tmp_path):
+    logs = str(tmp_path)
+    endpoint = free_endpoint()
+    keys = MapKeys("early")
+    worker = start("worker", "--connect", endpoint, "--map", "early", "--env", ENV, "--envs", "2",
+                   "--id", "early-bird", "--batch", "32", "--max-transitions", "256",
+                   "--summary", str(tmp_path / "w.json"), log_dir=logs)
+    procs = []
+    try:
+        time.sleep(2.0)  # the worker is up (imports done or nearly) with no router to talk to
+        assert worker.poll() is None
+        procs.append(start("router", "--listen", endpoint, "--map", "early", log_dir=logs))
+        procs.append(start("map", "--connect", endpoint, "--map", "early", "--refit-in", "off", log_dir=logs))
+        assert worker.wait(90) == 0
+        summary = json.loads((tmp_path / "w.json").read_text())
+        session = open_session(endpoint)
+        try:
+            s = stats_of(session, keys)
+        finally:
+            session.close()
+        assert summary["sent_transitions"] >= 256
+        assert s.workers["early-bird"].applied_transitions == summary["sent_transitions"]
+    finally:
+        stop(worker, signal.SIGKILL)
+        for p in reversed(procs):
+            stop(p)
