@@ -70,17 +70,17 @@ class CompassActions(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return obs, total, terminated, truncated, info
 
 
-def _flat_parts(space: spaces.Space, prefix: str, names: dict | None):
-    """[(key path, space)] leaves in Gymnasium's flatten order (Dict keys sorted)."""
+def _flat_parts(space: spaces.Space, prefix: str = ""):
+    """[(key path, space)] leaves of a (nested) Dict/Tuple space, in the space's own order."""
     if isinstance(space, spaces.Dict):
         out = []
         for key, sub in space.spaces.items():
-            out += _flat_parts(sub, f"{prefix}{key}.", names)
+            out += _flat_parts(sub, f"{prefix}{key}.")
         return out
     if isinstance(space, spaces.Tuple):
         out = []
         for k, sub in enumerate(space.spaces):
-            out += _flat_parts(sub, f"{prefix}{k}.", names)
+            out += _flat_parts(sub, f"{prefix}{k}.")
         return out
     return [(prefix.rstrip("."), space)]
 
@@ -138,7 +138,7 @@ def _leaf_bounds(space: spaces.Space) -> tuple[np.ndarray, np.ndarray]:
 
 
 def generic_description(observation_space: spaces.Space, action_space: spaces.Space, keys=None) -> dict:
-    parts = _flat_parts(observation_space, "", None)
+    parts = _flat_parts(observation_space)
     if keys is not None:
         parts = [(p, s) for p, s in parts if p in keys]
     dims = []
@@ -166,7 +166,7 @@ class WorkerAdapter(gym.Wrapper, gym.utils.RecordConstructorArgs):
                                                  reset_options=reset_options,
                                                  sim_steps_per_action=sim_steps_per_action)
         gym.Wrapper.__init__(self, env)
-        parts = _flat_parts(env.observation_space, "", None)
+        parts = _flat_parts(env.observation_space)
         paths = [p for p, _ in parts]
         if keys is not None:
             unknown = set(keys) - set(paths)
