@@ -210,9 +210,31 @@ class WorkerAdapter(gym.Wrapper, gym.utils.RecordConstructorArgs):
             info["is_success"] = bool(info.get("success", False))
         return info
 
+    def _check_maze_cells(self, options) -> None:
+        """gymnasium-robotics mazes only assert on bad cells; give a ValueError before anything moves."""
+        maze = getattr(self.env.unwrapped, "maze", None)
+        grid = getattr(maze, "maze_map", None)
+        if not options or grid is None:
+            return
+        for key in ("reset_cell", "goal_cell"):
+            cell = options.get(key)
+            if cell is None:
+                continue
+            try:
+                row, col = (int(v) for v in cell)
+            except (TypeError, ValueError):
+                raise ValueError(f"{key} must be a (row, col) pair of ints, got {cell!r}") from None
+            if not (0 <= row < len(grid) and 0 <= col < len(grid[0])):
+                raise ValueError(f"{key} {(row, col)} is outside the maze ({len(grid)} rows x {len(grid[0])} cols)")
+            if grid[row][col] == 1:
+                raise ValueError(f"{key} {(row, col)} is inside a wall")
+
     def reset(self, *, seed=None, options=None):
         if options is None:
             options = self.reset_options
+        if options is not None and not isinstance(options, dict):
+            raise ValueError(f"options must be a dict, got {type(options).__name__}")
+        self._check_maze_cells(options)
         obs, info = self.env.reset(seed=seed, options=options)
         return self._flat(obs), self._with_success(info)
 

@@ -350,7 +350,6 @@ class ColorMazeEnv(gym.Env):
 
     # ---- Gymnasium API ------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        super().reset(seed=seed)
         options = {} if options is None else options
         if not isinstance(options, dict):
             raise ValueError(f"options must be a dict, got {type(options).__name__}")
@@ -370,6 +369,8 @@ class ColorMazeEnv(gym.Env):
                 raise ValueError(f"start_heading must be an angle in radians, got {heading!r}") from None
             if not np.isfinite(heading):
                 raise ValueError(f"start_heading must be finite, got {heading!r}")
+        # Options are valid: only now touch the RNG and the state, so a rejected reset changes nothing.
+        super().reset(seed=seed)
         self.goal_cell = goal
         self.goal_xy = self.maze.cell_to_xy(goal)
         xy = self.maze.cell_to_xy(start)

@@ -222,6 +222,12 @@ def test_bad_options_raise_clear_errors():
         env.reset(options={"start": (3, 1)})
     with pytest.raises(ValueError, match="goal region"):
         env.reset(options={"reset_cell": (1, 1), "goal_cell": (1, 1)})
+    # A rejected reset leaves the RNG alone: the twin that never saw it draws the same next start.
+    twin_a, twin_b = sw.make_env("classmap/ColorMaze_UMaze-v0"), sw.make_env("classmap/ColorMaze_UMaze-v0")
+    twin_a.reset(seed=5), twin_b.reset(seed=5)
+    with pytest.raises(ValueError):
+        twin_a.reset(seed=6, options={"reset_cell": (0, 0)})
+    np.testing.assert_array_equal(twin_a.reset()[0], twin_b.reset()[0])
     # Nothing lost: a good reset still works and uses the defaults.
     obs, info = env.reset(seed=0)
     assert info["goal_cell"] == (1, 1) and env.observation_space.contains(obs)

@@ -124,6 +124,10 @@ def test_pointmaze_adapter_compass_actions_and_protocol():
         "actions": list(COMPASS_NAMES)}
     with pytest.raises(ValueError, match="compass action"):
         env.step(8)
+    with pytest.raises(ValueError, match=r"reset_cell \(2, 1\) is inside a wall"):
+        env.reset(options={"reset_cell": (2, 1), "goal_cell": (1, 1)})
+    with pytest.raises(ValueError, match="outside the maze"):
+        env.reset(options={"goal_cell": (7, 1)})
 
 
 def test_pointmaze_adapter_passes_env_checker_and_reaches_goal():
