@@ -7,7 +7,9 @@ Autoreset is SAME_STEP (gymnasium.vector.AutoresetMode.SAME_STEP): when env i en
 obs returned for it at step t is already the first obs of its next episode, and infos carry
   infos["final_obs"][i]   the true last observation s' of the finished episode (object array,
                           mask infos["_final_obs"]), so (s, a, s') stays exact;
-  infos["final_info"]     the finished step's info dict, batched (is_success, ...);
+  infos["final_info"]     the finished step's info dict, batched (is_success, ...); the top-level
+                          infos of a finished env are those of its new episode's reset, so read
+                          success from infos["final_info"]["is_success"];
   infos["episode"]        {"r": return, "l": length in actions, "t": simulator steps}, mask "_episode".
 next_observations(obs, infos) builds the s' array for a whole batch. Reset options given to reset()
 are kept and used for the autoresets that follow (so a start/goal protocol holds for every episode).
