@@ -216,12 +216,17 @@ class PCD:
     max_pieces : int
         CHOP stops growing pieces lighter than ``total weight / max_pieces``,
         which bounds the work on very large inputs.
+    device : {"cpu", "cuda", "auto", "warp-cpu"}
+        Where CHOP's cut scans run: ``"cpu"`` is the numpy reference,
+        ``"cuda"`` the warp kernels on the GPU, ``"auto"`` the GPU when warp sees
+        one and numpy otherwise, ``"warp-cpu"`` the same warp kernels on warp's
+        CPU device (for testing them without a GPU).
     progress : callable or None
         Called as ``progress(stage, done, total)`` during long fits.
     """
 
     def __init__(self, epsilon=None, *, min_piece_size=None, min_cluster_size=None, n_neighbors=10,
-                 n_reassign=5, link=True, families=FAMILIES, max_pieces=4096, progress=None):
+                 n_reassign=5, link=True, families=FAMILIES, max_pieces=4096, device="cpu", progress=None):
         self.epsilon = epsilon
         self.min_piece_size = min_piece_size
         self.min_cluster_size = min_cluster_size
@@ -230,6 +235,7 @@ class PCD:
         self.link = link
         self.families = families
         self.max_pieces = max_pieces
+        self.device = device
         self.progress = progress
 
     # ---------------------------------------------------------------- sklearn plumbing
@@ -271,6 +277,8 @@ class PCD:
                 raise ValueError(f"unknown covariance family {f!r}; expected a subset of {FAMILIES}")
         if not self.families:
             raise ValueError("families must name at least one covariance family")
+        if self.device not in ("cpu", "cuda", "auto", "warp-cpu"):
+            raise ValueError(f"device must be 'cpu', 'cuda', 'auto' or 'warp-cpu'; got {self.device!r}")
         if int(self.max_pieces) < 1:
             raise ValueError(f"max_pieces must be >= 1; got {self.max_pieces!r}")
 
@@ -350,8 +358,20 @@ class PCD:
         d = len(piece.mean)
         return data + float(model_dl(piece.weight, N, d, piece.family)) + float(membership_dl(piece.weight, N))
 
+    def _cut_scanner(self):
+        """The cut scan for this fit: numpy, or the warp kernels on a device."""
+        if self.device == "cpu":
+            return cut_scan
+        from .backend import resolve_device
+        target = "cpu" if self.device == "warp-cpu" else resolve_device(self.device)
+        if self.device == "auto" and target == "cpu":
+            return cut_scan
+        from .warp_cutscan import warp_cut_scan
+        return lambda *a, **k: warp_cut_scan(*a, device=target, **k)
+
     def _chop(self, Z, w, S, N, m_min, history):
         n, d = Z.shape
+        scan = self._cut_scanner()
         families = tuple(self.families)
         grow_floor = max(2.0 * m_min, N / float(self.max_pieces))
         root = _Node(idx=np.flatnonzero(w > 0), depth=0, parent_basis=None)
@@ -372,7 +392,7 @@ class PCD:
                         sdiags.append(np.einsum("ji,njk,ki->ni", nd.V, S[nd.idx], nd.V))
                     offsets.append(offsets[-1] + len(nd.idx))
                 Y = np.concatenate(Ys)
-                res = cut_scan(Y, np.concatenate([w[nd.idx] for nd in splittable]), np.asarray(offsets),
+                res = scan(Y, np.concatenate([w[nd.idx] for nd in splittable]), np.asarray(offsets),
                                N, m_min, np.concatenate(sdiags) if S is not None else None)
                 for j, nd in enumerate(splittable):
                     k = int(np.argmin(res.cost[j]))

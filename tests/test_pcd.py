@@ -149,3 +149,15 @@ def test_bad_parameters_and_unfitted_use_raise():
     m = PCD().fit(X)
     with pytest.raises(ValueError, match="features"):
         m.predict(np.ones((3, 5)))
+
+
+def test_warp_cut_scans_give_the_same_decomposition():
+    """PCD with its cut scans in warp kernels (warp's CPU device) decomposes as numpy does."""
+    pytest.importorskip("warp")
+    X, _ = make_yinyang(800, random_state=1)
+    ref = PCD().fit(X)
+    warp_fit = PCD(device="warp-cpu").fit(X)
+    assert np.array_equal(ref.labels_, warp_fit.labels_)
+    assert warp_fit.description_length_ == pytest.approx(ref.description_length_, rel=1e-9)
+    with pytest.raises(ValueError, match="device"):
+        PCD(device="tpu").fit(X)
