@@ -302,3 +302,16 @@ def test_top_down_png_and_rgb(tmp_path):
     assert red.sum() > 100
     with pytest.raises(ValueError, match="PNG"):
         save_topdown_png(env, tmp_path / "maze.jpg")
+
+
+def test_umaze_protocol_solved_by_a_scripted_plan():
+    """(3, 1) -> (1, 1) around the U with the default macro-actions: 2 m east, north, west."""
+    env = sw.make_env("classmap/ColorMaze_UMaze-v0")
+    env.reset(seed=0, options={"start_heading": 0.0})
+    plan = [0] * 20 + [1, 1] + [0] * 20 + [1, 1] + [0] * 25
+    for n, action in enumerate(plan, start=1):
+        obs, reward, terminated, truncated, info = env.step(action)
+        if terminated:
+            break
+    assert terminated and info["is_success"] and info["cell"] == (1, 1) and reward == 1.0
+    assert 55 <= n <= 65 and info["sim_steps"] == n * 50
