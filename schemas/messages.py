@@ -134,8 +134,9 @@ class DimensionSpec(_Model):
     name: str = Field(min_length=1, max_length=128)
     kind: Literal["continuous", "circular", "categorical"] = "continuous"
     resolution: float = Field(gt=0, allow_inf_nan=False)
+    # categorical values are the integers 0..n_categories-1 (None: not declared)
     n_categories: int | None = Field(default=None, ge=1)
-    categories: list[str] | None = None  # optional names; values are their indices 0..n-1
+    categories: list[str] | None = None  # optional names of those integers
 
     @model_validator(mode="after")
     def _categories(self):
@@ -145,8 +146,6 @@ class DimensionSpec(_Model):
             elif self.n_categories != len(self.categories):
                 raise ValueError(f"dimension {self.name!r}: n_categories {self.n_categories} but "
                                  f"{len(self.categories)} category names")
-        if self.kind == "categorical" and self.n_categories is None:
-            raise ValueError(f"categorical dimension {self.name!r} needs n_categories or categories")
         return self
 
 

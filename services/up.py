@@ -310,6 +310,7 @@ def run(args) -> int:
         "contexts_per_action": stats.contexts_per_action, "map_version": stats.version,
         "refits": stats.refits, "memory_bytes": stats.memory_bytes, "per_worker": per_worker,
         "learning_curve": stats.learning_curve,
+        "pids": {name: p.pid for name, p in fleet.procs.items()},
     }
     plots = write_plots(report_dir, stats, snapshot, lookup, args.env)
     report["plots"] = [os.path.basename(p) for p in plots]

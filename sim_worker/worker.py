@@ -43,11 +43,25 @@ def make_envs(env_id: str, num_envs: int, seed: int | None):
         make_vector = describe_space = None
     if make_vector is not None:
         envs = make_vector(env_id, num_envs, seed=seed)
-        return envs, describe_space(envs)
+        return envs, _with_category_counts(describe_space(envs), envs)
     import gymnasium as gym
 
     envs = gym.make_vec(env_id, num_envs=num_envs, vectorization_mode="sync")
     return envs, _describe_generic(envs)
+
+
+def _with_category_counts(space: dict, envs) -> dict:
+    """Fill n_categories of categorical dims from the observation bounds when not given."""
+    obs = getattr(envs, "single_observation_space", None)
+    high = getattr(obs, "high", None)
+    dims = []
+    for i, d in enumerate(space["dims"]):
+        d = dict(d)
+        if d.get("kind") == "categorical" and "n_categories" not in d and "categories" not in d \
+                and high is not None and i < high.size and np.isfinite(high.flat[i]):
+            d["n_categories"] = int(round(float(high.flat[i]))) + 1
+        dims.append(d)
+    return {"dims": dims, "actions": list(space["actions"])}
 
 
 def _describe_generic(envs) -> dict:

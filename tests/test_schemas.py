@@ -77,10 +77,14 @@ def test_array_wire_format_is_dtype_shape_bytes():
         array_to_wire(np.array(["a"]))
 
 
-def test_categorical_dimension_needs_categories():
+def test_categorical_dimension_counts_its_categories():
     assert space().dims[2].n_categories == 2
-    with pytest.raises(ValueError, match="needs n_categories"):
-        DimensionSpec(name="c", kind="categorical", resolution=1.0)
+    with pytest.raises(ValueError, match="n_categories 3 but 2"):
+        DimensionSpec(name="c", kind="categorical", resolution=1.0, n_categories=3, categories=["a", "b"])
+    with pytest.raises(ValueError):
+        DimensionSpec(name="c", kind="weird", resolution=1.0)
+    with pytest.raises(ValueError):
+        DimensionSpec(name="c", resolution=0.0)
     with pytest.raises(ValueError):
         SpaceDeclaration(map="m", sender="w", dims=[DimensionSpec(name="x", resolution=1)], actions=["a", "a"])
 

@@ -24,6 +24,16 @@ from classmap.sim_worker.client import MapClient, RemoteError, open_session, que
 ENV = "PointMaze_UMaze-v3"  # real MuJoCo through the sim_worker adapter: 4 dims, 8 actions
 
 
+def worker_space(map_name, sender):
+    """The space a worker on ENV declares (the same declaration as the worker process)."""
+    from classmap.sim_worker.worker import make_envs
+
+    envs, space = make_envs(ENV, 1, 0)
+    envs.close()
+    return SpaceDeclaration(map=map_name, sender=sender, dims=[DimensionSpec(**d) for d in space["dims"]],
+                            actions=space["actions"])
+
+
 def start(kind, *args, log_dir):
     log = open(os.path.join(log_dir, f"{kind}-{len(os.listdir(log_dir))}.log"), "wb")
     return subprocess.Popen(service_command(kind, *args), stdout=log, stderr=subprocess.STDOUT,
@@ -91,16 +101,12 @@ def cluster(tmp_path_factory):
 
 def test_bad_messages_are_rejected_and_counted_while_good_ones_flow(cluster):
     session, keys = cluster["session"], cluster["keys"]
-    space = SpaceDeclaration(map="svc", sender="probe", actions=[f"a{i}" for i in range(8)],
-                             dims=[DimensionSpec(name=n, resolution=0.01) for n in ("x", "y", "vx", "vy")])
+    space = worker_space("svc", "probe")
     client = MapClient(session, "svc", "probe", liveliness=False)
     bad_client = MapClient(session, "svc", "vandal", liveliness=False)
     try:
-        try:
-            client.declare_space(space, timeout=30)
-        except RemoteError:  # a worker of another test declared it first: the same space is fine
-            pass
-        assert client.declare_space(space, timeout=10).actions == space.actions
+        assert client.declare_space(space, timeout=30).actions == space.actions
+        assert client.declare_space(space, timeout=10).actions == space.actions  # again: same space is fine
         other = space.model_copy(update={"actions": ["only"]})
         with pytest.raises(RemoteError, match="different space"):
             client.declare_space(other, timeout=10)
@@ -136,7 +142,7 @@ def test_bad_messages_are_rejected_and_counted_while_good_ones_flow(cluster):
         assert probe.applied_transitions == good == client.sent_transitions
         assert probe.duplicate_batches == 0 and probe.missing_batches == 0
         reasons = " | ".join(after.recent_reject_reasons)
-        for words in ("not msgpack", "4 dimensions", "NaN or Inf", "out of range", "differs from key"):
+        for words in ("not msgpack", "the map declares 4", "NaN or Inf", "out of range", "differs from key"):
             assert words in reasons
         # queries with bad input get an error reply, and the service keeps answering
         with pytest.raises(RemoteError, match="dimensions"):
