@@ -43,9 +43,11 @@ from .dl import LOG2_2PIE, VAR_FLOOR
 wp = import_warp()
 wp.set_module_options({"enable_backward": False})  # no gradients needed; backward codegen fails for vec writes
 
-GROUP = 8  # eigen-axes per thread in the moment kernels (registers: 6 vectors of 8 float64)
+GROUP = 8  # eigen-axes per thread in the moment kernels (registers: 4 vectors of 8 float64)
 MAX_ABS = 1.0e150  # larger projections overflow w·y² in float64
 ROWS_PER_BATCH = 1 << 24  # (axis, point) rows sorted together; bounds the scratch memory
+STAGE_TIMES: dict | None = None  # set to a dict to get seconds per stage (synchronises: benchmarks only)
+CUDA_THREADS = 262144  # threads the chunked kernels aim for on a GPU (an H100 holds ~270k)
 CPU_CHUNK = 256  # rows per chunk on warp's CPU device, whose threads run one after another
 
 _F64 = wp.float64
@@ -60,12 +62,16 @@ BAD_Y, BAD_W, BAD_S = 1, 2, 4
 
 
 @wp.func
-def _log2_prod4(a: wp.float64, b: wp.float64, c: wp.float64, e: wp.float64):
-    # One log per 4 variances; variances are floored at 1/12 so only overflow can hit.
-    p = a * b * c * e
-    if p < wp.float64(1.0e300):
-        return wp.log2(p)
-    return wp.log2(a) + wp.log2(b) + wp.log2(c) + wp.log2(e)
+def _log2_step(v: wp.float64, prod: wp.float64, acc: wp.float64):
+    # Σ log2 v as log2 of running products (one log per many axes instead of one per axis);
+    # products are flushed into ``acc`` before they could overflow. Returns (prod, acc).
+    big = wp.float64(1.0e150)
+    if v > big:
+        return prod, acc + wp.log2(v)
+    p = prod * v
+    if p > big:
+        return wp.float64(1.0), acc + wp.log2(p)
+    return p, acc
 
 
 @wp.func
@@ -174,9 +180,26 @@ def _block_scan_kernel(sums: wp.array2d(dtype=wp.float64), n_chunks: int, B: int
                        excl: wp.array2d(dtype=wp.float64), btot: wp.array2d(dtype=wp.float64)):
     b, col = wp.tid()
     run = wp.float64(0.0)
-    for c in range(b * B, wp.min(b * B + B, n_chunks)):
+    c = b * B
+    end = wp.min(b * B + B, n_chunks)
+    while c + 4 <= end:  # four loads in flight before the dependent adds
+        v0 = sums[c, col]
+        v1 = sums[c + 1, col]
+        v2 = sums[c + 2, col]
+        v3 = sums[c + 3, col]
+        excl[c, col] = run
+        run = run + v0
+        excl[c + 1, col] = run
+        run = run + v1
+        excl[c + 2, col] = run
+        run = run + v2
+        excl[c + 3, col] = run
+        run = run + v3
+        c = c + 4
+    while c < end:
         excl[c, col] = run
         run = run + sums[c, col]
+        c = c + 1
     btot[b, col] = run
 
 
@@ -184,9 +207,25 @@ def _block_scan_kernel(sums: wp.array2d(dtype=wp.float64), n_chunks: int, B: int
 def _block_carry_kernel(btot: wp.array2d(dtype=wp.float64), n_blocks: int, bx: wp.array2d(dtype=wp.float64)):
     col = wp.tid()
     run = wp.float64(0.0)
-    for b in range(n_blocks):
+    b = int(0)
+    while b + 4 <= n_blocks:
+        v0 = btot[b, col]
+        v1 = btot[b + 1, col]
+        v2 = btot[b + 2, col]
+        v3 = btot[b + 3, col]
+        bx[b, col] = run
+        run = run + v0
+        bx[b + 1, col] = run
+        run = run + v1
+        bx[b + 2, col] = run
+        run = run + v2
+        bx[b + 3, col] = run
+        run = run + v3
+        b = b + 4
+    while b < n_blocks:
         bx[b, col] = run
         run = run + btot[b, col]
+        b = b + 1
 
 
 @wp.kernel
@@ -233,8 +272,10 @@ def _cost_kernel(Y: wp.array2d(dtype=wp.float64), S: wp.array2d(dtype=wp.float64
         RW = TW - LW
         LWc = wp.max(LW, _TINY)
         RWc = wp.max(RW, _TINY)
-        vl = _vec8(one, one, one, one, one, one, one, one)
-        vr = _vec8(one, one, one, one, one, one, one, one)
+        pl = one
+        pr = one
+        sl = wp.float64(0.0)
+        sr = wp.float64(0.0)
         for q in range(GROUP):
             j = g * GROUP + q
             if j < d:
@@ -246,11 +287,11 @@ def _cost_kernel(Y: wp.array2d(dtype=wp.float64), S: wp.array2d(dtype=wp.float64
                 L1[q] = L1[q] + wy
                 L2[q] = L2[q] + m2
                 ml = L1[q] / LWc
-                vl[q] = wp.max(L2[q] / LWc - ml * ml, _VAR_FLOOR)
                 mr = (T1[q] - L1[q]) / RWc
-                vr[q] = wp.max((T2[q] - L2[q]) / RWc - mr * mr, _VAR_FLOOR)
-        sl = _log2_prod4(vl[0], vl[1], vl[2], vl[3]) + _log2_prod4(vl[4], vl[5], vl[6], vl[7])
-        sr = _log2_prod4(vr[0], vr[1], vr[2], vr[3]) + _log2_prod4(vr[4], vr[5], vr[6], vr[7])
+                pl, sl = _log2_step(wp.max(L2[q] / LWc - ml * ml, _VAR_FLOOR), pl, sl)
+                pr, sr = _log2_step(wp.max((T2[q] - L2[q]) / RWc - mr * mr, _VAR_FLOOR), pr, sr)
+        sl = sl + wp.log2(pl)
+        sr = sr + wp.log2(pr)
         part = half * (LW * sl) + half * (RW * sr)
         if n_groups > 1:
             partial[r, g] = part
@@ -472,7 +513,7 @@ def _chunk_table(off, n, n_axes, chunk):
 def _pick_sizes(m, n_groups, is_cuda):
     """Rows per chunk and chunks per scan block: enough threads to fill an H100, few serial steps."""
     if is_cuda:
-        target = max(m * n_groups // 262144, 1)
+        target = max(m * n_groups // CUDA_THREADS, 1)
         chunk = int(min(256, max(8, 1 << (target.bit_length() - 1))))
     else:
         chunk = CPU_CHUNK
@@ -589,6 +630,7 @@ def _scan(Yd, wd, Sd, offsets, n_total, min_weight, dev) -> CutScanResult:
     partial = (wp.empty((m_max, n_groups), dtype=wp.float64, device=dev) if n_groups > 1
                else wp.empty((1, 1), dtype=wp.float64, device=dev))
     tables = {}
+    clock = _StageClock(dev, STAGE_TIMES)
     for k0 in range(0, d, axes_per_batch):
         A = min(axes_per_batch, d - k0)
         m = A * n
@@ -611,21 +653,27 @@ def _scan(Yd, wd, Sd, offsets, n_total, min_weight, dev) -> CutScanResult:
         n_chunks, B, n_blocks, dt, sc = tables[A]
         # 1. sort by (segment, projection): projection first, then a stable sort by segment id
         wp.launch(_keys_kernel, dim=m, inputs=[Yd, k0, n, keys, vals], device=dev)
+        clock.mark("keys")
         wp.utils.radix_sort_pairs(keys, vals, m)
+        clock.mark("sort")
         n_vseg = A * n_seg
         if n_vseg > 1:
             wp.launch(_segkey_kernel, dim=m, inputs=[vals, off32, n_seg, n, segkeys], device=dev)
             wp.utils.radix_sort_pairs(segkeys, vals, m, 0, int(n_vseg - 1).bit_length())
+            clock.mark("segment sort")
         # 2. dense sorted weights and projections
         wp.launch(_gather_kernel, dim=m, inputs=[vals, n, Yd, k0, wd, idx, sw, sy, flags], device=dev)
+        clock.mark("gather")
         if n_chunks == 0:
             continue
         # 3-4. chunk moments and their prefix
         wp.launch(_chunk_sums_kernel, dim=(n_chunks, n_groups),
                   inputs=[Yd, S_arg, has_s, idx, sw, dt["start"], dt["end"], d, sc["sums"], flags], device=dev)
+        clock.mark("chunk sums")
         wp.launch(_block_scan_kernel, dim=(n_blocks, ncol), inputs=[sc["sums"], n_chunks, B, sc["excl"], sc["btot"]],
                   device=dev)
         wp.launch(_block_carry_kernel, dim=ncol, inputs=[sc["btot"], n_blocks, sc["bx"]], device=dev)
+        clock.mark("chunk prefix")
         # 5. DL at every cut, first minimum per chunk
         common = [dt["start"], dt["end"], dt["first"], dt["last"], dt["vend"], sc["sums"], sc["excl"], sc["bx"],
                   B, d, n_groups, wp.float64(n_total), wp.float64(min_weight), partial,
@@ -634,6 +682,7 @@ def _scan(Yd, wd, Sd, offsets, n_total, min_weight, dev) -> CutScanResult:
                   device=dev)
         if n_groups > 1:
             wp.launch(_combine_kernel, dim=n_chunks, inputs=[sw, sy] + common, device=dev)
+        clock.mark("cost")
         # 6. segmented argmin (first minimum), then the outputs
         sc["seg_cost"].fill_(math.inf)
         sc["seg_row"].fill_(2**31 - 1)
@@ -643,6 +692,7 @@ def _scan(Yd, wd, Sd, offsets, n_total, min_weight, dev) -> CutScanResult:
         wp.launch(_write_kernel, dim=n_chunks,
                   inputs=[sc["ch_cost"], sc["ch_row"], sc["ch_lw"], dt["vseg"], sc["seg_row"], sy, n_seg, k0,
                           out_cost, out_thr, out_lw], device=dev)
+        clock.mark("argmin")
     bad = int(flags.numpy()[0])
     if bad:
         what = [name for bit, name in ((BAD_Y, "Y, the projected points (NaN, infinity or |y| > 1e150)"),
@@ -650,6 +700,27 @@ def _scan(Yd, wd, Sd, offsets, n_total, min_weight, dev) -> CutScanResult:
                                        (BAD_S, "scatter_diag (NaN, infinity or |s| > 1e150)")) if bad & bit]
         raise ValueError("invalid values in " + " and ".join(what))
     return CutScanResult(out_cost.numpy(), out_thr.numpy(), out_lw.numpy())
+
+
+class _StageClock:
+    """Seconds per pipeline stage, summed over axis batches, when a dict is given; else free."""
+
+    def __init__(self, dev, sink):
+        self.dev, self.sink = dev, sink
+        if sink is not None:
+            import time  # noqa: PLC0415
+
+            self._now = time.perf_counter
+            wp.synchronize_device(dev)
+            self.t = self._now()
+
+    def mark(self, stage):
+        if self.sink is None:
+            return
+        wp.synchronize_device(self.dev)
+        t = self._now()
+        self.sink[stage] = self.sink.get(stage, 0.0) + t - self.t
+        self.t = t
 
 
 def batched_eigh(covs):

@@ -85,6 +85,16 @@ def test_single_collection_and_heavy_ties():
     assert np.all(np.abs(got.threshold - np.round(got.threshold)) == 0.5)
 
 
+@pytest.mark.parametrize("scale", [1e-3, 1e60, 1e100])
+def test_huge_and_tiny_spreads(scale):
+    # Variances of 1e200 exercise the overflow guard of the running log-products; tiny ones the 1/12 floor.
+    rng = np.random.default_rng(12)
+    Y, w, off, _ = random_level(rng, 8, [300, 20], ties=False, scatter=False)
+    Y *= scale
+    ref = cut_scan(Y, w, off, 1000.0, 2.0)
+    assert_same_cuts(ref, warp_cut_scan(Y, w, off, 1000.0, 2.0, device="cpu"))
+
+
 def test_min_weight_forbids_every_cut():
     rng = np.random.default_rng(4)
     Y, w, off, _ = random_level(rng, 3, [5, 6, 0], scatter=False)

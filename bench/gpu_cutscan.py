@@ -1,0 +1,292 @@
+"""Benchmark: the warp cut scan on a GPU against its memory floor, the numpy path and HDBSCAN.
+
+    python -m classmap.bench.gpu_cutscan                       # full table, writes bench/RESULTS_gpu.md
+    python -m classmap.bench.gpu_cutscan --sizes 1M --dims 4   # a quick look
+
+For n ∈ {1M, 4M, 16M} and d ∈ {4, 16, 64} (one collection, points already on
+the device, all d eigen-axes scanned):
+
+* scan: wall time of ``warp_cut_scan`` (min over repeats, after a warm-up that
+  compiles the kernels);
+* floor per axis: one radix sort of n (float64 key, int32 value) pairs, the sort
+  the exact float64 order needs, plus two passes over the n×d points at the
+  device-to-device copy bandwidth measured in the same run (= one copy of the
+  n×d array, which reads and writes it once each). Every axis needs its own
+  order, so the floor of a full scan is d times that; the table also shows the
+  literal "one sort + two passes" for comparison.
+
+Then, on the same machine and in the same run: the numpy reference on 1M points
+(same data, and a check that both pick the same cuts), scikit-learn HDBSCAN on
+the largest subsample of 16-d blobs it finishes within the time budget, host
+batched eigen-decompositions, and the full PCD fit of 1M × 16 blobs if
+``PCD(device=...)`` exists.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import inspect
+import math
+import os
+import platform
+import statistics
+import sys
+import time
+
+import numpy as np
+
+
+def parse_size(s: str) -> int:
+    s = s.strip().upper()
+    mult = {"K": 1_000, "M": 1_000_000}.get(s[-1], 1)
+    base = s[:-1] if s[-1] in "KM" else s
+    # 1M here means 2^20: the issue's sizes are powers of two in spirit (16M × 64 × 8 B = 8 GiB)
+    if s[-1] == "M":
+        return int(float(base) * (1 << 20))
+    return int(float(base) * mult)
+
+
+def fmt_n(n: int) -> str:
+    return f"{n / (1 << 20):g}M" if n >= 1 << 20 else f"{n / 1000:g}k"
+
+
+def timed(fn, sync, repeats: int):
+    fn()  # warm-up: kernel compilation, allocator pools
+    times = []
+    for _ in range(repeats):
+        sync()
+        t0 = time.perf_counter()
+        fn()
+        sync()
+        times.append(time.perf_counter() - t0)
+    return min(times), times
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--sizes", default="1M,4M,16M")
+    ap.add_argument("--dims", default="4,16,64")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--numpy-n", default="1M", help="points for the numpy comparison ('0' to skip)")
+    ap.add_argument("--numpy-dims", default="4,16")
+    ap.add_argument("--hdbscan-budget", type=float, default=60.0, help="seconds; 0 skips HDBSCAN")
+    ap.add_argument("--pcd-n", default="1M", help="points for the PCD fit ('0' to skip)")
+    ap.add_argument("--device", default="cuda", choices=("cuda", "cpu"),
+                    help="cpu: warp's CPU device, only to smoke-test this script with small sizes")
+    ap.add_argument("--sweep", action="store_true", help="try a few thread targets first and keep the best")
+    ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "RESULTS_gpu.md"))
+    args = ap.parse_args(argv)
+
+    from classmap.core import warp_cutscan as wcs
+    from classmap.core.backend import import_warp, resolve_device
+    from classmap.core.cutscan import cut_scan
+
+    wp = import_warp()
+    try:
+        device = resolve_device(args.device)
+    except ValueError as exc:
+        print(f"{exc}: this benchmark measures a GPU (use --device cpu for a smoke test)", file=sys.stderr)
+        return 2
+    dev = wp.get_device("cuda:0" if device == "cuda" else "cpu")
+    sync = lambda: wp.synchronize_device(dev)  # noqa: E731
+    card = dev.name
+    mem = f"{dev.total_memory / 2**30:.0f} GiB" if dev.is_cuda else "host memory"
+    lines = [f"# GPU cut scan benchmark\n",
+             f"card: {card} ({mem}), warp {wp.__version__}, "
+             f"numpy {np.__version__}, host {platform.processor() or platform.machine()} × {os.cpu_count()} cores; "
+             f"date {_dt.datetime.now(_dt.timezone.utc):%Y-%m-%d %H:%M} UTC\n",
+             f"command: `python -m classmap.bench.gpu_cutscan {' '.join(argv if argv is not None else sys.argv[1:])}`\n"]
+
+    def out(s=""):
+        print(s, flush=True)
+        lines.append(s)
+
+    blobs = make_blob_kernel(wp)
+
+    def device_points(n, d, seed=1):
+        Y = wp.empty((n, d), dtype=wp.float64, device=dev)
+        centres = wp.array(np.random.default_rng(seed).normal(scale=40.0, size=(4, d)), dtype=wp.float64, device=dev)
+        wp.launch(blobs, dim=(n, d), inputs=[Y, centres, seed, d], device=dev)
+        return Y
+
+    def sort_time(n, key_dtype):
+        keys_src = wp.array(np.random.default_rng(2).normal(size=2 * n).astype(
+            np.float64 if key_dtype == wp.float64 else np.float32), dtype=key_dtype, device=dev)
+        keys = wp.empty_like(keys_src)
+        vals = wp.zeros(2 * n, dtype=wp.int32, device=dev)
+        t_copy, _ = timed(lambda: wp.copy(keys, keys_src), sync, args.repeats)
+        t_both, _ = timed(lambda: (wp.copy(keys, keys_src), wp.utils.radix_sort_pairs(keys, vals, n)), sync,
+                          args.repeats)
+        return max(t_both - t_copy, 0.0)
+
+    sizes = [parse_size(s) for s in args.sizes.split(",") if s]
+    dims = [int(s) for s in args.dims.split(",") if s]
+
+    if args.sweep:
+        n, d = sizes[-1] if sizes[-1] <= 16 << 20 else 16 << 20, 16
+        Y = device_points(n, d)
+        w = wp.full(n, 1.0, dtype=wp.float64, device=dev)
+        best = None
+        for target in (65536, 262144, 1048576):
+            wcs.CUDA_THREADS = target
+            t, _ = timed(lambda: wcs.warp_cut_scan(Y, w, [0, n], float(n), 16.0, device=device), sync, 1)
+            print(f"sweep n={fmt_n(n)} d={d} CUDA_THREADS={target}: {t * 1e3:.2f} ms", flush=True)
+            if best is None or t < best[0]:
+                best = (t, target)
+        wcs.CUDA_THREADS = best[1]
+        del Y, w
+        out(f"thread target after sweep: CUDA_THREADS = {best[1]}\n")
+
+    out("## One full cut scan of one collection (all d eigen-axes), points on the device\n")
+    out("| n | d | scan (ms) | per axis (ms) | sort f64 (ms) | sort f32 (ms) | copy n×d (ms, GB/s) "
+        "| floor d×(sort+2 passes) (ms) | scan/floor | literal floor: 1 sort + 2 passes (ms) | scan/literal |")
+    out("|---|---|---|---|---|---|---|---|---|---|---|")
+    scan_ms = {}
+    stage_rows = []
+    for n in sizes:
+        t_sort64 = sort_time(n, wp.float64)
+        t_sort32 = sort_time(n, wp.float32)
+        for d in dims:
+            groups = -(-d // wcs.GROUP)
+            rows = max(1, min(d, wcs.ROWS_PER_BATCH // n)) * n
+            need = 2 * n * d * 8 + rows * (16 + 8 + 4 + 4 + 8 + 8 + 8 * groups + 8) + (256 << 20)
+            if dev.is_cuda and need > 0.9 * dev.free_memory:
+                out(f"| {fmt_n(n)} | {d} | skipped: needs ~{need / 2**30:.1f} GiB, "
+                    f"{dev.free_memory / 2**30:.1f} GiB free | | | | | | | | |")
+                continue
+            Y = device_points(n, d)
+            w = wp.full(n, 1.0, dtype=wp.float64, device=dev)
+            dst = wp.empty_like(Y)
+            t_copy, _ = timed(lambda: wp.copy(dst, Y), sync, args.repeats)
+            del dst
+            bw = 2 * n * d * 8 / t_copy
+            t_scan, _ = timed(lambda: wcs.warp_cut_scan(Y, w, [0, n], float(n), 16.0, device=device), sync,
+                              args.repeats)
+            floor_axis = t_sort64 + t_copy  # two passes of n×d·8 bytes at bw = one copy
+            floor = d * floor_axis
+            scan_ms[(n, d)] = t_scan * 1e3
+            out(f"| {fmt_n(n)} | {d} | {t_scan * 1e3:.2f} | {t_scan / d * 1e3:.3f} | {t_sort64 * 1e3:.3f} | "
+                f"{t_sort32 * 1e3:.3f} | {t_copy * 1e3:.3f} ({bw / 1e9:.0f}) | {floor * 1e3:.2f} | "
+                f"{t_scan / floor:.2f} | {floor_axis * 1e3:.3f} | {t_scan / floor_axis:.1f} |")
+            if n == sizes[-1]:
+                wcs.STAGE_TIMES = {}
+                wcs.warp_cut_scan(Y, w, [0, n], float(n), 16.0, device=device)
+                st, wcs.STAGE_TIMES = wcs.STAGE_TIMES, None
+                stage_rows.append((n, d, st))
+            del Y, w
+    if stage_rows:
+        out("\nWhere the time goes (one scan, synchronised after every stage, so slightly slower in total):\n")
+        stages = list(stage_rows[0][2])
+        out("| n | d | " + " | ".join(stages) + " |")
+        out("|---|---|" + "---|" * len(stages))
+        for n, d, st in stage_rows:
+            out(f"| {fmt_n(n)} | {d} | " + " | ".join(f"{st.get(s, 0) * 1e3:.2f} ms" for s in stages) + " |")
+
+    # ---- numpy reference on the same data, same machine
+    n_np = parse_size(args.numpy_n)
+    if n_np:
+        out(f"\n## numpy reference vs warp at n = {fmt_n(n_np)} (one collection, host arrays)\n")
+        out("| n | d | numpy (s) | warp, points on device (ms) | warp from numpy incl. copies (ms) "
+            "| speedup (device) | speedup (incl. copies) | same cuts | max rel. cost diff |")
+        out("|---|---|---|---|---|---|---|---|---|")
+        for d in [int(s) for s in args.numpy_dims.split(",") if s]:
+            rng = np.random.default_rng(d)
+            Yh = rng.normal(scale=40.0, size=(4, d))[rng.integers(0, 4, n_np)] + rng.normal(size=(n_np, d)) * 10.0
+            Yh -= Yh.mean(axis=0)
+            wh = np.ones(n_np)
+            t0 = time.perf_counter()
+            ref = cut_scan(Yh, wh, [0, n_np], float(n_np), 16.0)
+            t_np = time.perf_counter() - t0
+            got = None
+
+            def host_call():
+                nonlocal got
+                got = wcs.warp_cut_scan(Yh, wh, [0, n_np], float(n_np), 16.0, device=device)
+
+            t_host, _ = timed(host_call, sync, args.repeats)
+            Yd = wp.array(Yh, dtype=wp.float64, device=dev)
+            wd = wp.array(wh, dtype=wp.float64, device=dev)
+            t_dev, _ = timed(lambda: wcs.warp_cut_scan(Yd, wd, [0, n_np], float(n_np), 16.0, device=device), sync,
+                             args.repeats)
+            same = bool(np.array_equal(ref.threshold, got.threshold))
+            rel = float(np.max(np.abs(got.cost - ref.cost) / np.abs(ref.cost)))
+            out(f"| {fmt_n(n_np)} | {d} | {t_np:.2f} | {t_dev * 1e3:.2f} | {t_host * 1e3:.2f} | "
+                f"{t_np / t_dev:.0f}× | {t_np / t_host:.0f}× | {same} | {rel:.1e} |")
+            del Yd, wd
+
+    # ---- batched eigen-decompositions on the host (what CHOP needs per level)
+    out("\n## Batched eigen-decomposition on the host (numpy.linalg.eigh, batched)\n")
+    out("| matrices | D | ms |")
+    out("|---|---|---|")
+    for m, D in ((1000, 16), (10000, 16), (1000, 64)):
+        A = np.random.default_rng(0).normal(size=(m, D, D))
+        C = A @ A.transpose(0, 2, 1)
+        t, _ = timed(lambda: wcs.batched_eigh(C), lambda: None, 2)
+        out(f"| {m} | {D} | {t * 1e3:.1f} |")
+
+    # ---- HDBSCAN on the largest subsample it finishes within the budget
+    if args.hdbscan_budget > 0:
+        out(f"\n## scikit-learn HDBSCAN on 16-d blobs (n_jobs=-1, {os.cpu_count()} cores), "
+            f"budget {args.hdbscan_budget:.0f} s\n")
+        try:
+            from sklearn.cluster import HDBSCAN
+        except ImportError as exc:
+            out(f"scikit-learn not available here: {exc}")
+        else:
+            out("| n | seconds |")
+            out("|---|---|")
+            rng = np.random.default_rng(5)
+            n_try, last = 10_000, None
+            while True:
+                X = rng.normal(scale=40.0, size=(8, 16))[rng.integers(0, 8, n_try)] + rng.normal(size=(n_try, 16)) * 5
+                t0 = time.perf_counter()
+                HDBSCAN(min_cluster_size=25, n_jobs=-1, copy=True).fit(X)
+                t = time.perf_counter() - t0
+                out(f"| {n_try // 1000}k | {t:.1f} |")
+                last = (n_try, t)
+                nxt = int(n_try * 1.5)
+                if t * (nxt / n_try) ** 2 > args.hdbscan_budget:  # HDBSCAN scales ~n² here
+                    break
+                n_try = nxt
+            out(f"\nlargest subsample within the budget: {last[0] // 1000}k points in {last[1]:.1f} s")
+
+    # ---- full PCD fit
+    n_pcd = parse_size(args.pcd_n)
+    if n_pcd:
+        from classmap.core.pcd import PCD
+        out(f"\n## Full PCD fit, {fmt_n(n_pcd)} × 16 Gaussian blobs\n")
+        if "device" not in inspect.signature(PCD).parameters:
+            out("PCD(device=...) does not exist yet in classmap.core.pcd: only the cut scan is reported.")
+        else:
+            rng = np.random.default_rng(11)
+            X = rng.normal(scale=30.0, size=(8, 16))[rng.integers(0, 8, n_pcd)] + rng.normal(size=(n_pcd, 16))
+            t0 = time.perf_counter()
+            PCD(device=device).fit(X)
+            out(f"PCD(device='cuda').fit: {time.perf_counter() - t0:.2f} s (first fit, includes kernel loading)")
+            t0 = time.perf_counter()
+            PCD(device=device).fit(X)
+            out(f"PCD(device='cuda').fit, second: {time.perf_counter() - t0:.2f} s")
+
+    text = "\n".join(lines) + "\n"
+    try:
+        with open(args.out, "w") as fh:
+            fh.write(text)
+        print(f"\nwrote {args.out}")
+    except OSError as exc:
+        print(f"could not write {args.out}: {exc}", file=sys.stderr)
+    return 0
+
+
+def make_blob_kernel(wp):
+    @wp.kernel(enable_backward=False)
+    def blobs(Y: wp.array2d(dtype=wp.float64), centres: wp.array2d(dtype=wp.float64), seed: int, d: int):
+        i, j = wp.tid()
+        st = wp.rand_init(seed, i * d + j)
+        b = (i * 7919) % 4  # four blobs, interleaved
+        Y[i, j] = centres[b, j] + wp.float64(10.0) * wp.float64(wp.randn(st))
+
+    return blobs
+
+
+if __name__ == "__main__":
+    sys.exit(main())
