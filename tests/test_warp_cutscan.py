@@ -85,14 +85,26 @@ def test_single_collection_and_heavy_ties():
     assert np.all(np.abs(got.threshold - np.round(got.threshold)) == 0.5)
 
 
-@pytest.mark.parametrize("scale", [1e-3, 1e60, 1e100])
-def test_huge_and_tiny_spreads(scale):
-    # Variances of 1e200 exercise the overflow guard of the running log-products; tiny ones the 1/12 floor.
+@pytest.mark.parametrize("scale", [1e60, 1e100])
+def test_huge_spreads(scale):
+    # Variances of 1e120..1e200 exercise the overflow guard of the running log-products. Sides keep
+    # >= 5 points: a one-point side's variance is pure rounding noise at this scale, in both paths.
     rng = np.random.default_rng(12)
-    Y, w, off, _ = random_level(rng, 8, [300, 20], ties=False, scatter=False)
+    Y, w, off, _ = random_level(rng, 8, [300, 40], ties=False, scatter=False)
     Y *= scale
-    ref = cut_scan(Y, w, off, 1000.0, 2.0)
-    assert_same_cuts(ref, warp_cut_scan(Y, w, off, 1000.0, 2.0, device="cpu"))
+    ref = cut_scan(Y, w, off, 1000.0, 20.0)
+    assert_same_cuts(ref, warp_cut_scan(Y, w, off, 1000.0, 20.0, device="cpu"))
+
+
+def test_all_variances_floored():
+    # Every point inside one bin: each side's variance is floored, so the cost depends on the side
+    # weights only and many cuts tie up to rounding; the minimum cost must still agree.
+    rng = np.random.default_rng(13)
+    Y, w, off, _ = random_level(rng, 5, [200, 60], ties=False)
+    Y *= 1e-3
+    ref = cut_scan(Y, w, off, 500.0, 3.0)
+    got = warp_cut_scan(Y, w, off, 500.0, 3.0, device="cpu")
+    np.testing.assert_allclose(got.cost, ref.cost, rtol=1e-9)
 
 
 def test_min_weight_forbids_every_cut():
