@@ -35,7 +35,12 @@ def add_arguments(p) -> None:
     p.add_argument("--buffer", type=int, default=50000, help="transitions kept to relabel on new versions")
     p.add_argument("--observe-max-rate", type=float, default=50000.0,
                    help="transitions/s the policy learns from at most (the rest is skipped)")
+    p.add_argument("--checkpoint", default=None, help="folder for the policy's checkpoint (restored at start)")
+    p.add_argument("--checkpoint-every", type=float, default=30.0)
     p.add_argument("--seed", type=int, default=0)
+
+
+POLICY_CHECKPOINT_FORMAT = "classmap-count-policy/1"
 
 
 class Policy(Protocol):
@@ -183,6 +188,31 @@ class CountPolicy:
             self._dirty = True
             self.observed += len(cols[1])
 
+    def state_bytes(self) -> bytes:
+        """What it has learned: the kept transitions (counts are rebuilt from them on any map)."""
+        import msgpack
+
+        from classmap.schemas import array_to_wire
+
+        with self._lock:
+            cols = [np.concatenate(c) for c in zip(*self._buffer)] if self._buffer else []
+        return msgpack.packb({"format": POLICY_CHECKPOINT_FORMAT, "n_actions": self.n_actions,
+                              "columns": [array_to_wire(c) for c in cols]}, use_bin_type=True)
+
+    def load_state(self, data: bytes) -> None:
+        import msgpack
+
+        from classmap.schemas import array_from_wire
+
+        state = msgpack.unpackb(data, raw=False)
+        if not isinstance(state, dict) or state.get("format") != POLICY_CHECKPOINT_FORMAT:
+            raise ValueError(f"not a {POLICY_CHECKPOINT_FORMAT} checkpoint")
+        if state["n_actions"] != self.n_actions:
+            raise ValueError(f"checkpoint has {state['n_actions']} actions, the map {self.n_actions}")
+        cols = [np.array(array_from_wire(c)) for c in state["columns"]]
+        if cols:
+            self.observe(*cols)
+
     def replan(self) -> None:
         with self._lock:
             if not self._dirty:
@@ -211,7 +241,8 @@ class CountPolicy:
 
 class PolicyService:
     def __init__(self, session, map_name: str = "default", *, name: str | None = None,
-                 policy_factory=None, observe_max_rate: float = 50000.0, seed: int = 0):
+                 policy_factory=None, observe_max_rate: float = 50000.0, seed: int = 0,
+                 checkpoint_dir: str | None = None, checkpoint_every: float = 30.0):
         import zenoh
 
         from classmap.schemas import MapKeys
@@ -221,6 +252,9 @@ class PolicyService:
         self.session = session
         self.keys = MapKeys(map_name)
         self.name = name or f"policy-{os.getpid()}"
+        self.checkpoint_path = (os.path.join(checkpoint_dir, f"{map_name}.{self.name}.policy.ckpt")
+                                if checkpoint_dir else None)
+        self.checkpoint_every = checkpoint_every
         self.policy_factory = policy_factory or (lambda n_actions: CountPolicy(n_actions, seed=seed))
         self.observe_max_rate = observe_max_rate
         self.policy = None
@@ -289,7 +323,12 @@ class PolicyService:
                 continue
             if self.policy is None:
                 self.space = snap.space
-                self.policy = self.policy_factory(len(snap.space.actions))
+                policy = self.policy_factory(len(snap.space.actions))
+                if self.checkpoint_path and os.path.exists(self.checkpoint_path) and hasattr(policy, "load_state"):
+                    with open(self.checkpoint_path, "rb") as f:
+                        policy.load_state(f.read())
+                    log.info("restored %s", self.checkpoint_path)
+                self.policy = policy
                 log.info("policy %s for map %s: %d actions", self.name, self.keys.map, len(snap.space.actions))
             if snap.version != self.map_version or self.policy.map_version == 0:
                 cmap = default_map_restore(snap.snapshot)
@@ -329,10 +368,21 @@ class PolicyService:
                 self.rejected += 1
 
     def _plan_loop(self) -> None:
+        last_ckpt = time.monotonic()
         while not self.stop.wait(0.2):
             policy = self.policy
             if policy is not None and hasattr(policy, "replan"):
                 policy.replan()
+            if self.checkpoint_path and time.monotonic() - last_ckpt >= self.checkpoint_every:
+                self.write_checkpoint()
+                last_ckpt = time.monotonic()
+
+    def write_checkpoint(self) -> None:
+        from .common import atomic_write
+
+        policy = self.policy
+        if self.checkpoint_path and policy is not None and hasattr(policy, "state_bytes"):
+            atomic_write(self.checkpoint_path, policy.state_bytes())
 
     def _on_act(self, query):
         from classmap.schemas import ActReply, ActRequest, decode
@@ -372,11 +422,13 @@ def run(args) -> int:
     session = open_session(args.connect)
     service = PolicyService(
         session, args.map, name=args.name, observe_max_rate=args.observe_max_rate, seed=args.seed,
+        checkpoint_dir=args.checkpoint, checkpoint_every=args.checkpoint_every,
         policy_factory=lambda n: CountPolicy(n, gamma=args.gamma, known_after=args.known_after,
                                              buffer_size=args.buffer, seed=args.seed))
     install_stop_signals(service.stop)
     while not service.stop.wait(0.5):
         pass
+    service.write_checkpoint()
     session.close()
     return 0
 

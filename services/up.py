@@ -225,7 +225,8 @@ def run(args) -> int:
                                            "--checkpoint", ckpt, "--refit-every", str(args.refit_every),
                                            "--seed", str(args.seed)))
         fleet.start("policy", service_command("policy", "--connect", endpoint, "--map", args.map,
-                                              "--name", "policy", "--seed", str(args.seed)))
+                                              "--name", "policy", "--seed", str(args.seed),
+                                              "--checkpoint", ckpt))
         if not wait_for_health(session, keys, "map", 60.0, [fleet.procs["map"]]):
             print(f"error: the map service did not come up (see {fleet.log_dir}/map.log)", file=sys.stderr)
             return 1

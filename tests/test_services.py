@@ -60,6 +60,20 @@ def wait_until(predicate, timeout, what, every=0.1):
     raise AssertionError(f"timed out waiting for {what}")
 
 
+def cli(*args, timeout=60):
+    """Run a `classmap` subcommand; returns (exit code, stdout)."""
+    r = subprocess.run([sys.executable, "-m", "classmap.services.cli", *args], capture_output=True,
+                       text=True, timeout=timeout)
+    return r.returncode, r.stdout + r.stderr
+
+
+def status_live(endpoint):
+    code, out = cli("status", "--connect", endpoint, "--map", "svc", "--json")
+    assert code == 0, out
+    body = json.loads(out.strip().splitlines()[-1])
+    return set(body["live_workers"]), body
+
+
 def stats_of(session, keys):
     return query(session, keys.stats, None, Stats, timeout=3.0)
 
@@ -156,6 +170,20 @@ def test_bad_messages_are_rejected_and_counted_while_good_ones_flow(cluster):
         assert act.actions.shape == (5,) and act.actions.max() < 8
         with pytest.raises(RemoteError, match="dimensions"):
             query(session, keys.act, encode(ActRequest(states=np.zeros((1, 7)))), ActReply)
+        # the query CLI against the same service
+        ep = cluster["endpoint"]
+        code, out = cli("query", "lookup", "--connect", ep, "--map", "svc", "--json",
+                        "--states", "[[0, 0, 0, 0], [1, 1, 0, 0]]")
+        assert code == 0, out
+        body = json.loads(out.strip().splitlines()[-1])
+        assert np.asarray(body["contexts"]).shape == (2, 8) and len(body["signatures"]) == 2
+        code, out = cli("query", "lookup", "--connect", ep, "--map", "svc", "--states", "[[0, 0]]")
+        assert code == 1 and "dimensions" in out
+        snap_file = cluster["ckpt"] + "/snap.bin"
+        code, out = cli("query", "snapshot", "--connect", ep, "--map", "svc", "--out", snap_file)
+        assert code == 0 and os.path.getsize(snap_file) > 0, out
+        code, out = cli("query", "stats", "--connect", ep, "--map", "svc", "--json")
+        assert code == 0 and json.loads(out.strip().splitlines()[-1])["rejected_by_sender"]["vandal"] >= 6
     finally:
         client.close()
         bad_client.close()
@@ -211,9 +239,13 @@ def test_late_worker_is_used_killed_worker_disappears_sent_equals_received(clust
     late = worker("late", 2)
     wait_until(lambda: applied("late") > 0, 60, "the late worker's transitions")
     assert {"first", "late", "doomed"} <= set(live(session, keys))
+    assert {"first", "late", "doomed"} <= status_live(endpoint)[0]
     doomed.send_signal(signal.SIGKILL)
     doomed.wait(10)
     wait_until(lambda: "doomed" not in live(session, keys), 20, "the killed worker to vanish")
+    shown, body = status_live(endpoint)
+    assert "doomed" not in shown and {"first", "late"} <= shown
+    assert body["workers"]["doomed"]["live"] is False
     s = stats_of(session, keys)
     assert not s.workers["doomed"].live and s.workers["first"].live and s.workers["late"].live
     # the rest goes on
