@@ -308,6 +308,7 @@ class Stats(Message):
     uptime_s: float = 0.0
     space: SpaceDeclaration | None = None
     map_stats: dict[str, Any] = Field(default_factory=dict)
+    timing: dict[str, float] = Field(default_factory=dict)  # seconds spent per ingest stage
 
 
 class Health(Message):

@@ -41,14 +41,15 @@ def reply_error(query: zenoh.Query, reason: str) -> None:
 
 
 def serve_queryable(session: zenoh.Session, key: str, handle: Callable[[zenoh.Query], Message],
-                    stop: threading.Event, capacity: int = 256) -> threading.Thread:
+                    stop: threading.Event, capacity: int = 256, complete: bool = False) -> threading.Thread:
     """Declare a queryable; answer each query on a dedicated thread.
 
     `handle(query)` returns the reply message; a MessageError/ValueError becomes an
     error reply with its reason; any other exception is logged and answered too,
-    so one bad query never stops the service.
+    so one bad query never stops the service. `complete=True` tells zenoh one
+    replica answers fully, so a BEST_MATCHING get goes to one of several replicas.
     """
-    queryable = session.declare_queryable(key, zenoh.handlers.FifoChannel(capacity))
+    queryable = session.declare_queryable(key, zenoh.handlers.FifoChannel(capacity), complete=complete)
 
     def loop():
         while not stop.is_set():

@@ -170,6 +170,7 @@ class MapService:
         self._rate_samples: list[tuple[float, int]] = []
         self.stop = threading.Event()
         self._pool = None
+        self.timing = {"decode_s": 0.0, "ledger_s": 0.0, "add_s": 0.0, "ack_s": 0.0}
 
         if self.checkpoint_path and os.path.exists(self.checkpoint_path):
             self._restore_checkpoint(self.checkpoint_path)
@@ -235,6 +236,7 @@ class MapService:
                     break
                 samples.append(s)
             good = []
+            t0 = time.perf_counter()
             for sample in samples:
                 sender = self.keys.last_chunk(sample.key_expr)
                 try:
@@ -249,11 +251,13 @@ class MapService:
                     self._reject(sender, str(exc))
                     continue
                 good.append(batch)
+            self.timing["decode_s"] += time.perf_counter() - t0
             if good:
                 self._apply(good)
 
     def _apply(self, batches) -> None:
         touched: dict[str, WorkerLedger] = {}
+        t0 = time.perf_counter()
         with self.lock:
             fresh = []
             seen = set()
@@ -270,7 +274,9 @@ class MapService:
                     continue
                 seen.add((b.worker, b.seq))
                 fresh.append(b)
+            t1 = time.perf_counter()
             applied = self._add_all(fresh)
+            t2 = time.perf_counter()
             for b in applied:
                 led = self.ledgers[b.worker]
                 led.mark_applied(b.seq)
@@ -289,7 +295,12 @@ class MapService:
                 led.stats.missing_batches = len(led.missing(limit=1 << 30))
                 led.stats.acked_through = led.contiguous
                 acks.append((worker, led.contiguous, led.missing()))
+            t3 = time.perf_counter()
         self._send_acks(acks)
+        t4 = time.perf_counter()
+        self.timing["ledger_s"] += (t1 - t0) + (t3 - t2)
+        self.timing["add_s"] += t2 - t1
+        self.timing["ack_s"] += t4 - t3
 
     def _add_all(self, batches):
         """Add the batches to the map in one call; isolate the bad one if it refuses."""
@@ -582,7 +593,8 @@ class MapService:
                 learning_curve=list(self.learning_curve),
                 refits=self.refits, last_refit_s=self.last_refit_s,
                 pending_refit=self._replay is not None,
-                uptime_s=now - self.started, space=self.space, map_stats=map_stats)
+                uptime_s=now - self.started, space=self.space, map_stats=map_stats,
+                timing=dict(self.timing))
 
     def _on_stats(self, query):
         return self.stats()

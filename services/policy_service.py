@@ -279,7 +279,7 @@ class PolicyService:
         ]
         for t in self._threads:
             t.start()
-        self._threads.append(serve_queryable(session, self.keys.act, self._on_act, self.stop))
+        self._threads.append(serve_queryable(session, self.keys.act, self._on_act, self.stop, complete=True))
         self._threads.append(serve_queryable(session, self.keys.health(self.name), self._on_health,
                                              self.stop))
 
