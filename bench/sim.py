@@ -255,6 +255,13 @@ def main(argv=None) -> str:
         "|---|---:|---:|---:|---|",
     ]
     lines += [f"| {a} | {b} | {c} | {d} | {e} |" for a, b, c, d, e in rows]
+    kin = rate["kinematic env"] * envs["kinematic"].sim_steps_per_action
+    lines += [
+        "",
+        f"Target >= 20,000 simulator steps/s with 16 rays: {'met' if kin >= 20000 else 'NOT met'} by the default "
+        f"(kinematic) robot, {kin:,.0f}/s = {kin / rate['pointmaze bare']:.1f}x PointMaze's bare rate in this run. "
+        "Rays are cast once per decision (when the observation is emitted), which keeps it exact.",
+    ]
     lines += [
         "",
         f"Kinematic vs wheeled robot, same macro-actions (forward {f['forward_m']:.2f} m, turn 45 deg, "
