@@ -1,0 +1,406 @@
+"""The learning benchmark: CLASS against the baselines, every agent in one run, same protocol.
+
+Protocol (docs: ../shared/design/learning.md): PointMaze_UMaze-v3 (3,1)->(1,1) and
+PointMaze_Medium-v3 (1,1)->(6,6) through classmap.sim_worker's adapter (8 compass actions, each
+held 5 simulator steps, sparse reward 1 within 0.45 m of the goal, the episode ends there; horizon
+300 / 600 simulator steps), and the coloured maze (classmap/ColorMaze_UMaze-v0, 4 macro-actions of
+50 simulator steps). "Env steps" are simulator steps (sim_steps_per_action per action).
+
+Per (env, agent, seed): train episode after episode until the success rate of the last 20 training
+episodes first reaches 80% (a full window of 20 episodes is required) or the env-step budget runs
+out; record the env steps and episodes at that moment, then the greedy policy's success over 100
+fresh episodes (other seeds), and memory (contexts, or table entries / parameters).
+Goal-less exploration (--coverage): maze cells visited after 20k env steps by CLASS's exploration
+mode and by a random walk, same episodes and horizon.
+
+    .venv/bin/python -m classmap.bench.learning --envs umaze medium --seeds 5 --jobs 2 \\
+        --log /tmp/learning.log --json
+    .venv/bin/python -m classmap.bench.learning --envs umaze --agents class rmax1 --seeds 3
+
+Writes learning curves (PNG, --plot-dir) and appends a table to bench/RESULTS_learning.md
+(--results, with the machine); --json prints every run as JSON on stdout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from collections import deque
+from datetime import datetime, timezone
+
+import numpy as np
+
+ENV_ALIASES = {
+    "umaze": "PointMaze_UMaze-v3",
+    "medium": "PointMaze_Medium-v3",
+    "color-umaze": "classmap/ColorMaze_UMaze-v0",
+    "color-medium": "classmap/ColorMaze_Medium-v0",
+}
+DEFAULT_BUDGET = {"umaze": 60_000, "medium": 200_000, "color-umaze": 200_000, "color-medium": 500_000}
+ALL_AGENTS = ("class", "random", "q1", "q05", "rmax1", "rmax05", "dqn")
+WINDOW = 20
+TARGET = 0.8
+RESULTS_MD = os.path.join(os.path.dirname(os.path.abspath(__file__)), "RESULTS_learning.md")
+
+
+def make_env(env: str):
+    import classmap.sim_worker as sw
+
+    return sw.make_env(ENV_ALIASES.get(env, env))
+
+
+def make_agent(name: str, env, seed: int):
+    if name == "class":
+        from classmap.core.agent import ClassAgent
+
+        return _ClassHarness(ClassAgent(env.observation_space, env.action_space, seed=seed))
+    from .learning_baselines import make_baseline
+
+    return make_baseline(name, env, seed)
+
+
+class _ClassHarness:
+    """ClassAgent in the harness's shape (act(obs, greedy), observe(..., truncated), memory())."""
+
+    name = "class"
+
+    def __init__(self, agent):
+        self.agent = agent
+
+    def act(self, obs, greedy: bool = False) -> int:
+        return int(self.agent.act(obs, greedy=greedy))
+
+    def observe(self, obs, action, reward, next_obs, terminated, truncated) -> None:
+        self.agent.observe(obs, action, reward, next_obs, terminated, truncated=truncated)
+
+    def memory(self) -> int:
+        return int(self.agent.n_contexts)
+
+    def extra(self) -> dict:
+        return {"n_contexts": int(self.agent.n_contexts), "n_signatures": int(self.agent.n_signatures)}
+
+
+def greedy_success(env, act, episodes: int, seed: int) -> float:
+    wins = 0
+    for k in range(episodes):
+        obs, _ = env.reset(seed=seed + k)
+        while True:
+            obs, r, term, trunc, info = env.step(act(obs))
+            if term or trunc:
+                wins += bool(info.get("is_success", False))
+                break
+    return wins / episodes
+
+
+def run_one(env_name: str, agent_name: str, seed: int, budget: int, eval_episodes: int = 100,
+            log=None) -> dict:
+    """Train one agent on one env with one seed under the protocol; see the module docstring."""
+    if agent_name == "dqn":
+        return run_dqn(env_name, seed, budget, eval_episodes, log)
+    env = make_env(env_name)
+    per_action = int(env.get_wrapper_attr("sim_steps_per_action"))
+    agent = make_agent(agent_name, env, seed)
+    t0 = time.perf_counter()
+    window: deque = deque(maxlen=WINDOW)
+    curve = []  # (env steps at episode end, success)
+    steps = episodes = 0
+    reached = None
+    obs, _ = env.reset(seed=seed)
+    while steps < budget:
+        a = agent.act(obs)
+        nxt, r, term, trunc, info = env.step(a)
+        agent.observe(obs, a, r, nxt, term, trunc)
+        steps += per_action
+        obs = nxt
+        if term or trunc:
+            episodes += 1
+            ok = bool(info.get("is_success", False))
+            window.append(ok)
+            curve.append((steps, ok))
+            if len(window) == WINDOW and sum(window) >= TARGET * WINDOW:
+                reached = steps
+                break
+            obs, _ = env.reset()
+    train_s = time.perf_counter() - t0
+    eval_env = make_env(env_name)
+    greedy = greedy_success(eval_env, lambda o: agent.act(o, greedy=True), eval_episodes, 10_000 + 1000 * seed)
+    out = {"env": env_name, "agent": agent_name, "seed": seed, "steps_to_80": reached, "episodes": episodes,
+           "env_steps": steps, "greedy_success": greedy, "memory": agent.memory(), "train_s": train_s,
+           "curve": curve}
+    if hasattr(agent, "extra"):
+        out.update(agent.extra())
+    if log:
+        log(f"{env_name} {agent_name} seed {seed}: steps_to_80={reached} episodes={episodes} "
+            f"greedy={greedy:.2f} memory={out['memory']} ({train_s:.0f} s)")
+    return out
+
+
+def run_dqn(env_name: str, seed: int, budget: int, eval_episodes: int, log=None) -> dict:
+    """stable-baselines3 DQN with its defaults; stops at the protocol's criterion or the budget."""
+    try:
+        from stable_baselines3 import DQN
+        from stable_baselines3.common.callbacks import BaseCallback
+    except ImportError:
+        return {"env": env_name, "agent": "dqn", "seed": seed, "skipped": "stable-baselines3 not installed"}
+    import gymnasium as gym
+
+    env = make_env(env_name)
+    per_action = int(env.get_wrapper_attr("sim_steps_per_action"))
+    record = {"window": deque(maxlen=WINDOW), "curve": [], "steps": 0, "reached": None, "episodes": 0}
+
+    class Recorder(gym.Wrapper):
+        def step(self, action):
+            obs, r, term, trunc, info = self.env.step(action)
+            record["steps"] += per_action
+            if term or trunc:
+                ok = bool(info.get("is_success", False))
+                record["episodes"] += 1
+                record["window"].append(ok)
+                record["curve"].append((record["steps"], ok))
+                if record["reached"] is None and len(record["window"]) == WINDOW \
+                        and sum(record["window"]) >= TARGET * WINDOW:
+                    record["reached"] = record["steps"]
+            return obs, r, term, trunc, info
+
+    class StopAtTarget(BaseCallback):
+        def _on_step(self) -> bool:
+            return record["reached"] is None
+
+    wrapped = Recorder(env)
+    t0 = time.perf_counter()
+    model = DQN("MlpPolicy", wrapped, seed=seed, verbose=0, device="cpu")
+    model.learn(total_timesteps=max(1, budget // per_action), callback=StopAtTarget())
+    train_s = time.perf_counter() - t0
+    eval_env = make_env(env_name)
+    greedy = greedy_success(eval_env, lambda o: int(model.predict(o, deterministic=True)[0]), eval_episodes,
+                            10_000 + 1000 * seed)
+    params = sum(p.numel() for p in model.policy.q_net.parameters())
+    out = {"env": env_name, "agent": "dqn", "seed": seed, "steps_to_80": record["reached"],
+           "episodes": record["episodes"], "env_steps": record["steps"], "greedy_success": greedy,
+           "memory": int(params), "train_s": train_s, "curve": record["curve"]}
+    if log:
+        log(f"{env_name} dqn seed {seed}: steps_to_80={record['reached']} episodes={record['episodes']} "
+            f"greedy={greedy:.2f} ({train_s:.0f} s)")
+    return out
+
+
+def run_coverage(env_name: str, agent_name: str, seed: int, budget: int = 20_000, log=None) -> dict:
+    """Maze cells visited within `budget` env steps: CLASS's goal-less mode or a random walk."""
+    from .learning_baselines import MazeGrid, RandomAgent, maze_geometry
+
+    env = make_env(env_name)
+    per_action = int(env.get_wrapper_attr("sim_steps_per_action"))
+    walls, cell, _ = maze_geometry(env)
+    grid = MazeGrid(walls, cell)
+    if agent_name == "class":
+        from classmap.core.agent import ClassAgent
+
+        agent = _ClassHarness(ClassAgent(env.observation_space, env.action_space, mode="explore", seed=seed))
+    elif agent_name == "random":
+        agent = RandomAgent(int(env.action_space.n), seed)
+    else:
+        raise ValueError(f"coverage is measured for class and random, not {agent_name!r}")
+    visited = set()
+    steps = 0
+    obs, _ = env.reset(seed=seed)
+    visited.add(grid.maze_cell(obs))
+    while steps < budget:
+        a = agent.act(obs)
+        nxt, r, term, trunc, info = env.step(a)
+        agent.observe(obs, a, r, nxt, term, trunc)
+        steps += per_action
+        visited.add(grid.maze_cell(nxt))
+        obs = nxt
+        if term or trunc:
+            obs, _ = env.reset()
+            visited.add(grid.maze_cell(obs))
+    free = int((~walls).sum())
+    out = {"env": env_name, "agent": agent_name, "seed": seed, "coverage_cells": len(visited), "free_cells": free,
+           "env_steps": steps}
+    if log:
+        log(f"coverage {env_name} {agent_name} seed {seed}: {len(visited)}/{free} cells")
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+def _job(args):
+    kind, env_name, agent_name, seed, budget, eval_episodes, log_path = args
+    log = _logger(log_path)
+    try:
+        if kind == "coverage":
+            return run_coverage(env_name, agent_name, seed, budget, log)
+        return run_one(env_name, agent_name, seed, budget, eval_episodes, log)
+    except Exception as exc:  # noqa: BLE001  (one failed run must not lose the others)
+        log(f"FAILED {kind} {env_name} {agent_name} seed {seed}: {exc!r}")
+        return {"env": env_name, "agent": agent_name, "seed": seed, "kind": kind, "error": repr(exc)}
+
+
+def _logger(path):
+    def log(msg: str) -> None:
+        line = f"{datetime.now(timezone.utc):%H:%M:%S} {msg}"
+        print(line, file=sys.stderr, flush=True)
+        if path:
+            with open(path, "a") as f:
+                f.write(line + "\n")
+    return log
+
+
+def summarise(runs: list[dict]) -> list[dict]:
+    rows = []
+    keys = sorted({(r["env"], r["agent"]) for r in runs if "steps_to_80" in r},
+                  key=lambda k: (list(ENV_ALIASES).index(k[0]) if k[0] in ENV_ALIASES else 99,
+                                 ALL_AGENTS.index(k[1]) if k[1] in ALL_AGENTS else 99))
+    for env_name, agent in keys:
+        rs = [r for r in runs if r["env"] == env_name and r["agent"] == agent and "steps_to_80" in r]
+        hit = [r["steps_to_80"] for r in rs if r["steps_to_80"] is not None]
+        rows.append({
+            "env": env_name, "agent": agent, "seeds": len(rs), "reached": len(hit),
+            "mean_steps": float(np.mean(hit)) if hit else None,
+            "per_seed": [r["steps_to_80"] for r in rs],
+            "mean_episodes": float(np.mean([r["episodes"] for r in rs if r["steps_to_80"] is not None]))
+            if hit else None,
+            "greedy": float(np.mean([r["greedy_success"] for r in rs])),
+            "memory": float(np.mean([r["memory"] for r in rs])),
+            "budget": max(r["env_steps"] for r in rs),
+            "train_s": float(np.mean([r["train_s"] for r in rs])),
+        })
+    return rows
+
+
+def _k(v) -> str:
+    return "—" if v is None else f"{v / 1000:.1f}k"
+
+
+def markdown(rows: list[dict], coverage: list[dict], command: str, wall_s: float) -> str:
+    now = datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    machine = f"{platform.node()}, {platform.processor() or platform.machine()}, {os.cpu_count()} cores, " \
+              f"Python {platform.python_version()}"
+    out = [f"\n## Learning benchmark, {now}\n", f"Machine: {machine}. Command: `{command}` ({wall_s:.0f} s).\n",
+           "Env steps = simulator steps to 80% success of the last 20 training episodes (mean over the seeds "
+           "that reached it, per seed in brackets, — = not within the budget); greedy = success of the greedy "
+           "policy over 100 fresh episodes at that moment (or at the budget); memory = contexts (CLASS), table "
+           "entries (grids), parameters (DQN).\n",
+           "| env | agent | reached | env steps to 80% | per seed | episodes | greedy | memory | budget | s/run |",
+           "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for r in rows:
+        per = ", ".join(_k(v) for v in r["per_seed"])
+        eps = "—" if r["mean_episodes"] is None else f"{r['mean_episodes']:.0f}"
+        out.append(f"| {r['env']} | {r['agent']} | {r['reached']}/{r['seeds']} | {_k(r['mean_steps'])} | {per} | "
+                   f"{eps} | {r['greedy']:.2f} | {r['memory']:.0f} | {_k(r['budget'])} | {r['train_s']:.0f} |")
+    if coverage:
+        out += ["", "Goal-less exploration: maze cells visited in 20k env steps (mean over seeds, per seed).", "",
+                "| env | agent | cells visited | per seed | free cells |", "| --- | --- | --- | --- | --- |"]
+        for env_name in sorted({c["env"] for c in coverage}):
+            for agent in ("class", "random"):
+                cs = [c for c in coverage if c["env"] == env_name and c["agent"] == agent and "coverage_cells" in c]
+                if cs:
+                    out.append(f"| {env_name} | {agent} | {np.mean([c['coverage_cells'] for c in cs]):.1f} | "
+                               f"{', '.join(str(c['coverage_cells']) for c in cs)} | {cs[0]['free_cells']} |")
+    return "\n".join(out) + "\n"
+
+
+def plot_curves(runs: list[dict], plot_dir: str) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = []
+    os.makedirs(plot_dir, exist_ok=True)
+    for env_name in sorted({r["env"] for r in runs if "curve" in r}):
+        fig, ax = plt.subplots(figsize=(7, 4))
+        for agent in ALL_AGENTS:
+            rs = [r for r in runs if r["env"] == env_name and r["agent"] == agent and r.get("curve")]
+            for k, r in enumerate(rs):
+                steps = np.array([c[0] for c in r["curve"]], float)
+                ok = np.array([c[1] for c in r["curve"]], float)
+                rate = np.array([ok[max(0, i - WINDOW + 1):i + 1].mean() for i in range(len(ok))])
+                ax.plot(steps / 1000, rate, color=f"C{ALL_AGENTS.index(agent)}", alpha=0.7, lw=1,
+                        label=agent if k == 0 else None)
+        ax.axhline(TARGET, color="k", ls=":", lw=0.8)
+        ax.set_xlabel("env steps (thousands)")
+        ax.set_ylabel(f"success, last {WINDOW} episodes")
+        ax.set_title(f"learning curves: {env_name}")
+        ax.legend(fontsize=8)
+        path = os.path.join(plot_dir, f"learning_{env_name.replace('/', '_')}.png")
+        fig.tight_layout()
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        paths.append(path)
+    return paths
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m classmap.bench.learning", description=__doc__.split("\n\n")[0])
+    p.add_argument("--envs", nargs="+", default=["umaze", "medium"],
+                   help=f"aliases {sorted(ENV_ALIASES)} or Gymnasium ids")
+    p.add_argument("--agents", nargs="+", default=list(ALL_AGENTS), help=f"any of {ALL_AGENTS}")
+    p.add_argument("--seeds", type=int, default=5, help="seeds 0..N-1")
+    p.add_argument("--budget", type=int, default=None, help="env steps per run (default per env)")
+    p.add_argument("--dqn-budget", type=int, default=None, help="env steps per DQN run (default: --budget)")
+    p.add_argument("--eval-episodes", type=int, default=100)
+    p.add_argument("--coverage", action="store_true", help="also measure goal-less exploration coverage")
+    p.add_argument("--coverage-envs", nargs="+", default=None, help="envs for --coverage (default: --envs)")
+    p.add_argument("--jobs", type=int, default=2, help="parallel processes (the machine is shared)")
+    p.add_argument("--log", default=None, help="append progress lines to this file")
+    p.add_argument("--plot-dir", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "plots"))
+    p.add_argument("--results", default=RESULTS_MD, help="markdown file the table is appended to")
+    p.add_argument("--no-results", action="store_true", help="do not append to the results file")
+    p.add_argument("--json", action="store_true", help="print all runs and the summary as JSON on stdout")
+    args = p.parse_args(argv)
+    for a in args.agents:
+        if a not in ALL_AGENTS:
+            p.error(f"unknown agent {a!r}; choose from {ALL_AGENTS}")
+    if args.seeds < 1 or args.jobs < 1 or args.eval_episodes < 1:
+        p.error("--seeds, --jobs and --eval-episodes must be >= 1")
+    if args.budget is not None and args.budget < 1:
+        p.error("--budget must be positive")
+    for e in args.envs + (args.coverage_envs or []):
+        make_env(e).close()  # unknown ids fail here, before any run starts
+    log = _logger(args.log)
+    jobs = []
+    for env_name in args.envs:
+        budget = args.budget or DEFAULT_BUDGET.get(env_name, 200_000)
+        for agent in args.agents:
+            b = (args.dqn_budget or budget) if agent == "dqn" else budget
+            jobs += [("train", env_name, agent, s, b, args.eval_episodes, args.log) for s in range(args.seeds)]
+    if args.coverage:
+        for env_name in args.coverage_envs or args.envs:
+            jobs += [("coverage", env_name, agent, s, 20_000, 0, args.log)
+                     for agent in ("class", "random") for s in range(args.seeds)]
+    # Slow runs first so the pool stays busy to the end.
+    order = {"dqn": 0, "q05": 1, "q1": 2, "random": 3, "rmax05": 4, "class": 5, "rmax1": 6}
+    jobs.sort(key=lambda j: (j[0] != "train", order.get(j[2], 9)))
+    log(f"{len(jobs)} runs on {args.jobs} processes")
+    t0 = time.perf_counter()
+    if args.jobs == 1:
+        runs = [_job(j) for j in jobs]
+    else:
+        import multiprocessing as mp
+
+        with mp.get_context("spawn").Pool(args.jobs) as pool:
+            runs = list(pool.imap_unordered(_job, jobs))
+    wall = time.perf_counter() - t0
+    train = [r for r in runs if "steps_to_80" in r]
+    coverage = [r for r in runs if "coverage_cells" in r]
+    rows = summarise(train)
+    command = "python -m classmap.bench.learning " + " ".join(argv if argv is not None else sys.argv[1:])
+    md = markdown(rows, coverage, command, wall)
+    plots = plot_curves(train, args.plot_dir) if train else []
+    if not args.no_results:
+        with open(args.results, "a") as f:
+            f.write(md)
+    print(md, file=sys.stderr)
+    if args.json:
+        json.dump({"summary": rows, "coverage": coverage, "runs": runs, "plots": plots, "wall_s": wall},
+                  sys.stdout, default=lambda o: o.item() if hasattr(o, "item") else str(o))
+        print()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
