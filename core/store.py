@@ -1,0 +1,476 @@
+"""A bounded store of weighted points with exact sufficient statistics.
+
+Every stored point stands for a set of raw observations and carries their weight
+``w``, mean ``mu`` and own scatter ``S = sum (x - mu)(x - mu)^T`` (float64).
+When the store would exceed ``max_points``, the two points with the smallest
+Ward cost ``w_i w_j / (w_i + w_j) * ||(mu_i - mu_j) / eps||^2`` are replaced by one
+point holding the sum of their statistics (Chan's pairwise update), so the total
+weight, mean and covariance of everything ever added are preserved exactly (up
+to float64 rounding) however much the store compresses.
+
+Mean + own scatter is the numerically stable form of (w, sum x, sum x x^T): the
+raw second moment loses digits to cancellation once means are large.
+
+Pair search: a maintained nearest-neighbour graph (each point's Ward-cheapest
+partner and that cost) with Ward's reducibility doing the invalidation work.
+For Ward, merging i and j into k gives, for every other l,
+``cost(k, l) >= min(cost(i, l), cost(j, l))``, so a merge can only invalidate the
+neighbour of points whose neighbour *was* i or j (their "orphans"); every other
+point keeps a correct neighbour without being touched. Per added batch:
+
+- one vectorised row of costs per new point against all stored points (BLAS
+  ``float32`` GEMM + two elementwise passes), which also updates, column-wise,
+  every stored point that now has a cheaper partner;
+- merge rounds: the cheapest disjoint *reciprocal* nearest-neighbour pairs are
+  merged together (the globally cheapest pair is always reciprocal, so the
+  first merge of a round is exactly the sequential greedy choice; with a
+  reducible linkage, merging reciprocal pairs in parallel yields the same
+  hierarchy as merging one pair at a time -- Sumengen et al. 2023, RAC); then
+  one row per merged point and per orphan.
+
+Cost: O(r * m * d) per batch with r ~ 2-3 rows per added point (the point itself,
+its merge, on average about one orphan) and m the number stored, i.e. O(m d) per
+point, never an O(m^2) search; memory is preallocated (m + chunk rows), so
+resident memory is flat once the cap is reached. Pair *selection* is done in
+float32 on coordinates centred at the first batch's mean; the statistics are
+float64 throughout, so selection noise can only change which of two almost
+equally cheap pairs merges, never the preserved totals.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from contextlib import nullcontext
+
+import numpy as np
+
+try:  # optional: keep OpenBLAS from spawning threads for the small GEMMs below
+    from threadpoolctl import ThreadpoolController as _ThreadpoolController
+except ImportError:  # pragma: no cover - threadpoolctl comes with scikit-learn
+    _ThreadpoolController = None
+
+__all__ = ["PointStore", "StoreChanges"]
+
+_BLAS_CONTROLLER = None
+
+
+def _single_threaded_blas():
+    """Context limiting BLAS to one thread.
+
+    The cost rows are (<=256) x max_points x d GEMMs: a multi-threaded OpenBLAS
+    spends far longer waking threads than computing (measured 20x-600x slower on
+    a loaded 2-core machine). No-op without threadpoolctl.
+    """
+    global _BLAS_CONTROLLER
+    if _ThreadpoolController is None:
+        return nullcontext()
+    if _BLAS_CONTROLLER is None:
+        _BLAS_CONTROLLER = _ThreadpoolController()
+    return _BLAS_CONTROLLER.limit(limits=1, user_api="blas")
+
+# State keys of to_state()/from_state(), in order.
+_STATE_ARRAYS = ("weights", "means", "scatters", "ids", "nn", "nn_cost", "lb", "stale", "last_ids")
+
+
+@dataclass(frozen=True)
+class StoreChanges:
+    """What changed in a store since the previous ``pop_changed()`` call.
+
+    Stored points are immutable: a merge removes two ids and creates a new one.
+    ``indices``/``ids``: current index and id of every point created since the
+    last call (new observations and merge results); ``removed_ids``: ids that
+    were stored at the last call and are gone now.
+    """
+
+    indices: np.ndarray
+    ids: np.ndarray
+    removed_ids: np.ndarray
+
+
+def _as_positive_vector(value, dim: int, name: str) -> np.ndarray:
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.ndim == 0:
+        arr = np.full(dim, float(arr))
+    if arr.shape != (dim,):
+        raise ValueError(f"{name} must be a scalar or have shape ({dim},), got {arr.shape}")
+    if not np.all(np.isfinite(arr)) or np.any(arr <= 0):
+        raise ValueError(f"{name} must be finite and > 0, got {arr}")
+    return arr
+
+
+class PointStore:
+    """At most ``max_points`` weighted points with exact statistics.
+
+    Parameters
+    ----------
+    dim : int
+        Dimensionality of the points.
+    max_points : int
+        Cap on the number of stored points (>= 2).
+    resolution : float or array (dim,), optional
+        Per-dimension resolution eps; the Ward cost is measured in eps units.
+        Default 1 in every dimension.
+    chunk_size : int
+        Large ``add`` calls are processed in chunks of this many points, which
+        bounds the temporary cost matrices (chunk_size x max_points float32).
+    refresh_budget : float
+        Stale neighbour links recomputed per merge (see ``_choose_pairs``);
+        ``inf`` gives the exact greedy choice of every round, at a cost that grows
+        with hubness (high d, mixed weights); 2 keeps ~3-4 cost rows per point.
+    """
+
+    def __init__(self, dim: int, max_points: int, resolution=None, chunk_size: int = 256,
+                 refresh_budget: float = 2.0):
+        if int(dim) != dim or dim < 1:
+            raise ValueError(f"dim must be a positive integer, got {dim!r}")
+        if int(max_points) != max_points or max_points < 2:
+            raise ValueError(f"max_points must be an integer >= 2, got {max_points!r}")
+        if int(chunk_size) != chunk_size or chunk_size < 1:
+            raise ValueError(f"chunk_size must be a positive integer, got {chunk_size!r}")
+        self.dim = int(dim)
+        self.max_points = int(max_points)
+        self.chunk_size = int(chunk_size)
+        if not refresh_budget >= 0:
+            raise ValueError(f"refresh_budget must be >= 0, got {refresh_budget!r}")
+        self.refresh_budget = float(refresh_budget)
+        self.resolution = (np.ones(self.dim) if resolution is None
+                           else _as_positive_vector(resolution, self.dim, "resolution"))
+        cap = self.max_points + self.chunk_size
+        d = self.dim
+        self._w = np.zeros(cap)
+        self._mu = np.zeros((cap, d))
+        self._S = np.zeros((cap, d, d))
+        self._ids = np.zeros(cap, dtype=np.int64)
+        # pair-selection mirror of the statistics (float32, eps units, centred)
+        self._pos = np.zeros((cap, d), dtype=np.float32)
+        self._sq = np.zeros(cap, dtype=np.float32)
+        self._inv_w = np.zeros(cap, dtype=np.float32)
+        self._nn = np.zeros(cap, dtype=np.int64)
+        self._nn_cost = np.full(cap, np.inf, dtype=np.float32)  # cost to _nn (exact unless stale)
+        self._lb = np.full(cap, np.inf, dtype=np.float32)  # lower bound of the cheapest cost
+        self._stale = np.zeros(cap, dtype=bool)
+        self._origin: np.ndarray | None = None
+        self._m = 0
+        self._next_id = 0
+        self._n_merges = 0
+        self._last_ids = np.zeros(0, dtype=np.int64)
+        self._watermark = 0
+
+    # ------------------------------------------------------------------ views
+    @property
+    def n_points(self) -> int:
+        """Number of stored points (<= max_points)."""
+        return self._m
+
+    @property
+    def n_merges(self) -> int:
+        return self._n_merges
+
+    def _view(self, arr: np.ndarray) -> np.ndarray:
+        v = arr[: self._m]
+        v.flags.writeable = False
+        return v
+
+    @property
+    def weights_(self) -> np.ndarray:
+        return self._view(self._w)
+
+    @property
+    def means_(self) -> np.ndarray:
+        return self._view(self._mu)
+
+    @property
+    def scatters_(self) -> np.ndarray:
+        """Own scatter of each stored point about its own mean, (m, d, d)."""
+        return self._view(self._S)
+
+    @property
+    def ids_(self) -> np.ndarray:
+        """Stable id of each stored point (a merge result gets a fresh id)."""
+        return self._view(self._ids)
+
+    @property
+    def nbytes(self) -> int:
+        return sum(a.nbytes for a in (self._w, self._mu, self._S, self._ids, self._pos, self._sq,
+                                      self._inv_w, self._nn, self._nn_cost, self._lb, self._stale,
+                                      self._last_ids))
+
+    # ------------------------------------------------------------- totals
+    def total_weight(self) -> float:
+        return float(self._w[: self._m].sum())
+
+    def total_mean(self) -> np.ndarray:
+        m = self._m
+        if m == 0:
+            raise ValueError("the store is empty")
+        w = self._w[:m]
+        return (w @ self._mu[:m]) / w.sum()
+
+    def total_scatter(self) -> np.ndarray:
+        """Scatter of all raw points about their common mean (exact)."""
+        m = self._m
+        if m == 0:
+            raise ValueError("the store is empty")
+        w = self._w[:m]
+        centred = self._mu[:m] - self.total_mean()
+        return self._S[:m].sum(axis=0) + (centred * w[:, None]).T @ centred
+
+    def total_covariance(self) -> np.ndarray:
+        """Weighted population covariance (divides by the total weight)."""
+        return self.total_scatter() / self.total_weight()
+
+    # ---------------------------------------------------------------- add
+    def add(self, X, sample_weight=None, point_scatter=None) -> "PointStore":
+        """Add points (n, dim); optional weights (n,) >= 0 and own scatters (n, dim, dim).
+
+        Everything is validated before anything is stored; a ValueError leaves
+        the store unchanged. Zero-weight points carry nothing and are skipped.
+        """
+        X = np.asarray(X, dtype=np.float64)
+        if X.ndim != 2 or X.shape[1] != self.dim:
+            raise ValueError(f"X must have shape (n, {self.dim}), got {X.shape}")
+        n = X.shape[0]
+        if not np.all(np.isfinite(X)):
+            raise ValueError(f"X contains NaN or infinite values (row {int(np.argwhere(~np.isfinite(X))[0, 0])})")
+        if sample_weight is None:
+            w = np.ones(n)
+        else:
+            w = np.asarray(sample_weight, dtype=np.float64)
+            if w.shape != (n,):
+                raise ValueError(f"sample_weight must have shape ({n},), got {w.shape}")
+            if not np.all(np.isfinite(w)) or np.any(w < 0):
+                raise ValueError("sample_weight must be finite and >= 0")
+        if point_scatter is None:
+            S = None
+        else:
+            S = np.asarray(point_scatter, dtype=np.float64)
+            if S.shape != (n, self.dim, self.dim):
+                raise ValueError(f"point_scatter must have shape ({n}, {self.dim}, {self.dim}), got {S.shape}")
+            if not np.all(np.isfinite(S)):
+                raise ValueError("point_scatter contains NaN or infinite values")
+            scale = np.abs(S).max(axis=(1, 2)) if n else np.zeros(0)
+            if np.any(np.abs(S - S.transpose(0, 2, 1)).max(axis=(1, 2), initial=0.0) > 1e-9 * (scale + 1e-300)):
+                raise ValueError("point_scatter must be symmetric")
+            if np.any(np.diagonal(S, axis1=1, axis2=2) < 0):
+                raise ValueError("point_scatter must be positive semi-definite (negative diagonal)")
+        keep = w > 0
+        if not np.all(keep):
+            X, w = X[keep], w[keep]
+            S = None if S is None else S[keep]
+        if self._origin is None and len(X):
+            self._origin = X.mean(axis=0)
+        with _single_threaded_blas():
+            for start in range(0, len(X), self.chunk_size):
+                stop = start + self.chunk_size
+                self._add_chunk(X[start:stop], w[start:stop], None if S is None else S[start:stop])
+        return self
+
+    def _set_mirror(self, idx: np.ndarray) -> None:
+        pos = ((self._mu[idx] - self._origin) / self.resolution).astype(np.float32)
+        self._pos[idx] = pos
+        self._sq[idx] = np.einsum("ij,ij->i", pos, pos)
+        self._inv_w[idx] = (1.0 / self._w[idx]).astype(np.float32)
+
+    def _cost_rows(self, rows: np.ndarray, m: int) -> np.ndarray:
+        """Ward costs (len(rows), m) in float32; a point's cost to itself is inf."""
+        G = self._pos[rows] @ self._pos[:m].T
+        G *= -2.0
+        G += self._sq[rows, None]
+        G += self._sq[None, :m]
+        np.maximum(G, 0.0, out=G)
+        # w_i w_j / (w_i + w_j) = 1 / (1/w_i + 1/w_j)
+        G /= np.add.outer(self._inv_w[rows], self._inv_w[:m])
+        G[np.arange(len(rows)), rows] = np.inf
+        return G
+
+    def _update_neighbours(self, rows: np.ndarray, m: int) -> None:
+        """Make ``rows`` exact; let every point adopt a cheaper partner among them."""
+        C = self._cost_rows(rows, m)
+        best = C.argmin(axis=1)
+        self._nn[rows] = best
+        self._nn_cost[rows] = self._lb[rows] = C[np.arange(len(rows)), best]
+        self._stale[rows] = False
+        # column-wise argmin is strided and ~15x slower than min: take the min,
+        # then the argmin only of the few columns that improve
+        better = np.flatnonzero(C.min(axis=0) < self._nn_cost[:m])
+        if len(better):
+            sub = C[:, better]
+            col_best = sub.argmin(axis=0)
+            cost = sub[col_best, np.arange(len(better))]
+            self._nn[better] = rows[col_best]
+            self._nn_cost[better] = cost
+            # below the lower bound means below every other partner: exact again
+            exact = cost <= self._lb[better]
+            self._lb[better[exact]] = cost[exact]
+            self._stale[better[exact]] = False
+
+    def _add_chunk(self, X: np.ndarray, w: np.ndarray, S: np.ndarray | None) -> None:
+        b = len(X)
+        m0 = self._m
+        new = np.arange(m0, m0 + b)
+        self._w[new] = w
+        self._mu[new] = X
+        if S is None:
+            self._S[new] = 0.0
+        else:
+            self._S[new] = S
+        self._ids[new] = np.arange(self._next_id, self._next_id + b)
+        self._next_id += b
+        self._set_mirror(new)
+        self._nn_cost[new] = self._lb[new] = np.inf
+        self._stale[new] = False
+        self._m = m = m0 + b
+        if m >= 2:
+            self._update_neighbours(new, m)
+        while self._m > self.max_points:
+            self._merge_round()
+
+    def _choose_pairs(self) -> np.ndarray:
+        """The cheapest disjoint reciprocal pairs (at most m - max_points).
+
+        Every link's cost is a true pair cost, but a stale point (an orphan of an
+        earlier merge) only knows an upper bound (its provisional partner) and a
+        lower bound (``_lb``) of its cheapest cost. Before committing, stale
+        members of chosen pairs and stale points whose lower bound is below the
+        costliest chosen pair are recomputed (lowest bound first), up to
+        ``refresh_budget`` rows per merge; within that budget the choice is what
+        an exact nearest-neighbour graph would give. Beyond it, a stale link is
+        still a real pair, only possibly not that point's cheapest.
+        """
+        budget = None
+        while True:
+            m = self._m
+            need = m - self.max_points
+            if budget is None:
+                budget = self.refresh_budget * need  # may be inf
+            nn = self._nn[:m]
+            cost = self._nn_cost[:m]
+            stale = self._stale[:m]
+            idx = np.arange(m)
+            cand = np.flatnonzero((nn[nn] == idx) & (idx < nn))
+            if len(cand) == 0:  # float32 ties can leave no reciprocal pair
+                return np.array([int(np.argmin(cost))])
+            chosen = cand[np.argsort(cost[cand], kind="stable")[:need]]
+            if budget < 1:
+                return chosen
+            members = np.concatenate([chosen, nn[chosen]])
+            refresh = np.union1d(members[stale[members]],
+                                 np.flatnonzero(stale & (self._lb[:m] < cost[chosen[-1]])))
+            if len(refresh) == 0:
+                return chosen
+            if len(refresh) > budget:
+                refresh = refresh[np.argsort(self._lb[refresh], kind="stable")[: int(budget)]]
+            budget -= len(refresh)
+            self._update_neighbours(refresh, m)
+
+    def _merge_round(self) -> None:
+        I = self._choose_pairs()
+        m = self._m
+        nn = self._nn[:m]
+        J = nn[I].copy()
+
+        # Chan's pairwise merge of (w, mean, scatter), float64
+        wi, wj = self._w[I], self._w[J]
+        wk = wi + wj
+        diff = self._mu[J] - self._mu[I]
+        self._mu[I] = self._mu[I] + diff * (wj / wk)[:, None]
+        self._S[I] = self._S[I] + self._S[J] + (wi * wj / wk)[:, None, None] * (diff[:, :, None] * diff[:, None, :])
+        self._w[I] = wk
+        self._ids[I] = np.arange(self._next_id, self._next_id + len(I))
+        self._next_id += len(I)
+        self._n_merges += len(I)
+        self._set_mirror(I)
+
+        merged = np.zeros(m, dtype=bool)
+        merged[I] = True
+        merged[J] = True
+        # Orphans lost their partner. By Ward's reducibility their cheapest cost
+        # can only have grown, so the old cost stays a valid lower bound (_lb);
+        # they get a provisional partner below and are recomputed only if chosen
+        # or if that bound comes under the merge threshold.
+        orphans = np.flatnonzero(merged[nn] & ~merged)
+        self._nn_cost[orphans] = np.inf
+        self._stale[orphans] = True
+
+        # remove J by moving the surviving tail points into the holes
+        removed = np.zeros(m, dtype=bool)
+        removed[J] = True
+        m_new = m - len(J)
+        holes = np.sort(J[J < m_new])
+        tail = np.arange(m_new, m)
+        movers = tail[~removed[tail]]
+        if len(movers):
+            for arr in (self._w, self._mu, self._S, self._ids, self._pos, self._sq, self._inv_w,
+                        self._nn, self._nn_cost, self._lb, self._stale):
+                arr[holes] = arr[movers]
+        remap = np.arange(m)
+        remap[movers] = holes
+        self._nn[:m_new] = remap[self._nn[:m_new]]
+        self._m = m_new
+        # exact rows for the merged points; orphans adopt their cheapest merged point
+        self._update_neighbours(remap[I], m_new)
+
+    # ------------------------------------------------------------ changes
+    def pop_changed(self) -> StoreChanges:
+        """Points created and ids removed since the previous call (see StoreChanges)."""
+        ids_now = self._ids[: self._m].copy()
+        fresh = ids_now >= self._watermark
+        removed = np.setdiff1d(self._last_ids, ids_now, assume_unique=True)
+        self._last_ids = ids_now
+        self._watermark = self._next_id
+        return StoreChanges(indices=np.flatnonzero(fresh), ids=ids_now[fresh], removed_ids=removed)
+
+    # ---------------------------------------------------------- snapshot
+    def to_state(self) -> dict:
+        """Everything needed to continue exactly where this store is (plain arrays/scalars)."""
+        m = self._m
+        return {
+            "dim": self.dim, "max_points": self.max_points, "chunk_size": self.chunk_size,
+            "resolution": self.resolution.copy(),
+            "origin": None if self._origin is None else self._origin.copy(),
+            "next_id": self._next_id, "n_merges": self._n_merges, "watermark": self._watermark,
+            "weights": self._w[:m].copy(), "means": self._mu[:m].copy(), "scatters": self._S[:m].copy(),
+            "ids": self._ids[:m].copy(), "nn": self._nn[:m].copy(), "nn_cost": self._nn_cost[:m].copy(),
+            "lb": self._lb[:m].copy(), "stale": self._stale[:m].copy(),
+            "last_ids": self._last_ids.copy(),
+        }
+
+    @classmethod
+    def from_state(cls, state: dict) -> "PointStore":
+        try:
+            store = cls(int(state["dim"]), int(state["max_points"]), resolution=state["resolution"],
+                        chunk_size=int(state["chunk_size"]))
+            arrays = {k: np.asarray(state[k]) for k in _STATE_ARRAYS}
+            m = len(arrays["weights"])
+            d = store.dim
+            shapes = {"weights": (m,), "means": (m, d), "scatters": (m, d, d), "ids": (m,), "nn": (m,),
+                      "nn_cost": (m,), "lb": (m,), "stale": (m,)}
+            for k, shape in shapes.items():
+                if arrays[k].shape != shape:
+                    raise ValueError(f"store state {k!r} has shape {arrays[k].shape}, expected {shape}")
+            if m > store.max_points:
+                raise ValueError("store state holds more points than its cap")
+            if m and (arrays["nn"].min() < 0 or arrays["nn"].max() >= m):
+                raise ValueError("store state has neighbour indices out of range")
+            store._m = m
+            store._w[:m] = arrays["weights"]
+            store._mu[:m] = arrays["means"]
+            store._S[:m] = arrays["scatters"]
+            store._ids[:m] = arrays["ids"]
+            store._nn[:m] = arrays["nn"]
+            store._nn_cost[:m] = arrays["nn_cost"]
+            store._lb[:m] = arrays["lb"]
+            store._stale[:m] = arrays["stale"]
+            store._last_ids = arrays["last_ids"].astype(np.int64)
+            store._next_id = int(state["next_id"])
+            store._n_merges = int(state["n_merges"])
+            store._watermark = int(state["watermark"])
+            if state["origin"] is not None:
+                store._origin = np.asarray(state["origin"], dtype=np.float64).reshape(d)
+            if m:
+                if store._origin is None:
+                    raise ValueError("store state has points but no origin")
+                store._set_mirror(np.arange(m))
+        except (KeyError, TypeError) as exc:
+            raise ValueError(f"invalid PointStore state: {exc!r}") from exc
+        return store
