@@ -1,0 +1,615 @@
+"""The context map: where in state space each action has one consistent outcome.
+
+Per action ``a``, every transition becomes one point
+``z = [phi(s), s' - s, onehot(s'_categorical), r, done]`` (``phi``: the state's
+features, see ``StateSpace``) in a bounded ``PointStore``; ``refit()`` decomposes
+each action's stored points with PCD. A PCD collection is a *context* of that
+action: a region of state space where the action's outcome is consistent.
+
+- ``lookup(states)``: the context of a state for action ``a`` is the collection
+  whose s-marginal (the mixture of its pieces' Gaussians restricted to phi(s),
+  each piece weighted by its share) codes phi(s) in the fewest bits; the
+  *margin* is how many more bits the runner-up collection needs (0 on a
+  boundary, large deep inside a context, ``inf`` where the action has a single
+  context). The *signature* of a state is the tuple of its contexts over all
+  actions, given a small integer id.
+- ``outcomes(a, c)``: exact pooled statistics of the stored points PCD put in
+  context ``c`` (weights, means and scatters, so merges lose nothing): count,
+  mean reward, done rate, a linear model of s' - s given phi(s), and which
+  signatures follow (from each stored point's mean next state; stored points are
+  tight in z, which includes s' - s, so their members share a next state closely).
+
+Context ids are 0..n_contexts(a)-1 for the current ``version``; ``version`` grows
+whenever ``refit()`` changes the contexts, and signature ids are renumbered then
+(a planner re-keys on a version change).
+
+``add()`` only validates, encodes and appends to a per-action buffer; the buffer
+is compressed into the store in chunks, and PCD runs in ``refit()`` (every
+``refit_every`` transitions, or when called).
+"""
+from __future__ import annotations
+
+import hashlib
+import struct
+from dataclasses import dataclass
+
+import msgpack
+import numpy as np
+
+from .spaces import StateSpace
+from .store import PointStore
+
+__all__ = ["ContextMap", "LookupResult", "SNAPSHOT_FORMAT_VERSION"]
+
+SNAPSHOT_MAGIC = b"CLSMAPv\x00"
+SNAPSHOT_FORMAT_VERSION = 1
+_HEADER = struct.Struct("<8sIQ")  # magic, format version, payload length
+_DIGEST_BYTES = 32  # sha256 of the payload
+_NDARRAY_EXT = 1
+_LN2 = np.log(2.0)
+
+
+@dataclass(frozen=True)
+class LookupResult:
+    """``contexts`` (n, A) int, ``margins`` (n, A) bits, ``signatures`` (n,) int,
+    ``signature_tuples``: {signature id: tuple of contexts} for the signatures present."""
+
+    contexts: np.ndarray
+    margins: np.ndarray
+    signatures: np.ndarray
+    signature_tuples: dict
+
+
+def _pack_default(obj):
+    if isinstance(obj, np.ndarray):
+        arr = np.ascontiguousarray(obj)
+        if arr.dtype.kind not in "biuf":
+            raise TypeError(f"cannot snapshot arrays of dtype {arr.dtype}")
+        header = msgpack.packb([arr.dtype.str, list(arr.shape)])
+        return msgpack.ExtType(_NDARRAY_EXT, header + arr.tobytes())
+    if isinstance(obj, np.generic):
+        return obj.item()
+    raise TypeError(f"cannot snapshot {type(obj).__name__}")
+
+
+def _unpack_ext(code, data):
+    if code != _NDARRAY_EXT:
+        raise ValueError(f"unknown extension type {code} in snapshot")
+    unpacker = msgpack.Unpacker(raw=False)
+    unpacker.feed(data)
+    dtype_str, shape = unpacker.unpack()
+    offset = unpacker.tell()
+    dtype = np.dtype(dtype_str)
+    if dtype.kind not in "biuf":
+        raise ValueError(f"snapshot array of dtype {dtype} is not allowed")
+    count = int(np.prod(shape)) if shape else 1
+    body = data[offset:]
+    if len(body) != count * dtype.itemsize:
+        raise ValueError("snapshot array has the wrong number of bytes")
+    return np.frombuffer(body, dtype=dtype).reshape(shape).copy()
+
+
+class _ActionModel:
+    """The fitted contexts of one action, in the arrays lookup and outcomes need."""
+
+    def __init__(self, n_contexts, piece_collection, piece_log_weight, piece_mean, piece_chol_inv,
+                 piece_log_norm, point_ids, point_context, ctx_weight, ctx_n_points, ctx_mean, ctx_scatter,
+                 next_context, next_signature, next_weight):
+        self.n_contexts = int(n_contexts)
+        self.piece_collection = piece_collection      # (K,) context of each piece (sorted)
+        self.piece_log_weight = piece_log_weight      # (K,) ln(w_k / W)
+        self.piece_mean = piece_mean                  # (K, F) s-marginal means
+        self.piece_chol_inv = piece_chol_inv          # (K, F, F) inverse Cholesky of s-marginal covariances
+        self.piece_log_norm = piece_log_norm          # (K,) -0.5 ln det(2 pi Sigma)
+        self.point_ids = point_ids                    # (m,) ids of the stored points at fit time
+        self.point_context = point_context            # (m,) their context
+        self.ctx_weight = ctx_weight                  # (C,)
+        self.ctx_n_points = ctx_n_points              # (C,)
+        self.ctx_mean = ctx_mean                      # (C, dz) pooled mean of z
+        self.ctx_scatter = ctx_scatter                # (C, dz, dz) pooled scatter of z
+        self.next_context = next_context              # (P,) context of each (context, next signature) pair
+        self.next_signature = next_signature          # (P,)
+        self.next_weight = next_weight                # (P,)
+
+    _FIELDS = ("n_contexts", "piece_collection", "piece_log_weight", "piece_mean", "piece_chol_inv",
+               "piece_log_norm", "point_ids", "point_context", "ctx_weight", "ctx_n_points", "ctx_mean",
+               "ctx_scatter", "next_context", "next_signature", "next_weight")
+
+    def to_state(self) -> dict:
+        return {k: getattr(self, k) for k in self._FIELDS}
+
+    @classmethod
+    def from_state(cls, state: dict) -> "_ActionModel":
+        return cls(**{k: state[k] for k in cls._FIELDS})
+
+
+class ContextMap:
+    """Contexts of each action of a declared ``StateSpace``, learned from transitions.
+
+    Parameters
+    ----------
+    space : StateSpace
+    max_points_per_action : int
+        Cap of each action's PointStore (memory is flat once reached).
+    refit_every : int or None
+        Re-decompose after this many added transitions (``None``: only on ``refit()``).
+    reward_resolution : float
+        eps of the reward and done coordinates of z.
+    seed : int
+        Kept for reproducible decomposers; PCD itself is deterministic.
+    decomposer : callable or None
+        ``decomposer(epsilon) -> estimator`` with PCD's fit/piece API;
+        default ``PCD(epsilon=epsilon)``.
+    flush_size : int or None
+        Buffered transitions per action before compressing into the store
+        (default ``min(1024, max_points_per_action)``).
+    """
+
+    def __init__(self, space: StateSpace, max_points_per_action: int = 2048, refit_every: int | None = 20000,
+                 reward_resolution: float = 0.1, seed: int = 0, decomposer=None, flush_size: int | None = None):
+        if not isinstance(space, StateSpace):
+            raise ValueError(f"space must be a StateSpace, got {type(space).__name__}")
+        if int(max_points_per_action) != max_points_per_action or max_points_per_action < 2:
+            raise ValueError(f"max_points_per_action must be an integer >= 2, got {max_points_per_action!r}")
+        if refit_every is not None and (int(refit_every) != refit_every or refit_every < 1):
+            raise ValueError(f"refit_every must be a positive integer or None, got {refit_every!r}")
+        if not np.isfinite(reward_resolution) or reward_resolution <= 0:
+            raise ValueError(f"reward_resolution must be finite and > 0, got {reward_resolution!r}")
+        self.space = space
+        self.max_points_per_action = int(max_points_per_action)
+        self.refit_every = None if refit_every is None else int(refit_every)
+        self.reward_resolution = float(reward_resolution)
+        self.seed = int(seed)
+        self.decomposer = decomposer
+        self.flush_size = int(flush_size) if flush_size is not None else min(1024, self.max_points_per_action)
+        if self.flush_size < 1:
+            raise ValueError(f"flush_size must be >= 1, got {flush_size!r}")
+
+        F = space.n_features
+        n_change = len(space.change_dims)
+        cat = space.categorical_dims
+        n_cat_feat = sum(space.dims[i].n_categories for i in cat)
+        self._n_features = F
+        self._n_change = n_change
+        self._dz = F + n_change + n_cat_feat + 2
+        res = space.feature_resolution
+        self.z_resolution = np.concatenate([
+            res,
+            np.array([space.dims[i].resolution for i in space.change_dims]),
+            np.concatenate([np.full(space.dims[i].n_categories, space.dims[i].resolution) for i in cat])
+            if len(cat) else np.zeros(0),
+            [self.reward_resolution, self.reward_resolution],
+        ])
+        A = space.n_actions
+        self._stores = [PointStore(self._dz, self.max_points_per_action, resolution=self.z_resolution)
+                        for _ in range(A)]
+        self._pending = [np.empty((self.flush_size, self._dz)) for _ in range(A)]
+        self._n_pending = np.zeros(A, dtype=np.int64)
+        self._models: list[_ActionModel | None] = [None] * A
+        self._dirty = np.zeros(A, dtype=bool)  # stored points changed since the action's last fit
+        self.version = 0
+        self.n_transitions = 0
+        self._since_refit = 0
+        self._signatures: dict[tuple, int] = {}
+        self._build_lookup_tables()
+
+    # ------------------------------------------------------------ encoding
+    def _encode(self, states, next_states, rewards, done) -> np.ndarray:
+        sp = self.space
+        parts = [sp.features(states), sp.changes(states, next_states)]
+        for i in sp.categorical_dims:
+            n_cat = sp.dims[i].n_categories
+            block = np.zeros((len(states), n_cat))
+            block[np.arange(len(states)), next_states[:, i].astype(np.int64)] = 1.0
+            parts.append(block)
+        parts.append(rewards[:, None])
+        parts.append(done[:, None].astype(np.float64))
+        return np.concatenate(parts, axis=1)
+
+    def _next_states_of(self, z: np.ndarray) -> np.ndarray:
+        """Representative next state of z rows (e.g. stored point means)."""
+        sp = self.space
+        F, C = self._n_features, self._n_change
+        s = sp.states_from_features(z[:, :F])
+        nxt = s.copy()
+        idx = sp.change_dims
+        nxt[:, idx] = s[:, idx] + z[:, F:F + C]
+        for k, i in enumerate(idx):
+            if sp.dims[i].kind == "circular":
+                nxt[:, i] = np.pi - np.mod(np.pi - nxt[:, i], 2 * np.pi)
+        j = F + C
+        for i in sp.categorical_dims:
+            n_cat = sp.dims[i].n_categories
+            nxt[:, i] = np.argmax(z[:, j:j + n_cat], axis=1)
+            j += n_cat
+        return nxt
+
+    # ----------------------------------------------------------------- add
+    def add(self, states, actions, next_states, rewards, done) -> int:
+        """Add a batch of transitions; returns how many. Validates everything
+        first: on a ValueError the map is unchanged."""
+        sp = self.space
+        states = sp.validate_states(states, "states")
+        n = states.shape[0]
+        next_states = sp.validate_states(next_states, "next_states")
+        if next_states.shape[0] != n:
+            raise ValueError(f"next_states has {next_states.shape[0]} rows, states has {n}")
+        actions = sp.action_index(actions)
+        if actions.shape != (n,):
+            raise ValueError(f"actions must have shape ({n},), got {actions.shape}")
+        try:
+            rewards = np.asarray(rewards, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"rewards must be numeric: {exc}") from exc
+        if rewards.shape != (n,):
+            raise ValueError(f"rewards must have shape ({n},), got {rewards.shape}")
+        if not np.all(np.isfinite(rewards)):
+            raise ValueError(f"rewards has a non-finite value at index {int(np.argmax(~np.isfinite(rewards)))}")
+        done_arr = np.asarray(done)
+        if done_arr.shape != (n,):
+            raise ValueError(f"done must have shape ({n},), got {done_arr.shape}")
+        if done_arr.dtype != np.bool_:
+            if done_arr.dtype.kind not in "iuf" or not np.all(np.isin(done_arr, (0, 1))):
+                raise ValueError("done must be booleans (or 0/1)")
+            done_arr = done_arr.astype(bool)
+        if n == 0:
+            return 0
+
+        z = self._encode(states, next_states, rewards, done_arr)
+        if self.space.n_actions == 1:
+            groups = [(0, z)]
+        else:
+            order = np.argsort(actions, kind="stable")
+            bounds = np.searchsorted(actions[order], np.arange(self.space.n_actions + 1))
+            groups = [(a, z[order[bounds[a]:bounds[a + 1]]]) for a in range(self.space.n_actions)
+                      if bounds[a + 1] > bounds[a]]
+        for a, za in groups:
+            self._append(a, za)
+        self.n_transitions += n
+        self._since_refit += n
+        if self.refit_every is not None and self._since_refit >= self.refit_every:
+            self.refit()
+        return n
+
+    def _append(self, a: int, za: np.ndarray) -> None:
+        buf = self._pending[a]
+        start = 0
+        while start < len(za):
+            k = int(self._n_pending[a])
+            take = min(len(za) - start, self.flush_size - k)
+            buf[k:k + take] = za[start:start + take]
+            self._n_pending[a] = k + take
+            start += take
+            if self._n_pending[a] == self.flush_size:
+                self._flush(a)
+
+    def _flush(self, a: int) -> None:
+        k = int(self._n_pending[a])
+        if k:
+            self._stores[a].add(self._pending[a][:k])
+            self._n_pending[a] = 0
+            self._dirty[a] = True
+
+    # --------------------------------------------------------------- refit
+    def _make_decomposer(self):
+        if self.decomposer is not None:
+            return self.decomposer(self.z_resolution.copy())
+        from .pcd import PCD
+        return PCD(epsilon=self.z_resolution.copy())
+
+    def refit(self) -> bool:
+        """Flush buffers and re-decompose every action whose points changed.
+        Returns whether the contexts changed (then ``version`` was bumped)."""
+        for a in range(self.space.n_actions):
+            self._flush(a)
+        self._since_refit = 0
+        todo = [a for a in range(self.space.n_actions) if self._dirty[a]]
+        if not todo:
+            return False
+        fitted = {}
+        for a in todo:
+            fitted[a] = self._fit_action(a)
+        # commit only after every fit succeeded
+        for a in todo:
+            self._models[a] = fitted[a]
+            self._dirty[a] = False
+            self._stores[a].pop_changed()
+        self.version += 1
+        self._signatures = {}
+        self._build_lookup_tables()
+        self._compute_next_signatures()
+        return True
+
+    def _fit_action(self, a: int) -> _ActionModel:
+        store = self._stores[a]
+        Z = np.array(store.means_)
+        w = np.array(store.weights_)
+        S = np.array(store.scatters_)
+        m = len(w)
+        if m >= 2:
+            est = self._make_decomposer()
+            est.fit(Z, sample_weight=w, point_scatter=S)
+            piece_w = np.asarray(est.piece_weights_, dtype=np.float64)
+            piece_mu = np.asarray(est.piece_means_, dtype=np.float64)
+            piece_cov = np.asarray(est.piece_covariances_, dtype=np.float64)
+            piece_coll = np.asarray(est.piece_collection_, dtype=np.int64)
+            labels = np.asarray(est.labels_, dtype=np.int64)
+            n_ctx = int(est.n_clusters_)
+        else:  # one point: one context, one piece
+            piece_w = w.copy()
+            piece_mu = Z.copy()
+            piece_cov = (S / w[:, None, None]).copy()
+            piece_coll = np.zeros(1, dtype=np.int64)
+            labels = np.zeros(m, dtype=np.int64)
+            n_ctx = 1
+
+        # s-marginal of each piece, floored at eps^2/12 (a value known to +-eps/2)
+        F = self._n_features
+        eps_s = self.z_resolution[:F]
+        cov_s = piece_cov[:, :F, :F] + np.diag(eps_s ** 2 / 12.0)
+        chol = np.linalg.cholesky(cov_s)
+        chol_inv = np.linalg.inv(chol)
+        log_det = 2.0 * np.log(np.diagonal(chol, axis1=1, axis2=2)).sum(axis=1)
+        log_norm = -0.5 * (log_det + F * np.log(2 * np.pi))
+        order = np.argsort(piece_coll, kind="stable")
+
+        # exact pooled statistics of each context from its stored points
+        dz = self._dz
+        ctx_w = np.bincount(labels, weights=w, minlength=n_ctx)
+        ctx_n = np.bincount(labels, minlength=n_ctx).astype(np.int64)
+        ctx_mean = np.zeros((n_ctx, dz))
+        np.add.at(ctx_mean, labels, Z * w[:, None])
+        ctx_mean /= np.maximum(ctx_w, 1e-300)[:, None]
+        dev = Z - ctx_mean[labels]
+        ctx_scatter = np.zeros((n_ctx, dz, dz))
+        np.add.at(ctx_scatter, labels, S + w[:, None, None] * (dev[:, :, None] * dev[:, None, :]))
+        return _ActionModel(
+            n_contexts=n_ctx, piece_collection=piece_coll[order],
+            piece_log_weight=np.log(piece_w[order] / piece_w.sum()), piece_mean=piece_mu[order][:, :F].copy(),
+            piece_chol_inv=chol_inv[order], piece_log_norm=log_norm[order],
+            point_ids=np.array(store.ids_), point_context=labels, ctx_weight=ctx_w, ctx_n_points=ctx_n,
+            ctx_mean=ctx_mean, ctx_scatter=ctx_scatter, next_context=np.zeros(0, dtype=np.int64),
+            next_signature=np.zeros(0, dtype=np.int64), next_weight=np.zeros(0))
+
+    def _compute_next_signatures(self) -> None:
+        """Which signature follows each context, from the stored points' mean next states."""
+        for a, model in enumerate(self._models):
+            if model is None:
+                continue
+            store = self._stores[a]
+            nxt = self._next_states_of(np.array(store.means_))
+            sig = self._lookup_validated(nxt).signatures
+            n_sig = max(len(self._signatures), 1)
+            key = model.point_context * n_sig + sig
+            uniq, inv = np.unique(key, return_inverse=True)
+            model.next_context = uniq // n_sig
+            model.next_signature = uniq % n_sig
+            model.next_weight = np.bincount(inv, weights=np.array(store.weights_), minlength=len(uniq))
+
+    # -------------------------------------------------------------- lookup
+    def _build_lookup_tables(self) -> None:
+        """Stack every action's pieces so lookup is one batched pass."""
+        A = self.space.n_actions
+        means, chols, consts, segs, coll_action = [], [], [], [], []
+        self._ctx_offset = np.zeros(A + 1, dtype=np.int64)
+        self._fitted_actions = []
+        k = 0
+        c_total = 0
+        for a in range(A):
+            model = self._models[a]
+            n_ctx = 1 if model is None else model.n_contexts
+            self._ctx_offset[a + 1] = self._ctx_offset[a] + n_ctx
+            if model is None:
+                continue
+            self._fitted_actions.append(a)
+            means.append(model.piece_mean)
+            chols.append(model.piece_chol_inv)
+            consts.append(model.piece_log_weight + model.piece_log_norm)
+            # start of each collection's run of pieces (pieces are sorted by collection)
+            starts = np.searchsorted(model.piece_collection, np.arange(model.n_contexts))
+            segs.append(starts + k)
+            coll_action.append((a, c_total, c_total + model.n_contexts))
+            k += len(model.piece_collection)
+            c_total += model.n_contexts
+        F = self._n_features
+        self._lk_mean = np.concatenate(means) if means else np.zeros((0, F))
+        self._lk_chol = np.concatenate(chols) if chols else np.zeros((0, F, F))
+        self._lk_const = np.concatenate(consts) if consts else np.zeros(0)
+        self._lk_seg = np.concatenate(segs) if segs else np.zeros(0, dtype=np.int64)
+        self._lk_actions = coll_action
+
+    def lookup(self, states) -> LookupResult:
+        """Context, margin (bits) and signature of each state (n, n_dims)."""
+        states = self.space.validate_states(states, "states")
+        return self._lookup_validated(states)
+
+    def _lookup_validated(self, states: np.ndarray) -> LookupResult:
+        n = states.shape[0]
+        A = self.space.n_actions
+        contexts = np.zeros((n, A), dtype=np.int64)
+        margins = np.full((n, A), np.inf)
+        if len(self._lk_const) and n:
+            phi = self.space.features(states)
+            diff = phi[None, :, :] - self._lk_mean[:, None, :]            # (K, n, F)
+            y = np.matmul(diff, self._lk_chol.transpose(0, 2, 1))         # (K, n, F)
+            log_p = self._lk_const[:, None] - 0.5 * np.einsum("knf,knf->kn", y, y)  # (K, n) nats
+            coll = np.logaddexp.reduceat(log_p, self._lk_seg, axis=0)     # (C, n)
+            for a, c0, c1 in self._lk_actions:
+                block = coll[c0:c1]
+                if c1 - c0 == 1:
+                    continue
+                best = np.argmax(block, axis=0)
+                top = block[best, np.arange(n)]
+                rest = block.copy()
+                rest[best, np.arange(n)] = -np.inf
+                contexts[:, a] = best
+                margins[:, a] = (top - rest.max(axis=0)) / _LN2
+        sigs, tuples = self._signature_ids(contexts)
+        return LookupResult(contexts=contexts, margins=margins, signatures=sigs, signature_tuples=tuples)
+
+    def _signature_ids(self, contexts: np.ndarray):
+        n, A = contexts.shape
+        if n == 0:
+            return np.zeros(0, dtype=np.int64), {}
+        radix = np.diff(self._ctx_offset)
+        if float(np.prod(radix.astype(np.float64))) < 2 ** 62:
+            mult = np.concatenate([[1], np.cumprod(radix[:-1])]).astype(np.int64)
+            keys = contexts @ mult
+            uniq, first, inv = np.unique(keys, return_index=True, return_inverse=True)
+            rows = contexts[first]
+        else:
+            rows, inv = np.unique(contexts, axis=0, return_inverse=True)
+        ids = np.empty(len(rows), dtype=np.int64)
+        tuples = {}
+        for r, row in enumerate(rows):
+            t = tuple(int(c) for c in row)
+            sid = self._signatures.get(t)
+            if sid is None:
+                sid = self._signatures[t] = len(self._signatures)
+            ids[r] = sid
+            tuples[sid] = t
+        return ids[inv.reshape(-1)], tuples
+
+    def signature_table(self) -> np.ndarray:
+        """(n_signatures, A): the tuple of contexts of every signature id so far."""
+        table = np.zeros((len(self._signatures), self.space.n_actions), dtype=np.int64)
+        for t, sid in self._signatures.items():
+            table[sid] = t
+        return table
+
+    # ------------------------------------------------------------ outcomes
+    def n_contexts(self, action=None) -> int:
+        """Contexts of one action (id or name), or of all actions together."""
+        counts = np.diff(self._ctx_offset)
+        if action is None:
+            return int(counts.sum())
+        return int(counts[self._action_id(action)])
+
+    def _action_id(self, action) -> int:
+        return int(self.space.action_index(np.array([action]))[0])
+
+    def outcomes(self, action, context: int) -> dict:
+        """What is known of ``action`` in ``context``: count (weight of transitions),
+        n_points (stored points), mean_reward, done_rate, next_signatures
+        {signature id: weight}, mean_state, mean_change, and the linear model
+        ``s' - s ~ coef @ phi(s) + intercept`` (coef (n_change, n_features)) with its
+        residual covariance."""
+        a = self._action_id(action)
+        n_ctx = self.n_contexts(a)
+        if int(context) != context or not 0 <= context < n_ctx:
+            raise ValueError(f"action {self.space.actions[a]!r} has contexts 0..{n_ctx - 1}, got {context!r}")
+        model = self._models[a]
+        F, C = self._n_features, self._n_change
+        if model is None:
+            return {"count": 0.0, "n_points": 0, "mean_reward": float("nan"), "done_rate": float("nan"),
+                    "next_signatures": {}, "mean_state": None, "mean_change": None, "model": None}
+        c = int(context)
+        W = float(model.ctx_weight[c])
+        mean = model.ctx_mean[c]
+        cov = model.ctx_scatter[c] / max(W, 1e-300) + np.diag(self.z_resolution ** 2 / 12.0)
+        s_idx = slice(0, F)
+        d_idx = slice(F, F + C)
+        css = cov[s_idx, s_idx]
+        cds = cov[d_idx, s_idx]
+        coef = np.linalg.solve(css, cds.T).T
+        intercept = mean[d_idx] - coef @ mean[s_idx]
+        resid = cov[d_idx, d_idx] - coef @ cds.T
+        sel = model.next_context == c
+        nxt = {int(s): float(wt) for s, wt in zip(model.next_signature[sel], model.next_weight[sel])}
+        return {
+            "count": W, "n_points": int(model.ctx_n_points[c]),
+            "mean_reward": float(mean[-2]), "done_rate": float(mean[-1]),
+            "next_signatures": nxt,
+            "mean_state": self.space.states_from_features(mean[None, :F])[0],
+            "mean_change": mean[d_idx].copy(),
+            "model": {"coef": coef, "intercept": intercept, "residual_cov": resid},
+        }
+
+    def stats(self) -> dict:
+        A = self.space.n_actions
+        mem = sum(s.nbytes for s in self._stores) + sum(p.nbytes for p in self._pending)
+        for model in self._models:
+            if model is not None:
+                mem += sum(v.nbytes for v in model.to_state().values() if isinstance(v, np.ndarray))
+        return {
+            "version": self.version,
+            "transitions": self.n_transitions,
+            "points_stored": [s.n_points for s in self._stores],
+            "points_pending": self._n_pending.tolist(),
+            "weights": [s.total_weight() + float(self._n_pending[a]) for a, s in enumerate(self._stores)],
+            "contexts": [self.n_contexts(a) for a in range(A)],
+            "signatures": len(self._signatures),
+            "memory_bytes": int(mem),
+        }
+
+    # ------------------------------------------------------------ snapshot
+    def snapshot(self) -> bytes:
+        """Bytes that ``ContextMap.restore`` turns back into an identical map
+        (magic, format version, msgpack payload, sha256 checksum)."""
+        if self.decomposer is not None:
+            decomposer = "custom"
+        else:
+            decomposer = "pcd"
+        payload = {
+            "space": self.space.to_dict(),
+            "params": {"max_points_per_action": self.max_points_per_action, "refit_every": self.refit_every,
+                       "reward_resolution": self.reward_resolution, "seed": self.seed,
+                       "flush_size": self.flush_size, "decomposer": decomposer},
+            "version": self.version, "n_transitions": self.n_transitions, "since_refit": self._since_refit,
+            "stores": [s.to_state() for s in self._stores],
+            "pending": [self._pending[a][: int(self._n_pending[a])] for a in range(self.space.n_actions)],
+            "dirty": self._dirty,
+            "models": [None if m is None else m.to_state() for m in self._models],
+            "signatures": self.signature_table(),
+        }
+        body = msgpack.packb(payload, default=_pack_default, use_bin_type=True)
+        return _HEADER.pack(SNAPSHOT_MAGIC, SNAPSHOT_FORMAT_VERSION, len(body)) + body + hashlib.sha256(body).digest()
+
+    @classmethod
+    def restore(cls, data: bytes, decomposer=None) -> "ContextMap":
+        """Rebuild a map from ``snapshot()`` bytes; ValueError if they are foreign or corrupt.
+        A map built with a custom decomposer needs it passed again."""
+        if not isinstance(data, (bytes, bytearray, memoryview)):
+            raise ValueError(f"snapshot must be bytes, got {type(data).__name__}")
+        data = bytes(data)
+        if len(data) < _HEADER.size + _DIGEST_BYTES:
+            raise ValueError("not a ContextMap snapshot (too short)")
+        magic, fmt, length = _HEADER.unpack_from(data)
+        if magic != SNAPSHOT_MAGIC:
+            raise ValueError("not a ContextMap snapshot (bad magic bytes)")
+        if fmt != SNAPSHOT_FORMAT_VERSION:
+            raise ValueError(f"ContextMap snapshot format {fmt} is not supported (this code reads {SNAPSHOT_FORMAT_VERSION})")
+        if len(data) != _HEADER.size + length + _DIGEST_BYTES:
+            raise ValueError("corrupt ContextMap snapshot (length mismatch)")
+        body = data[_HEADER.size:_HEADER.size + length]
+        if hashlib.sha256(body).digest() != data[_HEADER.size + length:]:
+            raise ValueError("corrupt ContextMap snapshot (checksum mismatch)")
+        try:
+            p = msgpack.unpackb(body, ext_hook=_unpack_ext, raw=False, strict_map_key=True)
+            space = StateSpace.from_dict(p["space"])
+            params = p["params"]
+            if params["decomposer"] == "custom" and decomposer is None:
+                raise ValueError("this snapshot was made with a custom decomposer; pass it to restore()")
+            cm = cls(space, max_points_per_action=params["max_points_per_action"],
+                     refit_every=params["refit_every"], reward_resolution=params["reward_resolution"],
+                     seed=params["seed"], decomposer=decomposer, flush_size=params["flush_size"])
+            A = space.n_actions
+            if len(p["stores"]) != A or len(p["pending"]) != A or len(p["models"]) != A:
+                raise ValueError("snapshot does not hold one store per action")
+            cm.version = int(p["version"])
+            cm.n_transitions = int(p["n_transitions"])
+            cm._since_refit = int(p["since_refit"])
+            cm._stores = [PointStore.from_state(s) for s in p["stores"]]
+            for a, pend in enumerate(p["pending"]):
+                pend = np.asarray(pend, dtype=np.float64).reshape(-1, cm._dz)
+                cm._pending[a][: len(pend)] = pend
+                cm._n_pending[a] = len(pend)
+            cm._dirty = np.asarray(p["dirty"], dtype=bool).reshape(A)
+            cm._models = [None if m is None else _ActionModel.from_state(m) for m in p["models"]]
+            cm._signatures = {tuple(int(c) for c in row): i for i, row in enumerate(p["signatures"])}
+            cm._build_lookup_tables()
+        except ValueError:
+            raise
+        except Exception as exc:  # malformed payload behind a valid checksum (foreign writer)
+            raise ValueError(f"corrupt ContextMap snapshot: {exc!r}") from exc
+        return cm
