@@ -329,6 +329,7 @@ class PCD:
         piece_of, pieces = self._reassign(Z, w, Sz, N, m_min, piece_of, neighbors, history)
         piece_of, pieces = self._repair(Z, w, Sz, N, piece_of, pieces, neighbors, history)
         if self.link and len(pieces) > 1:
+            piece_of, pieces = self._dissolve_light(Z, w, Sz, N, piece_of, pieces, neighbors, history)
             collection_of_piece = self._link(Z, w, N, piece_of, pieces, neighbors, distances, m_min, history)
         else:
             collection_of_piece = np.arange(len(pieces))
@@ -419,7 +420,12 @@ class PCD:
                 nd.best_dl = nd.leaf_dl
             else:
                 split_dl = nd.children[0].best_dl + nd.children[1].best_dl
-                nd.keep_split = split_dl < nd.leaf_dl
+                # A split is also kept where the two children, as a mixture, code
+                # the node's points shorter than one Gaussian: overlapping
+                # Gaussians (or a uniform-looking region) are not one Gaussian
+                # even where no hard cut pays its membership bits (pcd.md §4).
+                soft = self._soft_prune and self._soft_split_gain(nd, Z, w, S, N) > 0
+                nd.keep_split = split_dl < nd.leaf_dl or soft
                 nd.best_dl = min(split_dl, nd.leaf_dl)
         piece_of = np.full(n, -1, dtype=np.int64)
         count = 0
@@ -442,6 +448,43 @@ class PCD:
                 count += 1
         self.chop_tree_size_ = len(nodes)
         return piece_of
+
+    def _as_piece(self, nd):
+        return Piece(nd.W, nd.mean, nd.cov, nd.family, nd.parent_basis)
+
+    @staticmethod
+    def _kept_leaves(nd, limit):
+        """Leaves of the subtree as pruned so far (None past ``limit`` leaves)."""
+        out, stack = [], [nd]
+        while stack:
+            x = stack.pop()
+            if x.children is not None and (x is nd or x.keep_split):
+                stack.extend(x.children)
+            else:
+                out.append(x)
+                if len(out) > limit:
+                    return None
+        return out
+
+    def _soft_split_gain(self, nd, Z, w, S, N, limit=64):
+        """Bits saved by coding a node's points with the leaves below it as a mixture
+        (its two children alone when the subtree has more than ``limit`` leaves)."""
+        idx = nd.idx
+        Zs, ws = Z[idx], w[idx]
+        Ss = None if S is None else S[idx]
+        leaves = self._kept_leaves(nd, limit) or list(nd.children)
+        d = Z.shape[1]
+        one = float((ws * self._codes(Zs, ws, Ss, self._as_piece(nd), N)).sum()
+                    + model_dl(nd.W, N, d, nd.family))
+        return one - self._mixture_dl(Zs, ws, Ss, [self._as_piece(x) for x in leaves], N)
+
+    def _mixture_dl(self, Zs, ws, Ss, parts, N):
+        """DL of points coded by a mixture of pieces (soft membership), plus the pieces' models."""
+        d = Zs.shape[1]
+        codes = np.stack([self._codes(Zs, ws, Ss, p, N) for p in parts], axis=1)
+        lo = codes.min(axis=1)
+        soft = lo - np.log2(np.exp2(lo[:, None] - codes).sum(axis=1))
+        return float((ws * soft).sum() + sum(float(model_dl(p.weight, N, d, p.family)) for p in parts))
 
     # ---------------------------------------------------------------- kNN graph
     def _knn(self, Z, w):
@@ -557,33 +600,48 @@ class PCD:
     def _repair(self, Z, w, S, N, piece_of, pieces, neighbors, history):
         pairs, _ = self._adjacent_pairs(piece_of, neighbors)
         alive = [p is not None for p in pieces]
-        cost = [self._piece_cost(p, N) if p is not None else 0.0 for p in pieces]
+        members = {p: np.flatnonzero(piece_of == p) for p in range(len(pieces))}
+        version = [0] * len(pieces)
         adj: dict[int, set] = {i: set() for i in range(len(pieces))}
         for i, j in pairs:
             adj[int(i)].add(int(j))
             adj[int(j)].add(int(i))
         heap = []
+        d = Z.shape[1]
+
+        def delta_of(i, j):
+            """Bits saved by one Gaussian for the union over the pair as a mixture."""
+            u = self._union(pieces[i], pieces[j], N)
+            idx = np.concatenate([members[i], members[j]])
+            Zs, ws = Z[idx], w[idx]
+            Ss = None if S is None else S[idx]
+            one = float((ws * self._codes(Zs, ws, Ss, u, N)).sum() + model_dl(u.weight, N, d, u.family))
+            if self._soft_repair:
+                two = self._mixture_dl(Zs, ws, Ss, [pieces[i], pieces[j]], N)
+            else:
+                two = sum(float((w[members[p]] * self._codes(Z[members[p]], w[members[p]],
+                                                             None if S is None else S[members[p]],
+                                                             pieces[p], N)).sum()
+                                + model_dl(pieces[p].weight, N, d, pieces[p].family)) for p in (i, j))
+            return one - two, u
 
         def push(i, j):
-            u = self._union(pieces[i], pieces[j], N)
-            delta = self._piece_cost(u, N) - cost[i] - cost[j]
+            delta, _ = delta_of(i, j)
             if delta < 0:
-                heapq.heappush(heap, (delta, i, j))
+                heapq.heappush(heap, (delta, i, j, version[i], version[j]))
 
         for i, j in pairs:
             push(int(i), int(j))
         parent = list(range(len(pieces)))
-        merges = 0
         while heap:
-            delta, i, j = heapq.heappop(heap)
-            if not (alive[i] and alive[j]):
-                continue
-            u = self._union(pieces[i], pieces[j], N)
-            new_delta = self._piece_cost(u, N) - cost[i] - cost[j]
-            if abs(new_delta - delta) > 1e-9 * max(1.0, abs(delta)):
+            delta, i, j, vi, vj = heapq.heappop(heap)
+            if not (alive[i] and alive[j]) or vi != version[i] or vj != version[j]:
                 continue  # stale entry
+            _, u = delta_of(i, j)
             # i absorbs j
-            pieces[i], cost[i] = u, self._piece_cost(u, N)
+            pieces[i] = u
+            members[i] = np.concatenate([members[i], members[j]])
+            version[i] += 1
             alive[j], pieces[j] = False, None
             parent[j] = i
             adj[i] |= adj[j]
@@ -593,7 +651,6 @@ class PCD:
                 if k != i:
                     adj[k].add(i)
             adj[j] = set()
-            merges += 1
             history.append(Step("repair", {"a": i, "b": j, "dl_delta": float(delta)}))
             for k in adj[i]:
                 if alive[k]:
@@ -609,6 +666,37 @@ class PCD:
         piece_of = self._relabel(roots[piece_of])
         pieces = self._fit_pieces(Z, w, S, N, piece_of, None, tuple(self.families))
         return piece_of, pieces
+
+    def _dissolve_light(self, Z, w, S, N, piece_of, pieces, neighbors, history):
+        """Hand the points of pieces much lighter than the typical piece to the
+        neighbouring piece that codes them shortest.
+
+        Such pieces sit where two collections overlap or straggle; kept, they
+        would bridge distinct collections in the link hierarchy.
+        """
+        weights = np.array([p.weight for p in pieces])
+        light = weights < self._light_fraction * np.median(weights)
+        if not light.any() or light.all():
+            return piece_of, pieces
+        rows = np.flatnonzero(light[piece_of])
+        cand = piece_of[neighbors[rows]]
+        best = np.full(len(rows), np.inf)
+        new = piece_of[rows].copy()
+        for p in np.unique(cand):
+            if light[p]:
+                continue
+            sub = np.flatnonzero((cand == p).any(axis=1))
+            r = rows[sub]
+            c = self._codes(Z[r], w[r], None if S is None else S[r], pieces[p], N)
+            better = c < best[sub]
+            best[sub[better]] = c[better]
+            new[sub[better]] = p
+        moved = np.isfinite(best)
+        piece_of = piece_of.copy()
+        piece_of[rows[moved]] = new[moved]
+        history.append(Step("dissolve", {"pieces": int(light.sum()), "moved": int(moved.sum())}))
+        piece_of = self._relabel(piece_of)
+        return piece_of, self._fit_pieces(Z, w, S, N, piece_of, None, tuple(self.families))
 
     # ---------------------------------------------------------------- MERGE 2: linking
     def _link(self, Z, w, N, piece_of, pieces, neighbors, distances, m_min, history):
@@ -661,6 +749,10 @@ class PCD:
         return select_collections(K, strength, weights, mcs)
 
     _combine = staticmethod(lambda knn, dip: knn * dip)
+    _light_as_noise = True
+    _light_fraction = 0.4
+    _soft_prune = True
+    _soft_repair = True
 
     @staticmethod
     def _dip_strength(Z, w, ia, ib, pa, pb, grid=48):
@@ -868,8 +960,14 @@ def select_collections(K: int, strength: dict, weights: np.ndarray, min_cluster_
         label[clusters[cid]["pieces"]] = lab
     # Pieces that fell out above every selected cluster: give them the selected
     # cluster reached through their strongest links.
-    unlabeled = np.flatnonzero(label < 0)
-    if len(unlabeled):
+    return propagate_labels(label, strength)
+
+
+def propagate_labels(label: np.ndarray, strength: dict) -> np.ndarray:
+    """Give unlabelled pieces (-1) the label reached through their strongest links;
+    pieces with no link to any labelled piece get labels of their own."""
+    label = label.copy()
+    if (label < 0).any():
         links = sorted(strength.items(), key=lambda kv: -kv[1])
         changed = True
         while changed and (label < 0).any():
