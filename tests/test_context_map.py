@@ -1,0 +1,277 @@
+"""ContextMap: a wall found as a context boundary, outcomes, signatures, snapshots, bad input."""
+import numpy as np
+import pytest
+
+from classmap.core.context_map import ContextMap, SNAPSHOT_FORMAT_VERSION
+from classmap.core.spaces import Dimension, StateSpace
+
+WALL_X = 5.0
+
+
+def wall_space():
+    return StateSpace(dims=(Dimension("x", resolution=0.05), Dimension("y", resolution=0.05)),
+                      actions=("right", "up"))
+
+
+def wall_transitions(n, seed=0):
+    """10 x 10 room; "right" moves +0.5 in x, except behind the wall (x >= 5) where
+    it is blocked; "up" always moves +0.5 in y. Small noise on the move."""
+    rng = np.random.default_rng(seed)
+    s = rng.uniform(0, 10, size=(n, 2))
+    a = rng.integers(0, 2, size=n)
+    ns = s.copy()
+    right = a == 0
+    moves = s[right, 0] < WALL_X
+    ns[right, 0] = s[right, 0] + np.where(moves, 0.5, 0.0) + 0.02 * rng.normal(size=right.sum())
+    ns[~right, 1] = s[~right, 1] + 0.5 + 0.02 * rng.normal(size=(~right).sum())
+    r = (ns[:, 0] > 9.5).astype(float)
+    done = ns[:, 0] > 9.8
+    return s, a, ns, r, done
+
+
+@pytest.fixture(scope="module")
+def wall_map():
+    cm = ContextMap(wall_space(), max_points_per_action=400, refit_every=None)
+    s, a, ns, r, done = wall_transitions(4000)
+    for start in range(0, len(s), 64):
+        sl = slice(start, start + 64)
+        cm.add(s[sl], a[sl], ns[sl], r[sl], done[sl])
+    assert cm.refit()
+    return cm
+
+
+def test_the_blocked_action_has_a_boundary_at_the_wall(wall_map):
+    cm = wall_map
+    assert cm.n_contexts("right") >= 2
+    xs = np.linspace(0.25, 9.0, 71)  # x > 9.5 is the rewarding, terminal strip: an outcome of its own
+    probe = np.c_[xs, np.full_like(xs, 5.0)]
+    res = cm.lookup(probe)
+    right = res.contexts[:, 0]
+    # deep on either side of the wall, "right" is in different contexts
+    before, behind = right[xs < WALL_X - 1.0], right[xs > WALL_X + 1.0]
+    assert len(set(before.tolist())) == 1 and len(set(behind.tolist())) == 1
+    assert before[0] != behind[0]
+    # the switch happens at the wall, and the margin is smallest there
+    switch = xs[np.flatnonzero(np.diff(right) != 0)]
+    assert len(switch) >= 1 and np.all(np.abs(switch - WALL_X) < 0.5)
+    near = np.abs(xs - WALL_X) < 0.5
+    inside = np.abs(xs - WALL_X) > 1.0
+    assert res.margins[near, 0].min() < res.margins[inside, 0].min()
+    # and what "right" does on each side
+    moving = cm.outcomes("right", int(before[0]))
+    blocked = cm.outcomes("right", int(behind[0]))
+    assert moving["mean_change"][0] == pytest.approx(0.5, abs=0.05)
+    assert blocked["mean_change"][0] == pytest.approx(0.0, abs=0.05)
+    assert blocked["mean_state"][0] > WALL_X > moving["mean_state"][0]
+
+
+def test_outcomes_account_for_every_transition(wall_map):
+    cm = wall_map
+    s, a, ns, r, done = wall_transitions(4000)
+    for act in range(2):
+        outs = [cm.outcomes(act, c) for c in range(cm.n_contexts(act))]
+        total = sum(o["count"] for o in outs)
+        assert total == pytest.approx((a == act).sum(), rel=1e-12)
+        reward = sum(o["count"] * o["mean_reward"] for o in outs)
+        assert reward == pytest.approx(r[a == act].sum(), rel=1e-9, abs=1e-9)
+        dones = sum(o["count"] * o["done_rate"] for o in outs)
+        assert dones == pytest.approx(done[a == act].sum(), rel=1e-9, abs=1e-9)
+        nxt = sum(sum(o["next_signatures"].values()) for o in outs)
+        assert nxt == pytest.approx(total, rel=1e-12)
+        for o in outs:
+            assert set(o["next_signatures"]) <= set(range(len(cm.signature_table())))
+    with pytest.raises(ValueError):
+        cm.outcomes("right", cm.n_contexts("right"))
+    with pytest.raises(ValueError):
+        cm.outcomes("jump", 0)
+
+
+def test_signatures_are_stable_ids_of_context_tuples(wall_map):
+    cm = wall_map
+    rng = np.random.default_rng(11)
+    probe = rng.uniform(0, 10, size=(500, 2))
+    first = cm.lookup(probe)
+    again = cm.lookup(probe[::-1])
+    np.testing.assert_array_equal(first.signatures, again.signatures[::-1])
+    table = cm.signature_table()
+    np.testing.assert_array_equal(table[first.signatures], first.contexts)
+    for sid, tup in first.signature_tuples.items():
+        assert tuple(table[sid]) == tup
+    # distinct tuples get distinct ids
+    assert len(np.unique(first.signatures)) == len(np.unique(first.contexts, axis=0))
+
+
+def test_linear_model_of_the_change():
+    # one consistent outcome, linear in the state: s' - s = 0.1 x + 0.3 (in x), 0 (in y)
+    rng = np.random.default_rng(2)
+    sp = StateSpace(dims=(Dimension("x", resolution=0.01), Dimension("y", resolution=0.01)), actions=("go",))
+    cm = ContextMap(sp, max_points_per_action=300, refit_every=None)
+    s = rng.uniform(0, 1, size=(2000, 2))
+    ns = s.copy()
+    ns[:, 0] += 0.1 * s[:, 0] + 0.3
+    cm.add(s, np.zeros(2000, int), ns, np.zeros(2000), np.zeros(2000, bool))
+    cm.refit()
+    total = sum(cm.outcomes("go", c)["count"] for c in range(cm.n_contexts("go")))
+    assert total == 2000
+    big = max(range(cm.n_contexts("go")), key=lambda c: cm.outcomes("go", c)["count"])
+    model = cm.outcomes("go", big)["model"]
+    np.testing.assert_allclose(model["coef"][0], [0.1, 0.0], atol=0.01)
+    assert model["intercept"][0] == pytest.approx(0.3, abs=0.01)
+    np.testing.assert_allclose(model["coef"][1], [0.0, 0.0], atol=1e-6)
+
+
+def test_circular_changes_wrap_and_categorical_states_validate():
+    sp = StateSpace(dims=(Dimension("heading", kind="circular", resolution=0.01),
+                          Dimension("door", kind="categorical", n_categories=2)), actions=("turn",))
+    cm = ContextMap(sp, max_points_per_action=50, refit_every=None)
+    rng = np.random.default_rng(4)
+    h = rng.uniform(-np.pi, np.pi, 200)
+    s = np.c_[h, rng.integers(0, 2, 200)]
+    ns = s.copy()
+    ns[:, 0] = np.mod(h + 0.1 + np.pi, 2 * np.pi) - np.pi  # crosses the +-pi seam for some
+    cm.add(s, np.zeros(200, int), ns, np.zeros(200), np.zeros(200, bool))
+    cm.refit()
+    for c in range(cm.n_contexts("turn")):
+        assert cm.outcomes("turn", c)["mean_change"][0] == pytest.approx(0.1, abs=1e-9)
+    with pytest.raises(ValueError, match="categorical"):
+        cm.lookup(np.array([[0.0, 2.0]]))
+    with pytest.raises(ValueError, match="categorical"):
+        cm.lookup(np.array([[0.0, 0.5]]))
+
+
+def test_version_counts_context_changes():
+    cm = ContextMap(wall_space(), max_points_per_action=100, refit_every=None)
+    assert cm.version == 0 and cm.n_contexts() == 2  # one (unknown) context per action
+    res = cm.lookup(np.array([[1.0, 1.0]]))
+    assert res.contexts.tolist() == [[0, 0]] and np.isinf(res.margins).all()
+    s, a, ns, r, done = wall_transitions(600, seed=3)
+    cm.add(s, a, ns, r, done)
+    assert cm.version == 0  # add alone never re-decomposes without refit_every
+    assert cm.refit() and cm.version == 1
+    assert not cm.refit() and cm.version == 1  # nothing new
+    cm.add(s[:10], a[:10], ns[:10], r[:10], done[:10])
+    assert cm.refit() and cm.version == 2
+
+
+def test_refit_every_triggers_refits():
+    cm = ContextMap(wall_space(), max_points_per_action=100, refit_every=500)
+    s, a, ns, r, done = wall_transitions(1200, seed=5)
+    for start in range(0, 1200, 100):
+        cm.add(s[start:start + 100], a[start:start + 100], ns[start:start + 100], r[start:start + 100],
+               done[start:start + 100])
+    assert cm.version == 2
+
+
+def test_snapshot_round_trips_exactly(wall_map):
+    data = wall_map.snapshot()
+    restored = ContextMap.restore(data)
+    assert restored.snapshot() == data
+    probe = np.random.default_rng(8).uniform(0, 10, size=(300, 2))
+    a, b = wall_map.lookup(probe), restored.lookup(probe)
+    np.testing.assert_array_equal(a.contexts, b.contexts)
+    np.testing.assert_array_equal(a.margins, b.margins)
+    np.testing.assert_array_equal(a.signatures, b.signatures)
+    assert restored.version == wall_map.version and restored.stats() == wall_map.stats()
+    for c in range(wall_map.n_contexts(0)):
+        oa, ob = wall_map.outcomes(0, c), restored.outcomes(0, c)
+        assert oa["next_signatures"] == ob["next_signatures"] and oa["count"] == ob["count"]
+
+
+def test_restored_map_continues_like_the_original():
+    s, a, ns, r, done = wall_transitions(1500, seed=9)
+    one = ContextMap(wall_space(), max_points_per_action=150, refit_every=None)
+    one.add(s[:700], a[:700], ns[:700], r[:700], done[:700])
+    one.refit()
+    one.add(s[700:800], a[700:800], ns[700:800], r[700:800], done[700:800])  # pending, not yet refit
+    two = ContextMap.restore(one.snapshot())
+    for cm in (one, two):
+        cm.add(s[800:], a[800:], ns[800:], r[800:], done[800:])
+        cm.refit()
+    assert one.snapshot() == two.snapshot()
+
+
+def test_corrupt_or_foreign_snapshots_raise(wall_map):
+    data = bytearray(wall_map.snapshot())
+    flipped = bytearray(data)
+    flipped[len(flipped) // 2] ^= 0x01
+    with pytest.raises(ValueError, match="checksum"):
+        ContextMap.restore(bytes(flipped))
+    with pytest.raises(ValueError, match="length|short"):
+        ContextMap.restore(bytes(data[:-10]))
+    with pytest.raises(ValueError, match="magic|short"):
+        ContextMap.restore(b"\x89PNG\r\n\x1a\n" + bytes(100))
+    with pytest.raises(ValueError):
+        ContextMap.restore(b"")
+    with pytest.raises(ValueError):
+        ContextMap.restore("not bytes")
+    future = bytearray(data)
+    future[8:12] = (SNAPSHOT_FORMAT_VERSION + 1).to_bytes(4, "little")
+    with pytest.raises(ValueError, match="format"):
+        ContextMap.restore(bytes(future))
+
+
+def _good_batch(n=5):
+    s, a, ns, r, done = wall_transitions(n, seed=12)
+    return dict(states=s, actions=a, next_states=ns, rewards=r, done=done)
+
+
+@pytest.mark.parametrize("field,value,match", [
+    ("states", np.zeros((5, 3)), "shape"),                       # wrong dimensionality
+    ("states", np.zeros(5), "shape"),
+    ("next_states", np.zeros((4, 2)), "rows|shape"),
+    ("states", np.array([[0.0, np.nan]] * 5), "non-finite"),
+    ("next_states", np.array([[np.inf, 0.0]] * 5), "non-finite"),
+    ("rewards", np.array([0.0, 0.0, np.nan, 0.0, 0.0]), "non-finite"),
+    ("rewards", np.zeros(4), "shape"),
+    ("actions", np.array([0, 1, 2, 0, 1]), "unknown action"),    # unknown action id
+    ("actions", np.array([0, 1, -1, 0, 1]), "unknown action"),
+    ("actions", np.array(["right", "up", "jump", "up", "up"]), "unknown action"),
+    ("actions", np.array([0.0, 1.5, 0.0, 0.0, 1.0]), "integer"),
+    ("done", np.array([0, 1, 2, 0, 1]), "done"),
+    ("done", np.zeros(3, bool), "shape"),
+])
+def test_bad_input_raises_and_leaves_the_map_unchanged(wall_map, field, value, match):
+    before = wall_map.snapshot()
+    batch = _good_batch()
+    batch[field] = value
+    with pytest.raises(ValueError, match=match):
+        wall_map.add(**batch)
+    assert wall_map.snapshot() == before
+
+
+def test_action_names_are_accepted():
+    cm = ContextMap(wall_space(), max_points_per_action=50, refit_every=None)
+    b = _good_batch()
+    names = np.array(["right", "up"])[b["actions"]]
+    assert cm.add(b["states"], names, b["next_states"], b["rewards"], b["done"]) == 5
+    assert cm.stats()["transitions"] == 5
+
+
+def test_memory_is_flat_once_the_cap_is_reached():
+    cm = ContextMap(wall_space(), max_points_per_action=200, refit_every=None, flush_size=64)
+    s, a, ns, r, done = wall_transitions(6000, seed=13)
+    sizes = []
+    for start in range(0, 6000, 500):
+        sl = slice(start, start + 500)
+        cm.add(s[sl], a[sl], ns[sl], r[sl], done[sl])
+        st = cm.stats()
+        assert max(st["points_stored"]) <= 200
+        sizes.append(st["memory_bytes"])
+    assert len(set(sizes)) == 1
+    assert sum(cm.stats()["weights"]) == 6000
+
+
+def test_space_round_trips_through_dicts_and_rejects_bad_declarations():
+    sp = StateSpace(dims=(Dimension("x", resolution=0.1), Dimension("h", kind="circular", resolution=0.05),
+                          Dimension("c", kind="categorical", n_categories=3)), actions=("a", "b"))
+    assert StateSpace.from_dict(sp.to_dict()) == sp
+    for bad in (dict(name="x", kind="spiral"), dict(name="x", resolution=0.0), dict(name="x", kind="categorical"),
+                dict(name="x", n_categories=3), dict(name="")):
+        with pytest.raises(ValueError):
+            Dimension(**bad)
+    with pytest.raises(ValueError):
+        StateSpace(dims=(Dimension("x"), Dimension("x")), actions=("a",))
+    with pytest.raises(ValueError):
+        StateSpace(dims=(Dimension("x"),), actions=())
+    with pytest.raises(ValueError):
+        StateSpace.from_dict({"dims": [{"kind": "continuous"}], "actions": ["a"]})
