@@ -56,9 +56,9 @@ def default_map_factory(space, max_points_per_action: int, seed: int):
     state_space = StateSpace(
         dims=[Dimension(d.name, d.kind, d.resolution, d.n_categories) for d in space.dims],
         actions=list(space.actions))
-    # refit_every is effectively off: refits are scheduled by the service, off the ingest path.
+    # refit_every=None: refits are scheduled by the service, off the ingest path.
     return ContextMap(state_space, max_points_per_action=max_points_per_action,
-                      refit_every=1 << 62, seed=seed)
+                      refit_every=None, seed=seed)
 
 
 def default_map_restore(data: bytes):
@@ -169,6 +169,7 @@ class MapService:
         self._ack_publishers: dict[str, Any] = {}
         self._rate_samples: list[tuple[float, int]] = []
         self.stop = threading.Event()
+        self._closing = False
         self._pool = None
         self.timing = {"decode_s": 0.0, "ledger_s": 0.0, "add_s": 0.0, "ack_s": 0.0}
 
@@ -229,6 +230,8 @@ class MapService:
                 first = self._sub.recv()
             except Exception:  # channel closed: shutting down
                 return
+            if self._closing:
+                return  # nothing more is applied (or acked) once the final checkpoint is due
             samples = [first]
             while len(samples) < 64:  # drain what is already queued: one add per group
                 s = self._sub.try_recv()
@@ -621,6 +624,11 @@ class MapService:
                                 "version": int(self.cmap.version) if self.cmap is not None else 0})
 
     def close(self) -> None:
+        """Stop ingest first, then checkpoint: every batch acked is in the checkpoint."""
+        self._closing = True
+        # recv() cannot be interrupted from another thread: wake it with a sample of our own.
+        self.session.put(self.keys.transitions("_closing"), b"")
+        self._threads[0].join(10.0)
         self.stop.set()
         if self.checkpoint_path:
             try:

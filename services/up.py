@@ -36,7 +36,9 @@ def add_arguments(p) -> None:
     p.add_argument("--report", default=None, help="report folder (default: ./classmap-report-<time>)")
     p.add_argument("--checkpoint", default=None, help="map checkpoint folder (default: report/checkpoint)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--refit-every", type=float, default=2.0)
+    p.add_argument("--refit-every", type=float, default=2.0, help="seconds between background refits")
+    p.add_argument("--max-points-per-action", type=int, default=512,
+                   help="map memory cap per action (smaller refits faster on few cores)")
     p.add_argument("--progress-every", type=float, default=1.0)
     p.add_argument("--quiet", action="store_true", help="no live progress lines")
 
@@ -223,6 +225,7 @@ def run(args) -> int:
             return 1
         fleet.start("map", service_command("map", "--connect", endpoint, "--map", args.map,
                                            "--checkpoint", ckpt, "--refit-every", str(args.refit_every),
+                                           "--max-points-per-action", str(args.max_points_per_action),
                                            "--seed", str(args.seed)))
         fleet.start("policy", service_command("policy", "--connect", endpoint, "--map", args.map,
                                               "--name", "policy", "--seed", str(args.seed),
