@@ -29,7 +29,7 @@ import inspect
 import math
 import os
 import platform
-import statistics
+import subprocess
 import sys
 import time
 
@@ -70,7 +70,8 @@ def main(argv=None):
     ap.add_argument("--numpy-n", default="1M", help="points for the numpy comparison ('0' to skip)")
     ap.add_argument("--numpy-dims", default="4,16")
     ap.add_argument("--hdbscan-budget", type=float, default=60.0, help="seconds; 0 skips HDBSCAN")
-    ap.add_argument("--pcd-n", default="1M", help="points for the PCD fit ('0' to skip)")
+    ap.add_argument("--pcd-n", default="0.1M,1M", help="points for the PCD fits, comma-separated ('0' skips)")
+    ap.add_argument("--pcd-timeout", type=float, default=120.0, help="seconds allowed per PCD fit")
     ap.add_argument("--device", default="cuda", choices=("cuda", "cpu"),
                     help="cpu: warp's CPU device, only to smoke-test this script with small sizes")
     ap.add_argument("--sweep", action="store_true", help="try a few thread targets first and keep the best")
@@ -100,6 +101,11 @@ def main(argv=None):
     def out(s=""):
         print(s, flush=True)
         lines.append(s)
+        try:  # rewritten after every line: a run cut off by a time limit keeps what it measured
+            with open(args.out, "w") as fh:
+                fh.write("\n".join(lines) + "\n")
+        except OSError:
+            pass
 
     blobs = make_blob_kernel(wp)
 
@@ -250,22 +256,37 @@ def main(argv=None):
                 n_try = nxt
             out(f"\nlargest subsample within the budget: {last[0] // 1000}k points in {last[1]:.1f} s")
 
-    # ---- full PCD fit
-    n_pcd = parse_size(args.pcd_n)
-    if n_pcd:
+    # ---- full PCD fit, in a child process with a time limit (the fit is mostly host work)
+    pcd_sizes = [parse_size(x) for x in args.pcd_n.split(",") if x and parse_size(x)]
+    if pcd_sizes:
         from classmap.core.pcd import PCD
-        out(f"\n## Full PCD fit, {fmt_n(n_pcd)} × 16 Gaussian blobs\n")
+        out(f"\n## Full PCD fit of 16-d Gaussian blobs, PCD(device='{device}'), limit {args.pcd_timeout:.0f} s each\n")
         if "device" not in inspect.signature(PCD).parameters:
             out("PCD(device=...) does not exist yet in classmap.core.pcd: only the cut scan is reported.")
+            pcd_sizes = []
         else:
-            rng = np.random.default_rng(11)
-            X = rng.normal(scale=30.0, size=(8, 16))[rng.integers(0, 8, n_pcd)] + rng.normal(size=(n_pcd, 16))
-            t0 = time.perf_counter()
-            PCD(device=device).fit(X)
-            out(f"PCD(device='cuda').fit: {time.perf_counter() - t0:.2f} s (first fit, includes kernel loading)")
-            t0 = time.perf_counter()
-            PCD(device=device).fit(X)
-            out(f"PCD(device='cuda').fit, second: {time.perf_counter() - t0:.2f} s")
+            out("| n | fit (s) |")
+            out("|---|---|")
+        for n_pcd in pcd_sizes:
+            code = ("import time, numpy as np\n"
+                    "from classmap.core.pcd import PCD\n"
+                    f"rng = np.random.default_rng(11); n = {n_pcd}\n"
+                    "X = rng.normal(scale=30.0, size=(8, 16))[rng.integers(0, 8, n)] + rng.normal(size=(n, 16))\n"
+                    f"PCD(device='{device}').fit(X[:20000])  # warm-up: kernel loading\n"
+                    "t0 = time.perf_counter()\n"
+                    f"PCD(device='{device}').fit(X)\n"
+                    "print('FIT', time.perf_counter() - t0)\n")
+            try:
+                res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                                     timeout=args.pcd_timeout)
+                got = [ln for ln in res.stdout.splitlines() if ln.startswith("FIT ")]
+                if got:
+                    out(f"| {fmt_n(n_pcd)} | {float(got[0].split()[1]):.2f} |")
+                else:
+                    out(f"| {fmt_n(n_pcd)} | failed: {(res.stderr.strip().splitlines() or ['?'])[-1][:120]} |")
+            except subprocess.TimeoutExpired:
+                out(f"| {fmt_n(n_pcd)} | did not finish within {args.pcd_timeout:.0f} s |")
+                break
 
     text = "\n".join(lines) + "\n"
     try:

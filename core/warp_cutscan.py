@@ -47,7 +47,7 @@ GROUP = 8  # eigen-axes per thread in the moment kernels (registers: 4 vectors o
 MAX_ABS = 1.0e150  # larger projections overflow w·y² in float64
 ROWS_PER_BATCH = 1 << 24  # (axis, point) rows sorted together; bounds the scratch memory
 STAGE_TIMES: dict | None = None  # set to a dict to get seconds per stage (synchronises: benchmarks only)
-CUDA_THREADS = 262144  # threads the chunked kernels aim for on a GPU (an H100 holds ~270k)
+CUDA_THREADS = 65536  # threads the chunked kernels aim for on a GPU (an H100 holds ~270k)
 CPU_CHUNK = 256  # rows per chunk on warp's CPU device, whose threads run one after another
 
 _F64 = wp.float64
@@ -121,7 +121,7 @@ def _segkey_kernel(vals: wp.array(dtype=wp.int32), offsets: wp.array(dtype=wp.in
 @wp.kernel
 def _gather_kernel(vals: wp.array(dtype=wp.int32), n: int, Y: wp.array2d(dtype=wp.float64), k0: int,
                    w: wp.array(dtype=wp.float64), idx: wp.array(dtype=wp.int32),
-                   sw: wp.array(dtype=wp.float64), sy: wp.array(dtype=wp.float64),
+                   sw: wp.array(dtype=wp.float64), sy: wp.array(dtype=wp.float64), need_sy: int,
                    flags: wp.array(dtype=wp.int32)):
     r = wp.tid()
     v = vals[r]
@@ -132,7 +132,8 @@ def _gather_kernel(vals: wp.array(dtype=wp.int32), n: int, Y: wp.array2d(dtype=w
     if not (wi >= wp.float64(0.0) and wi < _INF):
         wp.atomic_or(flags, 0, BAD_W)
     sw[r] = wi
-    sy[r] = Y[i, k0 + a]
+    if need_sy != 0:
+        sy[r] = Y[i, k0 + a]
 
 
 @wp.kernel
@@ -270,8 +271,8 @@ def _cost_kernel(Y: wp.array2d(dtype=wp.float64), S: wp.array2d(dtype=wp.float64
         wr = sw[r]
         LW = LW + wr
         RW = TW - LW
-        LWc = wp.max(LW, _TINY)
-        RWc = wp.max(RW, _TINY)
+        invL = one / wp.max(LW, _TINY)  # two divisions per row, not four per axis: fp64 division is slow
+        invR = one / wp.max(RW, _TINY)
         pl = one
         pr = one
         sl = wp.float64(0.0)
@@ -286,10 +287,10 @@ def _cost_kernel(Y: wp.array2d(dtype=wp.float64), S: wp.array2d(dtype=wp.float64
                     m2 = m2 + S[i, j]
                 L1[q] = L1[q] + wy
                 L2[q] = L2[q] + m2
-                ml = L1[q] / LWc
-                mr = (T1[q] - L1[q]) / RWc
-                pl, sl = _log2_step(wp.max(L2[q] / LWc - ml * ml, _VAR_FLOOR), pl, sl)
-                pr, sr = _log2_step(wp.max((T2[q] - L2[q]) / RWc - mr * mr, _VAR_FLOOR), pr, sr)
+                ml = L1[q] * invL
+                mr = (T1[q] - L1[q]) * invR
+                pl, sl = _log2_step(wp.max(L2[q] * invL - ml * ml, _VAR_FLOOR), pl, sl)
+                pr, sr = _log2_step(wp.max((T2[q] - L2[q]) * invR - mr * mr, _VAR_FLOOR), pr, sr)
         sl = sl + wp.log2(pl)
         sr = sr + wp.log2(pr)
         part = half * (LW * sl) + half * (RW * sr)
@@ -662,7 +663,10 @@ def _scan(Yd, wd, Sd, offsets, n_total, min_weight, dev) -> CutScanResult:
             wp.utils.radix_sort_pairs(segkeys, vals, m, 0, int(n_vseg - 1).bit_length())
             clock.mark("segment sort")
         # 2. dense sorted weights and projections
-        wp.launch(_gather_kernel, dim=m, inputs=[vals, n, Yd, k0, wd, idx, sw, sy, flags], device=dev)
+        # one segment: the sorted keys are the sorted projections (-0.0 read as +0.0, equal for every use)
+        sy_b = keys if n_vseg == 1 else sy
+        wp.launch(_gather_kernel, dim=m, inputs=[vals, n, Yd, k0, wd, idx, sw, sy_b, int(n_vseg > 1), flags],
+                  device=dev)
         clock.mark("gather")
         if n_chunks == 0:
             continue
@@ -678,10 +682,10 @@ def _scan(Yd, wd, Sd, offsets, n_total, min_weight, dev) -> CutScanResult:
         common = [dt["start"], dt["end"], dt["first"], dt["last"], dt["vend"], sc["sums"], sc["excl"], sc["bx"],
                   B, d, n_groups, wp.float64(n_total), wp.float64(min_weight), partial,
                   sc["ch_cost"], sc["ch_row"], sc["ch_lw"]]
-        wp.launch(_cost_kernel, dim=(n_chunks, n_groups), inputs=[Yd, S_arg, has_s, idx, sw, sy] + common,
+        wp.launch(_cost_kernel, dim=(n_chunks, n_groups), inputs=[Yd, S_arg, has_s, idx, sw, sy_b] + common,
                   device=dev)
         if n_groups > 1:
-            wp.launch(_combine_kernel, dim=n_chunks, inputs=[sw, sy] + common, device=dev)
+            wp.launch(_combine_kernel, dim=n_chunks, inputs=[sw, sy_b] + common, device=dev)
         clock.mark("cost")
         # 6. segmented argmin (first minimum), then the outputs
         sc["seg_cost"].fill_(math.inf)
@@ -690,7 +694,7 @@ def _scan(Yd, wd, Sd, offsets, n_total, min_weight, dev) -> CutScanResult:
         wp.launch(_seg_row_kernel, dim=n_chunks,
                   inputs=[sc["ch_cost"], sc["ch_row"], dt["vseg"], sc["seg_cost"], sc["seg_row"]], device=dev)
         wp.launch(_write_kernel, dim=n_chunks,
-                  inputs=[sc["ch_cost"], sc["ch_row"], sc["ch_lw"], dt["vseg"], sc["seg_row"], sy, n_seg, k0,
+                  inputs=[sc["ch_cost"], sc["ch_row"], sc["ch_lw"], dt["vseg"], sc["seg_row"], sy_b, n_seg, k0,
                           out_cost, out_thr, out_lw], device=dev)
         clock.mark("argmin")
     bad = int(flags.numpy()[0])

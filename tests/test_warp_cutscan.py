@@ -73,7 +73,10 @@ def test_many_chunks_blocks_and_axis_batches(monkeypatch, d):
     assert_same_cuts(ref, got)
 
 
-def test_single_collection_and_heavy_ties():
+@pytest.mark.parametrize("one_axis_per_batch", [False, True])
+def test_single_collection_and_heavy_ties(monkeypatch, one_axis_per_batch):
+    if one_axis_per_batch:  # one segment per sort: the sorted keys double as the sorted projections
+        monkeypatch.setattr(wp_cutscan, "ROWS_PER_BATCH", 2000)
     rng = np.random.default_rng(3)
     Y = rng.integers(-4, 5, size=(2000, 6)).astype(np.float64)  # 9 distinct values per axis
     w = np.ones(len(Y))
@@ -105,6 +108,14 @@ def test_all_variances_floored():
     ref = cut_scan(Y, w, off, 500.0, 3.0)
     got = warp_cut_scan(Y, w, off, 500.0, 3.0, device="cpu")
     np.testing.assert_allclose(got.cost, ref.cost, rtol=1e-9)
+
+
+def test_single_collection_signed_zeros_one_axis_per_batch(monkeypatch):
+    monkeypatch.setattr(wp_cutscan, "ROWS_PER_BATCH", 10)
+    rng = np.random.default_rng(14)
+    Y, w, off, S = random_level(rng, 7, [900])
+    ref = cut_scan(Y, w, off, 900.0, 4.0, S)
+    assert_same_cuts(ref, warp_cut_scan(Y, w, off, 900.0, 4.0, S, device="cpu"))
 
 
 def test_min_weight_forbids_every_cut():
