@@ -40,6 +40,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import itertools
 from contextlib import nullcontext
 
 import numpy as np
@@ -142,9 +143,12 @@ class PointStore:
         self._S = np.zeros((cap, d, d))
         self._ids = np.zeros(cap, dtype=np.int64)
         # pair-selection mirror of the statistics (float32, eps units, centred)
-        self._pos = np.zeros((cap, d), dtype=np.float32)
-        self._sq = np.zeros(cap, dtype=np.float32)
+        # Augmented rows [x, 1, |x|^2] and columns [-2x, |y|^2, 1]: one GEMM gives
+        # |x - y|^2 = |x|^2 + |y|^2 - 2 x.y directly (x: eps units, centred, float32).
+        self._aug_row = np.zeros((cap, d + 2), dtype=np.float32)
+        self._aug_col = np.zeros((cap, d + 2), dtype=np.float32)
         self._inv_w = np.zeros(cap, dtype=np.float32)
+        self._buf_a = self._buf_b = np.zeros(0, dtype=np.float32)
         self._nn = np.zeros(cap, dtype=np.int64)
         self._nn_cost = np.full(cap, np.inf, dtype=np.float32)  # cost to _nn (exact unless stale)
         self._lb = np.full(cap, np.inf, dtype=np.float32)  # lower bound of the cheapest cost
@@ -191,7 +195,7 @@ class PointStore:
 
     @property
     def nbytes(self) -> int:
-        return sum(a.nbytes for a in (self._w, self._mu, self._S, self._ids, self._pos, self._sq,
+        return sum(a.nbytes for a in (self._w, self._mu, self._S, self._ids, self._aug_row, self._aug_col,
                                       self._inv_w, self._nn, self._nn_cost, self._lb, self._stale,
                                       self._last_ids))
 
@@ -266,20 +270,33 @@ class PointStore:
         return self
 
     def _set_mirror(self, idx: np.ndarray) -> None:
-        pos = ((self._mu[idx] - self._origin) / self.resolution).astype(np.float32)
-        self._pos[idx] = pos
-        self._sq[idx] = np.einsum("ij,ij->i", pos, pos)
-        self._inv_w[idx] = (1.0 / self._w[idx]).astype(np.float32)
+        pos = (self._mu[idx] - self._origin) / self.resolution
+        sq = np.einsum("ij,ij->i", pos, pos)
+        d = self.dim
+        self._aug_row[idx, :d] = pos
+        self._aug_row[idx, d] = 1.0
+        self._aug_row[idx, d + 1] = sq
+        self._aug_col[idx, :d] = -2.0 * pos
+        self._aug_col[idx, d] = sq
+        self._aug_col[idx, d + 1] = 1.0
+        self._inv_w[idx] = 1.0 / self._w[idx]
+
+    def _scratch(self, k: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """Two reusable contiguous (k, n) float32 buffers (fresh large arrays would
+        cost page faults on every call)."""
+        if self._buf_a.size < k * n:
+            self._buf_a = np.empty(k * n, dtype=np.float32)
+            self._buf_b = np.empty(k * n, dtype=np.float32)
+        return self._buf_a[: k * n].reshape(k, n), self._buf_b[: k * n].reshape(k, n)
 
     def _cost_rows(self, rows: np.ndarray, m: int) -> np.ndarray:
-        """Ward costs (len(rows), m) in float32; a point's cost to itself is inf."""
-        G = self._pos[rows] @ self._pos[:m].T
-        G *= -2.0
-        G += self._sq[rows, None]
-        G += self._sq[None, :m]
-        np.maximum(G, 0.0, out=G)
+        """Ward costs (len(rows), m) in float32; a point's cost to itself is inf.
+        The result lives in a scratch buffer, valid until the next call."""
+        G, H = self._scratch(len(rows), m)
+        np.matmul(self._aug_row[rows], self._aug_col[:m].T, out=G)  # squared distances (may dip below 0)
         # w_i w_j / (w_i + w_j) = 1 / (1/w_i + 1/w_j)
-        G /= np.add.outer(self._inv_w[rows], self._inv_w[:m])
+        np.add(self._inv_w[rows, None], self._inv_w[None, :m], out=H)
+        G /= H
         G[np.arange(len(rows)), rows] = np.inf
         return G
 
@@ -288,7 +305,7 @@ class PointStore:
         C = self._cost_rows(rows, m)
         best = C.argmin(axis=1)
         self._nn[rows] = best
-        self._nn_cost[rows] = self._lb[rows] = C[np.arange(len(rows)), best]
+        self._nn_cost[rows] = self._lb[rows] = np.maximum(C[np.arange(len(rows)), best], 0.0)
         self._stale[rows] = False
         # column-wise argmin is strided and ~15x slower than min: take the min,
         # then the argmin only of the few columns that improve
@@ -296,7 +313,7 @@ class PointStore:
         if len(better):
             sub = C[:, better]
             col_best = sub.argmin(axis=0)
-            cost = sub[col_best, np.arange(len(better))]
+            cost = np.maximum(sub[col_best, np.arange(len(better))], 0.0)
             self._nn[better] = rows[col_best]
             self._nn_cost[better] = cost
             # below the lower bound means below every other partner: exact again
@@ -337,12 +354,13 @@ class PointStore:
         an exact nearest-neighbour graph would give. Beyond it, a stale link is
         still a real pair, only possibly not that point's cheapest.
         """
-        budget = None
-        while True:
-            m = self._m
-            need = m - self.max_points
-            if budget is None:
-                budget = self.refresh_budget * need  # may be inf
+        m = self._m
+        need = m - self.max_points
+        budget = self.refresh_budget * need  # may be inf
+        # choose; refresh what the choice depends on; choose again (until nothing is
+        # left to refresh when the budget is unlimited, so the choice is exact)
+        attempts = itertools.count() if np.isinf(budget) else range(2)
+        for attempt in attempts:
             nn = self._nn[:m]
             cost = self._nn_cost[:m]
             stale = self._stale[:m]
@@ -351,17 +369,19 @@ class PointStore:
             if len(cand) == 0:  # float32 ties can leave no reciprocal pair
                 return np.array([int(np.argmin(cost))])
             chosen = cand[np.argsort(cost[cand], kind="stable")[:need]]
-            if budget < 1:
+            if budget < 1 or (attempt == 1 and not np.isinf(budget)):
                 return chosen
-            members = np.concatenate([chosen, nn[chosen]])
-            refresh = np.union1d(members[stale[members]],
-                                 np.flatnonzero(stale & (self._lb[:m] < cost[chosen[-1]])))
+            refresh = stale & (self._lb[:m] < cost[chosen[-1]])
+            refresh[chosen] |= stale[chosen]
+            refresh[nn[chosen]] |= stale[nn[chosen]]
+            refresh = np.flatnonzero(refresh)
             if len(refresh) == 0:
                 return chosen
             if len(refresh) > budget:
                 refresh = refresh[np.argsort(self._lb[refresh], kind="stable")[: int(budget)]]
             budget -= len(refresh)
             self._update_neighbours(refresh, m)
+        return chosen
 
     def _merge_round(self) -> None:
         I = self._choose_pairs()
@@ -400,7 +420,7 @@ class PointStore:
         tail = np.arange(m_new, m)
         movers = tail[~removed[tail]]
         if len(movers):
-            for arr in (self._w, self._mu, self._S, self._ids, self._pos, self._sq, self._inv_w,
+            for arr in (self._w, self._mu, self._S, self._ids, self._aug_row, self._aug_col, self._inv_w,
                         self._nn, self._nn_cost, self._lb, self._stale):
                 arr[holes] = arr[movers]
         remap = np.arange(m)
