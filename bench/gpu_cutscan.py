@@ -133,7 +133,7 @@ def main(argv=None):
         Y = device_points(n, d)
         w = wp.full(n, 1.0, dtype=wp.float64, device=dev)
         best = None
-        for target in (65536, 262144, 1048576):
+        for target in (16384, 65536, 262144):
             wcs.CUDA_THREADS = target
             t, _ = timed(lambda: wcs.warp_cut_scan(Y, w, [0, n], float(n), 16.0, device=device), sync, 1)
             print(f"sweep n={fmt_n(n)} d={d} CUDA_THREADS={target}: {t * 1e3:.2f} ms", flush=True)

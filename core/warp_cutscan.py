@@ -76,10 +76,23 @@ def _log2_step(v: wp.float64, prod: wp.float64, acc: wp.float64):
 
 @wp.func
 def _side_base(W: wp.float64, d: int, n_total: wp.float64):
-    # DL of one side except its log-determinant term (see cutscan.side_cost).
-    Wc = wp.max(W, _TINY)
-    return (W * (wp.float64(0.5) * wp.float64(d) * _LOG2_2PIE) - W * wp.log2(Wc / n_total)
-            + wp.float64(d) * wp.log2(wp.max(W, wp.float64(1.0))) + wp.float64(0.5) * wp.log2(n_total))
+    # DL of one side except its log-determinant term (see cutscan.side_cost), with one log2 of W:
+    # log2(W/N) = log2 W - log2 N and log2 max(W, 1) = max(log2 W, 0).
+    lw = wp.log2(wp.max(W, _TINY))
+    lN = wp.log2(n_total)
+    return (W * (wp.float64(0.5) * wp.float64(d) * _LOG2_2PIE) - W * (lw - lN)
+            + wp.float64(d) * wp.max(lw, wp.float64(0.0)) + wp.float64(0.5) * lN)
+
+
+@wp.func
+def _row8(A: wp.array2d(dtype=wp.float64), i: int, g: int, d: int):
+    # One group's 8 columns of row i (zeros past column d).
+    v = _vec8()
+    for q in range(GROUP):
+        j = g * GROUP + q
+        if j < d:
+            v[q] = A[i, j]
+    return v
 
 
 @wp.func
@@ -146,25 +159,37 @@ def _chunk_sums_kernel(Y: wp.array2d(dtype=wp.float64), S: wp.array2d(dtype=wp.f
     s2 = _vec8()
     sW = wp.float64(0.0)
     bad = int(0)
-    for r in range(ch_start[c], ch_end[c]):
-        i = idx[r]
+    r0 = ch_start[c]
+    r1 = ch_end[c]
+    ynext = _vec8()
+    snext = _vec8()
+    if r0 < r1:
+        ynext = _row8(Y, idx[r0], g, d)
+        if has_s != 0:
+            snext = _row8(S, idx[r0], g, d)
+    for r in range(r0, r1):
+        ycur = ynext
+        scur = snext
+        if r + 1 < r1:  # issue the next row's loads before this row's arithmetic: two rows in flight
+            inext = idx[r + 1]
+            ynext = _row8(Y, inext, g, d)
+            if has_s != 0:
+                snext = _row8(S, inext, g, d)
         wr = sw[r]
         sW += wr
         for q in range(GROUP):
-            j = g * GROUP + q
-            if j < d:
-                y = Y[i, j]
-                if not (wp.abs(y) <= _HUGE):
-                    bad = bad | BAD_Y
-                wy = wr * y
-                m2 = wy * y
-                if has_s != 0:
-                    sv = S[i, j]
-                    if not (wp.abs(sv) <= _HUGE):
-                        bad = bad | BAD_S
-                    m2 = m2 + sv
-                s1[q] = s1[q] + wy
-                s2[q] = s2[q] + m2
+            y = ycur[q]
+            if not (wp.abs(y) <= _HUGE):
+                bad = bad | BAD_Y
+            wy = wr * y
+            m2 = wy * y
+            if has_s != 0:
+                sv = scur[q]
+                if not (wp.abs(sv) <= _HUGE):
+                    bad = bad | BAD_S
+                m2 = m2 + sv
+            s1[q] = s1[q] + wy
+            s2[q] = s2[q] + m2
     if bad != 0:
         wp.atomic_or(flags, 0, bad)
     if g == 0:
@@ -266,8 +291,22 @@ def _cost_kernel(Y: wp.array2d(dtype=wp.float64), S: wp.array2d(dtype=wp.float64
     best_lw = wp.float64(0.0)
     one = wp.float64(1.0)
     half = wp.float64(0.5)
-    for r in range(ch_start[c], ch_end[c]):
-        i = idx[r]
+    r0 = ch_start[c]
+    r1 = ch_end[c]
+    ynext = _vec8()
+    snext = _vec8()
+    if r0 < r1:
+        ynext = _row8(Y, idx[r0], g, d)
+        if has_s != 0:
+            snext = _row8(S, idx[r0], g, d)
+    for r in range(r0, r1):
+        ycur = ynext
+        scur = snext
+        if r + 1 < r1:  # next row's loads in flight while this row is evaluated
+            inext = idx[r + 1]
+            ynext = _row8(Y, inext, g, d)
+            if has_s != 0:
+                snext = _row8(S, inext, g, d)
         wr = sw[r]
         LW = LW + wr
         RW = TW - LW
@@ -280,11 +319,9 @@ def _cost_kernel(Y: wp.array2d(dtype=wp.float64), S: wp.array2d(dtype=wp.float64
         for q in range(GROUP):
             j = g * GROUP + q
             if j < d:
-                y = Y[i, j]
+                y = ycur[q]
                 wy = wr * y
-                m2 = wy * y
-                if has_s != 0:
-                    m2 = m2 + S[i, j]
+                m2 = wy * y + scur[q]
                 L1[q] = L1[q] + wy
                 L2[q] = L2[q] + m2
                 ml = L1[q] * invL
@@ -515,7 +552,7 @@ def _pick_sizes(m, n_groups, is_cuda):
     """Rows per chunk and chunks per scan block: enough threads to fill an H100, few serial steps."""
     if is_cuda:
         target = max(m * n_groups // CUDA_THREADS, 1)
-        chunk = int(min(256, max(8, 1 << (target.bit_length() - 1))))
+        chunk = int(min(1024, max(8, 1 << (target.bit_length() - 1))))
     else:
         chunk = CPU_CHUNK
     return chunk
