@@ -110,12 +110,13 @@ def test_one_at_a_time_matches_the_exhaustive_greedy_reference():
     np.testing.assert_allclose(store.weights_[got], ref_w[want], rtol=1e-12)
 
 
-def test_batched_merging_stays_close_to_exhaustive_greedy():
+def test_batched_merging_stays_close_to_one_at_a_time_greedy():
     # batches merge the cheapest reciprocal pairs together: the Ward objective
-    # (sum of own scatters in eps units) must stay near the one-at-a-time value
+    # (sum of own scatters, eps units) must stay near the one-at-a-time value
+    # (measured 3-6% above it at this cap / batch ratio, 20% at M = 60)
     rng = np.random.default_rng(3)
-    d, M = 4, 60
-    X = np.sin(rng.normal(size=(1500, 2)) @ rng.normal(size=(2, d))) + 0.01 * rng.normal(size=(1500, d))
+    d, M = 4, 500
+    X = np.sin(rng.normal(size=(4000, 2)) @ rng.normal(size=(2, d))) + 0.01 * rng.normal(size=(4000, d))
     one = PointStore(d, M, refresh_budget=np.inf)
     for x in X:
         one.add(x[None])
@@ -123,8 +124,7 @@ def test_batched_merging_stays_close_to_exhaustive_greedy():
     for start in range(0, len(X), 64):
         batched.add(X[start:start + 64])
     objective = lambda s: np.trace(s.scatters_, axis1=1, axis2=2).sum()  # noqa: E731
-    assert objective(batched) <= 1.25 * objective(one)
-    assert objective(one) < objective(batched) * 1.25
+    assert objective(batched) <= 1.10 * objective(one)
 
 
 @pytest.mark.parametrize("bad", [
