@@ -1,0 +1,276 @@
+"""Streaming ingest of the bounded PointStore and the ContextMap: rates, resident memory, lookup.
+
+    .venv/bin/python -m classmap.bench.stream_ingest [--quick] [--repeats 3] [--out bench/RESULTS_contextmap.md]
+
+Rows:
+  * PointStore.add in batches of 64 once the store is full (every added point forces
+    a merge), for a maze-like transition stream (64 point-mass agents in a 10 x 10 room
+    with a wall, one batch = one step of all agents, so consecutive batches are
+    correlated like a real stream) at d = 4 / 9 / 16, and i.i.d. 16-d Gaussian points
+    (no structure: the worst case for nearest-neighbour hubness). Best of --repeats
+    timed runs, each on a fresh store filled untimed first.
+  * Resident memory (VmRSS from /proc/self/status) sampled while one store ingests
+    far past its cap: flat once the cap is reached means max - min stays ~0.
+  * ContextMap.add (4-D point-mass state, 8 compass actions, 1,024 points per action)
+    in batches of 64 and 1,024 once the stores are full, refit_every=None: "buffer only"
+    (validation, encoding, buffering) and "sustained" (compression into the stores too).
+  * ContextMap.refit (PCD on every action) once, then lookup of 1,024 states per call.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import time
+
+import numpy as np
+
+from classmap.core.context_map import ContextMap
+from classmap.core.spaces import Dimension, StateSpace
+from classmap.core.store import PointStore
+
+COMPASS = np.array([[np.cos(a), np.sin(a)] for a in np.arange(8) * np.pi / 4])
+
+
+def maze_stream(n_steps: int, n_agents: int = 64, seed: int = 0):
+    """(states, actions, next_states, rewards, done), each step of all agents in order."""
+    rng = np.random.default_rng(seed)
+    pos = rng.uniform(0.5, 4.5, size=(n_agents, 2))
+    vel = np.zeros((n_agents, 2))
+    goal = np.array([9.0, 9.0])
+    out_s, out_a, out_ns, out_r, out_d = [], [], [], [], []
+    for _ in range(n_steps):
+        a = rng.integers(0, 8, size=n_agents)
+        new_vel = 0.8 * vel + 0.5 * COMPASS[a] + 0.01 * rng.normal(size=(n_agents, 2))
+        new_pos = pos + 0.1 * new_vel
+        # room walls
+        out = (new_pos < 0) | (new_pos > 10)
+        new_pos = np.clip(new_pos, 0, 10)
+        new_vel[out] = 0.0
+        # inner wall at x = 5 with a gap at 4 < y < 6
+        cross = ((pos[:, 0] < 5) != (new_pos[:, 0] < 5)) & ((new_pos[:, 1] < 4) | (new_pos[:, 1] > 6))
+        new_pos[cross, 0] = pos[cross, 0]
+        new_vel[cross, 0] = 0.0
+        reached = np.linalg.norm(new_pos - goal, axis=1) < 0.5
+        out_s.append(np.c_[pos, vel])
+        out_a.append(a)
+        out_ns.append(np.c_[new_pos, new_vel])
+        out_r.append(reached.astype(float))
+        out_d.append(reached)
+        pos, vel = new_pos, new_vel
+        if reached.any():  # reset finished agents
+            pos[reached] = rng.uniform(0.5, 4.5, size=(int(reached.sum()), 2))
+            vel[reached] = 0.0
+    return (np.concatenate(out_s), np.concatenate(out_a), np.concatenate(out_ns), np.concatenate(out_r),
+            np.concatenate(out_d))
+
+
+def maze_points(n: int, d: int, seed: int = 0) -> np.ndarray:
+    """z-like points from the maze stream: [s (4), s'-s (4), r, done, 6 distance features][:d]."""
+    s, a, ns, r, done = maze_stream(-(-n // 64), seed=seed)
+    x, y = s[:, 0], s[:, 1]
+    feats = np.c_[x, 10 - x, y, 10 - y, np.abs(x - 5), np.hypot(x - 9, y - 9)]
+    Z = np.c_[s, ns - s, r, done, feats]
+    return Z[:n, :d]
+
+
+def _rss_bytes() -> int:
+    with open("/proc/self/status") as fh:
+        for line in fh:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) * 1024
+    return 0
+
+
+def _cpu_name() -> str:
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown CPU"
+
+
+def store_rate(X: np.ndarray, M: int, batch: int, repeats: int, resolution) -> tuple[float, float, float]:
+    """Best points/s of PointStore.add once full (wall clock and process CPU time),
+    and the mean merges per added point."""
+    best_wall = best_cpu = 0.0
+    merges = 0.0
+    for _ in range(repeats):
+        store = PointStore(X.shape[1], M, resolution=resolution)
+        store.add(X[:M])
+        n0 = store.n_merges
+        t0, c0 = time.perf_counter(), time.process_time()
+        for start in range(M, len(X), batch):
+            store.add(X[start:start + batch])
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+        best_wall = max(best_wall, (len(X) - M) / wall)
+        best_cpu = max(best_cpu, (len(X) - M) / cpu)
+        merges = (store.n_merges - n0) / (len(X) - M)
+        assert store.n_points == M
+    return best_wall, best_cpu, merges
+
+
+def memory_run(X: np.ndarray, M: int, batch: int = 64, samples: int = 20) -> dict:
+    store = PointStore(X.shape[1], M, resolution=0.05)
+    store.add(X[:M])
+    store.add(X[M:M + 50 * batch])  # warm: every temporary has been allocated once
+    start = M + 50 * batch
+    every = max(1, (len(X) - start) // (batch * samples))
+    rss = []
+    for k, s0 in enumerate(range(start, len(X), batch)):
+        store.add(X[s0:s0 + batch])
+        if k % every == 0:
+            rss.append(_rss_bytes())
+    return {"points": len(X), "cap": M, "d": X.shape[1], "rss_first": rss[0], "rss_min": min(rss),
+            "rss_max": max(rss), "rss_last": rss[-1], "store_bytes": store.nbytes, "samples": len(rss)}
+
+
+def context_map_rates(n_steps: int, batches, repeats: int, M: int):
+    """ContextMap.add rates once every action's store is full: buffering only (a
+    buffer larger than the timed stream), and sustained (default buffer, so the
+    timed window includes compressing into the stores)."""
+    space = StateSpace(dims=(Dimension("x", resolution=0.05), Dimension("y", resolution=0.05),
+                             Dimension("vx", resolution=0.05), Dimension("vy", resolution=0.05)),
+                       actions=tuple(f"dir{k}" for k in range(8)))
+    s, a, ns, r, done = maze_stream(n_steps, seed=1)
+    fill = 8 * M + 8 * 1024  # every action's store full before timing
+    rates = {}
+    cm = None
+    for mode in ("buffer only", "sustained"):
+        for batch in batches:
+            best_wall = best_cpu = 0.0
+            for _ in range(repeats):
+                flush = len(s) if mode == "buffer only" else None
+                cm = ContextMap(space, max_points_per_action=M, refit_every=None, flush_size=flush)
+                cm.add(s[:fill], a[:fill], ns[:fill], r[:fill], done[:fill])
+                for k in range(space.n_actions):
+                    cm._flush(k)
+                t0, c0 = time.perf_counter(), time.process_time()
+                for start in range(fill, len(s), batch):
+                    sl = slice(start, start + batch)
+                    cm.add(s[sl], a[sl], ns[sl], r[sl], done[sl])
+                if mode == "sustained":
+                    for k in range(space.n_actions):  # what is still buffered is compressed too
+                        cm._flush(k)
+                wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+                best_wall = max(best_wall, (len(s) - fill) / wall)
+                best_cpu = max(best_cpu, (len(s) - fill) / cpu)
+            rates[(mode, batch)] = (best_wall, best_cpu)
+    return space, cm, rates
+
+
+def lookup_rate(cm: ContextMap, space, n_states: int = 1024, repeats: int = 20) -> float:
+    rng = np.random.default_rng(2)
+    states = np.c_[rng.uniform(0, 10, size=(n_states, 2)), rng.normal(0, 1.5, size=(n_states, 2))]
+    cm.lookup(states)
+    best = np.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        cm.lookup(states)
+        best = min(best, time.perf_counter() - t0)
+    return best / n_states
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="small sizes (a smoke run)")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--out", default=None, help="write the markdown table here")
+    parser.add_argument("--machine", default=None, help="machine description for the report")
+    args = parser.parse_args(argv)
+
+    n_after = 4_000 if args.quick else 20_000
+    caps = (512, 1024) if args.quick else (1024, 2048, 4096)
+    lines = []
+    load0 = os.getloadavg()[0]
+    cmd = "python -m classmap.bench.stream_ingest" + (" --quick" if args.quick else "") + f" --repeats {args.repeats}"
+    machine = args.machine or f"{_cpu_name()} ({os.cpu_count()} cores)"
+
+    rows = []
+    for name, d in (("maze stream", 4), ("maze stream", 9), ("maze stream", 16), ("i.i.d. Gaussian", 16)):
+        for M in caps:
+            n = M + n_after
+            X = maze_points(n, d) if name == "maze stream" else np.random.default_rng(0).normal(size=(n, d))
+            wall, cpu, merges = store_rate(X, M, 64, args.repeats, resolution=0.05)
+            rows.append((name, d, M, wall, cpu, merges))
+            print(f"store {name} d={d} M={M}: {wall:,.0f} points/s wall, {cpu:,.0f} CPU "
+                  f"({merges:.2f} merges/point)", flush=True)
+
+    mem = memory_run(maze_points(60_000 if args.quick else 300_000, 9), 2048)
+    print(f"memory: {mem}", flush=True)
+
+    steps = 400 if args.quick else 1000
+    cm_cap = 512 if args.quick else 1024
+    space, cm, cm_rates = context_map_rates(steps, (64, 1024), args.repeats, cm_cap)
+    for (mode, b), (wall, cpu) in cm_rates.items():
+        print(f"ContextMap.add {mode} batch {b}: {wall:,.0f} transitions/s wall, {cpu:,.0f} CPU", flush=True)
+    t0, c0 = time.perf_counter(), time.process_time()
+    refit_error = None
+    try:
+        cm.refit()
+    except Exception as exc:  # report, do not hide: lookup then runs on the unfitted map
+        refit_error = f"{type(exc).__name__}: {exc}"
+    refit_s, refit_cpu = time.perf_counter() - t0, time.process_time() - c0
+    look = lookup_rate(cm, space)
+    print(f"refit {refit_s:.2f} s ({refit_error or 'ok'}), contexts {cm.stats()['contexts']}, "
+          f"lookup {look * 1e6:.2f} us/state", flush=True)
+    load1 = os.getloadavg()[0]
+
+    lines.append("# Stream ingest: PointStore and ContextMap (bench/stream_ingest.py)\n")
+    lines.append(f"Machine: {machine}, Python {platform.python_version()}, numpy {np.__version__}. "
+                 f"Load average (1 min) {load0:.1f} before, {load1:.1f} after. Command: `{cmd}`\n")
+    lines.append("## PointStore.add, batches of 64, store full (every point forces a merge)\n")
+    lines.append("Rates over wall-clock time and over this process's CPU time (the machine is shared: "
+                 "CPU time is what an idle core would give).\n")
+    lines.append("| data | d | cap M | points/s (wall) | points/s (CPU) | merges per point |")
+    lines.append("|---|---:|---:|---:|---:|---:|")
+    for name, d, M, wall, cpu, merges in rows:
+        lines.append(f"| {name} | {d} | {M:,} | {wall:,.0f} | {cpu:,.0f} | {merges:.2f} |")
+    lines.append("\n## Resident memory while ingesting past the cap\n")
+    lines.append(f"{mem['points']:,} maze-stream points (d={mem['d']}) into a store capped at {mem['cap']:,}; "
+                 f"{mem['samples']} samples of VmRSS after the cap was reached: first {mem['rss_first'] / 2**20:.1f} MiB, "
+                 f"min {mem['rss_min'] / 2**20:.1f}, max {mem['rss_max'] / 2**20:.1f}, last {mem['rss_last'] / 2**20:.1f} MiB "
+                 f"(max - min = {(mem['rss_max'] - mem['rss_min']) / 2**10:.0f} KiB); the store's arrays: "
+                 f"{mem['store_bytes'] / 2**20:.2f} MiB.\n")
+    lines.append(f"## ContextMap (4-D point mass, 8 actions, {cm_cap:,} points per action, stores full)\n")
+    lines.append("| operation | wall | CPU |")
+    lines.append("|---|---:|---:|")
+    for (mode, b), (wall, cpu) in cm_rates.items():
+        lines.append(f"| add, batches of {b}, {mode} | {wall:,.0f} transitions/s | {cpu:,.0f} transitions/s |")
+    lines.append(f"| refit (PCD on 8 x {cm_cap:,} weighted points) | {refit_s:.2f} s | {refit_cpu:.2f} s"
+                 f"{' - FAILED: ' + refit_error if refit_error else ''} |")
+    lines.append(f"| lookup, 1,024 states per call | {look * 1e6:.2f} us/state | |")
+    lines.append(f"\nContexts per action after the refit: {cm.stats()['contexts']}.")
+    lines.append("""
+## Reading it
+
+- PointStore pair search: each stored point keeps its Ward-cheapest partner; a batch costs one
+  float32 cost row (one augmented GEMM + one division) against all m stored points per new
+  point, per merged point and per refreshed stale link (about 4 rows per point at the default
+  refresh_budget=2), so a point costs O(m d): the rate falls with the cap, never with the
+  stream's length. Ward's reducibility means a merge only invalidates the partners of points
+  that pointed at the merged pair; those keep a lower bound and are recomputed lazily.
+- i.i.d. Gaussian points in 16-d are the worst case (all distances alike, so new light points
+  are everyone's cheapest partner and each merge orphans many points); transition streams have
+  a low intrinsic dimension.
+- Batched merging (cheapest reciprocal pairs together) costs 2% of Ward objective against one
+  merge at a time at m=1,024 with batches of 64 on the maze stream (3-6% at m=500, see
+  tests/test_store.py).
+- ContextMap.add itself only validates, encodes and buffers; the sustained rate is bounded by
+  compressing into the per-action stores (the rate of the store rows above at d=10). Actions
+  have independent stores, so compression parallelises over actions (processes or threads).
+- Memory: every array is preallocated at cap + chunk size; the scratch cost buffers are reused.
+""")
+    text = "\n".join(lines) + "\n"
+    if args.out:
+        with open(args.out, "w") as fh:
+            fh.write(text)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
