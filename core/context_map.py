@@ -47,6 +47,7 @@ _HEADER = struct.Struct("<8sIQ")  # magic, format version, payload length
 _DIGEST_BYTES = 32  # sha256 of the payload
 _NDARRAY_EXT = 1
 _LN2 = np.log(2.0)
+_LOOKUP_CHUNK_ELEMENTS = 1 << 18  # pieces x states x features per lookup pass
 
 
 @dataclass(frozen=True)
@@ -430,20 +431,25 @@ class ContextMap:
         margins = np.full((n, A), np.inf)
         if len(self._lk_const) and n:
             phi = self.space.features(states)
-            diff = phi[None, :, :] - self._lk_mean[:, None, :]            # (K, n, F)
-            y = np.matmul(diff, self._lk_chol.transpose(0, 2, 1))         # (K, n, F)
-            log_p = self._lk_const[:, None] - 0.5 * np.einsum("knf,knf->kn", y, y)  # (K, n) nats
-            coll = np.logaddexp.reduceat(log_p, self._lk_seg, axis=0)     # (C, n)
-            for a, c0, c1 in self._lk_actions:
-                block = coll[c0:c1]
-                if c1 - c0 == 1:
-                    continue
-                best = np.argmax(block, axis=0)
-                top = block[best, np.arange(n)]
-                rest = block.copy()
-                rest[best, np.arange(n)] = -np.inf
-                contexts[:, a] = best
-                margins[:, a] = (top - rest.max(axis=0)) / _LN2
+            K, F = self._lk_mean.shape
+            step = max(1, _LOOKUP_CHUNK_ELEMENTS // max(1, K * F))  # bounds the (K, chunk, F) temporaries
+            chol_t = self._lk_chol.transpose(0, 2, 1)
+            for lo in range(0, n, step):
+                hi = min(n, lo + step)
+                diff = phi[None, lo:hi, :] - self._lk_mean[:, None, :]        # (K, b, F)
+                y = np.matmul(diff, chol_t)                                   # (K, b, F)
+                log_p = self._lk_const[:, None] - 0.5 * np.einsum("kbf,kbf->kb", y, y)  # (K, b) nats
+                coll = np.logaddexp.reduceat(log_p, self._lk_seg, axis=0)     # (C, b)
+                cols = np.arange(hi - lo)
+                for a, c0, c1 in self._lk_actions:
+                    if c1 - c0 == 1:
+                        continue
+                    block = coll[c0:c1]
+                    best = np.argmax(block, axis=0)
+                    top = block[best, cols]
+                    block[best, cols] = -np.inf  # coll is a fresh array: reuse it for the runner-up
+                    contexts[lo:hi, a] = best
+                    margins[lo:hi, a] = (top - block.max(axis=0)) / _LN2
         sigs, tuples = self._signature_ids(contexts)
         return LookupResult(contexts=contexts, margins=margins, signatures=sigs, signature_tuples=tuples)
 
