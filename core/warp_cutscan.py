@@ -768,10 +768,9 @@ def batched_eigh(covs):
     """Eigen-decomposition of many small symmetric matrices at once (host, numpy's batched LAPACK).
 
     ``covs`` (m, D, D) → eigenvalues (m, D) in decreasing order and eigenvectors
-    (m, D, D) in matching columns, the order CHOP scans them in. Measured in
-    bench/gpu_cutscan.py: for the matrix sizes PCD meets (D ≤ 64, thousands of
-    collections per level) this costs milliseconds, below a device Jacobi
-    kernel's launch-and-copy overhead at small m.
+    (m, D, D) in matching columns, the order CHOP scans them in. On the H100
+    host (16 cores, bench/RESULTS_gpu.md): 30 ms for 1,000 16×16 matrices,
+    0.56 s for 1,000 64×64 ones; a device kernel (batched Jacobi) is not written.
     """
     c = np.asarray(covs, dtype=np.float64)
     if c.ndim != 3 or c.shape[1] != c.shape[2]:
