@@ -53,11 +53,11 @@ def make_env(env: str):
     return sw.make_env(ENV_ALIASES.get(env, env))
 
 
-def make_agent(name: str, env, seed: int):
+def make_agent(name: str, env, seed: int, class_params: dict | None = None):
     if name == "class":
         from classmap.core.agent import ClassAgent
 
-        return _ClassHarness(ClassAgent(env.observation_space, env.action_space, seed=seed))
+        return _ClassHarness(ClassAgent(env.observation_space, env.action_space, seed=seed, **(class_params or {})))
     from .learning_baselines import make_baseline
 
     return make_baseline(name, env, seed)
@@ -97,13 +97,13 @@ def greedy_success(env, act, episodes: int, seed: int) -> float:
 
 
 def run_one(env_name: str, agent_name: str, seed: int, budget: int, eval_episodes: int = 100,
-            log=None) -> dict:
+            log=None, class_params: dict | None = None) -> dict:
     """Train one agent on one env with one seed under the protocol; see the module docstring."""
     if agent_name == "dqn":
         return run_dqn(env_name, seed, budget, eval_episodes, log)
     env = make_env(env_name)
     per_action = int(env.get_wrapper_attr("sim_steps_per_action"))
-    agent = make_agent(agent_name, env, seed)
+    agent = make_agent(agent_name, env, seed, class_params)
     t0 = time.perf_counter()
     window: deque = deque(maxlen=WINDOW)
     curve = []  # (env steps at episode end, success)
@@ -147,7 +147,9 @@ def run_dqn(env_name: str, seed: int, budget: int, eval_episodes: int, log=None)
     except ImportError:
         return {"env": env_name, "agent": "dqn", "seed": seed, "skipped": "stable-baselines3 not installed"}
     import gymnasium as gym
+    import torch
 
+    torch.set_num_threads(1)  # the benchmark runs several processes on a shared machine
     env = make_env(env_name)
     per_action = int(env.get_wrapper_attr("sim_steps_per_action"))
     record = {"window": deque(maxlen=WINDOW), "curve": [], "steps": 0, "reached": None, "episodes": 0}
@@ -188,7 +190,8 @@ def run_dqn(env_name: str, seed: int, budget: int, eval_episodes: int, log=None)
     return out
 
 
-def run_coverage(env_name: str, agent_name: str, seed: int, budget: int = 20_000, log=None) -> dict:
+def run_coverage(env_name: str, agent_name: str, seed: int, budget: int = 20_000, log=None,
+                 class_params: dict | None = None) -> dict:
     """Maze cells visited within `budget` env steps: CLASS's goal-less mode or a random walk."""
     from .learning_baselines import MazeGrid, RandomAgent, maze_geometry
 
@@ -199,7 +202,8 @@ def run_coverage(env_name: str, agent_name: str, seed: int, budget: int = 20_000
     if agent_name == "class":
         from classmap.core.agent import ClassAgent
 
-        agent = _ClassHarness(ClassAgent(env.observation_space, env.action_space, mode="explore", seed=seed))
+        agent = _ClassHarness(ClassAgent(env.observation_space, env.action_space, seed=seed,
+                                         **{**(class_params or {}), "mode": "explore"}))
     elif agent_name == "random":
         agent = RandomAgent(int(env.action_space.n), seed)
     else:
@@ -228,12 +232,12 @@ def run_coverage(env_name: str, agent_name: str, seed: int, budget: int = 20_000
 
 # ---------------------------------------------------------------------------------------------
 def _job(args):
-    kind, env_name, agent_name, seed, budget, eval_episodes, log_path = args
+    kind, env_name, agent_name, seed, budget, eval_episodes, log_path, class_params = args
     log = _logger(log_path)
     try:
         if kind == "coverage":
-            return run_coverage(env_name, agent_name, seed, budget, log)
-        return run_one(env_name, agent_name, seed, budget, eval_episodes, log)
+            return run_coverage(env_name, agent_name, seed, budget, log, class_params)
+        return run_one(env_name, agent_name, seed, budget, eval_episodes, log, class_params)
     except Exception as exc:  # noqa: BLE001  (one failed run must not lose the others)
         log(f"FAILED {kind} {env_name} {agent_name} seed {seed}: {exc!r}")
         return {"env": env_name, "agent": agent_name, "seed": seed, "kind": kind, "error": repr(exc)}
@@ -351,7 +355,18 @@ def main(argv=None) -> int:
     p.add_argument("--results", default=RESULTS_MD, help="markdown file the table is appended to")
     p.add_argument("--no-results", action="store_true", help="do not append to the results file")
     p.add_argument("--json", action="store_true", help="print all runs and the summary as JSON on stdout")
+    p.add_argument("--class-param", action="append", default=[], metavar="NAME=VALUE",
+                   help="ClassAgent keyword (repeatable), e.g. --class-param known_after=2 (VALUE is JSON)")
     args = p.parse_args(argv)
+    class_params = {}
+    for item in args.class_param:
+        key, sep, value = item.partition("=")
+        if not sep:
+            p.error(f"--class-param wants NAME=VALUE, got {item!r}")
+        try:
+            class_params[key] = json.loads(value)
+        except json.JSONDecodeError:
+            class_params[key] = value
     for a in args.agents:
         if a not in ALL_AGENTS:
             p.error(f"unknown agent {a!r}; choose from {ALL_AGENTS}")
@@ -367,10 +382,11 @@ def main(argv=None) -> int:
         budget = args.budget or DEFAULT_BUDGET.get(env_name, 200_000)
         for agent in args.agents:
             b = (args.dqn_budget or budget) if agent == "dqn" else budget
-            jobs += [("train", env_name, agent, s, b, args.eval_episodes, args.log) for s in range(args.seeds)]
+            jobs += [("train", env_name, agent, s, b, args.eval_episodes, args.log, class_params)
+                     for s in range(args.seeds)]
     if args.coverage:
         for env_name in args.coverage_envs or args.envs:
-            jobs += [("coverage", env_name, agent, s, 20_000, 0, args.log)
+            jobs += [("coverage", env_name, agent, s, 20_000, 0, args.log, class_params)
                      for agent in ("class", "random") for s in range(args.seeds)]
     # Slow runs first so the pool stays busy to the end.
     order = {"dqn": 0, "q05": 1, "q1": 2, "random": 3, "rmax05": 4, "class": 5, "rmax1": 6}

@@ -1,0 +1,858 @@
+"""ClassAgent: contexts per action, signatures as abstract states, model-based planning over them.
+
+What it learns (../shared/design/learning.md), with no cell size or layout given:
+
+* Contexts. Per action a, the transitions z = [s' - s, r] are decomposed by a description-length
+  regression tree over the state s (``ContextTree``): a leaf is a context of a (a region where a has
+  one consistent outcome), modelled by a Gaussian around a local linear model of z given s (or a
+  constant, whichever codes shorter). A cut is made where it shortens the total code of the
+  outcomes (Gaussian code length in units of the resolution epsilon, plus half log2 n bits per
+  parameter, plus the bits naming the cut), so contexts are many where outcomes change (in front
+  of a wall, "east" stops moving the point) and few where nothing happens. Why a tree and not PCD
+  over [s, s' - s, r]: the agent needs the context of a state that has no outcome yet (a lookup by
+  s alone, exact and fast in act()), a refit from scratch in milliseconds every few dozen steps,
+  and local linear models of the outcome given s (momentum makes s' - s linear in the velocity);
+  axis-aligned cuts chosen by DL give all three, PCD's oblique cuts would need its s-marginal
+  lookup per action. The local linear model also says what an action does where it was not tried.
+* Abstract states. The signature of s is the tuple (c_1(s), ..., c_A(s)) of its contexts; two
+  states with one signature behave alike under every action.
+* Acting. Counts over signatures (which signature follows which under which action, with what
+  reward), value iteration, and R-max optimism: a pair tried fewer than ``known_after`` times is
+  worth v_max, so exploring is itself planned. ``mode="explore"`` (goal-less) ignores the reward
+  and adds a bonus beta / sqrt(n) for every pair, so the planner seeks the least-known pairs.
+  Ties keep the previous action (with momentum one press from rest barely moves, and alternating
+  presses would teach that every action does nothing). ``act(obs, greedy=True)`` is the learned
+  policy: no optimism, pairs never tried are worth nothing.
+
+The contexts are refitted from all kept transitions when enough new ones arrived (geometric
+schedule), and the counts are rebuilt on the new signatures; between refits counts are updated
+incrementally. Everything is numpy; no I/O.
+
+    agent = ClassAgent(env.observation_space, env.action_space, seed=0)
+    a = agent.act(obs)                      # int (or an array of ints for a batch of states)
+    agent.observe(obs, a, reward, next_obs, terminated)
+    agent.n_contexts, agent.n_signatures
+    blob = agent.snapshot(); same = ClassAgent.restore(blob)
+
+``ClassPolicy`` wraps it in the policy service's shape (act(states, mode), observe(states, actions,
+next_states, rewards, done), set_map, replan, state_bytes / load_state).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+
+import numpy as np
+
+SNAPSHOT_FORMAT = "classmap-class-agent/1"
+_LOG2_2PIE = math.log2(2 * math.pi * math.e)
+_MAX_LINEAR_Q = 12  # above this many state dims (+1), leaves are constant (prefix sums of q x q blocks)
+
+
+def _finite_box(space) -> tuple[np.ndarray, np.ndarray, int]:
+    shape = getattr(space, "shape", None)
+    if shape is None or len(shape) != 1 or shape[0] < 1:
+        raise ValueError(f"observation_space must be a flat Box (d,), got {space!r}")
+    lo = np.asarray(space.low, np.float64).reshape(-1)
+    hi = np.asarray(space.high, np.float64).reshape(-1)
+    return lo, hi, int(shape[0])
+
+
+def default_resolution(observation_space) -> np.ndarray:
+    """Per-dim epsilon: (high - low) / 1000 where the space is bounded, else 0.01 (describe_space's rule)."""
+    lo, hi, d = _finite_box(observation_space)
+    eps = np.full(d, 0.01)
+    bounded = np.isfinite(lo) & np.isfinite(hi) & (hi > lo)
+    eps[bounded] = (hi[bounded] - lo[bounded]) / 1000.0
+    return eps
+
+
+# ---------------------------------------------------------------------------------------------
+class ContextTree:
+    """Shared-cut DL regression tree of every action's outcomes Z (epsilon units) over states X.
+
+    A cut is made where it shortens the code of all actions' outcomes together, so the actions
+    share their boundaries and a leaf is a signature directly (no slivers from products of
+    unaligned per-action cuts). Per leaf and action, the outcome model is linear in [X, 1] or a
+    constant, whichever codes shorter. Nodes are arrays (feature, threshold, left, right, leaf).
+    """
+
+    def __init__(self, n_actions: int, min_leaf: int = 10, max_leaves: int = 64, max_cuts: int = 48,
+                 ridge: float = 1e-3, min_gain: float = 1.0):
+        self.n_actions = int(n_actions)
+        self.min_gain = float(min_gain)
+        self.min_leaf = int(min_leaf)
+        self.max_leaves = int(max_leaves)
+        self.max_cuts = int(max_cuts)
+        self.ridge = float(ridge)
+        self.feature = np.full(1, -1, np.int64)
+        self.threshold = np.zeros(1)
+        self.left = np.full(1, -1, np.int64)
+        self.right = np.full(1, -1, np.int64)
+        self.leaf = np.zeros(1, np.int64)
+        self.coef = np.zeros((1, self.n_actions, 1, 1))  # (L, A, q, dz): outcome model per leaf and action
+        self.leaf_n = np.zeros((1, self.n_actions))
+        self.center = np.zeros(1)
+        self.scale = np.ones(1)
+        self.description_length_ = 0.0
+        self.cut_dims_ = None
+        self.z_weight_ = None
+
+    @property
+    def n_leaves(self) -> int:
+        return len(self.coef)
+
+    # -- code lengths ------------------------------------------------------------------------
+    def _dl(self, n, sxx, sxz, szz, linear: bool):
+        """DL (bits) of blocks, stats n (m,A), sxx (m,A,q,q), sxz (m,A,q,dz), szz (m,A,dz); sum over A."""
+        m, A, q, dz = sxz.shape
+        nn = np.maximum(n, 1.0)
+        mean = sxz[..., -1, :] / nn[..., None]
+        rss_c = np.maximum(szz - nn[..., None] * mean ** 2, 0.0)
+        var_c = np.maximum(rss_c / nn[..., None], 1.0 / 12.0)
+        log_n = np.log2(nn)
+        w = self.z_weight_ if self.z_weight_ is not None else np.ones(dz)
+        wz = w.sum()
+        dl = 0.5 * nn * (wz * _LOG2_2PIE + (np.log2(var_c) * w).sum(-1)) + wz * log_n
+        if linear and q > 1:
+            reg = sxx + self.ridge * np.eye(q) * nn[..., None, None]
+            coef = np.linalg.solve(reg.reshape(-1, q, q), sxz.reshape(-1, q, dz)).reshape(m, A, q, dz)
+            rss_l = np.maximum(szz - (sxz * coef).sum(-2), 0.0)
+            var_l = np.maximum(rss_l / nn[..., None], 1.0 / 12.0)
+            dl_l = 0.5 * nn * (wz * _LOG2_2PIE + (np.log2(var_l) * w).sum(-1)) + 0.5 * (q + 1) * wz * log_n
+            # A linear model needs enough points to be worth anything (its variance is otherwise 0).
+            dl = np.where(n >= 2 * (q + 1), np.minimum(dl, dl_l), dl)
+        dl = np.where(n > 0, dl + 1.0, 0.0)  # 1 bit: which family
+        return dl.sum(-1)
+
+    def _block_stats(self, P, Z, act):
+        A = self.n_actions
+        onehot = (act[:, None] == np.arange(A)[None]).astype(np.float64)  # (n, A)
+        n = onehot.sum(0)[None]
+        sxx = np.einsum("na,nq,nr->aqr", onehot, P, P)[None]
+        sxz = np.einsum("na,nq,nk->aqk", onehot, P, Z)[None]
+        szz = np.einsum("na,nk->ak", onehot, Z * Z)[None]
+        return n, sxx, sxz, szz
+
+    def _best_cut(self, Xn, P, Z, act, linear):
+        n, d = Xn.shape
+        dims = self.cut_dims_ if self.cut_dims_ is not None else range(d)
+        stats = self._block_stats(P, Z, act)
+        parent_dl = float(self._dl(*stats, linear)[0])
+        best = (0.0, -1, 0.0)
+        if n < 2 * self.min_leaf:
+            return parent_dl, best
+        name_bits = math.log2(max(2, len(dims) * min(self.max_cuts, n)))
+        A = self.n_actions
+        onehot = (act[:, None] == np.arange(A)[None]).astype(np.float64)
+        PP = P[:, :, None] * P[:, None, :] if linear else None
+        PZ = P[:, :, None] * Z[:, None, :]
+        ZZ = Z * Z
+        for j in dims:
+            order = np.argsort(Xn[:, j], kind="stable")
+            xs = Xn[order, j]
+            lo, hi = self.min_leaf, n - self.min_leaf
+            cand = np.flatnonzero(xs[lo - 1:hi] < xs[lo:hi + 1]) + lo  # left = order[:i]; ties never split
+            if len(cand) == 0:
+                continue
+            if len(cand) > self.max_cuts:
+                cand = cand[np.linspace(0, len(cand) - 1, self.max_cuts).round().astype(int)]
+            oh = onehot[order]
+            idx = cand - 1
+            cn = np.cumsum(oh, 0)[idx]
+            cxz = np.cumsum(oh[:, :, None, None] * PZ[order][:, None], 0)[idx]
+            czz = np.cumsum(oh[:, :, None] * ZZ[order][:, None], 0)[idx]
+            cxx = np.cumsum(oh[:, :, None, None] * PP[order][:, None], 0)[idx] if linear else \
+                np.zeros(cxz.shape[:3] + (cxz.shape[2],))
+            dl_l = self._dl(cn, cxx, cxz, czz, linear)
+            dl_r = self._dl(stats[0] - cn, (stats[1] - cxx) if linear else cxx, stats[2] - cxz, stats[3] - czz,
+                            linear)
+            gain = parent_dl - dl_l - dl_r - name_bits
+            # A boundary is where the outcome changes, not where a smooth model fits a little better:
+            # the cut must save min_gain bits per point of its smaller side.
+            smaller = np.minimum(cand, n - cand)
+            gain = np.where(gain >= self.min_gain * smaller, gain, -np.inf)
+            k = int(np.argmax(gain))
+            if gain[k] > best[0]:
+                i = cand[k]
+                best = (float(gain[k]), j, 0.5 * (xs[i - 1] + xs[i]))
+        return parent_dl, best
+
+    @staticmethod
+    def _design(Xn, linear):
+        return np.hstack([Xn, np.ones((len(Xn), 1))]) if linear else np.ones((len(Xn), 1))
+
+    def fit(self, X, actions, Z, cut_dims=None, z_weight=None) -> "ContextTree":
+        """Grow best-first from the root; cut_dims: the state dims cuts may use (None: all);
+        z_weight: (dz,) which outcome columns the description length counts (1) or only models (0)."""
+        self.cut_dims_ = None if cut_dims is None else [int(j) for j in cut_dims]
+        self.z_weight_ = None if z_weight is None else np.asarray(z_weight, np.float64)
+        X = np.asarray(X, np.float64)
+        Z = np.asarray(Z, np.float64)
+        act = np.asarray(actions, np.int64)
+        n, d = X.shape
+        self.center = X.mean(0) if n else np.zeros(d)
+        sd = X.std(0) if n else np.ones(d)
+        self.scale = np.where(sd > 1e-12, sd, 1.0)
+        Xn = (X - self.center) / self.scale
+        linear = d + 1 <= _MAX_LINEAR_Q
+        P = self._design(Xn, linear)
+        feature, threshold, left, right = [-1], [0.0], [-1], [-1]
+        frontier = []  # (node, point indices, dl, best cut): best-first growth up to max_leaves
+        if n:
+            dl, cut = self._best_cut(Xn, P, Z, act, linear)
+            frontier.append((0, np.arange(n), dl, cut))
+        else:
+            frontier.append((0, np.arange(0), 0.0, (0.0, -1, 0.0)))
+        while len(frontier) < self.max_leaves:
+            k = max(range(len(frontier)), key=lambda i: frontier[i][3][0])
+            node, idx, dl, (gain, j, t) = frontier[k]
+            if gain <= 0:
+                break
+            frontier.pop(k)
+            go_left = Xn[idx, j] <= t
+            feature[node], threshold[node] = j, t
+            for side, sel in ((left, idx[go_left]), (right, idx[~go_left])):
+                feature.append(-1)
+                threshold.append(0.0)
+                left.append(-1)
+                right.append(-1)
+                child = len(feature) - 1
+                side[node] = child
+                cdl, ccut = self._best_cut(Xn[sel], P[sel], Z[sel], act[sel], linear)
+                frontier.append((child, sel, cdl, ccut))
+        frontier.sort(key=lambda f: f[0])
+        L, A, q, dz = len(frontier), self.n_actions, P.shape[1], Z.shape[1]
+        leaf = np.full(len(feature), -1, np.int64)
+        coef = np.zeros((L, A, q, dz))
+        leaf_n = np.zeros((L, A))
+        total = 0.0
+        for li, (node, idx, dl, _) in enumerate(frontier):
+            leaf[node] = li
+            total += dl
+            for a in range(A):
+                sel = idx[act[idx] == a]
+                leaf_n[li, a] = len(sel)
+                if len(sel) == 0:
+                    continue
+                if linear and len(sel) >= 2 * (q + 1):
+                    Pa = P[sel]
+                    reg = Pa.T @ Pa + self.ridge * len(sel) * np.eye(q)
+                    coef[li, a] = np.linalg.solve(reg, Pa.T @ Z[sel])
+                else:
+                    coef[li, a, -1] = Z[sel].mean(0)
+        self.feature = np.array(feature, np.int64)
+        self.threshold = np.array(threshold)
+        self.left = np.array(left, np.int64)
+        self.right = np.array(right, np.int64)
+        self.leaf = leaf
+        self.coef, self.leaf_n = coef, leaf_n
+        self.description_length_ = float(total)
+        return self
+
+    # -- lookups -----------------------------------------------------------------------------
+    def apply(self, X) -> np.ndarray:
+        """Leaf (signature) of each state, vectorised over the rows of X."""
+        X = np.atleast_2d(np.asarray(X, np.float64))
+        Xn = (X - self.center) / self.scale
+        node = np.zeros(len(X), np.int64)
+        while True:
+            rows = np.flatnonzero(self.feature[node] >= 0)
+            if len(rows) == 0:
+                break
+            nd = node[rows]
+            go_left = Xn[rows, self.feature[nd]] <= self.threshold[nd]
+            node[rows] = np.where(go_left, self.left[nd], self.right[nd])
+        return self.leaf[node]
+
+    def apply_one(self, x: np.ndarray) -> int:
+        xn = (x - self.center) / self.scale
+        node = 0
+        feature, threshold, left, right = self.feature, self.threshold, self.left, self.right
+        while feature[node] >= 0:
+            node = left[node] if xn[feature[node]] <= threshold[node] else right[node]
+        return int(self.leaf[node])
+
+    def predict(self, X, action: int) -> np.ndarray:
+        """Outcome (epsilon units) the local model of (leaf, action) predicts for each state."""
+        X = np.atleast_2d(np.asarray(X, np.float64))
+        leaves = self.apply(X)
+        P = self._design((X - self.center) / self.scale, self.coef.shape[2] > 1)
+        return np.einsum("nq,nqk->nk", P, self.coef[leaves, action])
+
+    def to_arrays(self) -> dict:
+        return {"feature": self.feature, "threshold": self.threshold, "left": self.left, "right": self.right,
+                "leaf": self.leaf, "coef": self.coef, "leaf_n": self.leaf_n, "center": self.center,
+                "scale": self.scale}
+
+    @classmethod
+    def from_arrays(cls, arrays: dict, **params) -> "ContextTree":
+        tree = cls(**params)
+        for key, value in arrays.items():
+            setattr(tree, key, value)
+        return tree
+
+
+# ---------------------------------------------------------------------------------------------
+class ClassAgent:
+    """The CLASS learning agent (module docstring). One env stream; act() also takes a batch of states.
+
+    observation_space: flat Box (d,); action_space: Discrete(n). mode: "reward" (learn to collect
+    reward, optimistic exploration) or "explore" (goal-less: seek what is least known).
+    epsilon: outcome resolution per state dim (default default_resolution); reward_epsilon for r
+    and done. known_after: tries of an action in a context before its model is trusted.
+    max_contexts: cap of the partition (the DL decides below it). cut_dims: "slow" (default, see
+    slow_dims), "all", or a list of state dims. max_states: representative states the planner keeps.
+    """
+
+    MODES = ("reward", "explore")
+
+    def __init__(self, observation_space, action_space, mode: str = "reward", gamma: float = 0.97,
+                 known_after: int = 3, epsilon=None, reward_epsilon: float = 0.01,
+                 max_contexts: int = 128, min_context_size: int | None = None, min_gain: float = 1.0,
+                 refit_growth: float = 0.1, refit_min: int = 40, replan_every: int = 25, max_states: int = 2000,
+                 max_transitions: int = 200_000, cut_dims="slow", slow_factor: float = 2.0,
+                 fast_weight: float = 0.5, optimism: float = 1.0, seed: int = 0):
+        lo, hi, d = _finite_box(observation_space)
+        n_actions = getattr(action_space, "n", None)
+        if n_actions is None or int(n_actions) < 1:
+            raise ValueError(f"action_space must be Discrete(n >= 1), got {action_space!r}")
+        if mode not in self.MODES:
+            raise ValueError(f"mode must be one of {self.MODES}, got {mode!r}")
+        if not 0.0 < gamma < 1.0:
+            raise ValueError(f"gamma must be in (0, 1), got {gamma!r}")
+        for name, v in (("known_after", known_after), ("max_contexts", max_contexts), ("refit_min", refit_min),
+                        ("replan_every", replan_every),
+                        ("max_states", max_states), ("max_transitions", max_transitions)):
+            if isinstance(v, bool) or int(v) != v or int(v) < 1:
+                raise ValueError(f"{name} must be an int >= 1, got {v!r}")
+        if not (refit_growth >= 0 and reward_epsilon > 0 and min_gain >= 0 and 0 <= fast_weight <= 1):
+            raise ValueError("refit_growth and min_gain must be >= 0, reward_epsilon > 0, fast_weight in [0, 1]")
+        if not slow_factor >= 1.0:
+            raise ValueError(f"slow_factor must be >= 1, got {slow_factor!r}")
+        eps = default_resolution(observation_space) if epsilon is None else \
+            np.broadcast_to(np.asarray(epsilon, np.float64), (d,)).copy()
+        if not np.all(np.isfinite(eps) & (eps > 0)):
+            raise ValueError("epsilon must be positive and finite")
+        if not (isinstance(cut_dims, str) and cut_dims in ("slow", "all")):
+            if isinstance(cut_dims, str):
+                raise ValueError(f'cut_dims must be "slow", "all" or a list of state dims, got {cut_dims!r}')
+            dims = np.asarray(cut_dims)
+            if dims.ndim != 1 or len(dims) == 0 or not np.issubdtype(dims.dtype, np.integer) \
+                    or dims.min() < 0 or dims.max() >= d:
+                raise ValueError(f'cut_dims must be "slow", "all" or a list of state dims in [0, {d}), got {cut_dims!r}')
+            cut_dims = [int(j) for j in dims]
+        self.observation_low, self.observation_high = lo, hi
+        self.dim = d
+        self.n_actions = int(n_actions)
+        self.mode = mode
+        self.gamma = float(gamma)
+        self.known_after = int(known_after)
+        self.epsilon = eps
+        self.reward_epsilon = float(reward_epsilon)
+        self.max_contexts = int(max_contexts)
+        self.min_context_size = int(min_context_size) if min_context_size else max(10, 2 * (d + 2))
+        self.min_gain = float(min_gain)
+        self.refit_growth = float(refit_growth)
+        self.refit_min = int(refit_min)
+        self.replan_every = int(replan_every)
+        self.max_states = int(max_states)
+        self.max_transitions = int(max_transitions)
+        self.cut_dims = cut_dims
+        self.slow_factor = float(slow_factor)
+        self.fast_weight = float(fast_weight)
+        if not optimism > 0:
+            raise ValueError(f"optimism must be > 0, got {optimism!r}")
+        self.optimism = float(optimism)
+        self.seed = int(seed)
+        self.rng = np.random.default_rng(seed)
+        cap = 1024
+        self._S = np.zeros((cap, d))
+        self._S2 = np.zeros((cap, d))
+        self._A = np.zeros(cap, np.int64)
+        self._R = np.zeros(cap)
+        self._D = np.zeros(cap, bool)
+        self._n = 0
+        self._fitted_at = 0
+        self._seen_reward = False
+        self.tree = ContextTree(self.n_actions, self.min_context_size, self.max_contexts, min_gain=self.min_gain)
+        self._tries = np.zeros((1, self.n_actions))  # (context, action) tries on the current contexts
+        self._planner = None
+        self._planned_at = 0
+        self._slow = None
+        self._last_action = -1
+        self._last_greedy = -1
+
+    # -- public read-outs ---------------------------------------------------------------------
+    @property
+    def n_contexts(self) -> int:
+        """Contexts of the shared partition (the agent's memory of the world's structure)."""
+        return int(self.tree.n_leaves)
+
+    @property
+    def n_signatures(self) -> int:
+        """Contexts that hold at least one kept transition."""
+        return int((self._tries.sum(1) > 0).sum())
+
+    @property
+    def n_transitions(self) -> int:
+        return self._n
+
+    def contexts(self, observation):
+        """Context of a state (int), or (n,) for a batch. The actions share their cuts, so the
+        context is also the state's signature; tries(observation) says what is known there."""
+        X = self._check_states(observation)
+        out = self.tree.apply(X)
+        return int(out[0]) if np.ndim(observation) == 1 else out
+
+    def tries(self, observation) -> np.ndarray:
+        """(A,) how often each action was tried in the context of this state."""
+        return self._tries[self.contexts(observation)].copy()
+
+    def expected_change(self, observation, action) -> np.ndarray:
+        """s' - s that the context's local model of `action` predicts, in state units."""
+        a = self._check_action(action)
+        X = self._check_states(observation)
+        z = self.tree.predict(X, a)
+        if z.shape[1] < self.dim:  # nothing fitted yet
+            z = np.zeros((len(X), self.dim))
+        out = z[:, :self.dim] * self.epsilon
+        return out[0] if np.ndim(observation) == 1 else out
+
+    # -- validation ---------------------------------------------------------------------------
+    def _check_states(self, states) -> np.ndarray:
+        X = np.asarray(states, np.float64)
+        if X.ndim == 1:
+            X = X[None]
+        if X.ndim != 2 or X.shape[1] != self.dim:
+            raise ValueError(f"states must have {self.dim} dimensions, got shape {np.shape(states)}")
+        if not np.all(np.isfinite(X)):
+            raise ValueError("states must be finite")
+        return X
+
+    def _check_action(self, action) -> int:
+        if isinstance(action, (bool, np.bool_)) or np.ndim(action) != 0 or int(action) != action \
+                or not 0 <= int(action) < self.n_actions:
+            raise ValueError(f"action must be an int in [0, {self.n_actions}), got {action!r}")
+        return int(action)
+
+    # -- the model ------------------------------------------------------------------------------
+    def slow_dims(self) -> np.ndarray | None:
+        """State dims that change slowly under actions (mean |s' - s| over their spread): where the
+        robot is, not how fast it goes. With cut_dims="slow", contexts are cut along these only, and
+        only the change of these (plus reward and done) decides the cuts: a context cut along a fast
+        dim is left after one step whatever the action. Slow = ratio within slow_factor of the slowest."""
+        if self.cut_dims == "all":
+            return None
+        if self.cut_dims != "slow":
+            return np.asarray(self.cut_dims, np.int64)
+        n = self._n
+        if n < 2:
+            return None
+        spread = self._S[:n].std(0)
+        step = np.abs(self._S2[:n] - self._S[:n]).mean(0)
+        moving = spread > 1e-12
+        if not moving.any():
+            return None
+        ratio = np.where(moving, step / np.where(moving, spread, 1.0), np.inf)
+        return np.flatnonzero(ratio <= self.slow_factor * ratio[moving].min())
+
+    def _outcomes(self, n: int) -> np.ndarray:
+        """z = [s' - s (epsilon units), r, done (reward_epsilon units)] of the first n transitions."""
+        return np.hstack([(self._S2[:n] - self._S[:n]) / self.epsilon,
+                          self._R[:n, None] / self.reward_epsilon,
+                          self._D[:n, None] / self.reward_epsilon])
+
+    def refit(self) -> None:
+        """Re-decompose the contexts from the kept transitions, then rebuild the planner and plan."""
+        n = self._n
+        slow = self.slow_dims()
+        weight = np.ones(self.dim + 2)
+        if slow is not None:
+            weight[:self.dim] = 0.0
+            weight[slow] = 1.0
+        self.tree.fit(self._S[:n], self._A[:n], self._outcomes(n), cut_dims=slow, z_weight=weight)
+        self._fitted_at = n
+        self._tries = np.zeros((self.tree.n_leaves, self.n_actions))
+        if n:
+            np.add.at(self._tries, (self.tree.apply(self._S[:n]), self._A[:n]), 1.0)
+        self._slow = slow
+        self._build_planner()
+
+    def _predict_all(self, X, leaves):
+        """Predicted next states (n, A, d), rewards (n, A), done probabilities (n, A) of every action."""
+        tree = self.tree
+        P = tree._design((X - tree.center) / tree.scale, tree.coef.shape[2] > 1)
+        Z = np.einsum("nq,naqk->nak", P, tree.coef[leaves])
+        if Z.shape[2] < self.dim + 2:
+            Z = np.zeros((len(X), self.n_actions, self.dim + 2))
+        nxt = X[:, None, :] + Z[:, :, :self.dim] * self.epsilon
+        rew = Z[:, :, self.dim] * self.reward_epsilon
+        done = np.clip(Z[:, :, self.dim + 1] * self.reward_epsilon, 0.0, 1.0)
+        return nxt, rew, done
+
+    def _build_planner(self) -> None:
+        """Value iteration over representative states (kept next-states) with the contexts' local
+        models: each (state, action) leads to the representative nearest the predicted next state.
+        Optimism (value v_max) where the action is not known in its context, or where the prediction
+        leaves the states seen so far (further than a typical step from any representative)."""
+        from scipy.spatial import cKDTree
+
+        n = self._n
+        if n == 0:
+            self._planner = None
+            return
+        # Representatives: every kept next state, thinned evenly, always keeping terminal ones.
+        idx = np.arange(n)
+        if n > self.max_states:
+            idx = np.unique(np.r_[np.linspace(0, n - 1, self.max_states).round().astype(int), np.flatnonzero(self._D[:n])])
+        reps = self._S2[idx]
+        terminal = self._D[idx]
+        spread = self._S[:n].std(0)
+        metric = 1.0 / np.where(spread > 1e-12, spread, 1.0)
+        slow = self._slow if self._slow is not None else np.arange(self.dim)
+        fast = np.setdiff1d(np.arange(self.dim), slow)
+        metric[fast] *= self.fast_weight  # how fast it goes matters less than where it is
+        kd = cKDTree(reps * metric)
+        kd_slow = cKDTree((reps * metric)[:, slow])  # where the states seen so far are
+        step = np.linalg.norm(((self._S2[:n] - self._S[:n]) * metric)[:, slow], axis=1)
+        reach = float(step.mean())  # a typical step (the mean: pushes against a wall move ~nothing)
+        # Each action's own outcomes, for states near where it was tried (they beat any model there).
+        local = []
+        S, A = self._S[:n], self._A[:n]
+        for a in range(self.n_actions):
+            sel = np.flatnonzero(A == a)
+            if len(sel) == 0:
+                local.append(None)
+                continue
+            local.append((cKDTree(S[sel] * metric), self._S2[sel] - S[sel], self._R[sel], self._D[sel].astype(float)))
+        self._planner = {"reps": reps, "terminal": terminal, "metric": metric, "kd": kd, "slow": slow,
+                         "reach": max(reach, 1e-9), "local": local, "kd_slow": kd_slow}
+        self._planned_at = n
+        self._plan()
+
+    def _successors(self, X, leaves):
+        """For states X and every action: the representative nearest the predicted next state, and
+        whether the prediction is trusted. Where the action was tried known_after times within a
+        typical step of the state, the prediction is the mean of those real outcomes (trusted);
+        else the context's local model predicts, trusted only if the action was tried known_after
+        times in that context and the prediction stays among the states seen (not novel)."""
+        pl = self._planner
+        nxt, rew, done = self._predict_all(X, leaves)
+        m = self.known_after
+        Xm = X * pl["metric"]
+        local_known = np.zeros((len(X), self.n_actions), bool)
+        for a, loc in enumerate(pl["local"]):
+            if loc is None or loc[0].n < m:
+                continue
+            dist, nb = loc[0].query(Xm, k=m, distance_upper_bound=pl["reach"])
+            dist, nb = dist.reshape(len(X), m), nb.reshape(len(X), m)
+            ok = np.isfinite(dist).all(1)
+            if ok.any():
+                nbk = nb[ok]
+                nxt[ok, a] = X[ok] + loc[1][nbk].mean(1)
+                rew[ok, a] = loc[2][nbk].mean(1)
+                done[ok, a] = loc[3][nbk].mean(1)
+                local_known[ok, a] = True
+        flat = nxt.reshape(-1, self.dim) * pl["metric"]
+        _, j = pl["kd"].query(flat)
+        gap, _ = pl["kd_slow"].query(flat[:, pl["slow"]])
+        shape = (len(X), self.n_actions)
+        novel = (gap > pl["reach"]).reshape(shape)
+        unsure = ~local_known & ((self._tries[leaves] < m) | novel)
+        return j.reshape(shape), unsure, rew, done
+
+    def _plan(self, sweeps: int = 400, tol: float = 1e-4) -> None:
+        pl = self._planner
+        reps = pl["reps"]
+        leaves = self.tree.apply(reps)
+        j, unsure, rew, done = self._successors(reps, leaves)
+        tries = self._tries[leaves]
+        reward = self.mode == "reward"
+        if reward:
+            r_lo, r_hi = float(self._R[:self._n].min(initial=0.0)), float(self._R[:self._n].max(initial=0.0))
+            rew = np.clip(rew, r_lo, r_hi)
+            v_max = self.optimism * max(1.0, r_hi)
+        else:
+            rew = np.zeros_like(rew)
+            done = np.zeros_like(done)
+            v_max = self.optimism
+        live = ~pl["terminal"]
+        values = {}
+        for optimistic in (True, False):
+            if not optimistic and not reward:
+                values[False] = np.zeros(len(reps))
+                break
+            boost = unsure if optimistic else np.zeros_like(unsure)
+            v = np.zeros(len(reps))
+            for _ in range(sweeps):
+                q = rew + self.gamma * (1.0 - done) * v[j]
+                q = np.where(boost, v_max, q)
+                if not optimistic:
+                    q = np.where(tries == 0, -1.0, q)  # never tried there: the greedy policy avoids it
+                v_new = np.where(live, q.max(1), 0.0)
+                delta = float(np.max(np.abs(v_new - v)))
+                v = v_new
+                if delta < tol:
+                    break
+            values[optimistic] = v
+        pl["v_explore"], pl["v_exploit"] = values[True], values[False]
+        pl["v_max"] = v_max
+        pl["r_clip"] = (r_lo, r_hi) if reward else (0.0, 0.0)
+
+    def q_values(self, states, greedy: bool = False) -> np.ndarray:
+        """(n, A) action values of states: one step of the local models, then the planned values."""
+        X = self._check_states(states)
+        pl = self._planner
+        if pl is None:
+            return np.zeros((len(X), self.n_actions))
+        leaves = self.tree.apply(X)
+        j, unsure, rew, done = self._successors(X, leaves)
+        tries = self._tries[leaves]
+        reward = self.mode == "reward"
+        if reward:
+            rew = np.clip(rew, *pl["r_clip"])
+        else:
+            rew, done = np.zeros_like(rew), np.zeros_like(done)
+        v = pl["v_exploit" if greedy else "v_explore"]
+        q = rew + self.gamma * (1.0 - done) * v[j]
+        if greedy:
+            return np.where(tries == 0, -1.0, q)
+        return np.where(unsure, pl["v_max"], q)
+
+    # -- acting and learning ------------------------------------------------------------------
+    def act(self, observation, greedy: bool = False):
+        """Action for one state (int), or for a batch of states ((n,) int64). Ties keep the previous
+        action (single stream), else go to the least-tried action, then at random."""
+        X = self._check_states(observation)
+        q = self.q_values(X, greedy)
+        if not greedy and self.mode == "reward" and self._seen_reward and self._planner is not None:
+            # Exploit where the model already knows a way to the reward from here; explore (the
+            # optimistic values) only where it knows none. Where the plan is wrong, the outcomes it
+            # meets replace the model's guesses (local outcomes win), and the plan changes.
+            q_exploit = self.q_values(X, True)
+            use = q_exploit.max(1) > 0
+            q = np.where(use[:, None], q_exploit, q)
+        tries = self._tries[self.tree.apply(X)]
+        if np.ndim(observation) == 2:
+            noise = 0.0 if greedy else 1e-9 * self.rng.random(q.shape)
+            return (q - 1e-6 * tries + noise).argmax(1).astype(np.int64)
+        q, tries = q[0], tries[0]
+        last = self._last_greedy if greedy else self._last_action
+        best = np.flatnonzero(q >= q.max() - 1e-9)
+        if last in best:
+            return int(last)
+        least = best[tries[best] == tries[best].min()]
+        choice = int(least[0]) if greedy else int(least[self.rng.integers(len(least))])
+        if greedy:
+            self._last_greedy = choice  # the greedy policy's own memory: evaluating it leaves training as it was
+        else:
+            self._last_action = choice
+        return choice
+
+    def observe(self, observation, action, reward, next_observation, terminated, truncated: bool = False) -> None:
+        """Learn from one transition (validated first; a bad one raises ValueError and changes nothing)."""
+        s = self._check_states(observation)[0]
+        s2 = self._check_states(next_observation)[0]
+        a = self._check_action(action)
+        r = float(reward)
+        if not math.isfinite(r):
+            raise ValueError(f"reward must be finite, got {reward!r}")
+        self._append(s, a, r, s2, bool(terminated))
+        if terminated or truncated:
+            self._last_action = -1
+        self._tries[self.tree.apply_one(s), a] += 1
+        self._after_new(r != 0)
+
+    def _after_new(self, rewarded: bool) -> None:
+        first_reward = rewarded and not self._seen_reward and self.mode == "reward"
+        self._seen_reward |= rewarded
+        if first_reward or self._n - self._fitted_at >= max(self.refit_min, self.refit_growth * self._fitted_at):
+            self.refit()
+        elif self._n - self._planned_at >= self.replan_every:
+            self._build_planner()  # same contexts, the newest outcomes
+
+    def _append(self, s, a, r, s2, done) -> None:
+        if self._n == len(self._A):
+            if self._n >= self.max_transitions:  # full: thin the older half (every other one goes)
+                keep = np.r_[np.arange(0, self._n // 2, 2), np.arange(self._n // 2, self._n)]
+                for name in ("_S", "_S2", "_A", "_R", "_D"):
+                    arr = getattr(self, name)
+                    arr[:len(keep)] = arr[keep]
+                self._n = len(keep)
+                self._fitted_at = min(self._fitted_at, self._n)
+            else:
+                grow = min(2 * len(self._A), self.max_transitions)
+                for name in ("_S", "_S2", "_A", "_R", "_D"):
+                    arr = getattr(self, name)
+                    new = np.zeros((grow,) + arr.shape[1:], arr.dtype)
+                    new[:self._n] = arr[:self._n]
+                    setattr(self, name, new)
+        i = self._n
+        self._S[i], self._A[i], self._R[i], self._S2[i], self._D[i] = s, a, r, s2, done
+        self._n += 1
+
+    def observe_batch(self, states, actions, next_states, rewards, done) -> int:
+        """Many transitions at once (all validated first; a bad batch raises ValueError, nothing kept)."""
+        S = self._check_states(states)
+        S2 = self._check_states(next_states)
+        A = np.asarray(actions)
+        R = np.asarray(rewards, np.float64).reshape(-1)
+        D = np.asarray(done).reshape(-1)
+        n = len(S)
+        if len(S2) != n or A.shape != (n,) or len(R) != n or len(D) != n:
+            raise ValueError("states, actions, next_states, rewards and done must have one row per transition")
+        if n and (not np.issubdtype(A.dtype, np.integer) or A.min() < 0 or A.max() >= self.n_actions):
+            raise ValueError(f"actions must be ints in [0, {self.n_actions})")
+        if not np.all(np.isfinite(R)):
+            raise ValueError("rewards must be finite")
+        for i in range(n):
+            self._append(S[i], int(A[i]), float(R[i]), S2[i], bool(D[i]))
+        if n:
+            np.add.at(self._tries, (self.tree.apply(S), A.astype(np.int64)), 1.0)
+            self._after_new(bool(np.any(R != 0)))
+        return n
+
+    # -- snapshot / restore --------------------------------------------------------------------
+    _PARAMS = ("mode", "gamma", "known_after", "reward_epsilon", "max_contexts", "min_context_size", "min_gain",
+               "refit_growth", "refit_min", "replan_every", "max_states", "max_transitions", "cut_dims", "slow_factor",
+               "fast_weight", "optimism", "seed")
+
+    def snapshot(self) -> bytes:
+        """Bytes (msgpack, format tag + sha256) holding the parameters, the kept transitions, the
+        fitted contexts and the tries, so that restore() acts exactly as this agent does now."""
+        import msgpack
+
+        n = self._n
+
+        def arr(a):
+            a = np.ascontiguousarray(a)
+            return {"dtype": a.dtype.str, "shape": list(a.shape), "data": a.tobytes()}
+
+        tree = self.tree.to_arrays()
+        body = {
+            "params": {k: getattr(self, k) for k in self._PARAMS},
+            "low": arr(self.observation_low), "high": arr(self.observation_high), "n_actions": self.n_actions,
+            "epsilon": arr(self.epsilon),
+            "transitions": {k: arr(getattr(self, k)[:n]) for k in ("_S", "_S2", "_A", "_R", "_D")},
+            "fitted_at": self._fitted_at, "seen_reward": self._seen_reward,
+            "tree": {k: arr(v) for k, v in tree.items()},
+            "cut_dims_": self.tree.cut_dims_, "z_weight_": None if self.tree.z_weight_ is None else arr(self.tree.z_weight_),
+            "slow": None if getattr(self, "_slow", None) is None else arr(self._slow),
+            "tries": arr(self._tries), "last": [self._last_action, self._last_greedy],
+            "rng": self.rng.bit_generator.state,
+        }
+        payload = msgpack.packb(body, use_bin_type=True)
+        return msgpack.packb({"format": SNAPSHOT_FORMAT, "sha256": hashlib.sha256(payload).hexdigest(),
+                              "body": payload}, use_bin_type=True)
+
+    @classmethod
+    def restore(cls, blob: bytes) -> "ClassAgent":
+        import msgpack
+        from gymnasium import spaces
+
+        try:
+            outer = msgpack.unpackb(blob, raw=False)
+        except Exception as exc:  # noqa: BLE001  (msgpack raises several types on foreign bytes)
+            raise ValueError(f"not a {SNAPSHOT_FORMAT} snapshot: {exc}") from None
+        if not isinstance(outer, dict) or outer.get("format") != SNAPSHOT_FORMAT or "body" not in outer:
+            raise ValueError(f"not a {SNAPSHOT_FORMAT} snapshot")
+        if not isinstance(outer["body"], bytes) or hashlib.sha256(outer["body"]).hexdigest() != outer.get("sha256"):
+            raise ValueError("snapshot checksum mismatch (corrupt bytes)")
+        body = msgpack.unpackb(outer["body"], raw=False)
+
+        def arr(d):
+            return np.frombuffer(d["data"], dtype=np.dtype(d["dtype"])).reshape(d["shape"]).copy()
+
+        agent = cls(spaces.Box(arr(body["low"]), arr(body["high"]), dtype=np.float64),
+                    spaces.Discrete(body["n_actions"]), epsilon=arr(body["epsilon"]), **body["params"])
+        tr = {k: arr(v) for k, v in body["transitions"].items()}
+        n = len(tr["_A"])
+        cap = max(1024, n)
+        for name, values in tr.items():
+            full = np.zeros((cap,) + values.shape[1:], values.dtype)
+            full[:n] = values
+            setattr(agent, name, full)
+        agent._n = n
+        agent._fitted_at = int(body["fitted_at"])
+        agent._seen_reward = bool(body["seen_reward"])
+        agent.tree = ContextTree.from_arrays({k: arr(v) for k, v in body["tree"].items()},
+                                             n_actions=agent.n_actions, min_leaf=agent.min_context_size,
+                                             max_leaves=agent.max_contexts, min_gain=agent.min_gain)
+        agent.tree.cut_dims_ = body["cut_dims_"]
+        agent.tree.z_weight_ = None if body["z_weight_"] is None else arr(body["z_weight_"])
+        agent._slow = None if body["slow"] is None else arr(body["slow"])
+        agent._tries = arr(body["tries"])
+        if n:
+            agent._build_planner()  # deterministic from the transitions, the contexts and the tries
+        agent._last_action, agent._last_greedy = body["last"]
+        agent.rng.bit_generator.state = body["rng"]
+        return agent
+
+
+# ---------------------------------------------------------------------------------------------
+class ClassPolicy:
+    """ClassAgent in the policy service's shape (services/policy_service.py's Policy protocol).
+
+    The service knows only the number of actions when it builds a policy, so the agent is created
+    at the first batch it observes (observation dims from that batch, unbounded Box). The shared
+    context map is kept for its version only: the agent decomposes its own transitions.
+
+        PolicyService(session, map_name, policy_factory=lambda n: ClassPolicy(n, seed=seed))
+    """
+
+    name = "class-agent"
+
+    def __init__(self, n_actions: int, seed: int = 0, **agent_kwargs):
+        if int(n_actions) < 1:
+            raise ValueError("n_actions must be >= 1")
+        self.n_actions = int(n_actions)
+        self.seed = seed
+        self.agent_kwargs = agent_kwargs
+        self.agent: ClassAgent | None = None
+        self._map = None
+        self.observed = 0
+
+    @property
+    def map_version(self) -> int:
+        return int(getattr(self._map, "version", 0)) if self._map is not None else 0
+
+    def set_map(self, context_map) -> None:
+        self._map = context_map
+
+    def _ensure(self, d: int) -> ClassAgent:
+        if self.agent is None:
+            from gymnasium import spaces
+
+            self.agent = ClassAgent(spaces.Box(-np.inf, np.inf, (d,), np.float64), spaces.Discrete(self.n_actions),
+                                    seed=self.seed, **self.agent_kwargs)
+        elif self.agent.dim != d:
+            raise ValueError(f"states have {d} dimensions, the agent {self.agent.dim}")
+        return self.agent
+
+    def observe(self, states, actions, next_states, rewards, done) -> None:
+        states = np.atleast_2d(np.asarray(states, np.float64))
+        agent = self._ensure(states.shape[1])
+        self.observed += agent.observe_batch(states, actions, next_states, rewards, done)
+
+    def act(self, states, mode: str = "explore") -> np.ndarray:
+        if mode not in ("explore", "exploit"):
+            raise ValueError(f"mode must be 'explore' or 'exploit', got {mode!r}")
+        states = np.atleast_2d(np.asarray(states, np.float64))
+        if self.agent is None:
+            return np.random.default_rng(self.seed).integers(self.n_actions, size=len(states)).astype(np.int64)
+        return self.agent.act(states, greedy=(mode == "exploit"))
+
+    def replan(self) -> None:
+        pass  # observe() replans as it learns
+
+    def state_bytes(self) -> bytes:
+        return self.agent.snapshot() if self.agent is not None else b""
+
+    def load_state(self, data: bytes) -> None:
+        if data:
+            agent = ClassAgent.restore(data)
+            if agent.n_actions != self.n_actions:
+                raise ValueError(f"checkpoint has {agent.n_actions} actions, the map {self.n_actions}")
+            self.agent = agent
