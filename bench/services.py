@@ -81,9 +81,13 @@ def publish_main(args) -> int:
         t0 = time.time()
         n = 0
         while time.time() - t0 < args.seconds:
+            if args.rate:
+                wait = t0 + n / args.rate - time.time()
+                if wait > 0:
+                    time.sleep(wait)
             client.send(*data[n % len(data)])
             n += 1
-        acked = client.flush(60)
+        acked = client.flush(120)
         result.update(sent_batches=n, sent_transitions=client.sent_transitions, all_acked=acked,
                       resent_batches=client.resent_batches, t_start=t0, t_end=time.time())
         client.close()
@@ -101,7 +105,9 @@ def rawsub_main(args) -> int:
     sub = session.declare_subscriber("bench/raw/**", zenoh.handlers.FifoChannel(4096))
     ready = args.ready
     open(ready, "w").close()
-    counts = {"messages": 0, "bytes": 0, "t_first": None, "t_last": None}
+    counts = {"messages": 0, "bytes": 0, "t_first": None, "t_last": None, "invalid": 0}
+    if args.decode:
+        from classmap.schemas import MessageError, TransitionBatch, decode
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *a: stop.set())
     while not stop.is_set():
@@ -110,6 +116,11 @@ def rawsub_main(args) -> int:
             time.sleep(0.0005)
             continue
         data = s.payload.to_bytes()  # the bytes a decoder would get, nothing more
+        if args.decode:
+            try:
+                decode(data, TransitionBatch)
+            except MessageError:
+                counts["invalid"] += 1
         now = time.time()
         counts["t_first"] = counts["t_first"] or now
         counts["t_last"] = now
@@ -159,7 +170,7 @@ def run_bench(args) -> dict:
         setup.declare_space(_space("bench-setup"), timeout=60)
 
         def stats():
-            return query(session, keys.stats, None, Stats, timeout=5.0)
+            return query(session, keys.stats, None, Stats, timeout=20.0)
 
         ingest = []
         for p in args.publishers:
@@ -176,34 +187,41 @@ def run_bench(args) -> dict:
             sent = sum(o["sent_transitions"] for o in outs)
             applied = sum(after.workers[o["id"]].applied_transitions for o in outs)
             received = after.transitions_received - before.transitions_received
-            # -- raw zenoh, same bytes
-            ready = os.path.join(tmp, f"ready-{p}")
-            res_path = os.path.join(tmp, f"raw-{p}.json")
-            sub = subprocess.Popen(_module_cmd("rawsub", "--connect", endpoint, "--ready", ready,
-                                               "--result", res_path), stdout=log, stderr=log,
-                                   start_new_session=True)
-            deadline = time.monotonic() + 60
-            while not os.path.exists(ready) and time.monotonic() < deadline:
-                time.sleep(0.05)
-            raws = [_spawn(_module_cmd("publish", "--connect", endpoint, "--mode", "raw",
-                                       "--id", f"raw-{p}-{i}", "--seconds", str(args.seconds)), log)
-                    for i in range(p)]
-            routs = [json.loads(pr.communicate(timeout=args.seconds + 120)[0].strip().splitlines()[-1])
-                     for pr in raws]
-            time.sleep(0.5)
-            sub.send_signal(signal.SIGTERM)
-            sub.wait(30)
-            with open(res_path) as f:
-                raw = json.load(f)
-            raw_sent = sum(o["sent_batches"] for o in routs)
-            raw_rate = (raw["messages"] * BATCH / (raw["t_last"] - raw["t_first"])
-                        if raw["messages"] > 1 else 0.0)
+            # -- raw zenoh, same bytes: a bare subscriber, then one that also decodes + validates
+            raw_rates = {}
+            for variant in ("bare", "decode"):
+                ready = os.path.join(tmp, f"ready-{p}-{variant}")
+                res_path = os.path.join(tmp, f"raw-{p}-{variant}.json")
+                extra = ["--decode"] if variant == "decode" else []
+                sub = subprocess.Popen(_module_cmd("rawsub", "--connect", endpoint, "--ready", ready,
+                                                   "--result", res_path, *extra), stdout=log, stderr=log,
+                                       start_new_session=True)
+                deadline = time.monotonic() + 60
+                while not os.path.exists(ready) and time.monotonic() < deadline:
+                    time.sleep(0.05)
+                raws = [_spawn(_module_cmd("publish", "--connect", endpoint, "--mode", "raw",
+                                           "--id", f"raw-{p}-{i}", "--seconds", str(args.seconds)), log)
+                        for i in range(p)]
+                routs = [json.loads(pr.communicate(timeout=args.seconds + 120)[0].strip().splitlines()[-1])
+                         for pr in raws]
+                time.sleep(0.5)
+                sub.send_signal(signal.SIGTERM)
+                sub.wait(30)
+                with open(res_path) as f:
+                    raw = json.load(f)
+                raw_rates[variant] = (raw["messages"] * BATCH / (raw["t_last"] - raw["t_first"])
+                                      if raw["messages"] > 1 else 0.0)
+                if variant == "bare":
+                    raw_sent = sum(o["sent_batches"] for o in routs)
+                    raw_received = raw["messages"]
+            raw_rate = raw_rates["bare"]
             row = {"publishers": p, "sent": sent, "received": received, "applied": applied,
                    "lost": sent - applied, "all_acked": all(o["all_acked"] for o in outs),
                    "resent_batches": sum(o["resent_batches"] for o in outs),
                    "seconds": t1 - t0, "applied_per_s": applied / (t1 - t0),
                    "received_per_s": received / (t1 - t0),
-                   "raw_per_s": raw_rate, "raw_sent": raw_sent * BATCH, "raw_received": raw["messages"] * BATCH,
+                   "raw_per_s": raw_rate, "raw_decode_per_s": raw_rates["decode"],
+                   "raw_sent": raw_sent * BATCH, "raw_received": raw_received * BATCH,
                    "payload_bytes": routs[0]["payload_bytes"]}
             row["ratio_to_raw"] = row["applied_per_s"] / raw_rate if raw_rate else float("nan")
             ingest.append(row)
@@ -250,6 +268,7 @@ def run_bench(args) -> dict:
             return {"p50_ms": _pct(lat, 50) * 1e3, "p99_ms": _pct(lat, 99) * 1e3, "n": len(lat),
                     "failures": failures, "achieved_qps": len(lat) / elapsed}
 
+        time.sleep(3.0)  # let the policy fetch its replica and plan before timing it
         act = {"idle_single": act_latencies(1, 2.0), "idle_batch64": act_latencies(64, 2.0)}
         load_seconds = 4 * args.act_seconds + 10
         loader = _spawn(_module_cmd("publish", "--connect", endpoint, "--mode", "service", "--id", "load",
@@ -264,27 +283,43 @@ def run_bench(args) -> dict:
         results["act"] = act
         print(json.dumps(act), flush=True)
 
-        # -- visibility: put -> lookup says applied
+        loader.send_signal(signal.SIGTERM)
+        loader.wait(60)
+        last, deadline = -1, time.monotonic() + 90  # let the map drain what the loader left queued
+        while time.monotonic() < deadline:
+            now_applied = stats().transitions_applied
+            if now_applied == last:
+                break
+            last = now_applied
+            time.sleep(1.0)
+
+        # -- visibility: put -> lookup says applied, with ingest paced at half of what 1 publisher got
+        paced_rate = max(1.0, 0.5 * results["ingest"][0]["applied_per_s"] / BATCH)
+        pacer = _spawn(_module_cmd("publish", "--connect", endpoint, "--mode", "service", "--id", "paced",
+                                   "--seconds", str(args.act_seconds * 3 + 10), "--rate", f"{paced_rate:.3f}"), log)
+        time.sleep(3.0)
         probe = MapClient(session, "bench", "probe", liveliness=False)
         probe.wait_for_map(10)
         small = _batches(9, 1)[0]
         delays = []
         lookup_payload = encode(LookupRequest(states=querier_states[:1], worker="probe"))
-        t_end = time.monotonic() + args.act_seconds
-        while time.monotonic() < t_end:
+        t_end = time.monotonic() + args.act_seconds * 2
+        while time.monotonic() < t_end or len(delays) < 20:
+            if time.monotonic() > t_end + 60:
+                break
             t0 = time.perf_counter()
             seq = probe.send(*[c[:16] for c in small])
-            while time.perf_counter() - t0 < 5.0:
-                r = query(session, keys.lookup, lookup_payload, LookupReply, timeout=2.0)
+            while time.perf_counter() - t0 < 30.0:
+                r = query(session, keys.lookup, lookup_payload, LookupReply, timeout=5.0)
                 if r is not None and r.applied_through is not None and r.applied_through >= seq:
                     delays.append(time.perf_counter() - t0)
                     break
             time.sleep(0.02)
         results["visibility"] = {"p50_ms": _pct(delays, 50) * 1e3, "p99_ms": _pct(delays, 99) * 1e3,
-                                 "n": len(delays)}
+                                 "n": len(delays), "paced_transitions_per_s": paced_rate * BATCH}
         print(json.dumps(results["visibility"]), flush=True)
-        loader.send_signal(signal.SIGTERM)
-        loader.wait(30)
+        pacer.send_signal(signal.SIGTERM)
+        pacer.wait(60)
         final = stats()
         results["map_final"] = {"transitions_applied": final.transitions_applied, "refits": final.refits,
                                 "last_refit_s": final.last_refit_s, "n_contexts": final.n_contexts,
@@ -309,12 +344,12 @@ def run_bench(args) -> dict:
 def table(results: dict) -> str:
     lines = [f"machine: {results['machine']}; {results['seconds']} s per ingest run; batches of {BATCH} "
              f"transitions, {DIMS}-dim float32 states; loopback through one router", "",
-             "| publishers | applied/s (map) | received/s | raw zenoh/s (same bytes) | applied / raw | sent | "
-             "applied | lost |", "|---|---|---|---|---|---|---|---|"]
+             "| publishers | applied/s (map service) | received/s | raw zenoh/s (same bytes) | raw + decode/validate /s "
+             "| applied / raw | sent | applied | lost |", "|---|---|---|---|---|---|---|---|---|"]
     for r in results["ingest"]:
         lines.append(f"| {r['publishers']} | {r['applied_per_s']:,.0f} | {r['received_per_s']:,.0f} | "
-                     f"{r['raw_per_s']:,.0f} | {r['ratio_to_raw']:.2f} | {r['sent']:,} | {r['applied']:,} | "
-                     f"{r['lost']} |")
+                     f"{r['raw_per_s']:,.0f} | {r['raw_decode_per_s']:,.0f} | {r['ratio_to_raw']:.3f} | "
+                     f"{r['sent']:,} | {r['applied']:,} | {r['lost']} |")
     a = results["act"]
     lines += ["", "| act query | p50 ms | p99 ms | achieved q/s | failures |", "|---|---|---|---|---|"]
     for k in ("idle_single", "idle_batch64", "ingest_single", "ingest_batch64"):
@@ -324,7 +359,8 @@ def table(results: dict) -> str:
     lines.append(f"\ningest during the loaded act runs: {a['ingest_rate_during']:,.0f} transitions/s")
     v = results["visibility"]
     lines.append(f"visibility (put -> lookup reports it applied): p50 {v['p50_ms']:.1f} ms, "
-                 f"p99 {v['p99_ms']:.1f} ms over {v['n']} probes, under ingest")
+                 f"p99 {v['p99_ms']:.1f} ms over {v['n']} probes, while another publisher sends "
+                 f"{v['paced_transitions_per_s']:,.0f} transitions/s (half the 1-publisher rate)")
     m = results["map_final"]
     lines.append(f"map at the end: {m['transitions_applied']:,} transitions, {m['refits']} refits "
                  f"(last {m['last_refit_s']:.2f} s), {m['n_contexts']} contexts, {m['rejected']} rejected")
@@ -339,10 +375,12 @@ def main(argv=None) -> int:
     pub.add_argument("--mode", choices=["service", "raw"], required=True)
     pub.add_argument("--id", required=True)
     pub.add_argument("--seconds", type=float, default=5.0)
+    pub.add_argument("--rate", type=float, default=0.0, help="batches/s (0: as fast as acks allow)")
     rs = sub.add_parser("rawsub")
     rs.add_argument("--connect", required=True)
     rs.add_argument("--ready", required=True)
     rs.add_argument("--result", required=True)
+    rs.add_argument("--decode", action="store_true", help="also decode + validate every batch")
     parser.add_argument("--seconds", type=float, default=5.0)
     parser.add_argument("--act-seconds", type=float, default=4.0)
     parser.add_argument("--publishers", type=int, nargs="+", default=[1, 2, 4])

@@ -181,11 +181,14 @@ class TransitionBatch(Message):
     ``seq`` counts the worker's batches from 0; ``first_unacked`` is the lowest
     seq the worker still holds (everything below was acknowledged), so a map that
     restarted without them knows they are not a gap; ``sent_before`` is the number
-    of transitions in this worker's batches before this one.
+    of transitions in this worker's batches before this one. ``incarnation`` is
+    fresh each time the worker process starts (its seq restarts at 0), so a
+    restarted worker that keeps its id is not taken for a stream of duplicates.
     """
 
     KIND: ClassVar[str] = "transitions"
     worker: _WorkerId
+    incarnation: str = Field(default="0", min_length=1, max_length=32)  # new per process start
     seq: int = Field(ge=0)
     first_unacked: int = Field(ge=0)
     sent_before: int = Field(ge=0)
@@ -223,6 +226,7 @@ class Ack(Message):
 
     KIND: ClassVar[str] = "ack"
     worker: _WorkerId
+    incarnation: str = Field(default="0", min_length=1, max_length=32)
     acked_through: int = Field(ge=-1)
     missing: list[int] = Field(default_factory=list)  # seqs the map knows it lacks
 

@@ -39,6 +39,17 @@ def add_arguments(p) -> None:
     p.add_argument("--seed", type=int, default=0)
 
 
+def _refit_worker_init() -> None:
+    """In the refit process: die with the service (Linux), even if it is killed with SIGKILL."""
+    import ctypes
+    import signal
+
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
 def _refit_snapshot(snapshot: bytes) -> bytes:
     """Runs in the refit process: restore, re-decompose, return the new snapshot."""
     from classmap.core.context_map import ContextMap
@@ -76,6 +87,23 @@ class WorkerLedger:
         self.contiguous = -1  # every seq <= contiguous is applied (or was acked before)
         self.above: set[int] = set()  # applied seqs beyond a gap
         self.stats = WorkerIngest()
+        self.incarnation: str | None = None
+        self.retired: set[str] = set()
+        self.sent_prior = 0  # transitions sent by earlier incarnations of this worker id
+        self.sent_current = 0
+
+    def start_incarnation(self, incarnation: str) -> bool:
+        """A new process with this id restarts its seq at 0: a new sequence. True if it changed."""
+        if incarnation == self.incarnation:
+            return False
+        if self.incarnation is not None:
+            self.sent_prior += self.sent_current
+            self.retired = (self.retired | {self.incarnation}) if len(self.retired) < 64 else {self.incarnation}
+        self.incarnation = incarnation
+        self.sent_current = 0
+        self.contiguous = -1
+        self.above = set()
+        return True
 
     def is_new(self, seq: int, first_unacked: int) -> bool:
         # The worker no longer holds seqs < first_unacked: they were acked, not lost.
@@ -105,7 +133,9 @@ class WorkerLedger:
 
     def to_state(self) -> dict:
         return {"contiguous": self.contiguous, "above": sorted(self.above),
-                "stats": self.stats.model_dump()}
+                "stats": self.stats.model_dump(), "incarnation": self.incarnation,
+                "sent_prior": self.sent_prior, "sent_current": self.sent_current,
+                "retired": sorted(self.retired)}
 
     @classmethod
     def from_state(cls, state: dict) -> "WorkerLedger":
@@ -116,6 +146,10 @@ class WorkerLedger:
         led.above = set(int(s) for s in state["above"])
         led.stats = WorkerIngest.model_validate(state["stats"])
         led.stats.live = False
+        led.incarnation = state.get("incarnation")
+        led.sent_prior = int(state.get("sent_prior", 0))
+        led.sent_current = int(state.get("sent_current", 0))
+        led.retired = set(state.get("retired", []))
         return led
 
 
@@ -126,7 +160,7 @@ class MapService:
                  checkpoint_every: float = 30.0, max_points_per_action: int = 2048,
                  refit_every: float = 2.0, refit_min_new: int = 256, refit_in: str = "process",
                  seed: int = 0, map_factory: Callable | None = None,
-                 map_restore: Callable | None = None, ingest_queue: int = 4096):
+                 map_restore: Callable | None = None, ingest_queue: int = 1024):
         import zenoh
 
         from classmap.schemas import MapKeys
@@ -170,6 +204,7 @@ class MapService:
         self._rate_samples: list[tuple[float, int]] = []
         self.stop = threading.Event()
         self._closing = False
+        self.max_group_batches = 4
         self._pool = None
         self.timing = {"decode_s": 0.0, "ledger_s": 0.0, "add_s": 0.0, "ack_s": 0.0}
 
@@ -233,7 +268,9 @@ class MapService:
             if self._closing:
                 return  # nothing more is applied (or acked) once the final checkpoint is due
             samples = [first]
-            while len(samples) < 64:  # drain what is already queued: one add per group
+            # Drain what is already queued into one add() call, but keep the group small
+            # enough that the lock (which lookups and stats also take) is held briefly.
+            while len(samples) < self.max_group_batches:
                 s = self._sub.try_recv()
                 if s is None:
                     break
@@ -259,7 +296,7 @@ class MapService:
                 self._apply(good)
 
     def _apply(self, batches) -> None:
-        touched: dict[str, WorkerLedger] = {}
+        touched: dict[tuple[str, str], WorkerLedger] = {}
         t0 = time.perf_counter()
         with self.lock:
             fresh = []
@@ -270,22 +307,29 @@ class MapService:
                     led = self.ledgers[b.worker] = WorkerLedger()
                     led.stats.live = b.worker in self._live
                 led.stats.received_batches += 1
-                self.transitions_received += b.n
-                touched[b.worker] = led
-                if not led.is_new(b.seq, b.first_unacked) or (b.worker, b.seq) in seen:
+                if b.incarnation in led.retired:  # a late resend of a process that restarted
                     led.stats.duplicate_batches += 1
                     continue
-                seen.add((b.worker, b.seq))
+                led.start_incarnation(b.incarnation)
+                self.transitions_received += b.n
+                touched[(b.worker, b.incarnation)] = led
+                if not led.is_new(b.seq, b.first_unacked) or (b.worker, b.incarnation, b.seq) in seen:
+                    led.stats.duplicate_batches += 1
+                    continue
+                seen.add((b.worker, b.incarnation, b.seq))
                 fresh.append(b)
             t1 = time.perf_counter()
             applied = self._add_all(fresh)
             t2 = time.perf_counter()
             for b in applied:
                 led = self.ledgers[b.worker]
-                led.mark_applied(b.seq)
+                if b.incarnation == led.incarnation:
+                    led.mark_applied(b.seq)
                 led.stats.applied_batches += 1
                 led.stats.applied_transitions += b.n
-                led.stats.sent_transitions = max(led.stats.sent_transitions, b.sent_before + b.n)
+                if b.incarnation == led.incarnation:
+                    led.sent_current = max(led.sent_current, b.sent_before + b.n)
+                led.stats.sent_transitions = led.sent_prior + led.sent_current
                 led.stats.episodes += len(b.episodes)
                 self.transitions_applied += b.n
                 self.batches_applied += 1
@@ -294,10 +338,12 @@ class MapService:
                     self.recent_success = (self.recent_success + [ep.success])[-20:]
                     self._curve_point()
             acks = []
-            for worker, led in touched.items():
+            for (worker, incarnation), led in touched.items():
+                if incarnation != led.incarnation:
+                    continue  # superseded within this group
                 led.stats.missing_batches = len(led.missing(limit=1 << 30))
                 led.stats.acked_through = led.contiguous
-                acks.append((worker, led.contiguous, led.missing()))
+                acks.append((worker, incarnation, led.contiguous, led.missing()))
             t3 = time.perf_counter()
         self._send_acks(acks)
         t4 = time.perf_counter()
@@ -374,13 +420,14 @@ class MapService:
 
         from classmap.schemas import Ack, encode
 
-        for worker, through, missing in acks:
+        for worker, incarnation, through, missing in acks:
             pub = self._ack_publishers.get(worker)
             if pub is None:
                 pub = self._ack_publishers[worker] = self.session.declare_publisher(
                     self.keys.acks(worker), congestion_control=zenoh.CongestionControl.BLOCK,
                     reliability=zenoh.Reliability.RELIABLE)
-            pub.put(encode(Ack(worker=worker, acked_through=through, missing=missing)))
+            pub.put(encode(Ack(worker=worker, incarnation=incarnation, acked_through=through,
+                               missing=missing)))
 
     def _liveliness_loop(self) -> None:
         import zenoh
@@ -428,16 +475,20 @@ class MapService:
             if self.refit_in == "process":
                 if self._pool is None:
                     # spawn, not fork: this process runs zenoh threads.
-                    self._pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
+                    self._pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
+                                                     initializer=_refit_worker_init)
                 new_map = self.map_restore(self._pool.submit(_refit_snapshot, snap).result())
             else:
                 new_map = self.map_restore(snap)
                 new_map.refit()
-            # Replay most of the backlog without the lock, the last few under it.
+            # Replay the backlog without the lock for a few rounds (ingest goes on), then the
+            # rest under it: with add() as fast as ingest, the unlocked rounds need not converge.
+            rounds = 0
             while True:
                 with self.lock:
                     backlog, self._replay = self._replay, []
-                    if len(backlog) <= 4:
+                    rounds += 1
+                    if rounds > 3 or sum(len(c[1]) for c in backlog) <= 4096:
                         for cols in backlog:
                             new_map.add(*cols)
                         self.cmap = new_map
@@ -636,6 +687,9 @@ class MapService:
             except Exception:  # noqa: BLE001
                 log.exception("final checkpoint failed")
         if self._pool is not None:
+            # a refit in flight is abandoned: the checkpoint above holds every applied transition
+            for proc in list(getattr(self._pool, "_processes", {}).values()):
+                proc.terminate()
             self._pool.shutdown(wait=False, cancel_futures=True)
 
 

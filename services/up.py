@@ -216,6 +216,7 @@ def run(args) -> int:
     session = None
     t0 = time.monotonic()
     worker_summaries = {}
+    base_applied: dict = {}
     try:
         fleet.start("router", service_command("router", "--listen", endpoint, "--map", args.map))
         session = open_session(endpoint)
@@ -233,6 +234,9 @@ def run(args) -> int:
         if not wait_for_health(session, keys, "map", 60.0, [fleet.procs["map"]]):
             print(f"error: the map service did not come up (see {fleet.log_dir}/map.log)", file=sys.stderr)
             return 1
+        # With a reused --checkpoint the map already counts earlier runs: report this run only.
+        baseline = query(session, keys.stats, None, Stats, timeout=10.0)
+        base_applied = {w: v.applied_transitions for w, v in (baseline.workers.items() if baseline else [])}
         summaries = {}
         for i in range(args.workers):
             name = f"worker-{i}"
@@ -292,11 +296,11 @@ def run(args) -> int:
     sent = 0
     applied = 0
     per_worker = {}
-    for name in sorted(set(worker_summaries) | set(stats.workers)):
+    for name in sorted(worker_summaries):
         ws = worker_summaries.get(name) or {}
         ms = stats.workers.get(name)
-        w_sent = ws.get("sent_transitions", ms.sent_transitions if ms else 0)
-        w_applied = ms.applied_transitions if ms else 0
+        w_applied = (ms.applied_transitions if ms else 0) - base_applied.get(name, 0)
+        w_sent = ws.get("sent_transitions", w_applied)
         per_worker[name] = {"sent": w_sent, "applied": w_applied, "lost": w_sent - w_applied,
                             "duplicates": ms.duplicate_batches if ms else 0,
                             "rejected": ms.rejected if ms else 0,

@@ -10,6 +10,7 @@ callback: acks and matching events go through FifoChannels to our own thread.
 from __future__ import annotations
 
 import json
+import os
 import threading
 import time
 from collections import OrderedDict
@@ -76,6 +77,8 @@ def _first_reply(replies, expected):
             reason = decode(err.payload, ErrorReply).reason
         except MessageError:
             reason = err.payload.to_bytes().decode("utf-8", "replace")
+            if reason == "Timeout":  # zenoh's own reply when the queryable did not answer in time
+                return None
         raise RemoteError(reason)
     return None
 
@@ -95,16 +98,19 @@ class MapClient:
     Parameters: an open zenoh session, the map name, a worker id, how many
     unacknowledged batches may be outstanding before `send` blocks (back
     pressure instead of loss), and after how many seconds without an ack the
-    outstanding batches are resent.
+    outstanding batches are resent. Keep workers x max_unacked_batches below
+    the map's ingest queue (1024 batches): then a slow map never makes the
+    router block (a router blocked for `wait_before_close` closes the link).
     """
 
     def __init__(self, session: zenoh.Session, map_name: str, worker_id: str, *,
-                 max_unacked_batches: int = 256, resend_after_s: float = 2.0,
+                 max_unacked_batches: int = 64, resend_after_s: float = 5.0,
                  act_timeout_s: float = 2.0, liveliness: bool = True,
                  stop_event: threading.Event | None = None):
         self.session = session
         self.keys = MapKeys(map_name)
         self.worker_id = check_name(worker_id, "worker id")
+        self.incarnation = os.urandom(8).hex()  # seq restarts at 0 with every client
         self.max_unacked_batches = int(max_unacked_batches)
         self.resend_after_s = float(resend_after_s)
         self.next_seq = 0
@@ -115,9 +121,11 @@ class MapClient:
         self.policy_failures = 0
         self._unacked: OrderedDict[int, bytes] = OrderedDict()
         self._cond = threading.Condition()
+        self._put_lock = threading.Lock()  # one put at a time on our publisher (send vs resends)
         self._last_progress = time.monotonic()
         self._closed = False
         self._stop = stop_event or threading.Event()  # set it to end blocking waits early
+        self._silence_limit = self.resend_after_s
 
         self._publisher = session.declare_publisher(
             self.keys.transitions(self.worker_id),
@@ -182,7 +190,7 @@ class MapClient:
             seq = self.next_seq
             first_unacked = next(iter(self._unacked), seq)
             batch = TransitionBatch(
-                worker=self.worker_id, seq=seq, first_unacked=first_unacked,
+                worker=self.worker_id, incarnation=self.incarnation, seq=seq, first_unacked=first_unacked,
                 sent_before=self.sent_transitions,
                 states=np.asarray(states), actions=np.asarray(actions),
                 next_states=np.asarray(next_states), rewards=np.asarray(rewards),
@@ -198,12 +206,14 @@ class MapClient:
             if len(self._unacked) == 1:
                 self._last_progress = time.monotonic()
         if self._publisher.matching_status.matching:
-            self._publisher.put(payload)
+            with self._put_lock:
+                self._publisher.put(payload)
         return seq
 
     def put_raw(self, payload: bytes) -> None:
         """Publish bytes as they are on this worker's key (tests of rejection use it)."""
-        self._publisher.put(payload)
+        with self._put_lock:
+            self._publisher.put(payload)
 
     def _wait_for_room(self) -> None:
         with self._cond:
@@ -213,14 +223,19 @@ class MapClient:
                 self._resend_if_stale_locked()
 
     def _resend_if_stale_locked(self) -> None:
-        if self._unacked and time.monotonic() - self._last_progress > self.resend_after_s:
+        # Silence (no ack progress) is rare: a reconnect shows as a matching change and a gap
+        # as `missing` in an ack. A slow map is silent too, so back off (x2 per round, reset
+        # on progress) instead of flooding it with the whole window again and again.
+        if self._unacked and time.monotonic() - self._last_progress > self._silence_limit:
             self._resend_locked()
+            self._silence_limit = min(8 * self.resend_after_s, 2 * self._silence_limit)
 
     def _resend_locked(self, only: Iterable[int] | None = None) -> None:
         seqs = list(self._unacked) if only is None else [s for s in only if s in self._unacked]
         self._last_progress = time.monotonic()
         for s in seqs:
-            self._publisher.put(self._unacked[s])
+            with self._put_lock:
+                self._publisher.put(self._unacked[s])
             self.resent_batches += 1
 
     def maintain(self) -> None:
@@ -248,10 +263,13 @@ class MapClient:
                 ack = decode(sample.payload, Ack)
             except MessageError:
                 continue
+            if ack.incarnation != self.incarnation:
+                continue  # an ack for an earlier process with our id
             with self._cond:
                 if ack.acked_through > self.acked_through:
                     self.acked_through = ack.acked_through
                     self._last_progress = time.monotonic()
+                    self._silence_limit = self.resend_after_s
                 while self._unacked:
                     s = next(iter(self._unacked))
                     if s > self.acked_through:

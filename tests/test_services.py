@@ -315,3 +315,22 @@ def test_worker_started_before_its_router_waits_and_connects(tmp_path):
         stop(worker, signal.SIGKILL)
         for p in reversed(procs):
             stop(p)
+
+
+def test_a_restarted_worker_with_the_same_id_is_not_taken_for_duplicates(cluster):
+    session, keys = cluster["session"], cluster["keys"]
+    n = 8
+    sent = 0
+    for life in range(2):  # the same worker id, two processes' worth of clients, seq from 0 each time
+        client = MapClient(session, "svc", "phoenix", liveliness=False)
+        try:
+            assert client.wait_for_map(10)
+            for _ in range(3):
+                client.send(np.zeros((n, 4)), np.zeros(n, np.int64), np.ones((n, 4)), np.zeros(n), np.zeros(n, bool))
+                sent += n
+            assert client.flush(20)
+        finally:
+            client.close()
+    w = stats_of(session, keys).workers["phoenix"]
+    assert w.applied_transitions == w.sent_transitions == sent
+    assert w.duplicate_batches == 0
