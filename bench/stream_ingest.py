@@ -113,6 +113,25 @@ def store_rate(X: np.ndarray, M: int, batch: int, repeats: int, resolution) -> t
     return best_wall, best_cpu, merges
 
 
+def merge_quality(X: np.ndarray, M: int, batch: int = 64) -> dict:
+    """Ward objective (sum of own-scatter traces, eps units) of the store after the
+    stream: default batched merging vs. exact one-merge-at-a-time greedy."""
+    def objective(store):
+        return float(np.trace(store.scatters_, axis1=1, axis2=2).sum() / 0.05 ** 2)
+
+    out = {}
+    exact = PointStore(X.shape[1], M, resolution=0.05, refresh_budget=np.inf)
+    for x in X:
+        exact.add(x[None])
+    out["one at a time, exact"] = objective(exact)
+    for budget in (0.0, 2.0, np.inf):
+        store = PointStore(X.shape[1], M, resolution=0.05, refresh_budget=budget)
+        for start in range(0, len(X), batch):
+            store.add(X[start:start + batch])
+        out[f"batches of {batch}, refresh_budget={budget:g}"] = objective(store)
+    return out
+
+
 def memory_run(X: np.ndarray, M: int, batch: int = 64, samples: int = 20) -> dict:
     store = PointStore(X.shape[1], M, resolution=0.05)
     store.add(X[:M])
@@ -199,6 +218,9 @@ def main(argv=None) -> int:
             print(f"store {name} d={d} M={M}: {wall:,.0f} points/s wall, {cpu:,.0f} CPU "
                   f"({merges:.2f} merges/point)", flush=True)
 
+    quality = merge_quality(maze_points(1024 + (3000 if args.quick else 8000), 9), 1024)
+    print(f"merge quality: {quality}", flush=True)
+
     mem = memory_run(maze_points(60_000 if args.quick else 300_000, 9), 2048)
     print(f"memory: {mem}", flush=True)
 
@@ -229,6 +251,14 @@ def main(argv=None) -> int:
     lines.append("|---|---:|---:|---:|---:|---:|")
     for name, d, M, wall, cpu, merges in rows:
         lines.append(f"| {name} | {d} | {M:,} | {wall:,.0f} | {cpu:,.0f} | {merges:.2f} |")
+    lines.append("\n## Merge quality: Ward objective after the stream (maze stream, d=9, cap 1,024)\n")
+    lines.append("Sum over stored points of their own scatter's trace in eps units (what Ward merging "
+                 "minimises greedily; lower is better).\n")
+    lines.append("| merging | objective | vs. one at a time |")
+    lines.append("|---|---:|---:|")
+    ref = quality["one at a time, exact"]
+    for name, v in quality.items():
+        lines.append(f"| {name} | {v:,.0f} | {v / ref:.3f} |")
     lines.append("\n## Resident memory while ingesting past the cap\n")
     lines.append(f"{mem['points']:,} maze-stream points (d={mem['d']}) into a store capped at {mem['cap']:,}; "
                  f"{mem['samples']} samples of VmRSS after the cap was reached: first {mem['rss_first'] / 2**20:.1f} MiB, "
@@ -256,9 +286,9 @@ def main(argv=None) -> int:
 - i.i.d. Gaussian points in 16-d are the worst case (all distances alike, so new light points
   are everyone's cheapest partner and each merge orphans many points); transition streams have
   a low intrinsic dimension.
-- Batched merging (cheapest reciprocal pairs together) costs 2% of Ward objective against one
-  merge at a time at m=1,024 with batches of 64 on the maze stream (3-6% at m=500, see
-  tests/test_store.py).
+- Batched merging (cheapest reciprocal pairs together) against one merge at a time: see the
+  merge-quality table (3-6% at m=500 in tests/test_store.py, 20% when a batch is as large as
+  the cap).
 - ContextMap.add itself only validates, encodes and buffers; the sustained rate is bounded by
   compressing into the per-action stores (the rate of the store rows above at d=10). Actions
   have independent stores, so compression parallelises over actions (processes or threads).

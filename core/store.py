@@ -15,33 +15,40 @@ Pair search: a maintained nearest-neighbour graph (each point's Ward-cheapest
 partner and that cost) with Ward's reducibility doing the invalidation work.
 For Ward, merging i and j into k gives, for every other l,
 ``cost(k, l) >= min(cost(i, l), cost(j, l))``, so a merge can only invalidate the
-neighbour of points whose neighbour *was* i or j (their "orphans"); every other
-point keeps a correct neighbour without being touched. Per added batch:
+partner of points whose partner *was* i or j (their "orphans"); every other
+point keeps a correct partner without being touched, and an orphan's old cost
+stays a valid lower bound of its new cheapest cost. Per added batch:
 
-- one vectorised row of costs per new point against all stored points (BLAS
-  ``float32`` GEMM + two elementwise passes), which also updates, column-wise,
-  every stored point that now has a cheaper partner;
-- merge rounds: the cheapest disjoint *reciprocal* nearest-neighbour pairs are
-  merged together (the globally cheapest pair is always reciprocal, so the
-  first merge of a round is exactly the sequential greedy choice; with a
-  reducible linkage, merging reciprocal pairs in parallel yields the same
-  hierarchy as merging one pair at a time -- Sumengen et al. 2023, RAC); then
-  one row per merged point and per orphan.
+- one float32 cost row per new point against all m stored points (one GEMM of
+  augmented coordinates gives the squared distances, a K=2 GEMM gives
+  1/w_i + 1/w_j, one division), which also lets every stored point adopt a new
+  point that is cheaper than its current partner (column minima);
+- merge rounds: the cheapest disjoint *reciprocal* pairs are merged together.
+  The globally cheapest pair is always reciprocal, so the first merge of a
+  round is exactly the sequential greedy choice; with a reducible linkage,
+  merging reciprocal pairs in parallel gives the same hierarchy as one pair at a
+  time (Sumengen et al. 2023, "RAC"); stopping at the cap after a batch of
+  merges costs a few percent of the Ward objective against one merge at a time
+  (bench/RESULTS_contextmap.md, tests/test_store.py). Each merged point gets one row;
+  orphans adopt their cheapest merged point provisionally ("stale", lazy
+  invalidation) and are recomputed only when they sit in a chosen pair or their
+  lower bound falls under the round's merge cost, up to ``refresh_budget`` rows
+  per merge (``inf``: exact greedy rounds).
 
-Cost: O(r * m * d) per batch with r ~ 2-3 rows per added point (the point itself,
-its merge, on average about one orphan) and m the number stored, i.e. O(m d) per
-point, never an O(m^2) search; memory is preallocated (m + chunk rows), so
-resident memory is flat once the cap is reached. Pair *selection* is done in
-float32 on coordinates centred at the first batch's mean; the statistics are
-float64 throughout, so selection noise can only change which of two almost
-equally cheap pairs merges, never the preserved totals.
+Cost: O(r m d) per batch with r ~ 4 rows per added point at the default budget
+(the point, its merge, ~2 refreshed orphans), i.e. O(m d) per point and never an
+O(m^2) search; every array is preallocated (cap + chunk rows) and the cost
+matrices reuse scratch buffers, so resident memory is flat once the cap is
+reached. Pair *selection* is float32 on coordinates centred at the first batch's
+mean; the statistics are float64 throughout, so selection rounding can only
+change which of two almost equally cheap pairs merges, never the preserved
+totals.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import itertools
 from contextlib import nullcontext
+from dataclasses import dataclass
 
 import numpy as np
 
