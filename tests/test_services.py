@@ -106,6 +106,10 @@ def cluster(tmp_path_factory):
     procs["policy"] = start("policy", "--connect", endpoint, "--map", "svc", "--name", "policy",
                             log_dir=logs)
     wait_until(lambda: healthy(session, keys, "map"), 60, "map service")
+    # declare the space the workers will declare, so every test can run on its own
+    declarer = MapClient(session, "svc", "fixture", liveliness=False)
+    declarer.declare_space(worker_space("svc", "fixture"), timeout=30)
+    declarer.close()
     yield {"endpoint": endpoint, "session": session, "keys": keys, "logs": logs, "ckpt": ckpt,
            "procs": procs}
     session.close()
