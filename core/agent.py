@@ -41,6 +41,7 @@ next_states, rewards, done), set_map, replan, state_bytes / load_state).
 from __future__ import annotations
 
 import hashlib
+import json
 import math
 
 import numpy as np
@@ -309,7 +310,7 @@ class ClassAgent:
     MODES = ("reward", "explore")
 
     def __init__(self, observation_space, action_space, mode: str = "reward", gamma: float = 0.97,
-                 known_after: int = 3, epsilon=None, reward_epsilon: float = 0.01,
+                 known_after: int = 2, epsilon=None, reward_epsilon: float = 0.01,
                  max_contexts: int = 128, min_context_size: int | None = None, min_gain: float = 1.0,
                  refit_growth: float = 0.1, refit_min: int = 40, replan_every: int = 25, max_states: int = 2000,
                  max_transitions: int = 200_000, cut_dims="slow", slow_factor: float = 2.0,
@@ -492,14 +493,14 @@ class ClassAgent:
         done = np.clip(Z[:, :, self.dim + 1] * self.reward_epsilon, 0.0, 1.0)
         return nxt, rew, done
 
-    def _build_planner(self) -> None:
+    def _build_planner(self, n: int | None = None, values: dict | None = None) -> None:
         """Value iteration over representative states (kept next-states) with the contexts' local
         models: each (state, action) leads to the representative nearest the predicted next state.
         Optimism (value v_max) where the action is not known in its context, or where the prediction
         leaves the states seen so far (further than a typical step from any representative)."""
         from scipy.spatial import cKDTree
 
-        n = self._n
+        n = self._n if n is None else n  # restore rebuilds the planner of a snapshot's first n transitions
         if n == 0:
             self._planner = None
             return
@@ -530,7 +531,10 @@ class ClassAgent:
         self._planner = {"reps": reps, "terminal": terminal, "metric": metric, "kd": kd, "slow": slow,
                          "reach": max(reach, 1e-9), "local": local, "kd_slow": kd_slow}
         self._planned_at = n
-        self._plan()
+        if values is None:
+            self._plan()
+        else:
+            self._planner.update(values)
 
     def _successors(self, X, leaves):
         """For states X and every action: the representative nearest the predicted next state, and
@@ -653,6 +657,9 @@ class ClassAgent:
 
     def observe(self, observation, action, reward, next_observation, terminated, truncated: bool = False) -> None:
         """Learn from one transition (validated first; a bad one raises ValueError and changes nothing)."""
+        for name, value in (("observation", observation), ("next_observation", next_observation)):
+            if np.ndim(value) != 1:
+                raise ValueError(f"{name} must be one state of {self.dim} dimensions, got shape {np.shape(value)}")
         s = self._check_states(observation)[0]
         s2 = self._check_states(next_observation)[0]
         a = self._check_action(action)
@@ -741,7 +748,11 @@ class ClassAgent:
             "cut_dims_": self.tree.cut_dims_, "z_weight_": None if self.tree.z_weight_ is None else arr(self.tree.z_weight_),
             "slow": None if getattr(self, "_slow", None) is None else arr(self._slow),
             "tries": arr(self._tries), "last": [self._last_action, self._last_greedy],
-            "rng": self.rng.bit_generator.state,
+            "planned_at": self._planned_at,
+            "plan": None if self._planner is None else {
+                "v_explore": arr(self._planner["v_explore"]), "v_exploit": arr(self._planner["v_exploit"]),
+                "v_max": self._planner["v_max"], "r_clip": list(self._planner["r_clip"])},
+            "rng": json.dumps(self.rng.bit_generator.state),  # 128-bit ints: msgpack has 64
         }
         payload = msgpack.packb(body, use_bin_type=True)
         return msgpack.packb({"format": SNAPSHOT_FORMAT, "sha256": hashlib.sha256(payload).hexdigest(),
@@ -784,10 +795,13 @@ class ClassAgent:
         agent.tree.z_weight_ = None if body["z_weight_"] is None else arr(body["z_weight_"])
         agent._slow = None if body["slow"] is None else arr(body["slow"])
         agent._tries = arr(body["tries"])
-        if n:
-            agent._build_planner()  # deterministic from the transitions, the contexts and the tries
+        if body["plan"] is not None:  # the plan as it was: its transitions, contexts and values
+            plan = body["plan"]
+            agent._build_planner(int(body["planned_at"]), {
+                "v_explore": arr(plan["v_explore"]), "v_exploit": arr(plan["v_exploit"]),
+                "v_max": float(plan["v_max"]), "r_clip": tuple(plan["r_clip"])})
         agent._last_action, agent._last_greedy = body["last"]
-        agent.rng.bit_generator.state = body["rng"]
+        agent.rng.bit_generator.state = json.loads(body["rng"])
         return agent
 
 

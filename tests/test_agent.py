@@ -1,0 +1,159 @@
+"""ClassAgent on real MuJoCo PointMaze (gymnasium-robotics through classmap's adapter)."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+from gymnasium import spaces
+
+import classmap.sim_worker as sw
+from classmap.core.agent import ClassAgent, ClassPolicy
+from classmap.sim_worker.adapters import COMPASS_NAMES
+
+pytest.importorskip("gymnasium_robotics")
+warnings.filterwarnings("ignore", message=".*infinite.*")
+
+W, E = COMPASS_NAMES.index("W"), COMPASS_NAMES.index("E")
+TRAIN_ACTIONS = 2000  # 10k env steps: the fixed budget on the fixed seed
+
+
+def _train(env, agent, actions, seed):
+    successes = []
+    obs, _ = env.reset(seed=seed)
+    for _ in range(actions):
+        a = agent.act(obs)
+        nxt, r, term, trunc, info = env.step(a)
+        agent.observe(obs, a, r, nxt, term, trunc)
+        obs = nxt
+        if term or trunc:
+            successes.append(bool(info["is_success"]))
+            obs, _ = env.reset()
+    return successes
+
+
+def _greedy_successes(env, agent, episodes, seed):
+    wins = 0
+    for k in range(episodes):
+        obs, _ = env.reset(seed=seed + k)
+        while True:
+            obs, r, term, trunc, info = env.step(agent.act(obs, greedy=True))
+            if term or trunc:
+                wins += bool(info["is_success"])
+                break
+    return wins
+
+
+@pytest.fixture(scope="module")
+def trained():
+    """The U-maze protocol, (3,1) -> (1,1): the agent knows neither the cell size nor the layout."""
+    env = sw.make_env("PointMaze_UMaze-v3")
+    agent = ClassAgent(env.observation_space, env.action_space, seed=0)
+    successes = _train(env, agent, TRAIN_ACTIONS, seed=0)
+    return env, agent, successes
+
+
+def test_agent_learns_to_reach_the_goal_within_the_budget(trained):
+    env, agent, successes = trained
+    assert sum(successes) >= 10, f"only {sum(successes)} of {len(successes)} training episodes reached the goal"
+    assert sum(successes[-10:]) >= 7, successes
+    assert _greedy_successes(env, agent, 10, seed=500) >= 8
+    assert 1 < agent.n_contexts <= 100  # it found structure, and little of it
+
+
+def test_wall_blocks_the_action_that_pushes_into_it(trained):
+    _, agent, _ = trained
+    # At rest against the west wall of the start cell (x = -1.5 + the ball's radius 0.1).
+    at_wall = np.array([-1.4, -1.0, 0.0, 0.0])
+    in_open = np.array([0.0, -1.0, 0.0, 0.0])  # the middle of the bottom corridor
+    assert agent.tries(at_wall)[W] >= 1
+    assert abs(agent.expected_change(at_wall, W)[0]) < 0.01  # blocked: W does not move it
+    assert agent.expected_change(at_wall, E)[0] > 0.02        # E still moves it away from the wall
+    assert agent.expected_change(in_open, W)[0] < -0.02       # W moves it where nothing is in the way
+    # The planner knows it too: pushing into the wall is never the greedy choice there.
+    q = agent.q_values(at_wall, greedy=True)[0]
+    assert q[W] < q.max()
+
+
+def test_snapshot_restore_keeps_the_policy(trained):
+    env, agent, _ = trained
+    blob = agent.snapshot()
+    copy = ClassAgent.restore(blob)
+    assert copy.n_contexts == agent.n_contexts and copy.n_transitions == agent.n_transitions
+    states = np.random.default_rng(1).uniform([-1.5, -1.5, -3, -3], [1.5, 1.5, 3, 3], size=(300, 4))
+    np.testing.assert_array_equal(copy.act(states, greedy=True), agent.act(states, greedy=True))
+    np.testing.assert_allclose(copy.q_values(states, greedy=False), agent.q_values(states, greedy=False))
+    # Same random state too: the exploring policy continues identically on one stream.
+    a = ClassAgent.restore(blob)
+    b = ClassAgent.restore(blob)
+    obs, _ = env.reset(seed=77)
+    for _ in range(30):
+        assert a.act(obs) == b.act(obs)
+        action = a.act(obs)
+        nxt, r, term, trunc, _ = env.step(action)
+        a.observe(obs, action, r, nxt, term, trunc)
+        b.observe(obs, action, r, nxt, term, trunc)
+        obs = nxt
+    assert copy.snapshot() == blob  # restoring changes nothing
+    with pytest.raises(ValueError, match="checksum"):
+        broken = bytearray(blob)
+        broken[len(broken) // 2] ^= 0xFF
+        ClassAgent.restore(bytes(broken))
+    with pytest.raises(ValueError, match="snapshot"):
+        ClassAgent.restore(b"not a snapshot at all")
+
+
+def test_bad_input_raises_and_changes_nothing():
+    box = spaces.Box(-np.inf, np.inf, (3,), np.float64)
+    agent = ClassAgent(box, spaces.Discrete(4), seed=0)
+    s = np.zeros(3)
+    agent.observe(s, 1, 0.0, s + 0.1, False)
+    before = agent.n_transitions
+    for bad in [dict(observation=np.zeros(2)), dict(observation=np.array([np.nan, 0, 0])),
+                dict(action=4), dict(action=-1), dict(action=1.5), dict(reward=np.inf),
+                dict(next_observation=np.zeros((2, 3)))]:
+        args = dict(observation=s, action=1, reward=0.0, next_observation=s, terminated=False)
+        args.update(bad)
+        with pytest.raises(ValueError):
+            agent.observe(**args)
+    assert agent.n_transitions == before
+    with pytest.raises(ValueError, match="dimensions"):
+        agent.act(np.zeros(5))
+    with pytest.raises(ValueError, match="one row per transition"):
+        agent.observe_batch(np.zeros((3, 3)), np.zeros(2, int), np.zeros((3, 3)), np.zeros(3), np.zeros(3, bool))
+    with pytest.raises(ValueError, match="actions"):
+        agent.observe_batch(np.zeros((2, 3)), np.array([0, 9]), np.zeros((2, 3)), np.zeros(2), np.zeros(2, bool))
+    assert agent.n_transitions == before
+    for kwargs in [dict(mode="dream"), dict(gamma=1.0), dict(known_after=0), dict(epsilon=-1.0),
+                   dict(cut_dims=[7]), dict(cut_dims="some"), dict(optimism=0.0)]:
+        with pytest.raises(ValueError):
+            ClassAgent(box, spaces.Discrete(4), **kwargs)
+    with pytest.raises(ValueError, match="Discrete"):
+        ClassAgent(box, spaces.Box(-1, 1, (2,)))
+
+
+def test_goal_less_mode_explores_and_policy_service_shape():
+    env = sw.make_env("PointMaze_UMaze-v3")
+    explorer = ClassAgent(env.observation_space, env.action_space, mode="explore", seed=0)
+    _train(env, explorer, 600, seed=3)
+    assert explorer.n_contexts >= 1
+    # The policy service's pluggable shape: batches in, batches out, checkpoint bytes.
+    policy = ClassPolicy(8, seed=0)
+    states = np.random.default_rng(0).uniform(-1, 1, size=(64, 4))
+    first = policy.act(states[:5], "explore")
+    assert first.shape == (5,) and first.dtype == np.int64
+    n = explorer.n_transitions
+    policy.observe(explorer._S[:n], explorer._A[:n], explorer._S2[:n], explorer._R[:n], explorer._D[:n])
+    assert policy.observed == n and policy.agent.n_transitions == n
+    acts = policy.act(states, "exploit")
+    assert acts.shape == (64,) and acts.min() >= 0 and acts.max() < 8
+    with pytest.raises(ValueError, match="mode"):
+        policy.act(states, "greedy")
+    with pytest.raises(ValueError, match="dimensions"):
+        policy.observe(np.zeros((2, 5)), np.zeros(2, int), np.zeros((2, 5)), np.zeros(2), np.zeros(2, bool))
+    clone = ClassPolicy(8, seed=0)
+    clone.load_state(policy.state_bytes())
+    np.testing.assert_array_equal(clone.act(states, "exploit"), acts)
+    with pytest.raises(ValueError, match="actions"):
+        ClassPolicy(4).load_state(policy.state_bytes())
