@@ -216,6 +216,11 @@ class PCD:
     max_pieces : int
         CHOP stops growing pieces lighter than ``total weight / max_pieces``,
         which bounds the work on very large inputs.
+    max_points : int or None
+        Memory cap of :meth:`partial_fit`: at most this many stored (weighted) points.
+    rechop_fraction : float
+        :meth:`partial_fit` re-decomposes a collection once it has gained this
+        fraction of its weight since its last decomposition.
     device : {"cpu", "cuda", "auto", "warp-cpu"}
         Where CHOP's cut scans run: ``"cpu"`` is the numpy reference,
         ``"cuda"`` the warp kernels on the GPU, ``"auto"`` the GPU when warp sees
@@ -226,7 +231,8 @@ class PCD:
     """
 
     def __init__(self, epsilon=None, *, min_piece_size=None, min_cluster_size=None, n_neighbors=10,
-                 n_reassign=5, link=True, families=FAMILIES, max_pieces=4096, device="cpu", progress=None):
+                 n_reassign=5, link=True, families=FAMILIES, max_pieces=4096, max_points=None,
+                 rechop_fraction=0.25, device="cpu", progress=None):
         self.epsilon = epsilon
         self.min_piece_size = min_piece_size
         self.min_cluster_size = min_cluster_size
@@ -235,6 +241,8 @@ class PCD:
         self.link = link
         self.families = families
         self.max_pieces = max_pieces
+        self.max_points = max_points
+        self.rechop_fraction = rechop_fraction
         self.device = device
         self.progress = progress
 
@@ -322,19 +330,153 @@ class PCD:
         self.min_piece_size_ = m_min
         history: list[Step] = []
 
-        piece_of = self._chop(Z, w, Sz, N, m_min, history)
+        piece_of, pieces = self._pieces_for(Z, w, Sz, N, m_min, history)
+        self._finish(Z, w, Sz, N, m_min, piece_of, pieces, history)
+        return self
+
+    def _pieces_for(self, Z, w, S, N, m_min, history):
+        """CHOP, hard reassignment and fragment repair of one point set."""
+        piece_of = self._chop(Z, w, S, N, m_min, history)
+        neighbors, _ = self._knn(Z, w)
+        piece_of, pieces = self._reassign(Z, w, S, N, m_min, piece_of, neighbors, history)
+        return self._repair(Z, w, S, N, piece_of, pieces, neighbors, history)
+
+    def _finish(self, Z, w, S, N, m_min, piece_of, pieces, history):
+        """Link the pieces into collections and store the fitted attributes."""
         self._report("knn graph", 0, 1)
         neighbors, distances = self._knn(Z, w)
         self._report("knn graph", 1, 1)
-        piece_of, pieces = self._reassign(Z, w, Sz, N, m_min, piece_of, neighbors, history)
-        piece_of, pieces = self._repair(Z, w, Sz, N, piece_of, pieces, neighbors, history)
         if self.link and len(pieces) > 1:
-            piece_of, pieces = self._dissolve_light(Z, w, Sz, N, piece_of, pieces, neighbors, history)
+            piece_of, pieces = self._dissolve_light(Z, w, S, N, piece_of, pieces, neighbors, history)
             collection_of_piece = self._link(Z, w, N, piece_of, pieces, neighbors, distances, m_min, history)
         else:
             collection_of_piece = np.arange(len(pieces))
-        self._store(Z, w, Sz, N, piece_of, pieces, collection_of_piece, history)
+        self._store(Z, w, S, N, piece_of, pieces, collection_of_piece, history)
+
+    # ---------------------------------------------------------------- streaming
+    def partial_fit(self, X, y=None, sample_weight=None):
+        """Add a batch of points to a bounded, incrementally decomposed store.
+
+        The first call fixes the resolution (``epsilon``, or the default derived
+        from that batch) and the centre. Points enter a :class:`PointStore` of at
+        most ``max_points`` weighted points (the two Ward-closest points merge
+        into one carrying the sum of their statistics). Each new stored point
+        joins the piece that codes it shortest; a collection is re-decomposed
+        (CHOP, reassignment, repair on its own stored points) only once the
+        weight it gained since its last decomposition reaches
+        ``rechop_fraction`` of its weight then; links are then re-evaluated
+        among neighbouring pieces. ``labels_`` are those of the stored points.
+        """
+        from .store import PointStore
+
+        self._check_params()
+        X, w, _ = validate_points(X, sample_weight)
+        d = X.shape[1]
+        first = not hasattr(self, "_stream")
+        if not first and d != self.n_features_in_:
+            raise ValueError(f"X has {d} features; this PCD was fed {self.n_features_in_} so far")
+        if first:
+            if self.max_points is None or int(self.max_points) < 2:
+                raise ValueError(f"partial_fit needs max_points >= 2 (the memory cap); got {self.max_points!r}")
+            self.n_features_in_ = d
+            self.epsilon_ = self._resolve_epsilon(X)
+            self.center_ = (w @ X) / w.sum() if w.sum() > 0 else X.mean(axis=0)
+            self.min_piece_size_ = (float(self.min_piece_size) if self.min_piece_size is not None
+                                    else float(max(d + 2, 8)))
+            self._stream = {"store": PointStore(d, int(self.max_points), resolution=self.epsilon_),
+                            "piece_of_id": {}, "pieces": [], "base": [], "history": []}
+        st = self._stream
+        st["store"].add(X, w)
+        self._stream_update()
         return self
+
+    def _stream_update(self):
+        st = self._stream
+        store = st["store"]
+        changes = store.pop_changed()
+        for i in changes.removed_ids:
+            st["piece_of_id"].pop(int(i), None)
+        Z = (np.asarray(store.means_) - self.center_) / self.epsilon_
+        w = np.asarray(store.weights_, dtype=np.float64)
+        S = np.asarray(store.scatters_) / np.outer(self.epsilon_, self.epsilon_)
+        ids = np.asarray(store.ids_)
+        N = float(w.sum())
+        m_min = self.min_piece_size_
+        self.n_stored_points_ = len(ids)
+        if len(ids) < 2:
+            return
+        history = st["history"]
+        if not st["pieces"]:
+            if w.sum() < 2 * m_min:
+                return  # too little seen to decompose
+            piece_of, pieces = self._pieces_for(Z, w, S, N, m_min, history)
+            self._stream_set(ids, Z, w, S, N, piece_of, pieces, dirty=None)
+            return
+        # New stored points (observations and merge results) join their best piece.
+        fresh = changes.indices
+        pieces = st["pieces"]
+        if len(fresh):
+            codes = np.stack([self._codes(Z[fresh], w[fresh], S[fresh], p, N) for p in pieces], axis=1)
+            best = np.argmin(codes, axis=1)
+            for i, p in zip(ids[fresh], best):
+                st["piece_of_id"][int(i)] = int(p)
+        piece_of = np.array([st["piece_of_id"][int(i)] for i in ids], dtype=np.int64)
+        coll = st["collection_of_piece"]
+        # Weight a collection gained since its last decomposition (merges inside
+        # the store move no weight between collections, so they do not count).
+        now = np.bincount(coll[piece_of], weights=w, minlength=coll.max() + 1)
+        base = np.bincount(coll, weights=st["base"], minlength=coll.max() + 1)
+        dirty = np.flatnonzero(now - base >= self.rechop_fraction * np.maximum(base, 1e-300))
+        # Piece statistics follow their points exactly, re-chopped or not.
+        new_pieces, new_piece_of = [], np.full(len(ids), -1, dtype=np.int64)
+        kept_coll, kept_base = [], []
+        dirty_set = set(int(c) for c in dirty)
+        for p in range(len(pieces)):
+            if int(coll[p]) in dirty_set:
+                continue
+            idx = np.flatnonzero(piece_of == p)
+            if len(idx) == 0:
+                continue
+            W, mean, cov = weighted_stats(Z[idx], w[idx], S[idx])
+            new_piece_of[idx] = len(new_pieces)
+            new_pieces.append(Piece(W, mean, cov, pieces[p].family, pieces[p].basis))
+            kept_coll.append(coll[p])
+            kept_base.append(st["base"][p])
+        for c in dirty:
+            idx = np.flatnonzero(coll[piece_of] == c)
+            if len(idx) == 0:
+                continue
+            if w[idx].sum() < 2 * m_min or len(idx) < 2:
+                sub_of = np.zeros(len(idx), dtype=np.int64)
+                sub = self._fit_pieces(Z[idx], w[idx], S[idx], N, sub_of, None, tuple(self.families))
+            else:
+                sub_of, sub = self._pieces_for(Z[idx], w[idx], S[idx], N, m_min, history)
+            new_piece_of[idx] = len(new_pieces) + sub_of
+            new_pieces.extend(sub)
+        if len(dirty) == 0:
+            # nothing re-chopped: pieces keep their collections, only statistics moved
+            st["pieces"] = new_pieces
+            st["collection_of_piece"] = self._relabel(np.array(kept_coll, dtype=np.int64))
+            st["base"] = np.array(kept_base)
+            self._stream_publish(ids, Z, w, S, N, new_piece_of, new_pieces, st["collection_of_piece"])
+            return
+        self._stream_set(ids, Z, w, S, N, new_piece_of, new_pieces, dirty)
+
+    def _stream_set(self, ids, Z, w, S, N, piece_of, pieces, dirty):
+        """Relink all pieces after a (re-)decomposition and reset the gain counters."""
+        st = self._stream
+        history: list[Step] = []
+        self._finish(Z, w, S, N, self.min_piece_size_, piece_of, pieces, history)
+        st["pieces"] = list(self._pieces)
+        st["piece_of_id"] = {int(i): int(p) for i, p in zip(ids, self.piece_labels_)}
+        st["collection_of_piece"] = self.piece_collection_.copy()
+        st["base"] = np.array([p.weight for p in st["pieces"]])
+        self.n_refits_ = getattr(self, "n_refits_", 0) + 1
+
+    def _stream_publish(self, ids, Z, w, S, N, piece_of, pieces, collection_of_piece):
+        """Fitted attributes from the current pieces, without relinking."""
+        self._store(Z, w, S, N, piece_of, pieces, collection_of_piece, [])
+        self._stream["piece_of_id"] = {int(i): int(p) for i, p in zip(ids, piece_of)}
 
     def fit_predict(self, X, y=None, sample_weight=None, point_scatter=None):
         return self.fit(X, sample_weight=sample_weight, point_scatter=point_scatter).labels_
@@ -746,11 +888,12 @@ class PCD:
         weights = np.array([p.weight for p in pieces])
         mcs = (float(self.min_cluster_size) if self.min_cluster_size is not None
                else max(2.0 * m_min, 0.01 * N))
-        return select_collections(K, strength, weights, mcs)
+        return select_collections(K, strength, weights, mcs, leaf_level=self._leaf_level)
 
     _combine = staticmethod(lambda knn, dip: knn * dip)
     _light_as_noise = True
-    _light_fraction = 0.4
+    _light_fraction = 0.6
+    _leaf_level = 0.95
     _soft_prune = True
     _soft_repair = True
 
@@ -852,7 +995,7 @@ class PCD:
 
 
 def select_collections(K: int, strength: dict, weights: np.ndarray, min_cluster_size: float,
-                       allow_single_cluster: bool = False) -> np.ndarray:
+                       allow_single_cluster: bool = False, leaf_level: float = 1.0) -> np.ndarray:
     """Choose collections of pieces from the hierarchy of their links.
 
     Links are added strongest first (a maximum spanning forest, i.e. a
@@ -911,7 +1054,7 @@ def select_collections(K: int, strength: dict, weights: np.ndarray, min_cluster_
         cur = node
         while True:
             if cur < K:  # a single piece stays to level 1
-                clusters[cid]["stability"] += node_weight[cur] * (1.0 - birth)
+                clusters[cid]["stability"] += node_weight[cur] * max(leaf_level - birth, 0.0)
                 return cid
             a, b, s = children[cur]
             wa, wb = node_weight[a], node_weight[b]

@@ -65,13 +65,11 @@ def test_severed_fragments_are_merged_back():
 
 
 def test_yinyang_is_separated():
-    X, y = make_yinyang(1500, random_state=0)
-    assert adjusted_rand(y, PCD().fit(X).labels_) >= 0.95
-    # Over seeds the mean is lower (0.91 over 10 seeds, bench/RESULTS.md): a floor
-    # against regressions, not the target.
+    """The source paper's example: two interlocking C shapes (mean over seeds)."""
     scores = [adjusted_rand(y, PCD().fit(X).labels_)
-              for X, y in (make_yinyang(1500, random_state=s) for s in range(2, 6))]
-    assert np.mean(scores) >= 0.85
+              for X, y in (make_yinyang(1500, random_state=s) for s in range(5))]
+    assert np.mean(scores) >= 0.95
+    assert min(scores) >= 0.9
 
 
 def test_compressed_data_decomposes_alike():
