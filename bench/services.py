@@ -322,6 +322,7 @@ def run_bench(args) -> dict:
         pacer.wait(60)
         final = stats()
         results["map_final"] = {"transitions_applied": final.transitions_applied, "refits": final.refits,
+                                "batches_applied": final.batches_applied, "timing": final.timing,
                                 "last_refit_s": final.last_refit_s, "n_contexts": final.n_contexts,
                                 "memory_bytes": final.memory_bytes, "rejected": final.rejected_total}
         probe.close()
@@ -364,6 +365,12 @@ def table(results: dict) -> str:
     m = results["map_final"]
     lines.append(f"map at the end: {m['transitions_applied']:,} transitions, {m['refits']} refits "
                  f"(last {m['last_refit_s']:.2f} s), {m['n_contexts']} contexts, {m['rejected']} rejected")
+    t = m.get("timing") or {}
+    if t and m.get("batches_applied"):
+        per = {k: 1e6 * v / m["batches_applied"] for k, v in t.items()}
+        total = sum(per.values())
+        lines.append("map ingest thread, per applied batch of 256: " + ", ".join(
+            f"{k[:-2]} {v:,.0f} us ({v / total:.0%})" for k, v in per.items()))
     return "\n".join(lines)
 
 

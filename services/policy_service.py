@@ -30,6 +30,9 @@ def add_arguments(p) -> None:
     p.add_argument("--connect", required=True, help="router endpoint, e.g. tcp/127.0.0.1:7447")
     p.add_argument("--map", default="default", help="name of the shared map")
     p.add_argument("--name", default=None, help="replica name for health (default: policy-<pid>)")
+    p.add_argument("--policy", choices=["counts", "class"], default="counts",
+                   help="counts: R-max planning over the map's signatures (built in); "
+                        "class: classmap.core.agent.ClassPolicy")
     p.add_argument("--gamma", type=float, default=0.97)
     p.add_argument("--known-after", type=int, default=3, help="trials after which a pair is known")
     p.add_argument("--buffer", type=int, default=50000, help="transitions kept to relabel on new versions")
@@ -420,11 +423,18 @@ def run(args) -> int:
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s policy %(levelname)s %(message)s")
     session = open_session(args.connect)
+    if args.policy == "class":
+        from classmap.core.agent import ClassPolicy
+
+        def factory(n):
+            return ClassPolicy(n, seed=args.seed)
+    else:
+        def factory(n):
+            return CountPolicy(n, gamma=args.gamma, known_after=args.known_after, buffer_size=args.buffer,
+                               seed=args.seed)
     service = PolicyService(
         session, args.map, name=args.name, observe_max_rate=args.observe_max_rate, seed=args.seed,
-        checkpoint_dir=args.checkpoint, checkpoint_every=args.checkpoint_every,
-        policy_factory=lambda n: CountPolicy(n, gamma=args.gamma, known_after=args.known_after,
-                                             buffer_size=args.buffer, seed=args.seed))
+        checkpoint_dir=args.checkpoint, checkpoint_every=args.checkpoint_every, policy_factory=factory)
     install_stop_signals(service.stop)
     while not service.stop.wait(0.5):
         pass

@@ -40,6 +40,7 @@ def add_arguments(p) -> None:
     p.add_argument("--max-points-per-action", type=int, default=512,
                    help="map memory cap per action (smaller refits faster on few cores)")
     p.add_argument("--progress-every", type=float, default=1.0)
+    p.add_argument("--policy", choices=["counts", "class"], default="counts", help="policy service's policy")
     p.add_argument("--quiet", action="store_true", help="no live progress lines")
 
 
@@ -230,6 +231,7 @@ def run(args) -> int:
                                            "--seed", str(args.seed)))
         fleet.start("policy", service_command("policy", "--connect", endpoint, "--map", args.map,
                                               "--name", "policy", "--seed", str(args.seed),
+                                              "--policy", args.policy,
                                               "--checkpoint", ckpt))
         if not wait_for_health(session, keys, "map", 60.0, [fleet.procs["map"]]):
             print(f"error: the map service did not come up (see {fleet.log_dir}/map.log)", file=sys.stderr)

@@ -223,11 +223,12 @@ class MapClient:
                 self._resend_if_stale_locked()
 
     def _resend_if_stale_locked(self) -> None:
-        # Silence (no ack progress) is rare: a reconnect shows as a matching change and a gap
-        # as `missing` in an ack. A slow map is silent too, so back off (x2 per round, reset
-        # on progress) instead of flooding it with the whole window again and again.
+        # Silence (no ack progress) is rare: a reconnect shows as a matching change (then all
+        # is resent) and a gap as `missing` in an ack. A slow map is silent too, so resend
+        # only the newest batch: if the others were lost the map now sees the gap and lists
+        # it in its next ack; if they were only queued the copy is a cheap duplicate.
         if self._unacked and time.monotonic() - self._last_progress > self._silence_limit:
-            self._resend_locked()
+            self._resend_locked(only=[next(reversed(self._unacked))])
             self._silence_limit = min(8 * self.resend_after_s, 2 * self._silence_limit)
 
     def _resend_locked(self, only: Iterable[int] | None = None) -> None:
