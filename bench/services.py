@@ -1,6 +1,7 @@
 """Services benchmark on loopback, every number from one run side by side.
 
     .venv/bin/python -m classmap.bench.services [--seconds 5] [--publishers 1 2 4] [--out FILE]
+    .venv/bin/python -m classmap.bench.services components   # the same costs in-process, no network
 
 1. ingest: P publisher processes send 256-transition batches (16-dim float32
    states) as fast as the map's acknowledgements allow, through the real
@@ -94,6 +95,49 @@ def publish_main(args) -> int:
     session.close()
     print(json.dumps(result), flush=True)
     return 0
+
+
+def components_main(args) -> dict:
+    """In-process costs of the pieces the map and policy services run per message (no network)."""
+    from classmap.core.context_map import ContextMap
+    from classmap.core.spaces import Dimension, StateSpace
+    from classmap.schemas import ActRequest, TransitionBatch, decode, encode
+
+    out = {}
+    data = _batches(3)
+    payloads = [encode(TransitionBatch(worker="c", seq=i, first_unacked=0, sent_before=0, states=s, actions=a,
+                                       next_states=s2, rewards=r, done=d)) for i, (s, a, s2, r, d) in enumerate(data)]
+    t0 = time.perf_counter()
+    k = 0
+    while time.perf_counter() - t0 < 2.0:
+        decode(payloads[k % len(payloads)], TransitionBatch)
+        k += 1
+    out["decode_batch_us"] = 1e6 * (time.perf_counter() - t0) / k
+    space = StateSpace(dims=[Dimension(f"s{i}", "continuous", 0.05) for i in range(DIMS)],
+                       actions=[f"a{i}" for i in range(ACTIONS)])
+    cmap = ContextMap(space, max_points_per_action=args.max_points, refit_every=None)
+    t0 = time.perf_counter()
+    n = 0
+    while time.perf_counter() - t0 < args.seconds:
+        s, a, s2, r, d = data[n // BATCH % len(data)]
+        cmap.add(s.astype(np.float64), a, s2.astype(np.float64), r.astype(np.float64), d)
+        n += BATCH
+    out["contextmap_add_per_s"] = n / (time.perf_counter() - t0)
+    states = data[0][0].astype(np.float64)
+    t0 = time.perf_counter()
+    for i in range(500):
+        cmap.lookup(states[i % BATCH][None])
+    out["contextmap_lookup_single_us"] = 1e6 * (time.perf_counter() - t0) / 500
+    t0 = time.perf_counter()
+    for i in range(200):
+        cmap.lookup(states[:64])
+    out["contextmap_lookup_64_us"] = 1e6 * (time.perf_counter() - t0) / 200
+    req = encode(ActRequest(states=states[:1]))
+    t0 = time.perf_counter()
+    for i in range(2000):
+        decode(req, ActRequest)
+    out["decode_act_us"] = 1e6 * (time.perf_counter() - t0) / 2000
+    return out
 
 
 def rawsub_main(args) -> int:
@@ -394,7 +438,13 @@ def main(argv=None) -> int:
     parser.add_argument("--refit-every", type=float, default=2.0)
     parser.add_argument("--max-points", type=int, default=2048)
     parser.add_argument("--out", default=None, help="also write the results as JSON here")
+    comp = sub.add_parser("components", help="in-process costs: decode, ContextMap.add and lookup")
+    comp.add_argument("--seconds", type=float, default=5.0)
+    comp.add_argument("--max-points", type=int, default=2048)
     args = parser.parse_args(argv)
+    if args.cmd == "components":
+        print(json.dumps(components_main(args)))
+        return 0
     if args.cmd == "publish":
         return publish_main(args)
     if args.cmd == "rawsub":

@@ -205,6 +205,10 @@ class MapService:
         self.stop = threading.Event()
         self._closing = False
         self.max_group_batches = 4
+        self.max_replay_rows = 1_000_000
+        self._replayed_rows = 0
+        self._replay_overflow = False
+        self.refits_abandoned = 0
         self._pool = None
         self.timing = {"decode_s": 0.0, "ledger_s": 0.0, "add_s": 0.0, "ack_s": 0.0}
 
@@ -382,7 +386,14 @@ class MapService:
         self.cmap.add(s, a, s2, r, d)
         self.added_since_refit += len(a)
         if self._replay is not None:
-            self._replay.append((s, a, s2, r, d))
+            if self._replayed_rows + len(a) > self.max_replay_rows:
+                # The refit in flight is too slow for this ingest rate: drop it rather than let
+                # the backlog grow without bound; the next refit starts from a fresh snapshot.
+                self._replay = None
+                self._replay_overflow = True
+            else:
+                self._replay.append((s, a, s2, r, d))
+                self._replayed_rows += len(a)
 
     def _sample(self, states: np.ndarray, size: int = 4096, per_call: int = 64) -> None:
         """Reservoir sample of ingested states (for the report's context plot).
@@ -470,6 +481,8 @@ class MapService:
             snap = self.cmap.snapshot()
             old_version = self.cmap.version
             self._replay = []
+            self._replayed_rows = 0
+            self._replay_overflow = False
             self.added_since_refit = 0
         try:
             if self.refit_in == "process":
@@ -486,6 +499,11 @@ class MapService:
             rounds = 0
             while True:
                 with self.lock:
+                    if self._replay_overflow:
+                        self.refits_abandoned += 1
+                        log.warning("refit abandoned: more than %d transitions arrived while it ran",
+                                    self.max_replay_rows)
+                        return False
                     backlog, self._replay = self._replay, []
                     rounds += 1
                     if rounds > 3 or sum(len(c[1]) for c in backlog) <= 4096:
