@@ -49,8 +49,13 @@ def side_cost(W, S1, S2, d: int, n_total: float):
 
 
 def cut_scan(Y: np.ndarray, weights: np.ndarray, offsets: np.ndarray, n_total: float,
-             min_weight: float, scatter_diag: np.ndarray | None = None) -> CutScanResult:
-    """Scan every axis of every collection; see the module docstring."""
+             min_weight: float, scatter_diag: np.ndarray | None = None,
+             n_axes: int | None = None) -> CutScanResult:
+    """Scan every axis of every collection; see the module docstring.
+
+    ``n_axes`` scans only the first axes (the leading eigenvectors); the others
+    get cost +inf. Every side's DL still uses all d variances.
+    """
     Y = np.asarray(Y, dtype=np.float64)
     w = np.asarray(weights, dtype=np.float64)
     n, d = Y.shape
@@ -70,7 +75,7 @@ def cut_scan(Y: np.ndarray, weights: np.ndarray, offsets: np.ndarray, n_total: f
     tot_2 = np.add.reduceat(wy2, offsets[:-1], axis=0)
     empty = np.diff(offsets) == 0
     tot_w[empty], tot_1[empty], tot_2[empty] = 0.0, 0.0, 0.0
-    for k in range(d):
+    for k in range(d if n_axes is None else min(int(n_axes), d)):
         order = np.lexsort((Y[:, k], seg))  # by collection, then projection on axis k
         yk = Y[order, k]
         cw = np.cumsum(w[order])

@@ -221,6 +221,9 @@ class PCD:
     rechop_fraction : float
         :meth:`partial_fit` re-decomposes a collection once it has gained this
         fraction of its weight since its last decomposition.
+    max_scan_axes : int or None
+        CHOP on the CPU looks for cuts along this many leading eigenvectors of
+        each collection (``None``: all); the GPU kernels scan all of them.
     device : {"cpu", "cuda", "auto", "warp-cpu"}
         Where CHOP's cut scans run: ``"cpu"`` is the numpy reference,
         ``"cuda"`` the warp kernels on the GPU, ``"auto"`` the GPU when warp sees
@@ -232,7 +235,7 @@ class PCD:
 
     def __init__(self, epsilon=None, *, min_piece_size=None, min_cluster_size=None, n_neighbors=10,
                  n_reassign=5, link=True, families=FAMILIES, max_pieces=4096, max_points=None,
-                 rechop_fraction=0.25, device="cpu", progress=None):
+                 rechop_fraction=0.25, max_scan_axes=8, device="cpu", progress=None):
         self.epsilon = epsilon
         self.min_piece_size = min_piece_size
         self.min_cluster_size = min_cluster_size
@@ -243,6 +246,7 @@ class PCD:
         self.max_pieces = max_pieces
         self.max_points = max_points
         self.rechop_fraction = rechop_fraction
+        self.max_scan_axes = max_scan_axes
         self.device = device
         self.progress = progress
 
@@ -406,11 +410,15 @@ class PCD:
         if len(ids) < 2:
             return
         history = st["history"]
-        if not st["pieces"]:
+        if not st["pieces"] or N >= (1.0 + self.rechop_fraction) * st.get("full_weight", np.inf):
+            # The whole store is re-decomposed each time the total weight has grown
+            # by rechop_fraction (a geometric schedule: O(log n) times in a stream
+            # of n points); in between only the collections that grew are.
             if w.sum() < 2 * m_min:
                 return  # too little seen to decompose
             piece_of, pieces = self._pieces_for(Z, w, S, N, m_min, history)
             self._stream_set(ids, Z, w, S, N, piece_of, pieces, dirty=None)
+            st["full_weight"] = N
             return
         # New stored points (observations and merge results) join their best piece.
         fresh = changes.indices
@@ -475,7 +483,7 @@ class PCD:
 
     def _stream_publish(self, ids, Z, w, S, N, piece_of, pieces, collection_of_piece):
         """Fitted attributes from the current pieces, without relinking."""
-        self._store(Z, w, S, N, piece_of, pieces, collection_of_piece, [])
+        self._store(Z, w, S, N, piece_of, pieces, collection_of_piece, [], exact_dl=False)
         self._stream["piece_of_id"] = {int(i): int(p) for i, p in zip(ids, piece_of)}
 
     def fit_predict(self, X, y=None, sample_weight=None, point_scatter=None):
@@ -502,13 +510,17 @@ class PCD:
         return data + float(model_dl(piece.weight, N, d, piece.family)) + float(membership_dl(piece.weight, N))
 
     def _cut_scanner(self):
-        """The cut scan for this fit: numpy, or the warp kernels on a device."""
+        """The cut scan for this fit: numpy, or the warp kernels on a device.
+
+        The numpy scan looks along the ``max_scan_axes`` leading eigenvectors
+        only (its cost grows as d² per axis); the warp kernels scan them all.
+        """
         if self.device == "cpu":
-            return cut_scan
+            return lambda *a, **k: cut_scan(*a, n_axes=self.max_scan_axes, **k)
         from .backend import resolve_device
         target = "cpu" if self.device == "warp-cpu" else resolve_device(self.device)
         if self.device == "auto" and target == "cpu":
-            return cut_scan
+            return lambda *a, **k: cut_scan(*a, n_axes=self.max_scan_axes, **k)
         from .warp_cutscan import warp_cut_scan
         return lambda *a, **k: warp_cut_scan(*a, device=target, **k)
 
@@ -517,6 +529,9 @@ class PCD:
         scan = self._cut_scanner()
         families = tuple(self.families)
         grow_floor = max(2.0 * m_min, N / float(self.max_pieces))
+        # A balanced tree down to pieces of m_min is log2(N / m_min) deep; cuts that
+        # peel thin slivers off a collection's edge go deeper without finding structure.
+        max_depth = int(np.ceil(self._depth_factor * np.log2(max(N / m_min, 2.0)))) + 4
         root = _Node(idx=np.flatnonzero(w > 0), depth=0, parent_basis=None)
         self._node_stats(root, Z, w, S, families, N)
         nodes = [root]
@@ -524,7 +539,8 @@ class PCD:
         level = 0
         while frontier:
             self._report("chop", level, None)
-            splittable = [nd for nd in frontier if nd.W >= grow_floor and len(nd.idx) >= 2]
+            splittable = [nd for nd in frontier
+                          if nd.W >= grow_floor and len(nd.idx) >= 2 and nd.depth < max_depth]
             next_frontier = []
             if splittable:
                 # Project each collection onto its eigenvectors; scan all at once.
@@ -894,6 +910,7 @@ class PCD:
     _light_as_noise = True
     _light_fraction = 0.6
     _leaf_level = 0.95
+    _depth_factor = 3.0
     _soft_prune = True
     _soft_repair = True
 
@@ -937,7 +954,7 @@ class PCD:
         return float(min(1.0, dens.min() / top))
 
     # ---------------------------------------------------------------- results
-    def _store(self, Z, w, S, N, piece_of, pieces, collection_of_piece, history):
+    def _store(self, Z, w, S, N, piece_of, pieces, collection_of_piece, history, exact_dl=True):
         collection_of_piece = self._relabel(collection_of_piece)
         K = len(pieces)
         d = Z.shape[1]
@@ -954,17 +971,20 @@ class PCD:
         self._pieces = pieces
         self._log2_total = float(np.log2(N))
         self.total_weight_ = N
-        piece_dl = np.empty(K)
-        for p in range(K):
-            idx = np.flatnonzero(piece_of == p)
-            piece_dl[p] = self._exact_piece_dl(pieces[p], Z[idx], w[idx], None if S is None else S[idx], N)
+        if exact_dl:
+            piece_dl = np.empty(K)
+            for p in range(K):
+                idx = np.flatnonzero(piece_of == p)
+                piece_dl[p] = self._exact_piece_dl(pieces[p], Z[idx], w[idx], None if S is None else S[idx], N)
+            # Reference: one Gaussian for everything (what CHOP started from).
+            W, mean, cov = weighted_stats(Z, w, S)
+            self.null_description_length_ = self._exact_piece_dl(Piece(W, mean, cov, "full"), Z, w, S, N)
+        else:  # between streaming decompositions: the closed form, cheap
+            piece_dl = np.array([self._piece_cost(p, N) for p in pieces])
         self.piece_description_lengths_ = piece_dl
         self.collection_description_lengths_ = np.bincount(collection_of_piece, weights=piece_dl,
                                                            minlength=self.n_clusters_)
         self.description_length_ = float(piece_dl.sum())
-        # Reference: one Gaussian for everything (what CHOP started from).
-        W, mean, cov = weighted_stats(Z, w, S)
-        self.null_description_length_ = self._exact_piece_dl(Piece(W, mean, cov, "full"), Z, w, S, N)
         for c in range(self.n_clusters_):
             members = np.flatnonzero(collection_of_piece == c)
             history.append(Step("collection", {"collection": c, "pieces": members.tolist(),
