@@ -180,7 +180,12 @@ class MapService:
         self.map_restore = map_restore or default_map_restore
         self.started = time.monotonic()
 
-        self.lock = threading.RLock()  # guards cmap, space, ledgers, counters
+        # Two locks, always taken in this order: map_lock (the ContextMap, its replay log and the
+        # state sample: held for add() and lookups, which can be long) then lock (ledgers and
+        # counters: held briefly), so stats, health and acks never wait for a long add().
+        self.map_lock = threading.RLock()
+        self.lock = threading.RLock()
+        self._map_info = {"version": 0, "n_contexts": 0, "per_action": [], "map_stats": {}}
         self.space = None
         self.cmap = None
         self.ledgers: dict[str, WorkerLedger] = {}
@@ -323,32 +328,36 @@ class MapService:
                 seen.add((b.worker, b.incarnation, b.seq))
                 fresh.append(b)
             t1 = time.perf_counter()
+        # map_lock stays held until the ledger says "applied": a checkpoint (which takes both)
+        # never sees a batch in the map but not in the ledger, or the reverse.
+        with self.map_lock:
             applied = self._add_all(fresh)
             t2 = time.perf_counter()
-            for b in applied:
-                led = self.ledgers[b.worker]
-                if b.incarnation == led.incarnation:
-                    led.mark_applied(b.seq)
-                led.stats.applied_batches += 1
-                led.stats.applied_transitions += b.n
-                if b.incarnation == led.incarnation:
-                    led.sent_current = max(led.sent_current, b.sent_before + b.n)
-                led.stats.sent_transitions = led.sent_prior + led.sent_current
-                led.stats.episodes += len(b.episodes)
-                self.transitions_applied += b.n
-                self.batches_applied += 1
-                for ep in b.episodes:
-                    self.episodes += 1
-                    self.recent_success = (self.recent_success + [ep.success])[-20:]
-                    self._curve_point()
-            acks = []
-            for (worker, incarnation), led in touched.items():
-                if incarnation != led.incarnation:
-                    continue  # superseded within this group
-                led.stats.missing_batches = len(led.missing(limit=1 << 30))
-                led.stats.acked_through = led.contiguous
-                acks.append((worker, incarnation, led.contiguous, led.missing()))
-            t3 = time.perf_counter()
+            with self.lock:
+                for b in applied:
+                    led = self.ledgers[b.worker]
+                    if b.incarnation == led.incarnation:
+                        led.mark_applied(b.seq)
+                    led.stats.applied_batches += 1
+                    led.stats.applied_transitions += b.n
+                    if b.incarnation == led.incarnation:
+                        led.sent_current = max(led.sent_current, b.sent_before + b.n)
+                    led.stats.sent_transitions = led.sent_prior + led.sent_current
+                    led.stats.episodes += len(b.episodes)
+                    self.transitions_applied += b.n
+                    self.batches_applied += 1
+                    for ep in b.episodes:
+                        self.episodes += 1
+                        self.recent_success = (self.recent_success + [ep.success])[-20:]
+                        self._curve_point()
+                acks = []
+                for (worker, incarnation), led in touched.items():
+                    if incarnation != led.incarnation:
+                        continue  # superseded within this group
+                    led.stats.missing_batches = len(led.missing(limit=1 << 30))
+                    led.stats.acked_through = led.contiguous
+                    acks.append((worker, incarnation, led.contiguous, led.missing()))
+                t3 = time.perf_counter()
         self._send_acks(acks)
         t4 = time.perf_counter()
         self.timing["ledger_s"] += (t1 - t0) + (t3 - t2)
@@ -475,7 +484,7 @@ class MapService:
     def refit_now(self) -> bool:
         """Refit a copy off the ingest path, replay what arrived meanwhile, swap. True if swapped."""
         t0 = time.monotonic()
-        with self.lock:
+        with self.map_lock:
             if self.cmap is None:
                 return False
             snap = self.cmap.snapshot()
@@ -498,7 +507,7 @@ class MapService:
             # rest under it: with add() as fast as ingest, the unlocked rounds need not converge.
             rounds = 0
             while True:
-                with self.lock:
+                with self.map_lock:
                     if self._replay_overflow:
                         self.refits_abandoned += 1
                         log.warning("refit abandoned: more than %d transitions arrived while it ran",
@@ -516,7 +525,7 @@ class MapService:
                 for cols in backlog:
                     new_map.add(*cols)
         except BaseException:
-            with self.lock:
+            with self.map_lock:
                 self._replay = None
             raise
         self.refits += 1
@@ -528,13 +537,13 @@ class MapService:
     def _publish_version(self) -> None:
         from classmap.schemas import MapVersion, encode
 
-        with self.lock:
+        with self.map_lock:
             msg = MapVersion(version=int(self.cmap.version), n_contexts=int(self.cmap.n_contexts()),
                              transitions_applied=self.transitions_applied)
         self._version_pub.put(encode(msg))
 
     def checkpoint_bytes(self) -> bytes:
-        with self.lock:
+        with self.map_lock, self.lock:
             state = {
                 "format": CHECKPOINT_FORMAT,
                 "map": self.map_name,
@@ -594,7 +603,7 @@ class MapService:
         space = decode(query_payload(query), SpaceDeclaration)
         if space.map != self.map_name:
             raise ValueError(f"declaration is for map {space.map!r}, this is {self.map_name!r}")
-        with self.lock:
+        with self.map_lock, self.lock:
             if self.space is None:
                 cmap = self.map_factory(space, self.max_points_per_action, self.seed)
                 self.space, self.cmap = space, cmap
@@ -613,20 +622,22 @@ class MapService:
         from .common import query_payload
 
         req = decode(query_payload(query), LookupRequest)
-        with self.lock:
+        with self.map_lock:
             if self.cmap is None:
                 raise ValueError("no space declared on this map yet")
             dims = len(self.space.dims)
             if req.states.shape[1] != dims:
                 raise ValueError(f"states have {req.states.shape[1]} dimensions, the map declares {dims}")
             res = self.cmap.lookup(np.asarray(req.states, np.float64))
+            version = int(self.cmap.version)
+        with self.lock:
             applied = None
             if req.worker is not None:
                 led = self.ledgers.get(req.worker)
                 applied = led.contiguous if led is not None else -1
             return LookupReply(
                 contexts=np.asarray(res.contexts, np.int64), margins=np.asarray(res.margins, np.float64),
-                signatures=np.asarray(res.signatures, np.int64), version=int(self.cmap.version),
+                signatures=np.asarray(res.signatures, np.int64), version=version,
                 n_transitions=self.transitions_applied, applied_through=applied)
 
     def stats(self):
@@ -634,23 +645,29 @@ class MapService:
 
         from .common import plain
 
+        # The map's own numbers only if it is free within a moment; else the last ones seen.
+        if self.map_lock.acquire(timeout=0.1):
+            try:
+                cm = self.cmap
+                if cm is not None:
+                    self._map_info = {
+                        "version": int(cm.version), "n_contexts": int(cm.n_contexts()),
+                        "per_action": [int(cm.n_contexts(a)) for a in range(len(self.space.actions))],
+                        "map_stats": plain(cm.stats())}
+            finally:
+                self.map_lock.release()
+        info = self._map_info
+        map_stats = info["map_stats"]
         with self.lock:
             now = time.monotonic()
             self._rate_samples.append((now, self.transitions_applied))
             while len(self._rate_samples) > 2 and now - self._rate_samples[0][0] > 5.0:
                 self._rate_samples.pop(0)
             (t0, n0), (t1, n1) = self._rate_samples[0], self._rate_samples[-1]
-            cm = self.cmap
-            per_action = []
-            map_stats: dict = {}
-            if cm is not None:
-                per_action = [int(cm.n_contexts(a)) for a in range(len(self.space.actions))]
-                map_stats = plain(cm.stats())
             return Stats(
                 map=self.map_name, declared=self.space is not None,
-                version=int(cm.version) if cm is not None else 0,
-                n_contexts=int(cm.n_contexts()) if cm is not None else 0,
-                contexts_per_action=per_action,
+                version=info["version"], n_contexts=info["n_contexts"],
+                contexts_per_action=list(info["per_action"]),
                 memory_bytes=int(map_stats.get("memory_bytes", 0) or 0),
                 transitions_applied=self.transitions_applied,
                 transitions_received=self.transitions_received,
@@ -674,7 +691,7 @@ class MapService:
     def _on_snapshot(self, query):
         from classmap.schemas import SnapshotReply
 
-        with self.lock:
+        with self.map_lock:
             if self.cmap is None:
                 raise ValueError("no space declared on this map yet")
             sample = self._sample_states if self._sample_states is not None else np.zeros((0, len(self.space.dims)))
@@ -685,12 +702,11 @@ class MapService:
     def _on_health(self, query):
         from classmap.schemas import Health
 
-        with self.lock:
-            return Health(service="map", ready=True, pid=os.getpid(),
-                          uptime_s=time.monotonic() - self.started,
-                          detail="serving" if self.space is not None else "waiting for a space declaration",
-                          info={"transitions_applied": self.transitions_applied,
-                                "version": int(self.cmap.version) if self.cmap is not None else 0})
+        return Health(service="map", ready=True, pid=os.getpid(),
+                      uptime_s=time.monotonic() - self.started,
+                      detail="serving" if self.space is not None else "waiting for a space declaration",
+                      info={"transitions_applied": self.transitions_applied,
+                            "version": self._map_info["version"]})
 
     def close(self) -> None:
         """Stop ingest first, then checkpoint: every batch acked is in the checkpoint."""

@@ -228,6 +228,8 @@ def run(args) -> int:
         fleet.start("map", service_command("map", "--connect", endpoint, "--map", args.map,
                                            "--checkpoint", ckpt, "--refit-every", str(args.refit_every),
                                            "--max-points-per-action", str(args.max_points_per_action),
+                                           # a first refit of a few hundred points finds nothing
+                                           "--refit-min-new", "2048",
                                            "--seed", str(args.seed)))
         fleet.start("policy", service_command("policy", "--connect", endpoint, "--map", args.map,
                                               "--name", "policy", "--seed", str(args.seed),
