@@ -145,6 +145,7 @@ class CountPolicy:
     """Model-based counts over map signatures with R-max exploration (see module docstring)."""
 
     name = "counts-rmax"
+    thread_safe = True  # act reads a published model; writers take their own lock
 
     def __init__(self, n_actions: int, gamma: float = 0.97, known_after: int = 3,
                  buffer_size: int = 50000, seed: int = 0):
@@ -262,6 +263,9 @@ class PolicyService:
         self.observe_max_rate = observe_max_rate
         self.policy = None
         self.space = None
+        # Policies that do not say they are thread-safe get their calls serialised: act,
+        # observe, replan and set_map come from different threads here.
+        self._policy_lock = threading.RLock()
         self.started = time.monotonic()
         self.stop = threading.Event()
         self.acts = 0
@@ -285,6 +289,11 @@ class PolicyService:
         self._threads.append(serve_queryable(session, self.keys.act, self._on_act, self.stop, complete=True))
         self._threads.append(serve_queryable(session, self.keys.health(self.name), self._on_health,
                                              self.stop))
+
+    def _guard(self, policy):
+        import contextlib
+
+        return contextlib.nullcontext() if getattr(policy, "thread_safe", False) else self._policy_lock
 
     def _version_loop(self) -> None:
         from classmap.schemas import MapVersion, MessageError, decode
@@ -335,7 +344,8 @@ class PolicyService:
                 log.info("policy %s for map %s: %d actions", self.name, self.keys.map, len(snap.space.actions))
             if snap.version != self.map_version or self.policy.map_version == 0:
                 cmap = default_map_restore(snap.snapshot)
-                self.policy.set_map(cmap)
+                with self._guard(self.policy):
+                    self.policy.set_map(cmap)
                 self.map_version = snap.version
 
     def _observe_loop(self) -> None:
@@ -366,7 +376,8 @@ class PolicyService:
                 continue
             budget -= batch.n
             try:
-                policy.observe(batch.states, batch.actions, batch.next_states, batch.rewards, batch.done)
+                with self._guard(policy):
+                    policy.observe(batch.states, batch.actions, batch.next_states, batch.rewards, batch.done)
             except ValueError:
                 self.rejected += 1
 
@@ -375,7 +386,8 @@ class PolicyService:
         while not self.stop.wait(0.2):
             policy = self.policy
             if policy is not None and hasattr(policy, "replan"):
-                policy.replan()
+                with self._guard(policy):
+                    policy.replan()
             if self.checkpoint_path and time.monotonic() - last_ckpt >= self.checkpoint_every:
                 self.write_checkpoint()
                 last_ckpt = time.monotonic()
@@ -385,7 +397,9 @@ class PolicyService:
 
         policy = self.policy
         if self.checkpoint_path and policy is not None and hasattr(policy, "state_bytes"):
-            atomic_write(self.checkpoint_path, policy.state_bytes())
+            with self._guard(policy):
+                data = policy.state_bytes()
+            atomic_write(self.checkpoint_path, data)
 
     def _on_act(self, query):
         from classmap.schemas import ActReply, ActRequest, decode
@@ -399,7 +413,8 @@ class PolicyService:
         if req.states.shape[1] != len(self.space.dims):
             raise ValueError(f"states have {req.states.shape[1]} dimensions, the map declares "
                              f"{len(self.space.dims)}")
-        actions = policy.act(req.states, req.mode)
+        with self._guard(policy):
+            actions = policy.act(req.states, req.mode)
         self.acts += 1
         return ActReply(actions=np.asarray(actions, np.int64), map_version=self.map_version,
                         policy=getattr(policy, "name", type(policy).__name__))
