@@ -910,7 +910,7 @@ class PCD:
     _light_as_noise = True
     _light_fraction = 0.6
     _leaf_level = 0.95
-    _depth_factor = 3.0
+    _depth_factor = 6.0
     _soft_prune = True
     _soft_repair = True
 
