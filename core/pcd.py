@@ -47,7 +47,13 @@ from .dl import (
     model_dl,
 )
 
-__all__ = ["PCD", "default_epsilon", "validate_points"]
+__all__ = ["PCD", "default_epsilon", "validate_points", "select_collections"]
+
+# Fixed choices, each measured on the 31 benchmark data sets with one default for
+# all (bench/RESULTS.md); none is tuned per data set.
+LIGHT_FRACTION = 0.6  # pieces lighter than this times the median piece dissolve before linking
+LEAF_LEVEL = 0.95  # link strength of a piece's own inside in the excess-of-mass selection
+DEPTH_FACTOR = 6.0  # CHOP grows at most DEPTH_FACTOR * log2(N / min_piece_size) + 4 levels
 
 
 # --------------------------------------------------------------------------- input checks
@@ -531,7 +537,7 @@ class PCD:
         grow_floor = max(2.0 * m_min, N / float(self.max_pieces))
         # A balanced tree down to pieces of m_min is log2(N / m_min) deep; cuts that
         # peel thin slivers off a collection's edge go deeper without finding structure.
-        max_depth = int(np.ceil(self._depth_factor * np.log2(max(N / m_min, 2.0)))) + 4
+        max_depth = int(np.ceil(DEPTH_FACTOR * np.log2(max(N / m_min, 2.0)))) + 4
         root = _Node(idx=np.flatnonzero(w > 0), depth=0, parent_basis=None)
         self._node_stats(root, Z, w, S, families, N)
         nodes = [root]
@@ -582,7 +588,7 @@ class PCD:
                 # the node's points shorter than one Gaussian: overlapping
                 # Gaussians (or a uniform-looking region) are not one Gaussian
                 # even where no hard cut pays its membership bits (pcd.md §4).
-                soft = self._soft_prune and self._soft_split_gain(nd, Z, w, S, N) > 0
+                soft = self._soft_split_gain(nd, Z, w, S, N) > 0
                 nd.keep_split = split_dl < nd.leaf_dl or soft
                 nd.best_dl = min(split_dl, nd.leaf_dl)
         piece_of = np.full(n, -1, dtype=np.int64)
@@ -774,14 +780,7 @@ class PCD:
             Zs, ws = Z[idx], w[idx]
             Ss = None if S is None else S[idx]
             one = float((ws * self._codes(Zs, ws, Ss, u, N)).sum() + model_dl(u.weight, N, d, u.family))
-            if self._soft_repair:
-                two = self._mixture_dl(Zs, ws, Ss, [pieces[i], pieces[j]], N)
-            else:
-                two = sum(float((w[members[p]] * self._codes(Z[members[p]], w[members[p]],
-                                                             None if S is None else S[members[p]],
-                                                             pieces[p], N)).sum()
-                                + model_dl(pieces[p].weight, N, d, pieces[p].family)) for p in (i, j))
-            return one - two, u
+            return one - self._mixture_dl(Zs, ws, Ss, [pieces[i], pieces[j]], N), u
 
         def push(i, j):
             delta, _ = delta_of(i, j)
@@ -833,7 +832,7 @@ class PCD:
         would bridge distinct collections in the link hierarchy.
         """
         weights = np.array([p.weight for p in pieces])
-        light = weights < self._light_fraction * np.median(weights)
+        light = weights < LIGHT_FRACTION * np.median(weights)
         if not light.any() or light.all():
             return piece_of, pieces
         rows = np.flatnonzero(light[piece_of])
@@ -882,37 +881,28 @@ class PCD:
         lo, hi = np.minimum(pa, pb), np.maximum(pa, pb)
         strength = {}
         if len(lo):
-            pairs = np.unique(np.stack([lo, hi], axis=1), axis=0)
             members = [np.flatnonzero(piece_of == p) for p in range(K)]
             order = np.lexsort((mrd, hi, lo))
             slo, shi, smrd = lo[order], hi[order], mrd[order]
             first = np.ones(len(slo), dtype=bool)
             first[1:] = (slo[1:] != slo[:-1]) | (shi[1:] != shi[:-1])
             counts = np.diff(np.r_[np.flatnonzero(first), len(slo)])
-            self._link_features = []
             for (i0, c) in zip(np.flatnonzero(first), counts):
                 li, hj = int(slo[i0]), int(shi[i0])
-                knn_ratio = min(1.0, min(ref[li], ref[hj]) / max(smrd[i0], 1e-300))
+                # Boundary density: the third-smallest crossing mutual reachability
+                # (one stray pair is no bridge) against the pieces' own scale ...
                 q = smrd[i0:i0 + c]
-                knn_med = min(1.0, min(ref[li], ref[hj]) / max(q[min(len(q) - 1, 2)], 1e-300))
+                knn = min(1.0, min(ref[li], ref[hj]) / max(q[min(len(q) - 1, 2)], 1e-300))
+                # ... times the density dip between them (sees gaps in high d,
+                # where k-NN distances all look alike).
                 dip = self._dip_strength(Z, w, members[li], members[hj], pieces[li], pieces[hj])
-                self._link_features.append((li, hj, knn_ratio, knn_med, dip, int(c),
-                                            pieces[li].weight, pieces[hj].weight))
-                strength[(li, hj)] = self._combine(knn_med, dip)
+                strength[(li, hj)] = knn * dip
         for (i, j), s in strength.items():
             history.append(Step("link", {"a": i, "b": j, "strength": s}))
         weights = np.array([p.weight for p in pieces])
         mcs = (float(self.min_cluster_size) if self.min_cluster_size is not None
                else max(2.0 * m_min, 0.01 * N))
-        return select_collections(K, strength, weights, mcs, leaf_level=self._leaf_level)
-
-    _combine = staticmethod(lambda knn, dip: knn * dip)
-    _light_as_noise = True
-    _light_fraction = 0.6
-    _leaf_level = 0.95
-    _depth_factor = 6.0
-    _soft_prune = True
-    _soft_repair = True
+        return select_collections(K, strength, weights, mcs, leaf_level=LEAF_LEVEL)
 
     @staticmethod
     def _dip_strength(Z, w, ia, ib, pa, pb, grid=48):
@@ -1023,7 +1013,8 @@ def select_collections(K: int, strength: dict, weights: np.ndarray, min_cluster_
     split counts only where both sides weigh at least ``min_cluster_size``;
     lighter parts fall out of the collection at that level. A collection's
     stability is Σ weight × (level it leaves − level it was born at), a piece
-    staying to level 1 (its own inside is fully connected). Collections are
+    staying to ``leaf_level`` (its own inside counts as about fully connected;
+    just below 1, so a split must beat its parent clearly, not by a tie). Collections are
     chosen bottom-up by excess of mass: children replace their parent when their
     summed stability is larger. Pieces that fell out join the collection they
     fell from.
