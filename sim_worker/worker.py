@@ -155,9 +155,13 @@ def run_worker(args, stop: threading.Event) -> dict:
             ep_len[keep] += 1
             ep_ret[keep] += np.asarray(rewards, float)[keep]
             for i in np.flatnonzero(done & keep):
-                success = _info_flag(infos, "is_success", i)
-                if success is None and "final_info" in infos:
+                # SAME_STEP autoreset: the top-level info already belongs to the next episode's
+                # reset; the finished step's info is in final_info.
+                success = None
+                if "final_info" in infos:
                     success = _info_flag(infos["final_info"], "is_success", i)
+                if success is None:
+                    success = _info_flag(infos, "is_success", i)
                 if success is None:
                     success = bool(terminated[i] and rewards[i] > 0)
                 episodes.append(EpisodeSummary(length=int(ep_len[i]), episode_return=float(ep_ret[i]),
