@@ -228,7 +228,9 @@ class ContextMap:
     # ----------------------------------------------------------------- add
     def add(self, states, actions, next_states, rewards, done) -> int:
         """Add a batch of transitions; returns how many. Validates everything
-        first: on a ValueError the map is unchanged."""
+        first: on a ValueError the map is unchanged. When this batch triggers the
+        automatic refit (``refit_every``) and that fails, the RuntimeError comes
+        after the batch was stored (it is not lost; do not resend it)."""
         sp = self.space
         states = sp.validate_states(states, "states")
         n = states.shape[0]
@@ -300,7 +302,8 @@ class ContextMap:
 
     def refit(self) -> bool:
         """Flush buffers and re-decompose every action whose points changed.
-        Returns whether the contexts changed (then ``version`` was bumped)."""
+        Returns whether the contexts changed (then ``version`` was bumped). If a
+        decomposition fails, RuntimeError names the action and no context changes."""
         for a in range(self.space.n_actions):
             self._flush(a)
         self._since_refit = 0
@@ -329,7 +332,11 @@ class ContextMap:
         m = len(w)
         if m >= 2:
             est = self._make_decomposer()
-            est.fit(Z, sample_weight=w, point_scatter=S)
+            try:
+                est.fit(Z, sample_weight=w, point_scatter=S)
+            except Exception as exc:  # name the action; the map itself stays as it was
+                raise RuntimeError(f"decomposing action {self.space.actions[a]!r} ({m} stored points) failed: "
+                                   f"{type(exc).__name__}: {exc}") from exc
             piece_w = np.asarray(est.piece_weights_, dtype=np.float64)
             piece_mu = np.asarray(est.piece_means_, dtype=np.float64)
             piece_cov = np.asarray(est.piece_covariances_, dtype=np.float64)

@@ -275,3 +275,27 @@ def test_space_round_trips_through_dicts_and_rejects_bad_declarations():
         StateSpace(dims=(Dimension("x"),), actions=())
     with pytest.raises(ValueError):
         StateSpace.from_dict({"dims": [{"kind": "continuous"}], "actions": ["a"]})
+
+
+class _FailingDecomposer:
+    """A decomposer plug-in whose fit always fails (refit must then change nothing)."""
+
+    def __init__(self, epsilon):
+        self.epsilon = epsilon
+
+    def fit(self, X, sample_weight=None, point_scatter=None):
+        raise np.linalg.LinAlgError("deliberate failure")
+
+
+def test_a_failed_refit_names_the_action_and_changes_no_context():
+    cm = ContextMap(wall_space(), max_points_per_action=100, refit_every=None, decomposer=_FailingDecomposer)
+    s, a, ns, r, done = wall_transitions(300, seed=14)
+    cm.add(s, a, ns, r, done)
+    lookup_before = cm.lookup(s[:20])
+    with pytest.raises(RuntimeError, match="right|up"):
+        cm.refit()
+    assert cm.version == 0 and cm.n_contexts() == 2
+    np.testing.assert_array_equal(cm.lookup(s[:20]).contexts, lookup_before.contexts)
+    with pytest.raises(ValueError, match="custom decomposer"):
+        ContextMap.restore(cm.snapshot())
+    assert ContextMap.restore(cm.snapshot(), decomposer=_FailingDecomposer).snapshot() == cm.snapshot()
