@@ -99,6 +99,7 @@ class ContextTree:
         self.description_length_ = 0.0
         self.cut_dims_ = None
         self.z_weight_ = None
+        self.cut_gap_ = None
 
     @property
     def n_leaves(self) -> int:
@@ -154,7 +155,9 @@ class ContextTree:
             order = np.argsort(Xn[:, j], kind="stable")
             xs = Xn[order, j]
             lo, hi = self.min_leaf, n - self.min_leaf
-            cand = np.flatnonzero(xs[lo - 1:hi] < xs[lo:hi + 1]) + lo  # left = order[:i]; ties never split
+            # left = order[:i]; values closer than the state's resolution are ties, and ties never split
+            gap = self.cut_gap_[j] if self.cut_gap_ is not None else 0.0
+            cand = np.flatnonzero(xs[lo:hi + 1] - xs[lo - 1:hi] > gap) + lo
             if len(cand) == 0:
                 continue
             if len(cand) > self.max_cuts:
@@ -184,9 +187,10 @@ class ContextTree:
     def _design(Xn, linear):
         return np.hstack([Xn, np.ones((len(Xn), 1))]) if linear else np.ones((len(Xn), 1))
 
-    def fit(self, X, actions, Z, cut_dims=None, z_weight=None) -> "ContextTree":
+    def fit(self, X, actions, Z, cut_dims=None, z_weight=None, resolution=None) -> "ContextTree":
         """Grow best-first from the root; cut_dims: the state dims cuts may use (None: all);
-        z_weight: (dz,) which outcome columns the description length counts (1) or only models (0)."""
+        z_weight: (dz,) which outcome columns the description length counts (1) or only models (0);
+        resolution: (d,) state resolution, values closer than it are never cut apart."""
         self.cut_dims_ = None if cut_dims is None else [int(j) for j in cut_dims]
         self.z_weight_ = None if z_weight is None else np.asarray(z_weight, np.float64)
         X = np.asarray(X, np.float64)
@@ -197,6 +201,7 @@ class ContextTree:
         sd = X.std(0) if n else np.ones(d)
         self.scale = np.where(sd > 1e-12, sd, 1.0)
         Xn = (X - self.center) / self.scale
+        self.cut_gap_ = None if resolution is None else np.asarray(resolution, np.float64) / self.scale
         linear = d + 1 <= _MAX_LINEAR_Q
         P = self._design(Xn, linear)
         feature, threshold, left, right = [-1], [0.0], [-1], [-1]
@@ -211,8 +216,11 @@ class ContextTree:
             node, idx, dl, (gain, j, t) = frontier[k]
             if gain <= 0:
                 break
-            frontier.pop(k)
             go_left = Xn[idx, j] <= t
+            if min(go_left.sum(), (~go_left).sum()) < self.min_leaf:  # guards float rounding at t
+                frontier[k] = (node, idx, dl, (0.0, -1, 0.0))
+                continue
+            frontier.pop(k)
             feature[node], threshold[node] = j, t
             for side, sel in ((left, idx[go_left]), (right, idx[~go_left])):
                 feature.append(-1)
@@ -310,11 +318,11 @@ class ClassAgent:
     MODES = ("reward", "explore")
 
     def __init__(self, observation_space, action_space, mode: str = "reward", gamma: float = 0.97,
-                 known_after: int = 2, epsilon=None, reward_epsilon: float = 0.01,
+                 known_after: int = 1, epsilon=None, reward_epsilon: float = 0.01,
                  max_contexts: int = 128, min_context_size: int | None = None, min_gain: float = 1.0,
-                 refit_growth: float = 0.1, refit_min: int = 40, replan_every: int = 25, max_states: int = 2000,
+                 refit_growth: float = 0.1, refit_min: int = 40, replan_every: int = 25, max_states: int = 8000,
                  max_transitions: int = 200_000, cut_dims="slow", slow_factor: float = 2.0,
-                 fast_weight: float = 0.5, optimism: float = 1.0, seed: int = 0):
+                 fast_weight: float = 0.5, optimism: float = 1.0, local_neighbours: int = 8, seed: int = 0):
         lo, hi, d = _finite_box(observation_space)
         n_actions = getattr(action_space, "n", None)
         if n_actions is None or int(n_actions) < 1:
@@ -366,6 +374,9 @@ class ClassAgent:
         if not optimism > 0:
             raise ValueError(f"optimism must be > 0, got {optimism!r}")
         self.optimism = float(optimism)
+        if isinstance(local_neighbours, bool) or int(local_neighbours) != local_neighbours or local_neighbours < 1:
+            raise ValueError(f"local_neighbours must be an int >= 1, got {local_neighbours!r}")
+        self.local_neighbours = int(local_neighbours)
         self.seed = int(seed)
         self.rng = np.random.default_rng(seed)
         cap = 1024
@@ -412,13 +423,15 @@ class ClassAgent:
         return self._tries[self.contexts(observation)].copy()
 
     def expected_change(self, observation, action) -> np.ndarray:
-        """s' - s that the context's local model of `action` predicts, in state units."""
+        """s' - s the agent expects of `action` (what the planner uses): the mean of its real outcomes
+        within a typical step where it was tried there, else its context's local linear model."""
         a = self._check_action(action)
         X = self._check_states(observation)
-        z = self.tree.predict(X, a)
-        if z.shape[1] < self.dim:  # nothing fitted yet
-            z = np.zeros((len(X), self.dim))
-        out = z[:, :self.dim] * self.epsilon
+        if self._planner is None:
+            out = np.zeros((len(X), self.dim))
+        else:
+            nxt = self._predict_with_outcomes(X, self.tree.apply(X))[0]
+            out = nxt[:, a] - X
         return out[0] if np.ndim(observation) == 1 else out
 
     # -- validation ---------------------------------------------------------------------------
@@ -473,7 +486,8 @@ class ClassAgent:
         if slow is not None:
             weight[:self.dim] = 0.0
             weight[slow] = 1.0
-        self.tree.fit(self._S[:n], self._A[:n], self._outcomes(n), cut_dims=slow, z_weight=weight)
+        self.tree.fit(self._S[:n], self._A[:n], self._outcomes(n), cut_dims=slow, z_weight=weight,
+                      resolution=self.epsilon)
         self._fitted_at = n
         self._tries = np.zeros((self.tree.n_leaves, self.n_actions))
         if n:
@@ -501,24 +515,32 @@ class ClassAgent:
         from scipy.spatial import cKDTree
 
         n = self._n if n is None else n  # restore rebuilds the planner of a snapshot's first n transitions
+        previous = self._planner
         if n == 0:
             self._planner = None
             return
-        # Representatives: every kept next state, thinned evenly, always keeping terminal ones.
-        idx = np.arange(n)
-        if n > self.max_states:
-            idx = np.unique(np.r_[np.linspace(0, n - 1, self.max_states).round().astype(int), np.flatnonzero(self._D[:n])])
-        reps = self._S2[idx]
-        terminal = self._D[idx]
         spread = self._S[:n].std(0)
         metric = 1.0 / np.where(spread > 1e-12, spread, 1.0)
         slow = self._slow if self._slow is not None else np.arange(self.dim)
         fast = np.setdiff1d(np.arange(self.dim), slow)
         metric[fast] *= self.fast_weight  # how fast it goes matters less than where it is
+        step = np.linalg.norm(((self._S2[:n] - self._S[:n]) * metric)[:, slow], axis=1)
+        reach = max(float(step.mean()), 1e-9)  # a typical step (the mean: pushes against a wall move ~nothing)
+        # Representatives: the kept next states, one per cell of half a typical step (in the metric),
+        # so that a step leads to another representative; terminal ones are all kept. The cell grows
+        # when more than max_states would be kept (memory follows the explored volume, bounded).
+        scaled = self._S2[:n] * metric
+        cell = 0.5 * reach
+        while True:
+            _, first = np.unique(np.floor(scaled / cell).astype(np.int64), axis=0, return_index=True)
+            if len(first) <= self.max_states:
+                break
+            cell *= 1.5
+        idx = np.union1d(first, np.flatnonzero(self._D[:n]))
+        reps = self._S2[idx]
+        terminal = self._D[idx]
         kd = cKDTree(reps * metric)
         kd_slow = cKDTree((reps * metric)[:, slow])  # where the states seen so far are
-        step = np.linalg.norm(((self._S2[:n] - self._S[:n]) * metric)[:, slow], axis=1)
-        reach = float(step.mean())  # a typical step (the mean: pushes against a wall move ~nothing)
         # Each action's own outcomes, for states near where it was tried (they beat any model there).
         local = []
         S, A = self._S[:n], self._A[:n]
@@ -529,12 +551,41 @@ class ClassAgent:
                 continue
             local.append((cKDTree(S[sel] * metric), self._S2[sel] - S[sel], self._R[sel], self._D[sel].astype(float)))
         self._planner = {"reps": reps, "terminal": terminal, "metric": metric, "kd": kd, "slow": slow,
-                         "reach": max(reach, 1e-9), "local": local, "kd_slow": kd_slow}
+                         "reach": reach, "local": local, "kd_slow": kd_slow}
         self._planned_at = n
         if values is None:
-            self._plan()
+            self._plan(previous)
         else:
             self._planner.update(values)
+
+    def _predict_with_outcomes(self, X, leaves):
+        """Every action's predicted next state, reward, done for states X, and where they come from
+        real outcomes (at least known_after tries within a typical step) instead of the context's model."""
+        pl = self._planner
+        nxt, rew, done = self._predict_all(X, leaves)
+        m = self.known_after
+        Xm = X * pl["metric"]
+        local_known = np.zeros((len(X), self.n_actions), bool)
+        k = max(m, self.local_neighbours)
+        for a, loc in enumerate(pl["local"]):
+            if loc is None or loc[0].n < m:
+                continue
+            kk = min(k, loc[0].n)
+            dist, nb = loc[0].query(Xm, k=kk, distance_upper_bound=pl["reach"])
+            dist, nb = dist.reshape(len(X), kk), nb.reshape(len(X), kk)
+            found = np.isfinite(dist)
+            ok = found.sum(1) >= m
+            if ok.any():
+                # Mean over up to k real outcomes within reach: rewards and ends are stochastic where
+                # part of the world is hidden (PointMaze's goal moves by +-0.25 m from episode to episode).
+                w = found[ok].astype(float)
+                w /= w.sum(1, keepdims=True)
+                nbk = np.where(found[ok], nb[ok], 0)
+                nxt[ok, a] = X[ok] + np.einsum("nk,nkd->nd", w, loc[1][nbk])
+                rew[ok, a] = (w * loc[2][nbk]).sum(1)
+                done[ok, a] = (w * loc[3][nbk]).sum(1)
+                local_known[ok, a] = True
+        return nxt, rew, done, local_known
 
     def _successors(self, X, leaves):
         """For states X and every action: the representative nearest the predicted next state, and
@@ -543,31 +594,17 @@ class ClassAgent:
         else the context's local model predicts, trusted only if the action was tried known_after
         times in that context and the prediction stays among the states seen (not novel)."""
         pl = self._planner
-        nxt, rew, done = self._predict_all(X, leaves)
-        m = self.known_after
-        Xm = X * pl["metric"]
-        local_known = np.zeros((len(X), self.n_actions), bool)
-        for a, loc in enumerate(pl["local"]):
-            if loc is None or loc[0].n < m:
-                continue
-            dist, nb = loc[0].query(Xm, k=m, distance_upper_bound=pl["reach"])
-            dist, nb = dist.reshape(len(X), m), nb.reshape(len(X), m)
-            ok = np.isfinite(dist).all(1)
-            if ok.any():
-                nbk = nb[ok]
-                nxt[ok, a] = X[ok] + loc[1][nbk].mean(1)
-                rew[ok, a] = loc[2][nbk].mean(1)
-                done[ok, a] = loc[3][nbk].mean(1)
-                local_known[ok, a] = True
+        nxt, rew, done, local_known = self._predict_with_outcomes(X, leaves)
         flat = nxt.reshape(-1, self.dim) * pl["metric"]
         _, j = pl["kd"].query(flat)
         gap, _ = pl["kd_slow"].query(flat[:, pl["slow"]])
         shape = (len(X), self.n_actions)
         novel = (gap > pl["reach"]).reshape(shape)
-        unsure = ~local_known & ((self._tries[leaves] < m) | novel)
+        unsure = ~local_known & ((self._tries[leaves] < self.known_after) | novel)
         return j.reshape(shape), unsure, rew, done
 
-    def _plan(self, sweeps: int = 400, tol: float = 1e-4) -> None:
+    def _plan(self, previous=None, sweeps: int = 400, tol: float = 1e-4) -> None:
+        """Value iteration; warm-started from the previous plan's values (at the nearest old state)."""
         pl = self._planner
         reps = pl["reps"]
         leaves = self.tree.apply(reps)
@@ -590,6 +627,9 @@ class ClassAgent:
                 break
             boost = unsure if optimistic else np.zeros_like(unsure)
             v = np.zeros(len(reps))
+            if previous is not None and "v_explore" in previous:
+                _, near = previous["kd"].query(reps * previous["metric"])
+                v = np.where(pl["terminal"], 0.0, previous["v_explore" if optimistic else "v_exploit"][near])
             for _ in range(sweeps):
                 q = rew + self.gamma * (1.0 - done) * v[j]
                 q = np.where(boost, v_max, q)
@@ -724,7 +764,7 @@ class ClassAgent:
     # -- snapshot / restore --------------------------------------------------------------------
     _PARAMS = ("mode", "gamma", "known_after", "reward_epsilon", "max_contexts", "min_context_size", "min_gain",
                "refit_growth", "refit_min", "replan_every", "max_states", "max_transitions", "cut_dims", "slow_factor",
-               "fast_weight", "optimism", "seed")
+               "fast_weight", "optimism", "local_neighbours", "seed")
 
     def snapshot(self) -> bytes:
         """Bytes (msgpack, format tag + sha256) holding the parameters, the kept transitions, the
