@@ -2,6 +2,9 @@
 
 No I/O, no zenoh, no MuJoCo: numpy, scipy and (optionally) warp only.
 """
+from .context_map import ContextMap, LookupResult
 from .pcd import PCD
+from .spaces import Dimension, StateSpace
+from .store import PointStore, StoreChanges
 
-__all__ = ["PCD"]
+__all__ = ["PCD", "ContextMap", "LookupResult", "StateSpace", "Dimension", "PointStore", "StoreChanges"]

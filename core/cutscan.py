@@ -33,7 +33,7 @@ class CutScanResult:
     """Best cut per (collection, axis); arrays of shape (n_collections, d)."""
 
     cost: np.ndarray  # DL(A) + DL(B) in bits; +inf where no cut is allowed
-    threshold: np.ndarray  # cut position on the axis (midpoint between the two projections)
+    threshold: np.ndarray  # the low side's largest projection: a point goes low iff y <= threshold
     left_weight: np.ndarray  # weight on the low side of the cut
 
 
@@ -106,6 +106,9 @@ def cut_scan(Y: np.ndarray, weights: np.ndarray, offsets: np.ndarray, n_total: f
         segs, first = np.unique(seg[hit], return_index=True)
         rows = hit[first]
         cost[segs, k] = total[rows]
-        threshold[segs, k] = 0.5 * (yk[rows] + yk[rows + 1])
+        # The low side's largest projection, not the midpoint: where two
+        # projections differ by rounding only, a midpoint can round onto the
+        # larger one and leave a side empty.
+        threshold[segs, k] = yk[rows]
         left_weight[segs, k] = LW[rows]
     return CutScanResult(cost, threshold, left_weight)

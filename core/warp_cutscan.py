@@ -421,7 +421,7 @@ def _write_kernel(ch_cost: wp.array(dtype=wp.float64), ch_row: wp.array(dtype=wp
         a = v // n_seg
         s = v - a * n_seg
         out_cost[s, k0 + a] = ch_cost[c]
-        out_thr[s, k0 + a] = wp.float64(0.5) * (sy[row] + sy[row + 1])
+        out_thr[s, k0 + a] = sy[row]  # the low side's largest projection (as cut_scan)
         out_lw[s, k0 + a] = ch_lw[c]
 
 

@@ -84,8 +84,8 @@ def test_single_collection_and_heavy_ties(monkeypatch, one_axis_per_batch):
     ref = cut_scan(Y, w, off, 2000.0, 10.0)
     got = warp_cut_scan(Y, w, off, 2000.0, 10.0, device="cpu")
     assert_same_cuts(ref, got)
-    # every chosen threshold lies between two distinct grid values: ties are never split
-    assert np.all(np.abs(got.threshold - np.round(got.threshold)) == 0.5)
+    # every chosen threshold is the low side's largest grid value: ties are never split
+    assert np.all(got.threshold == np.round(got.threshold))
 
 
 @pytest.mark.parametrize("scale", [1e60, 1e100])
