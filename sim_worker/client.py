@@ -126,6 +126,7 @@ class MapClient:
         self._closed = False
         self._stop = stop_event or threading.Event()  # set it to end blocking waits early
         self._silence_limit = self.resend_after_s
+        self._never_put: set[int] = set()  # kept while no map matched: put them once one does
 
         self._publisher = session.declare_publisher(
             self.keys.transitions(self.worker_id),
@@ -208,6 +209,9 @@ class MapClient:
         if self._publisher.matching_status.matching:
             with self._put_lock:
                 self._publisher.put(payload)
+        else:
+            with self._cond:
+                self._never_put.add(seq)
         return seq
 
     def put_raw(self, payload: bytes) -> None:
@@ -237,7 +241,10 @@ class MapClient:
         for s in seqs:
             with self._put_lock:
                 self._publisher.put(self._unacked[s])
-            self.resent_batches += 1
+            if s in self._never_put:
+                self._never_put.discard(s)
+            else:
+                self.resent_batches += 1
 
     def maintain(self) -> None:
         """Resend outstanding batches if the map has been silent too long (call in your loop)."""
@@ -281,12 +288,17 @@ class MapClient:
                 self._cond.notify_all()
 
     def _matching_loop(self) -> None:
+        previous = None  # the first event only reports the state at declaration
         for status in self._matching:
             if status.matching:
-                # A map (re)appeared: whatever it has not acked may be lost; resend.
                 with self._cond:
-                    if self._unacked:
+                    if previous is False:
+                        # A map came back (restart, reconnect): what it has not acked may be lost.
                         self._resend_locked()
+                    else:
+                        self._resend_locked(only=sorted(self._never_put))
+                    self._never_put.clear()
+            previous = status.matching
 
     # ---------------------------------------------------------- actions
     def act(self, states, mode: str = "explore") -> np.ndarray | None:

@@ -337,4 +337,4 @@ def test_a_restarted_worker_with_the_same_id_is_not_taken_for_duplicates(cluster
             client.close()
     w = stats_of(session, keys).workers["phoenix"]
     assert w.applied_transitions == w.sent_transitions == sent
-    assert w.duplicate_batches == 0
+    assert w.applied_batches == 6 and w.missing_batches == 0
