@@ -39,7 +39,10 @@ ENV_ALIASES = {
     "medium": "PointMaze_Medium-v3",
     "color-umaze": "classmap/ColorMaze_UMaze-v0",
     "color-medium": "classmap/ColorMaze_Medium-v0",
+    "large": "PointMaze_Large-v3",
 }
+# Reset options of aliases whose adapter has no protocol cells (PointMaze_Large: classmap's benchmark cells).
+ENV_OPTIONS = {"large": {"reset_cell": (1, 1), "goal_cell": (7, 10)}}
 DEFAULT_BUDGET = {"umaze": 60_000, "medium": 200_000, "color-umaze": 200_000, "color-medium": 500_000}
 ALL_AGENTS = ("class", "random", "q1", "q05", "rmax1", "rmax05", "dqn")
 WINDOW = 20
@@ -50,6 +53,8 @@ RESULTS_MD = os.path.join(os.path.dirname(os.path.abspath(__file__)), "RESULTS_l
 def make_env(env: str):
     import classmap.sim_worker as sw
 
+    if env in ENV_OPTIONS:
+        return sw.make_env(ENV_ALIASES[env], reset_options=ENV_OPTIONS[env])
     return sw.make_env(ENV_ALIASES.get(env, env))
 
 
@@ -199,6 +204,7 @@ def run_coverage(env_name: str, agent_name: str, seed: int, budget: int = 20_000
     per_action = int(env.get_wrapper_attr("sim_steps_per_action"))
     walls, cell, _ = maze_geometry(env)
     grid = MazeGrid(walls, cell)
+    half = MazeGrid(walls, cell, cell / 2)
     if agent_name == "class":
         from classmap.core.agent import ClassAgent
 
@@ -208,25 +214,29 @@ def run_coverage(env_name: str, agent_name: str, seed: int, budget: int = 20_000
         agent = RandomAgent(int(env.action_space.n), seed)
     else:
         raise ValueError(f"coverage is measured for class and random, not {agent_name!r}")
-    visited = set()
+    visited, visited_half = set(), set()
     steps = 0
     obs, _ = env.reset(seed=seed)
     visited.add(grid.maze_cell(obs))
+    visited_half.add(half.index(obs))
     while steps < budget:
         a = agent.act(obs)
         nxt, r, term, trunc, info = env.step(a)
         agent.observe(obs, a, r, nxt, term, trunc)
         steps += per_action
         visited.add(grid.maze_cell(nxt))
+        visited_half.add(half.index(nxt))
         obs = nxt
         if term or trunc:
             obs, _ = env.reset()
             visited.add(grid.maze_cell(obs))
+            visited_half.add(half.index(obs))
     free = int((~walls).sum())
     out = {"env": env_name, "agent": agent_name, "seed": seed, "coverage_cells": len(visited), "free_cells": free,
-           "env_steps": steps}
+           "coverage_half_cells": len(visited_half), "env_steps": steps}
     if log:
-        log(f"coverage {env_name} {agent_name} seed {seed}: {len(visited)}/{free} cells")
+        log(f"coverage {env_name} {agent_name} seed {seed}: {len(visited)}/{free} cells, "
+            f"{len(visited_half)} half-size cells")
     return out
 
 
@@ -296,14 +306,17 @@ def markdown(rows: list[dict], coverage: list[dict], command: str, wall_s: float
         out.append(f"| {r['env']} | {r['agent']} | {r['reached']}/{r['seeds']} | {_k(r['mean_steps'])} | {per} | "
                    f"{eps} | {r['greedy']:.2f} | {r['memory']:.0f} | {_k(r['budget'])} | {r['train_s']:.0f} |")
     if coverage:
-        out += ["", "Goal-less exploration: maze cells visited in 20k env steps (mean over seeds, per seed).", "",
-                "| env | agent | cells visited | per seed | free cells |", "| --- | --- | --- | --- | --- |"]
+        out += ["", "Goal-less exploration: maze cells (and 0.5 m cells) visited in 20k env steps, mean over seeds "
+                "(per seed), same start and horizon as training.", "",
+                "| env | agent | cells visited | per seed | 0.5 m cells visited | free cells |",
+                "| --- | --- | --- | --- | --- | --- |"]
         for env_name in sorted({c["env"] for c in coverage}):
             for agent in ("class", "random"):
                 cs = [c for c in coverage if c["env"] == env_name and c["agent"] == agent and "coverage_cells" in c]
                 if cs:
                     out.append(f"| {env_name} | {agent} | {np.mean([c['coverage_cells'] for c in cs]):.1f} | "
-                               f"{', '.join(str(c['coverage_cells']) for c in cs)} | {cs[0]['free_cells']} |")
+                               f"{', '.join(str(c['coverage_cells']) for c in cs)} | "
+                               f"{np.mean([c['coverage_half_cells'] for c in cs]):.1f} | {cs[0]['free_cells']} |")
     return "\n".join(out) + "\n"
 
 
@@ -355,6 +368,10 @@ def main(argv=None) -> int:
     p.add_argument("--results", default=RESULTS_MD, help="markdown file the table is appended to")
     p.add_argument("--no-results", action="store_true", help="do not append to the results file")
     p.add_argument("--json", action="store_true", help="print all runs and the summary as JSON on stdout")
+    p.add_argument("--runs-jsonl", default=None,
+                   help="append each finished run to this JSON-lines file as it completes (nothing lost if stopped)")
+    p.add_argument("--summarise", default=None, metavar="JSONL",
+                   help="no runs: table, plots and results file from a --runs-jsonl file of an earlier run")
     p.add_argument("--class-param", action="append", default=[], metavar="NAME=VALUE",
                    help="ClassAgent keyword (repeatable), e.g. --class-param known_after=2 (VALUE is JSON)")
     args = p.parse_args(argv)
@@ -374,9 +391,14 @@ def main(argv=None) -> int:
         p.error("--seeds, --jobs and --eval-episodes must be >= 1")
     if args.budget is not None and args.budget < 1:
         p.error("--budget must be positive")
+    log = _logger(args.log)
+    command = "python -m classmap.bench.learning " + " ".join(argv if argv is not None else sys.argv[1:])
+    if args.summarise:
+        with open(args.summarise) as f:
+            runs = [json.loads(line) for line in f if line.strip()]
+        return _report(runs, args, command, wall=float("nan"))
     for e in args.envs + (args.coverage_envs or []):
         make_env(e).close()  # unknown ids fail here, before any run starts
-    log = _logger(args.log)
     jobs = []
     for env_name in args.envs:
         budget = args.budget or DEFAULT_BUDGET.get(env_name, 200_000)
@@ -393,18 +415,30 @@ def main(argv=None) -> int:
     jobs.sort(key=lambda j: (j[0] != "train", order.get(j[2], 9)))
     log(f"{len(jobs)} runs on {args.jobs} processes")
     t0 = time.perf_counter()
+    runs = []
+
+    def keep(run):
+        runs.append(run)
+        if args.runs_jsonl:
+            with open(args.runs_jsonl, "a") as f:
+                f.write(json.dumps(run, default=lambda o: o.item() if hasattr(o, "item") else str(o)) + "\n")
+
     if args.jobs == 1:
-        runs = [_job(j) for j in jobs]
+        for j in jobs:
+            keep(_job(j))
     else:
         import multiprocessing as mp
 
         with mp.get_context("spawn").Pool(args.jobs) as pool:
-            runs = list(pool.imap_unordered(_job, jobs))
-    wall = time.perf_counter() - t0
+            for run in pool.imap_unordered(_job, jobs):
+                keep(run)
+    return _report(runs, args, command, time.perf_counter() - t0)
+
+
+def _report(runs, args, command, wall) -> int:
     train = [r for r in runs if "steps_to_80" in r]
     coverage = [r for r in runs if "coverage_cells" in r]
     rows = summarise(train)
-    command = "python -m classmap.bench.learning " + " ".join(argv if argv is not None else sys.argv[1:])
     md = markdown(rows, coverage, command, wall)
     plots = plot_curves(train, args.plot_dir) if train else []
     if not args.no_results:

@@ -322,7 +322,8 @@ class ClassAgent:
                  max_contexts: int = 128, min_context_size: int | None = None, min_gain: float = 1.0,
                  refit_growth: float = 0.1, refit_min: int = 40, replan_every: int = 25, max_states: int = 8000,
                  max_transitions: int = 200_000, cut_dims="slow", slow_factor: float = 2.0,
-                 fast_weight: float = 0.5, optimism: float = 1.0, local_neighbours: int = 8, seed: int = 0):
+                 fast_weight: float = 0.5, optimism: float = 1.0, local_neighbours: int = 8, novelty: float = 1.0,
+                 seed: int = 0):
         lo, hi, d = _finite_box(observation_space)
         n_actions = getattr(action_space, "n", None)
         if n_actions is None or int(n_actions) < 1:
@@ -377,6 +378,9 @@ class ClassAgent:
         if isinstance(local_neighbours, bool) or int(local_neighbours) != local_neighbours or local_neighbours < 1:
             raise ValueError(f"local_neighbours must be an int >= 1, got {local_neighbours!r}")
         self.local_neighbours = int(local_neighbours)
+        if not novelty > 0:
+            raise ValueError(f"novelty must be > 0, got {novelty!r}")
+        self.novelty = float(novelty)
         self.seed = int(seed)
         self.rng = np.random.default_rng(seed)
         cap = 1024
@@ -599,7 +603,7 @@ class ClassAgent:
         _, j = pl["kd"].query(flat)
         gap, _ = pl["kd_slow"].query(flat[:, pl["slow"]])
         shape = (len(X), self.n_actions)
-        novel = (gap > pl["reach"]).reshape(shape)
+        novel = (gap > self.novelty * pl["reach"]).reshape(shape)
         unsure = ~local_known & ((self._tries[leaves] < self.known_after) | novel)
         return j.reshape(shape), unsure, rew, done
 
@@ -764,7 +768,7 @@ class ClassAgent:
     # -- snapshot / restore --------------------------------------------------------------------
     _PARAMS = ("mode", "gamma", "known_after", "reward_epsilon", "max_contexts", "min_context_size", "min_gain",
                "refit_growth", "refit_min", "replan_every", "max_states", "max_transitions", "cut_dims", "slow_factor",
-               "fast_weight", "optimism", "local_neighbours", "seed")
+               "fast_weight", "optimism", "local_neighbours", "novelty", "seed")
 
     def snapshot(self) -> bytes:
         """Bytes (msgpack, format tag + sha256) holding the parameters, the kept transitions, the
