@@ -138,7 +138,8 @@ class GridRMax:
     """Model-based counts on a MazeGrid with R-max planning (value iteration, known after m tries).
 
     Replans after every transition that makes a pair known or reaches the goal, else every
-    `replan_every` transitions (value iteration over <= a few thousand pairs is cheap).
+    `replan_every` transitions. Transitions are kept sparse ((s, a, s') edges with counts) and
+    value iteration is warm-started from the previous values, so a replan costs O(edges) per sweep.
     """
 
     def __init__(self, grid: MazeGrid, n_actions: int, gamma: float = 0.97, known_after: int = 3,
@@ -151,32 +152,40 @@ class GridRMax:
         S, A = grid.n_cells, self.n_actions
         self.n_sa = np.zeros((S, A))
         self.r_sa = np.zeros((S, A))
-        self.done_sa = np.zeros((S, A))
-        self.n_sas = np.zeros((S, A, S))
+        self._edge_of: dict[tuple[int, int, int], int] = {}
+        self._src = np.zeros(1024, np.int64)
+        self._dst = np.zeros(1024, np.int64)
+        self._cnt = np.zeros(1024)
+        self._n_edges = 0
         self.q_explore = np.zeros((S, A))
         self.q_exploit = np.zeros((S, A))
+        self._v = {True: np.zeros(S), False: np.zeros(S)}
         self.rng = np.random.default_rng(seed)
         self._since = 0
         self._last = -1
         self.name = f"r-max {grid.resolution:g} m"
 
-    def plan(self, sweeps: int = 300, tol: float = 1e-5) -> None:
+    def plan(self, sweeps: int = 500, tol: float = 1e-5) -> None:
         S, A = self.n_sa.shape
         n = np.maximum(self.n_sa, 1.0)
         r_hat = self.r_sa / n
-        p = self.n_sas / n[:, :, None]  # continuation probabilities (terminal mass is missing)
+        k = self._n_edges
+        src, dst, cnt = self._src[:k], self._dst[:k], self._cnt[:k]
+        p = cnt / n.reshape(-1)[src]  # continuation probabilities (terminal mass is missing)
         v_max = 1.0 / (1.0 - self.gamma)
         unknown = self.n_sa < self.known_after
         for optimistic in (True, False):
-            v = np.zeros(S)
+            v = self._v[optimistic]
             for _ in range(sweeps):
-                q = r_hat + self.gamma * p @ v
+                future = np.bincount(src, weights=p * v[dst], minlength=S * A).reshape(S, A)
+                q = r_hat + self.gamma * future
                 q = np.where(unknown, v_max, q) if optimistic else np.where(self.n_sa == 0, 0.0, q)
                 v_new = q.max(1)
                 delta = np.max(np.abs(v_new - v))
                 v = v_new
                 if delta < tol:
                     break
+            self._v[optimistic] = v
             if optimistic:
                 self.q_explore = q
             else:
@@ -197,10 +206,18 @@ class GridRMax:
         s, s2 = self.grid.index(obs), self.grid.index(next_obs)
         self.n_sa[s, action] += 1
         self.r_sa[s, action] += reward
-        if terminated:
-            self.done_sa[s, action] += 1
-        else:
-            self.n_sas[s, action, s2] += 1
+        if not terminated:
+            key = (s, int(action), s2)
+            e = self._edge_of.get(key)
+            if e is None:
+                e = self._edge_of[key] = self._n_edges
+                if e == len(self._src):
+                    self._src, self._dst, self._cnt = (np.concatenate([x, np.zeros_like(x)])
+                                                       for x in (self._src, self._dst, self._cnt))
+                self._src[e] = s * self.n_actions + int(action)
+                self._dst[e] = s2
+                self._n_edges += 1
+            self._cnt[e] += 1
         self._since += 1
         if terminated or truncated:
             self._last = -1
