@@ -98,11 +98,31 @@ def atomic_write(path: str, data: bytes) -> None:
 
 
 def install_stop_signals(stop: threading.Event) -> None:
+    """SIGINT/SIGTERM set `stop`; so does the death of a launcher that set CLASSMAP_PARENT_PID."""
     def _handler(signum, frame):
         stop.set()
 
     signal.signal(signal.SIGINT, _handler)
     signal.signal(signal.SIGTERM, _handler)
+    watch_parent(stop)
+
+
+def watch_parent(stop: threading.Event) -> None:
+    """If CLASSMAP_PARENT_PID is set (`classmap up` sets it), stop once that process is gone.
+
+    The launcher starts its children in their own sessions (so Ctrl-C reaches only the
+    launcher); without this a launcher killed with SIGKILL would leave them running.
+    """
+    parent = os.environ.get("CLASSMAP_PARENT_PID")
+    if not parent:
+        return
+
+    def loop():
+        while not stop.wait(1.0):
+            if os.getppid() != int(parent):
+                stop.set()
+
+    threading.Thread(target=loop, name="watch-parent", daemon=True).start()
 
 
 def wait_until_stopped(stop: threading.Event, every: float = 0.2, tick: Callable[[], None] | None = None) -> None:

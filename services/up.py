@@ -65,7 +65,7 @@ class Fleet:
 
     def start(self, name: str, argv: list[str]) -> subprocess.Popen:
         log = open(os.path.join(self.log_dir, f"{name}.log"), "wb")
-        env = dict(os.environ, PYTHONUNBUFFERED="1", MPLBACKEND="Agg")
+        env = dict(os.environ, PYTHONUNBUFFERED="1", MPLBACKEND="Agg", CLASSMAP_PARENT_PID=str(os.getpid()))
         proc = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, env=env,
                                 start_new_session=True)
         log.close()

@@ -197,6 +197,14 @@ def run(args) -> int:
 
     signal.signal(signal.SIGINT, _stop)
     signal.signal(signal.SIGTERM, _stop)
+    parent = os.environ.get("CLASSMAP_PARENT_PID")  # set by `classmap up`: stop when it is gone
+    if parent:
+        def _watch():
+            while not stop.wait(1.0):
+                if os.getppid() != int(parent):
+                    stop.set()
+
+        threading.Thread(target=_watch, name="watch-parent", daemon=True).start()
     from classmap.sim_worker.client import RemoteError
 
     try:

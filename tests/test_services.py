@@ -34,10 +34,25 @@ def worker_space(map_name, sender):
                             actions=space["actions"])
 
 
+_STARTED: list = []  # every process a test started; the fixture below kills what is left
+
+
+@pytest.fixture(autouse=True)
+def _no_leftover_workers():
+    mark = len(_STARTED)
+    yield
+    for proc in _STARTED[mark:]:
+        if proc.poll() is None and proc.args[2] == "classmap.sim_worker.worker":
+            proc.kill()
+            proc.wait(10)
+
+
 def start(kind, *args, log_dir):
     log = open(os.path.join(log_dir, f"{kind}-{len(os.listdir(log_dir))}.log"), "wb")
-    return subprocess.Popen(service_command(kind, *args), stdout=log, stderr=subprocess.STDOUT,
+    proc = subprocess.Popen(service_command(kind, *args), stdout=log, stderr=subprocess.STDOUT,
                             env=dict(os.environ, PYTHONUNBUFFERED="1"), start_new_session=True)
+    _STARTED.append(proc)
+    return proc
 
 
 def stop(proc, sig=signal.SIGTERM, timeout=20):
