@@ -389,7 +389,7 @@ def decode(data: Any, expected: type[Message] | tuple[type[Message], ...] | None
         raise MessageError(f"message must be a msgpack map, got {type(body).__name__}")
     kind = body.pop("kind", None)
     version = body.get("schema_version")
-    if version != SCHEMA_VERSION:
+    if type(version) is not int or version != SCHEMA_VERSION:  # True == 1 in Python: not a version
         raise MessageError(f"schema_version {version!r} is not {SCHEMA_VERSION}")
     cls = MESSAGE_TYPES.get(kind) if isinstance(kind, str) else None
     if cls is None:

@@ -57,7 +57,11 @@ def run(args) -> int:
         except (ValueError, TypeError) as exc:
             print(f"error: --states must be a JSON list of lists of numbers ({exc})", file=sys.stderr)
             return 2
-    session = open_session(args.connect)
+    try:
+        session = open_session(args.connect, connect_timeout_s=args.timeout)
+    except Exception as exc:  # zenoh.ZError: no router there
+        print(f"error: cannot reach a router at {args.connect} within {args.timeout} s ({exc})", file=sys.stderr)
+        return 1
     try:
         msg = fetch(session, MapKeys(args.map), args.what, args.timeout, states, args.service)
     except RemoteError as exc:

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import sys
 
 
 def add_arguments(p) -> None:
@@ -48,7 +49,11 @@ def run(args) -> int:
     from classmap.sim_worker.client import RemoteError, open_session, query
 
     keys = MapKeys(args.map)
-    session = open_session(args.connect)
+    try:
+        session = open_session(args.connect, connect_timeout_s=args.timeout)
+    except Exception as exc:  # zenoh.ZError: no router there
+        print(f"error: cannot reach a router at {args.connect} within {args.timeout} s ({exc})", file=sys.stderr)
+        return 1
     try:
         live = live_workers(session, keys, timeout=min(2.0, args.timeout))
         try:

@@ -39,11 +39,13 @@ def zenoh_config(
     mode: str = "client",
     connect: str | Sequence[str] | None = None,
     listen: str | Sequence[str] | None = None,
+    connect_timeout_s: float | None = None,
 ) -> zenoh.Config:
     """Explicit endpoints, no multicast scouting (it does not cross containers).
 
     A client waits for its router forever (`connect/timeout_ms = -1`) instead of
     failing when it starts first, and reconnects after a router restart.
+    `connect_timeout_s` bounds that wait instead (one-shot tools: query, status).
     """
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
@@ -51,7 +53,8 @@ def zenoh_config(
     if connect:
         eps = [connect] if isinstance(connect, str) else list(connect)
         conf.insert_json5("connect/endpoints", json.dumps(eps))
-        conf.insert_json5("connect/timeout_ms", "-1")
+        timeout_ms = -1 if connect_timeout_s is None else int(connect_timeout_s * 1000)
+        conf.insert_json5("connect/timeout_ms", str(timeout_ms))
     if listen:
         eps = [listen] if isinstance(listen, str) else list(listen)
         conf.insert_json5("listen/endpoints", json.dumps(eps))
@@ -59,8 +62,11 @@ def zenoh_config(
 
 
 def open_session(connect: str | Sequence[str] | None = None, mode: str = "client",
-                 listen: str | Sequence[str] | None = None) -> zenoh.Session:
-    return zenoh.open(zenoh_config(mode=mode, connect=connect, listen=listen))
+                 listen: str | Sequence[str] | None = None,
+                 connect_timeout_s: float | None = None) -> zenoh.Session:
+    """A zenoh session; raises zenoh.ZError if `connect_timeout_s` passes with no router."""
+    return zenoh.open(zenoh_config(mode=mode, connect=connect, listen=listen,
+                                   connect_timeout_s=connect_timeout_s))
 
 
 class RemoteError(RuntimeError):

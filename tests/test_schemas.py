@@ -101,6 +101,8 @@ def test_bad_bytes_and_envelopes_are_rejected_with_reasons():
     assert "msgpack map" in _reason(msgpack.packb([1, 2]))
     body = raw(batch())
     assert "schema_version" in _reason(msgpack.packb({**body, "schema_version": SCHEMA_VERSION + 1}))
+    assert "schema_version" in _reason(msgpack.packb({**body, "schema_version": True}))
+    assert "schema_version" in _reason(msgpack.packb({**body, "schema_version": 1.0}))
     assert "unknown message kind" in _reason(msgpack.packb({**body, "kind": "nope"}))
     assert "expected a act" in _reason(encode(batch()), ActRequest)
     assert "payload must be bytes" in _reason("text")
