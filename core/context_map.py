@@ -42,7 +42,9 @@ from .store import PointStore
 __all__ = ["ContextMap", "LookupResult", "SNAPSHOT_FORMAT_VERSION"]
 
 SNAPSHOT_MAGIC = b"CLSMAPv\x00"
-SNAPSHOT_FORMAT_VERSION = 1
+# 2: PointStore states carry refresh_budget and absorb (format 1 still reads: the defaults)
+SNAPSHOT_FORMAT_VERSION = 2
+_READABLE_FORMATS = (1, 2)
 _HEADER = struct.Struct("<8sIQ")  # magic, format version, payload length
 _DIGEST_BYTES = 32  # sha256 of the payload
 _NDARRAY_EXT = 1
@@ -590,8 +592,8 @@ class ContextMap:
         magic, fmt, length = _HEADER.unpack_from(data)
         if magic != SNAPSHOT_MAGIC:
             raise ValueError("not a ContextMap snapshot (bad magic bytes)")
-        if fmt != SNAPSHOT_FORMAT_VERSION:
-            raise ValueError(f"ContextMap snapshot format {fmt} is not supported (this code reads {SNAPSHOT_FORMAT_VERSION})")
+        if fmt not in _READABLE_FORMATS:
+            raise ValueError(f"ContextMap snapshot format {fmt} is not supported (this code reads {list(_READABLE_FORMATS)})")
         if len(data) != _HEADER.size + length + _DIGEST_BYTES:
             raise ValueError("corrupt ContextMap snapshot (length mismatch)")
         body = data[_HEADER.size:_HEADER.size + length]

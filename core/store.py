@@ -125,10 +125,15 @@ class PointStore:
         Stale neighbour links recomputed per merge (see ``_choose_pairs``);
         ``inf`` gives the exact greedy choice of every round, at a cost that grows
         with hubness (high d, mixed weights); 2 keeps ~3-4 cost rows per point.
+    absorb : bool
+        Once the store is full, merge a new point straight into its Ward-cheapest
+        stored partner when that pair is cheaper than every known stored pair
+        (one cost row, no merge round; see ``_absorb``). Off with
+        ``refresh_budget=inf`` (exact greedy rounds) or ``absorb=False``.
     """
 
     def __init__(self, dim: int, max_points: int, resolution=None, chunk_size: int = 256,
-                 refresh_budget: float = 2.0):
+                 refresh_budget: float = 2.0, absorb: bool = True):
         if int(dim) != dim or dim < 1:
             raise ValueError(f"dim must be a positive integer, got {dim!r}")
         if int(max_points) != max_points or max_points < 2:
@@ -141,6 +146,7 @@ class PointStore:
         if not refresh_budget >= 0:
             raise ValueError(f"refresh_budget must be >= 0, got {refresh_budget!r}")
         self.refresh_budget = float(refresh_budget)
+        self.absorb = bool(absorb)
         self.resolution = (np.ones(self.dim) if resolution is None
                            else _as_positive_vector(resolution, self.dim, "resolution"))
         cap = self.max_points + self.chunk_size
@@ -336,7 +342,101 @@ class PointStore:
             self._lb[better[exact]] = cost[exact]
             self._stale[better[exact]] = False
 
+    def _pair_costs(self, i: np.ndarray, j: np.ndarray) -> np.ndarray:
+        """Ward cost of each pair (i[k], j[k]) from the float32 mirror (inf where i == j)."""
+        d = self.dim
+        diff = self._aug_row[i, :d] - self._aug_row[j, :d]
+        sq = np.einsum("ij,ij->i", diff, diff)
+        inv = self._inv_row[i, 0] + self._inv_colT[1, j]
+        cost = sq / inv
+        cost[i == j] = np.inf
+        return cost
+
+    def _absorb(self, X: np.ndarray, w: np.ndarray, S: np.ndarray | None) -> np.ndarray:
+        """Merge the new points whose Ward-cheapest stored partner is among the
+        chunk's b cheapest available merges straight into that partner; returns
+        the mask of absorbed points.
+
+        For one point this is sequential Ward's choice (its pair is cheaper than
+        every known stored pair); for a chunk it is the batched-merge
+        approximation the merge rounds make anyway (several points absorbed by
+        one stored point are summed with its statistics at once). It costs one cost row
+        per point instead of ~4 and no merge round. Statistics: float64, about
+        the partner's old mean (no cancellation).
+        """
+        m = self._m
+        b = len(X)
+        d = self.dim
+        pos = (X - self._origin) / self.resolution
+        row = np.empty((b, d + 2), dtype=np.float32)
+        row[:, :d] = pos
+        row[:, d] = 1.0
+        row[:, d + 1] = np.einsum("ij,ij->i", pos, pos)
+        inv = np.empty((b, 2), dtype=np.float32)
+        inv[:, 0] = 1.0 / w
+        inv[:, 1] = 1.0
+        G, H = self._scratch(b, m)
+        np.matmul(row, self._aug_colT[:, :m], out=G)
+        np.matmul(inv, self._inv_colT[:, :m], out=H)
+        G /= H
+        best = G.argmin(axis=1)
+        cost = np.maximum(G[np.arange(b), best], 0.0)
+        # Batched Ward: of the b cheapest merges available (these b point-to-store
+        # pairs and the stored points' links), the point-to-store ones happen now;
+        # the rest of the chunk is inserted and merged by the rounds as before.
+        links = self._nn_cost[:m]
+        pool = np.concatenate([cost, links[np.isfinite(links)]])
+        threshold = np.partition(pool, b - 1)[b - 1] if len(pool) >= b else np.inf
+        take = cost <= threshold
+        P = np.flatnonzero(take)
+        if len(P) == 0:
+            return take
+        order = np.argsort(best[P], kind="stable")
+        P, K = P[order], best[P[order]]
+        starts = np.flatnonzero(np.r_[True, K[1:] != K[:-1]])
+        tk = K[starts]
+        wp = w[P]
+        y = X[P] - self._mu[K]
+        wy = y * wp[:, None]
+        wsum = np.add.reduceat(wp, starts)
+        ysum = np.add.reduceat(wy, starts, axis=0)
+        second = np.add.reduceat(wy[:, :, None] * y[:, None, :], starts, axis=0)
+        if S is not None:
+            second += np.add.reduceat(S[P], starts, axis=0)
+        w_new = self._w[tk] + wsum
+        self._S[tk] += second - ysum[:, :, None] * (ysum / w_new[:, None])[:, None, :]
+        self._mu[tk] += ysum / w_new[:, None]
+        self._w[tk] = w_new
+        self._ids[tk] = np.arange(self._next_id, self._next_id + len(tk))
+        self._next_id += len(tk)
+        self._n_merges += len(P)
+        self._set_mirror(tk)
+        # Links: by reducibility cost(k + P, l) >= min(cost(k, l), min_p cost(p, l))
+        # and cost(p, l) >= cost(p, k), so the group's cheapest absorbed cost is a
+        # lower bound for the grown point and for whoever pointed at it. Their link
+        # costs are recomputed (a true pair cost, possibly no longer the cheapest:
+        # stale, refreshed when a merge round depends on it).
+        cmin = np.minimum.reduceat(cost[P], starts).astype(np.float32)
+        grown = np.zeros(m, dtype=bool)
+        grown[tk] = True
+        bound = np.full(m, np.inf, dtype=np.float32)
+        bound[tk] = cmin
+        touched = np.flatnonzero(grown | grown[self._nn[:m]])
+        self._lb[touched] = np.minimum(self._lb[touched],
+                                       np.minimum(bound[touched], bound[self._nn[touched]]))
+        self._nn_cost[touched] = self._pair_costs(touched, self._nn[touched])
+        self._stale[touched] = self._nn_cost[touched] > self._lb[touched]
+        return take
+
     def _add_chunk(self, X: np.ndarray, w: np.ndarray, S: np.ndarray | None) -> None:
+        if self.absorb and self._m >= self.max_points and not np.isinf(self.refresh_budget):
+            take = self._absorb(X, w, S)
+            if take.all():
+                return
+            if take.any():
+                keep = ~take
+                X, w = X[keep], w[keep]
+                S = None if S is None else S[keep]
         b = len(X)
         m0 = self._m
         new = np.arange(m0, m0 + b)
@@ -463,6 +563,7 @@ class PointStore:
         m = self._m
         return {
             "dim": self.dim, "max_points": self.max_points, "chunk_size": self.chunk_size,
+            "refresh_budget": self.refresh_budget, "absorb": self.absorb,
             "resolution": self.resolution.copy(),
             "origin": None if self._origin is None else self._origin.copy(),
             "next_id": self._next_id, "n_merges": self._n_merges, "watermark": self._watermark,
@@ -475,8 +576,11 @@ class PointStore:
     @classmethod
     def from_state(cls, state: dict) -> "PointStore":
         try:
+            # refresh_budget / absorb: absent from states written before absorption existed
             store = cls(int(state["dim"]), int(state["max_points"]), resolution=state["resolution"],
-                        chunk_size=int(state["chunk_size"]))
+                        chunk_size=int(state["chunk_size"]),
+                        refresh_budget=float(state.get("refresh_budget", 2.0)),
+                        absorb=bool(state.get("absorb", True)))
             arrays = {k: np.asarray(state[k]) for k in _STATE_ARRAYS}
             m = len(arrays["weights"])
             d = store.dim

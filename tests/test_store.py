@@ -199,3 +199,74 @@ def test_views_are_read_only():
     store.add(np.ones((3, 2)))
     with pytest.raises(ValueError):
         store.weights_[0] = 7.0
+
+
+@pytest.mark.parametrize("absorb", [True, False])
+def test_absorption_keeps_totals_and_scatters_exact(absorb):
+    # weighted points with own scatters, far past the cap, through both ingest paths
+    rng = np.random.default_rng(11)
+    d, M = 5, 60
+    X = rng.normal(size=(2000, d)) * 3 + 500.0
+    w = rng.uniform(0.2, 4.0, size=len(X))
+    L = rng.normal(size=(len(X), d, d)) * 0.1
+    S_in = L @ L.transpose(0, 2, 1)
+    store = PointStore(d, M, resolution=0.5, absorb=absorb)
+    for start in range(0, len(X), 128):
+        sl = slice(start, start + 128)
+        store.add(X[sl], sample_weight=w[sl], point_scatter=S_in[sl])
+        assert store.n_points <= M
+    assert store.n_merges == len(X) - M
+    assert store.total_weight() == pytest.approx(w.sum(), rel=1e-12)
+    mean = np.average(X, axis=0, weights=w)
+    np.testing.assert_allclose(store.total_mean(), mean, rtol=1e-12)
+    scatter = S_in.sum(axis=0) + ((X - mean) * w[:, None]).T @ (X - mean)
+    np.testing.assert_allclose(store.total_scatter(), scatter, rtol=1e-9)
+    S = store.scatters_
+    np.testing.assert_allclose(S, S.transpose(0, 2, 1), atol=1e-9)
+    assert np.linalg.eigvalsh(S).min() > -1e-8 * np.abs(S).max()
+
+
+def test_a_point_next_to_a_stored_point_is_absorbed_into_it():
+    # full store of 4 far-apart heavy points; a point 0.1 from one of them is
+    # cheaper to merge there than any stored pair: it joins it, nothing else moves
+    X = np.array([[0.0, 0.0], [10.0, 0.0], [0.0, 10.0], [10.0, 10.0]])
+    store = PointStore(2, 4)
+    store.add(X, sample_weight=np.full(4, 9.0))
+    ids_before = store.ids_.copy()
+    store.add(np.array([[10.1, 10.0]]))
+    assert store.n_points == 4 and store.n_merges == 1
+    k = int(np.argmax(store.weights_))
+    assert store.weights_[k] == 10.0
+    np.testing.assert_allclose(store.means_[k], [10.01, 10.0])
+    np.testing.assert_allclose(store.scatters_[k], [[9.0 * 0.01 / 10.0, 0.0], [0.0, 0.0]], atol=1e-15)
+    # the grown point is a new point (fresh id); the other three are untouched
+    assert len(set(store.ids_.tolist()) & set(ids_before.tolist())) == 3
+    ch = store.pop_changed()
+    assert len(ch.ids) == 4  # first call: all; changes since creation
+
+
+def test_absorbing_stays_close_to_one_at_a_time_greedy():
+    rng = np.random.default_rng(3)
+    d, M = 4, 500
+    X = np.sin(rng.normal(size=(4000, 2)) @ rng.normal(size=(2, d))) + 0.01 * rng.normal(size=(4000, d))
+    one = PointStore(d, M, refresh_budget=np.inf)
+    for x in X:
+        one.add(x[None])
+    absorbing = PointStore(d, M, absorb=True)
+    plain = PointStore(d, M, absorb=False)
+    for start in range(0, len(X), 256):
+        absorbing.add(X[start:start + 256])
+        plain.add(X[start:start + 256])
+    objective = lambda s: np.trace(s.scatters_, axis1=1, axis2=2).sum()  # noqa: E731
+    assert objective(absorbing) <= 1.10 * objective(one)
+    np.testing.assert_allclose(absorbing.total_covariance(), plain.total_covariance(), rtol=1e-9, atol=1e-12)
+
+
+def test_state_carries_the_ingest_options():
+    store = PointStore(3, 10, refresh_budget=5.0, absorb=False)
+    store.add(np.random.default_rng(0).normal(size=(30, 3)))
+    back = PointStore.from_state(store.to_state())
+    assert back.absorb is False and back.refresh_budget == 5.0
+    old = store.to_state()
+    del old["absorb"], old["refresh_budget"]  # a state written before these options existed
+    assert PointStore.from_state(old).absorb is True
