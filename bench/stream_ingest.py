@@ -181,6 +181,77 @@ def context_map_rates(n_steps: int, batches, repeats: int, M: int):
     return space, cm, rates
 
 
+def maze_stream_16d(n_steps: int, n_agents: int = 256, seed: int = 0):
+    """The maze stream with 16-dim states: (x, y, vx, vy) and 12 smooth functions of
+    them (a sensor-like embedding: 16 dims, intrinsic dimension 4)."""
+    s, a, ns, r, done = maze_stream(n_steps, n_agents=n_agents, seed=seed)
+
+    def embed(q):
+        x, y, vx, vy = q.T
+        return np.c_[q, x - 5, y - 5, np.hypot(x - 9, y - 9), np.abs(x - 5), np.sin(x), np.cos(x), np.sin(y),
+                     np.cos(y), vx + vy, vx - vy, np.hypot(vx, vy), np.arctan2(vy, vx + 1e-9)]
+    return embed(s), a, embed(ns), r, done
+
+
+def iid_stream_16d(n: int, n_actions: int, seed: int = 0):
+    """bench/services.py's synthetic batches: i.i.d. N(0, 1) 16-dim states, s' = s + 0.01 noise,
+    N(0, 1) rewards, 1% done (no structure: the worst case for the point stores)."""
+    rng = np.random.default_rng(seed)
+    s = rng.normal(size=(n, 16))
+    return s, rng.integers(0, n_actions, n), s + 0.01 * rng.normal(size=s.shape), rng.normal(size=n), rng.random(n) < 0.01
+
+
+def target_rates(n_timed: int, repeats: int, M: int = 2048, batch: int = 256, n_actions=(4, 8)):
+    """The ingest target's configuration: ContextMap.add sustained (compression
+    included), batches of 256, 16-dim states, M points per action, every store full
+    before timing; the point stores' absorption on and off in the same run."""
+    out = []
+    for stream in ("maze, 16-dim embedding", "i.i.d. Gaussian (bench/services.py)"):
+        for A in n_actions:
+            space = StateSpace(dims=tuple(Dimension(f"s{i}", resolution=0.05) for i in range(16)),
+                               actions=tuple(f"a{k}" for k in range(A)))
+            fill = A * M + A * 1024
+            n = fill + n_timed
+            if stream.startswith("maze"):
+                s, a, ns, r, done = maze_stream_16d(-(-n // 256), seed=3)
+                a = a % A
+            else:
+                s, a, ns, r, done = iid_stream_16d(n, A, seed=3)
+            for absorb in (False, True):
+                best_wall = best_cpu = 0.0
+                for _ in range(repeats):
+                    cm = ContextMap(space, max_points_per_action=M, refit_every=None)
+                    for store in cm._stores:
+                        store.absorb = absorb
+                    cm.add(s[:fill], a[:fill], ns[:fill], r[:fill], done[:fill])
+                    for k in range(A):
+                        cm._flush(k)
+                    t0, c0 = time.perf_counter(), time.process_time()
+                    for start in range(fill, n, batch):
+                        sl = slice(start, start + batch)
+                        cm.add(s[sl], a[sl], ns[sl], r[sl], done[sl])
+                    for k in range(A):
+                        cm._flush(k)
+                    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+                    best_wall = max(best_wall, (n - fill) / wall)
+                    best_cpu = max(best_cpu, (n - fill) / cpu)
+                    assert max(cm.stats()["points_stored"]) <= M
+                out.append((stream, A, absorb, best_wall, best_cpu))
+                print(f"target {stream} A={A} absorb={absorb}: {best_wall:,.0f} transitions/s wall, "
+                      f"{best_cpu:,.0f} CPU", flush=True)
+    return out
+
+
+def target_lines(rows, M: int = 2048) -> list[str]:
+    lines = [f"\n## ContextMap.add at the target's configuration (16-dim states, batches of 256, {M:,} points "
+             "per action, stores full, compression included)\n",
+             "| stream | actions | absorption | transitions/s (wall) | transitions/s (CPU) |",
+             "|---|---:|---|---:|---:|"]
+    for stream, A, absorb, wall, cpu in rows:
+        lines.append(f"| {stream} | {A} | {'on' if absorb else 'off (before)'} | {wall:,.0f} | {cpu:,.0f} |")
+    return lines
+
+
 def lookup_rate(cm: ContextMap, space, n_states: int = 1024, repeats: int = 20) -> float:
     rng = np.random.default_rng(2)
     states = np.c_[rng.uniform(0, 10, size=(n_states, 2)), rng.normal(0, 1.5, size=(n_states, 2))]
@@ -199,7 +270,21 @@ def main(argv=None) -> int:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--out", default=None, help="write the markdown table here")
     parser.add_argument("--machine", default=None, help="machine description for the report")
+    parser.add_argument("--target-only", action="store_true",
+                        help="only the ContextMap.add target rows (16-dim states, batches of 256, M=2048)")
+    parser.add_argument("--target-transitions", type=int, default=40_000,
+                        help="timed transitions per target row")
     args = parser.parse_args(argv)
+    if args.target_only:
+        rows = target_rates(args.target_transitions, args.repeats)
+        text = "\n".join([f"Machine: {args.machine or _cpu_name()}; load average {os.getloadavg()[0]:.1f}. Command: "
+                          f"`python -m classmap.bench.stream_ingest --target-only --repeats {args.repeats} "
+                          f"--target-transitions {args.target_transitions}`"] + target_lines(rows)) + "\n"
+        if args.out:
+            with open(args.out, "w") as fh:
+                fh.write(text)
+        print(text)
+        return 0
 
     n_after = 4_000 if args.quick else 20_000
     caps = (512, 1024) if args.quick else (1024, 2048, 4096)

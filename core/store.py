@@ -398,13 +398,21 @@ class PointStore:
         wp = w[P]
         y = X[P] - self._mu[K]
         wy = y * wp[:, None]
-        wsum = np.add.reduceat(wp, starts)
-        ysum = np.add.reduceat(wy, starts, axis=0)
-        second = np.add.reduceat(wy[:, :, None] * y[:, None, :], starts, axis=0)
-        if S is not None:
-            second += np.add.reduceat(S[P], starts, axis=0)
-        w_new = self._w[tk] + wsum
-        self._S[tk] += second - ysum[:, :, None] * (ysum / w_new[:, None])[:, None, :]
+        if len(starts) == len(P):  # one point per partner (the usual case): Chan's rank-1 update
+            wsum, ysum = wp, wy
+            w_new = self._w[tk] + wsum
+            delta = (y * (wp * self._w[tk] / w_new)[:, None])[:, :, None] * y[:, None, :]
+            if S is not None:
+                delta += S[P]
+        else:
+            wsum = np.add.reduceat(wp, starts)
+            ysum = np.add.reduceat(wy, starts, axis=0)
+            delta = np.add.reduceat(wy[:, :, None] * y[:, None, :], starts, axis=0)
+            if S is not None:
+                delta += np.add.reduceat(S[P], starts, axis=0)
+            w_new = self._w[tk] + wsum
+            delta -= ysum[:, :, None] * (ysum / w_new[:, None])[:, None, :]
+        self._S[tk] += delta
         self._mu[tk] += ysum / w_new[:, None]
         self._w[tk] = w_new
         self._ids[tk] = np.arange(self._next_id, self._next_id + len(tk))
