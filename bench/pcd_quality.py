@@ -72,7 +72,7 @@ def methods(k_true: int):
 
     def hdb(mcs, nn):
         def f(X):
-            lab = HDBSCAN(min_cluster_size=mcs).fit_predict(X)
+            lab = HDBSCAN(min_cluster_size=mcs, copy=True).fit_predict(X)
             return noise_to_nearest(X, lab) if nn else np.where(lab < 0, lab.max() + 1, lab)
         return f
 
@@ -205,7 +205,7 @@ def main(argv=None) -> int:
             th = "-"
             if hdb_ok:
                 t0 = time.perf_counter()
-                HDBSCAN().fit(X)
+                HDBSCAN(copy=True).fit(X)
                 th_v = time.perf_counter() - t0
                 th = f"{th_v:.2f}"
                 hdb_ok = th_v < 20  # the next size, ~10x, would pass 60 s
