@@ -319,7 +319,7 @@ class ClassAgent:
 
     def __init__(self, observation_space, action_space, mode: str = "reward", gamma: float = 0.97,
                  known_after: int = 1, epsilon=None, reward_epsilon: float = 0.01,
-                 max_contexts: int = 128, min_context_size: int | None = None, min_gain: float = 1.0,
+                 max_contexts: int = 128, min_context_size: int | None = None, min_gain: float = 0.25,
                  refit_growth: float = 0.1, refit_min: int = 40, replan_every: int = 25, max_states: int = 8000,
                  max_transitions: int = 200_000, cut_dims="slow", slow_factor: float = 2.0,
                  fast_weight: float = 0.5, optimism: float = 1.0, local_neighbours: int = 8, novelty: float = 1.0,
