@@ -40,6 +40,8 @@ def add_arguments(p) -> None:
     p.add_argument("--max-points-per-action", type=int, default=512,
                    help="map memory cap per action (smaller refits faster on few cores)")
     p.add_argument("--progress-every", type=float, default=1.0)
+    p.add_argument("--drain-timeout", type=float, default=120.0,
+                   help="on stop, seconds the workers wait for the map to apply what they sent")
     p.add_argument("--policy", choices=["counts", "class"], default="counts", help="policy service's policy")
     p.add_argument("--quiet", action="store_true", help="no live progress lines")
 
@@ -248,7 +250,7 @@ def run(args) -> int:
             fleet.start(name, service_command(
                 "worker", "--connect", endpoint, "--map", args.map, "--env", args.env,
                 "--envs", str(args.envs), "--id", name, "--seed", str(args.seed + 1000 * i),
-                "--summary", summaries[name]))
+                "--summary", summaries[name], "--drain-timeout", str(args.drain_timeout)))
         print(f"classmap up: router {endpoint}, map '{args.map}', {args.workers} workers on {args.env}; "
               f"report in {report_dir}", flush=True)
         next_print = time.monotonic()
@@ -270,8 +272,13 @@ def run(args) -> int:
                 print("error: the map service exited (see its log)", file=sys.stderr)
                 break
             time.sleep(0.05)
-        # Workers first: they flush their last batches and wait for the acks.
-        fleet.stop([n for n in fleet.procs if n.startswith("worker")], signal.SIGINT, timeout=30.0)
+        # Workers first: they stop stepping, then wait (up to --drain-timeout) until
+        # the map has applied and acknowledged every batch they sent.
+        if not args.quiet:
+            print(f"stopping: workers drain what the map has not applied yet (up to {args.drain_timeout:.0f} s)",
+                  flush=True)
+        fleet.stop([n for n in fleet.procs if n.startswith("worker")], signal.SIGINT,
+                   timeout=args.drain_timeout + 15.0)
         for name, path in summaries.items():
             try:
                 with open(path) as f:

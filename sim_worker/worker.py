@@ -33,6 +33,8 @@ def add_arguments(p) -> None:
     p.add_argument("--max-transitions", type=int, default=0, help="stop after this many (0: no limit)")
     p.add_argument("--summary", default=None, help="write the final counters as JSON to this file")
     p.add_argument("--act-timeout", type=float, default=1.0, help="seconds to wait for the policy")
+    p.add_argument("--drain-timeout", type=float, default=60.0,
+                   help="on stop, seconds to wait for the map to acknowledge every batch sent")
 
 
 def make_envs(env_id: str, num_envs: int, seed: int | None):
@@ -177,7 +179,7 @@ def run_worker(args, stop: threading.Event) -> dict:
         if buf.n or episodes:
             if buf.n:
                 client.send(*buf.take(), episodes=episodes)
-        summary["all_acked"] = client.flush(timeout=15.0)
+        summary["all_acked"] = client.flush(timeout=getattr(args, "drain_timeout", 60.0))
         summary.update(decisions=decisions, random_decisions=random_decisions)
     finally:
         summary.update(sent_transitions=client.sent_transitions, sent_batches=client.sent_batches,
