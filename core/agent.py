@@ -1,37 +1,41 @@
-"""ClassAgent: contexts per action, signatures as abstract states, model-based planning over them.
+"""ClassAgent: contexts learned from transitions, model-based planning with optimism where unsure.
 
 What it learns (../shared/design/learning.md), with no cell size or layout given:
 
-* Contexts. Per action a, the transitions z = [s' - s, r] are decomposed by a description-length
-  regression tree over the state s (``ContextTree``): a leaf is a context of a (a region where a has
-  one consistent outcome), modelled by a Gaussian around a local linear model of z given s (or a
-  constant, whichever codes shorter). A cut is made where it shortens the total code of the
-  outcomes (Gaussian code length in units of the resolution epsilon, plus half log2 n bits per
-  parameter, plus the bits naming the cut), so contexts are many where outcomes change (in front
-  of a wall, "east" stops moving the point) and few where nothing happens. Why a tree and not PCD
-  over [s, s' - s, r]: the agent needs the context of a state that has no outcome yet (a lookup by
-  s alone, exact and fast in act()), a refit from scratch in milliseconds every few dozen steps,
-  and local linear models of the outcome given s (momentum makes s' - s linear in the velocity);
-  axis-aligned cuts chosen by DL give all three, PCD's oblique cuts would need its s-marginal
-  lookup per action. The local linear model also says what an action does where it was not tried.
-* Abstract states. The signature of s is the tuple (c_1(s), ..., c_A(s)) of its contexts; two
-  states with one signature behave alike under every action.
-* Acting. Counts over signatures (which signature follows which under which action, with what
-  reward), value iteration, and R-max optimism: a pair tried fewer than ``known_after`` times is
-  worth v_max, so exploring is itself planned. ``mode="explore"`` (goal-less) ignores the reward
-  and adds a bonus beta / sqrt(n) for every pair, so the planner seeks the least-known pairs.
-  Ties keep the previous action (with momentum one press from rest barely moves, and alternating
-  presses would teach that every action does nothing). ``act(obs, greedy=True)`` is the learned
-  policy: no optimism, pairs never tried are worth nothing.
+* Contexts. The transitions z = [s' - s, r, done] of every action are decomposed by one
+  description-length regression tree over the state s (``ContextTree``): a leaf is a context,
+  a region where each action has one consistent outcome, modelled per action by a Gaussian around
+  a local linear model of z given s (or a constant, whichever codes shorter). A cut is made where it
+  saves bits (Gaussian code length in units of the resolution epsilon, half log2 n bits per
+  parameter, the bits naming the cut) and at least ``min_gain`` bits per point of its smaller side,
+  so contexts are many where outcomes change (in front of a wall, "east" stops moving the point)
+  and few where nothing happens. The actions share their cuts: per-action partitions gave
+  products of unaligned cuts (measured on the U-maze: 241 per-action contexts, 2,676 distinct
+  signatures), so here a context is its own signature. Cuts use the state's *slow* dims only (where
+  the robot is, found from the data: mean |s' - s| over spread), and only the change of those dims,
+  the reward and the end decide them; fast dims (velocities) are modelled inside each context.
+  Why not PCD over [s, s' - s, r] (classmap.core.ContextMap): the agent refits every few dozen
+  steps (ContextMap.refit took 4.5 s on 2,000 transitions here), needs the context of a state
+  with no outcome yet (a lookup by s alone) and a vectorised local model per (context, action).
+* Acting. Value iteration over representative states (kept next states, one per cell of half a
+  typical step): each (state, action) leads to the representative nearest its predicted next
+  state. The prediction is the mean of the action's real outcomes within a typical step of the
+  state where there are at least ``known_after`` of them, else the context's local linear model
+  (one try of "east" in a context says what "east" does everywhere in it). Optimism: a pair is
+  worth ``optimism`` x r_max when its prediction is unsure (no real outcomes near, and the action
+  untried in the context or the prediction leaving the states seen so far), so exploring is
+  itself planned. In reward mode, once a reward was seen, the agent follows the greedy plan
+  wherever it knows a way to the reward, and the optimistic one elsewhere. ``mode="explore"``
+  (goal-less) ignores rewards: only the unsure pairs have value. Ties keep the previous action
+  (with momentum one press from rest barely moves). ``act(obs, greedy=True)``: no optimism.
 
-The contexts are refitted from all kept transitions when enough new ones arrived (geometric
-schedule), and the counts are rebuilt on the new signatures; between refits counts are updated
-incrementally. Everything is numpy; no I/O.
+The contexts are refitted from all kept transitions when 10% more arrived (geometric schedule);
+the planner is rebuilt every ``replan_every`` transitions, warm-started. Numpy + scipy; no I/O.
 
     agent = ClassAgent(env.observation_space, env.action_space, seed=0)
     a = agent.act(obs)                      # int (or an array of ints for a batch of states)
-    agent.observe(obs, a, reward, next_obs, terminated)
-    agent.n_contexts, agent.n_signatures
+    agent.observe(obs, a, reward, next_obs, terminated, truncated)
+    agent.n_contexts, agent.expected_change(obs, a), agent.tries(obs)
     blob = agent.snapshot(); same = ClassAgent.restore(blob)
 
 ``ClassPolicy`` wraps it in the policy service's shape (act(states, mode), observe(states, actions,
