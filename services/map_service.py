@@ -11,6 +11,7 @@ refit. State is checkpointed (atomic write + rename) periodically and on SIGTERM
 """
 from __future__ import annotations
 
+import hashlib
 import logging
 import multiprocessing
 import os
@@ -217,8 +218,24 @@ class MapService:
         self._pool = None
         self.timing = {"decode_s": 0.0, "ledger_s": 0.0, "add_s": 0.0, "ack_s": 0.0}
 
+        # Write-ahead log of applied batches since the last checkpoint: an ack means "applied",
+        # and the worker then forgets the batch, so after a SIGKILL the map replays the log
+        # (a process crash keeps what was written; the OS flushes it) instead of losing them.
+        self.wal_path = self.checkpoint_path + ".wal" if self.checkpoint_path else None
+        self._wal = None
         if self.checkpoint_path and os.path.exists(self.checkpoint_path):
             self._restore_checkpoint(self.checkpoint_path)
+        if self.wal_path:
+            replayed = self._replay_wal()
+            if replayed:
+                log.info("replayed %d batches from the write-ahead log", replayed)
+            if replayed or self.space is not None:
+                self.write_checkpoint()  # the log's content is now in a checkpoint
+                for path in (self.wal_path, self.wal_path + ".prev"):
+                    if os.path.exists(path):
+                        os.unlink(path)
+            os.makedirs(os.path.dirname(os.path.abspath(self.wal_path)), exist_ok=True)
+            self._wal = open(self.wal_path, "ab")
 
         from .common import serve_queryable
 
@@ -285,6 +302,7 @@ class MapService:
                     break
                 samples.append(s)
             good = []
+            raw: dict[int, bytes | None] = {}
             t0 = time.perf_counter()
             for sample in samples:
                 sender = self.keys.last_chunk(sample.key_expr)
@@ -300,11 +318,12 @@ class MapService:
                     self._reject(sender, str(exc))
                     continue
                 good.append(batch)
+                raw[id(batch)] = sample.payload.to_bytes() if self._wal is not None else None
             self.timing["decode_s"] += time.perf_counter() - t0
             if good:
-                self._apply(good)
+                self._apply(good, raw)
 
-    def _apply(self, batches) -> None:
+    def _apply(self, batches, raw: dict | None = None) -> None:
         touched: dict[tuple[str, str], WorkerLedger] = {}
         t0 = time.perf_counter()
         with self.lock:
@@ -332,6 +351,11 @@ class MapService:
         # never sees a batch in the map but not in the ledger, or the reverse.
         with self.map_lock:
             applied = self._add_all(fresh)
+            if self._wal is not None and raw and applied:
+                for b in applied:  # before the ack goes out; length-prefixed records
+                    data = raw[id(b)]
+                    self._wal.write(len(data).to_bytes(4, "little") + data)
+                self._wal.flush()
             t2 = time.perf_counter()
             with self.lock:
                 for b in applied:
@@ -560,18 +584,71 @@ class MapService:
                 "sample_states": (None if self._sample_states is None
                                   else [list(self._sample_states.shape), self._sample_states.tobytes()]),
             }
-        return msgpack.packb(state, use_bin_type=True)
+        body = msgpack.packb(state, use_bin_type=True)
+        # A checksum over the state: a torn or altered file is refused, not half-restored.
+        return msgpack.packb({"format": CHECKPOINT_FORMAT, "sha256": hashlib.sha256(body).hexdigest(),
+                              "state": body}, use_bin_type=True)
 
     def write_checkpoint(self) -> None:
         from .common import atomic_write
 
-        atomic_write(self.checkpoint_path, self.checkpoint_bytes())
+        with self.map_lock:
+            data = self.checkpoint_bytes()
+            if self.wal_path and self._wal is not None:
+                # Everything logged so far is in `data`: start a new log; keep the old one
+                # until the checkpoint is on disk (a crash in between replays both).
+                self._wal.close()
+                os.replace(self.wal_path, self.wal_path + ".prev")
+                self._wal = open(self.wal_path, "ab")
+        atomic_write(self.checkpoint_path, data)
+        if self.wal_path and os.path.exists(self.wal_path + ".prev"):
+            os.unlink(self.wal_path + ".prev")
+
+    def _replay_wal(self) -> int:
+        """Apply the logged batches (older log first); the ledgers skip what the checkpoint has."""
+        from classmap.schemas import MessageError, TransitionBatch, decode
+
+        n = 0
+        for path in (self.wal_path + ".prev", self.wal_path):
+            if not os.path.exists(path):
+                continue
+            with open(path, "rb") as f:
+                data = f.read()
+            pos = 0
+            while pos + 4 <= len(data):
+                size = int.from_bytes(data[pos:pos + 4], "little")
+                if pos + 4 + size > len(data):
+                    break  # a record cut short by the crash: it was never acked
+                try:
+                    batch = decode(data[pos + 4:pos + 4 + size], TransitionBatch)
+                except MessageError as exc:
+                    raise ValueError(f"{path}: corrupt write-ahead log record at byte {pos} "
+                                     f"({exc.reason}); move it away to start without it") from None
+                if self.cmap is None:
+                    raise ValueError(f"{path} holds batches but {self.checkpoint_path} no space; "
+                                     "move the log away to start without it")
+                self._apply([batch])
+                pos += 4 + size
+                n += 1
+        return n
 
     def _restore_checkpoint(self, path: str) -> None:
         from classmap.schemas import SpaceDeclaration
 
-        with open(path, "rb") as f:
-            state = msgpack.unpackb(f.read(), raw=False)
+        refuse = "; refusing to start over it (move it away to start an empty map)"
+        try:
+            with open(path, "rb") as f:
+                state = msgpack.unpackb(f.read(), raw=False)
+            if isinstance(state, dict) and "sha256" in state:  # (files before the checksum lack it)
+                if hashlib.sha256(state.get("state") or b"").hexdigest() != state["sha256"]:
+                    raise ValueError(f"{path}: checksum mismatch, the checkpoint is corrupt{refuse}")
+                state = msgpack.unpackb(state["state"], raw=False)
+        except ValueError as exc:
+            if "checksum mismatch" in str(exc):
+                raise
+            raise ValueError(f"{path} is not a readable checkpoint ({exc}){refuse}") from None
+        except Exception as exc:  # msgpack raises several unrelated types
+            raise ValueError(f"{path} is not a readable checkpoint ({type(exc).__name__}: {exc}){refuse}") from None
         if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
             raise ValueError(f"{path} is not a {CHECKPOINT_FORMAT} checkpoint")
         if state["space"] is not None:
@@ -607,6 +684,8 @@ class MapService:
             if self.space is None:
                 cmap = self.map_factory(space, self.max_points_per_action, self.seed)
                 self.space, self.cmap = space, cmap
+                if self.checkpoint_path:
+                    self.write_checkpoint()  # the space first: the log's batches need it to replay
                 log.info("map %s declared by %s: %d dims, %d actions", self.map_name, space.sender,
                          len(space.dims), len(space.actions))
             elif not self.space.same_space(space):
@@ -720,6 +799,9 @@ class MapService:
                 self.write_checkpoint()
             except Exception:  # noqa: BLE001
                 log.exception("final checkpoint failed")
+            if self._wal is not None:
+                self._wal.close()
+                self._wal = None
         if self._pool is not None:
             # a refit in flight is abandoned: the checkpoint above holds every applied transition
             for proc in list(getattr(self._pool, "_processes", {}).values()):
