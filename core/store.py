@@ -51,6 +51,7 @@ from contextlib import nullcontext
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as _sparse
 
 try:  # optional: keep OpenBLAS from spawning threads for the small GEMMs below
     from threadpoolctl import ThreadpoolController as _ThreadpoolController
@@ -166,6 +167,7 @@ class PointStore:
         self._inv_row = np.zeros((cap, 2), dtype=np.float32)
         self._inv_colT = np.zeros((2, cap), dtype=np.float32)
         self._buf_a = self._buf_b = np.zeros(0, dtype=np.float32)
+        self._sbuf_a = self._sbuf_b = np.zeros((0, self.dim, self.dim))
         self._nn = np.zeros(cap, dtype=np.int64)
         self._nn_cost = np.full(cap, np.inf, dtype=np.float32)  # cost to _nn (exact unless stale)
         self._lb = np.full(cap, np.inf, dtype=np.float32)  # lower bound of the cheapest cost
@@ -214,7 +216,7 @@ class PointStore:
     def nbytes(self) -> int:
         return sum(a.nbytes for a in (self._w, self._mu, self._S, self._ids, self._aug_row, self._aug_colT,
                                       self._inv_row, self._inv_colT, self._nn, self._nn_cost, self._lb, self._stale,
-                                      self._last_ids))
+                                      self._last_ids, self._sbuf_a, self._sbuf_b))
 
     # ------------------------------------------------------------- totals
     def total_weight(self) -> float:
@@ -310,6 +312,14 @@ class PointStore:
             self._buf_b = np.empty(k * n, dtype=np.float32)
         return self._buf_a[: k * n].reshape(k, n), self._buf_b[: k * n].reshape(k, n)
 
+    def _scatter_scratch(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """Two reusable (n, d, d) float64 buffers for absorption (n <= chunk_size)."""
+        if self._sbuf_a.shape[0] < n:
+            d = self.dim
+            self._sbuf_a = np.empty((self.chunk_size, d, d))
+            self._sbuf_b = np.empty((self.chunk_size, d, d))
+        return self._sbuf_a[:n], self._sbuf_b[:n]
+
     def _cost_rows(self, rows: np.ndarray, m: int) -> np.ndarray:
         """Ward costs (len(rows), m) in float32; a point's cost to itself is inf.
         The result lives in a scratch buffer, valid until the next call."""
@@ -376,9 +386,15 @@ class PointStore:
         inv[:, 0] = 1.0 / w
         inv[:, 1] = 1.0
         G, H = self._scratch(b, m)
-        np.matmul(row, self._aug_colT[:, :m], out=G)
-        np.matmul(inv, self._inv_colT[:, :m], out=H)
-        G /= H
+        if np.all(w == w[0]):
+            # equal weights (the usual case: raw transitions): scale the columns by
+            # 1 / (1/w + 1/w_j) and one GEMM gives the costs (no K=2 GEMM, no division)
+            scale = (1.0 / (1.0 / w[0] + 1.0 / self._w[:m])).astype(np.float32)
+            np.matmul(row, self._aug_colT[:, :m] * scale, out=G)
+        else:
+            np.matmul(row, self._aug_colT[:, :m], out=G)
+            np.matmul(inv, self._inv_colT[:, :m], out=H)
+            G /= H
         best = G.argmin(axis=1)
         cost = np.maximum(G[np.arange(b), best], 0.0)
         # Batched Ward: of the b cheapest merges available (these b point-to-store
@@ -398,21 +414,34 @@ class PointStore:
         wp = w[P]
         y = X[P] - self._mu[K]
         wy = y * wp[:, None]
-        if len(starts) == len(P):  # one point per partner (the usual case): Chan's rank-1 update
+        n_p, n_k = len(P), len(tk)
+        outer, acc = self._scatter_scratch(n_p)
+        if n_k == n_p:  # one point per partner (the usual case): Chan's rank-1 update
             wsum, ysum = wp, wy
             w_new = self._w[tk] + wsum
-            delta = (y * (wp * self._w[tk] / w_new)[:, None])[:, :, None] * y[:, None, :]
+            np.multiply((y * (wp * self._w[tk] / w_new)[:, None])[:, :, None], y[:, None, :], out=outer)
             if S is not None:
-                delta += S[P]
+                outer += S[P]
+            delta = outer
         else:
-            wsum = np.add.reduceat(wp, starts)
-            ysum = np.add.reduceat(wy, starts, axis=0)
-            delta = np.add.reduceat(wy[:, :, None] * y[:, None, :], starts, axis=0)
+            # group sums as one sparse (groups x points) product: ~3x faster than
+            # np.add.reduceat over (n, d, d) outer products
+            group = np.cumsum(np.r_[False, K[1:] != K[:-1]])
+            member = _sparse.csr_matrix((np.ones(n_p), (group, np.arange(n_p))), shape=(n_k, n_p))
+            wsum = member @ wp
+            ysum = member @ wy
+            np.multiply(wy[:, :, None], y[:, None, :], out=outer)
             if S is not None:
-                delta += np.add.reduceat(S[P], starts, axis=0)
+                outer += S[P]
+            delta = (member @ outer.reshape(n_p, d * d)).reshape(n_k, d, d)
             w_new = self._w[tk] + wsum
             delta -= ysum[:, :, None] * (ysum / w_new[:, None])[:, None, :]
-        self._S[tk] += delta
+        # gather, add, scatter through a reused buffer (a fresh (n, d, d) temporary
+        # per chunk costs more in page faults than the arithmetic)
+        acc = acc[:n_k]
+        np.take(self._S, tk, axis=0, out=acc)
+        acc += delta
+        self._S[tk] = acc
         self._mu[tk] += ysum / w_new[:, None]
         self._w[tk] = w_new
         self._ids[tk] = np.arange(self._next_id, self._next_id + len(tk))
