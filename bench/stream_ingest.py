@@ -93,13 +93,14 @@ def _cpu_name() -> str:
     return platform.processor() or "unknown CPU"
 
 
-def store_rate(X: np.ndarray, M: int, batch: int, repeats: int, resolution) -> tuple[float, float, float]:
+def store_rate(X: np.ndarray, M: int, batch: int, repeats: int, resolution,
+               absorb: bool = True) -> tuple[float, float, float]:
     """Best points/s of PointStore.add once full (wall clock and process CPU time),
     and the mean merges per added point."""
     best_wall = best_cpu = 0.0
     merges = 0.0
     for _ in range(repeats):
-        store = PointStore(X.shape[1], M, resolution=resolution)
+        store = PointStore(X.shape[1], M, resolution=resolution, absorb=absorb)
         store.add(X[:M])
         n0 = store.n_merges
         t0, c0 = time.perf_counter(), time.process_time()
@@ -124,11 +125,12 @@ def merge_quality(X: np.ndarray, M: int, batch: int = 64) -> dict:
     for x in X:
         exact.add(x[None])
     out["one at a time, exact"] = objective(exact)
-    for budget in (0.0, 2.0, np.inf):
-        store = PointStore(X.shape[1], M, resolution=0.05, refresh_budget=budget)
+    for budget, absorb in ((0.0, False), (2.0, False), (np.inf, False), (2.0, True)):
+        store = PointStore(X.shape[1], M, resolution=0.05, refresh_budget=budget, absorb=absorb)
         for start in range(0, len(X), batch):
             store.add(X[start:start + batch])
-        out[f"batches of {batch}, refresh_budget={budget:g}"] = objective(store)
+        name = f"batches of {batch}, refresh_budget={budget:g}" + (", absorption (default)" if absorb else "")
+        out[name] = objective(store)
     return out
 
 
@@ -298,10 +300,11 @@ def main(argv=None) -> int:
         for M in caps:
             n = M + n_after
             X = maze_points(n, d) if name == "maze stream" else np.random.default_rng(0).normal(size=(n, d))
+            wall0, cpu0, _ = store_rate(X, M, 64, args.repeats, resolution=0.05, absorb=False)
             wall, cpu, merges = store_rate(X, M, 64, args.repeats, resolution=0.05)
-            rows.append((name, d, M, wall, cpu, merges))
-            print(f"store {name} d={d} M={M}: {wall:,.0f} points/s wall, {cpu:,.0f} CPU "
-                  f"({merges:.2f} merges/point)", flush=True)
+            rows.append((name, d, M, wall0, cpu0, wall, cpu, merges))
+            print(f"store {name} d={d} M={M}: absorption off {wall0:,.0f} points/s wall, {cpu0:,.0f} CPU; "
+                  f"on {wall:,.0f} wall, {cpu:,.0f} CPU ({merges:.2f} merges/point)", flush=True)
 
     quality = merge_quality(maze_points(1024 + (3000 if args.quick else 8000), 9), 1024)
     print(f"merge quality: {quality}", flush=True)
@@ -324,6 +327,7 @@ def main(argv=None) -> int:
     look = lookup_rate(cm, space)
     print(f"refit {refit_s:.2f} s ({refit_error or 'ok'}), contexts {cm.stats()['contexts']}, "
           f"lookup {look * 1e6:.2f} us/state", flush=True)
+    target = target_rates(10_000 if args.quick else args.target_transitions, args.repeats)
     load1 = os.getloadavg()[0]
 
     lines.append("# Stream ingest: PointStore and ContextMap (bench/stream_ingest.py)\n")
@@ -332,10 +336,14 @@ def main(argv=None) -> int:
     lines.append("## PointStore.add, batches of 64, store full (every point forces a merge)\n")
     lines.append("Rates over wall-clock time and over this process's CPU time (the machine is shared: "
                  "CPU time is what an idle core would give).\n")
-    lines.append("| data | d | cap M | points/s (wall) | points/s (CPU) | merges per point |")
-    lines.append("|---|---:|---:|---:|---:|---:|")
-    for name, d, M, wall, cpu, merges in rows:
-        lines.append(f"| {name} | {d} | {M:,} | {wall:,.0f} | {cpu:,.0f} | {merges:.2f} |")
+    lines.append("Absorption off = the store before this change (every point inserted, merge rounds); "
+                 "on = the default (points absorbed into their Ward-cheapest stored partner when that is "
+                 "among the chunk's cheapest merges).\n")
+    lines.append("| data | d | cap M | off: points/s (wall) | off: points/s (CPU) | on: points/s (wall) "
+                 "| on: points/s (CPU) | merges per point |")
+    lines.append("|---|---:|---:|---:|---:|---:|---:|---:|")
+    for name, d, M, wall0, cpu0, wall, cpu, merges in rows:
+        lines.append(f"| {name} | {d} | {M:,} | {wall0:,.0f} | {cpu0:,.0f} | {wall:,.0f} | {cpu:,.0f} | {merges:.2f} |")
     lines.append("\n## Merge quality: Ward objective after the stream (maze stream, d=9, cap 1,024)\n")
     lines.append("Sum over stored points of their own scatter's trace in eps units (what Ward merging "
                  "minimises greedily; lower is better).\n")
@@ -359,6 +367,7 @@ def main(argv=None) -> int:
                  f"{' - FAILED: ' + refit_error if refit_error else ''} |")
     lines.append(f"| lookup, 1,024 states per call | {look * 1e6:.2f} us/state | |")
     lines.append(f"\nContexts per action after the refit: {cm.stats()['contexts']}.")
+    lines.extend(target_lines(target))
     lines.append("""
 ## Reading it
 

@@ -216,7 +216,7 @@ class PointStore:
     def nbytes(self) -> int:
         return sum(a.nbytes for a in (self._w, self._mu, self._S, self._ids, self._aug_row, self._aug_colT,
                                       self._inv_row, self._inv_colT, self._nn, self._nn_cost, self._lb, self._stale,
-                                      self._last_ids, self._sbuf_a, self._sbuf_b))
+                                      self._last_ids))
 
     # ------------------------------------------------------------- totals
     def total_weight(self) -> float:
@@ -363,14 +363,13 @@ class PointStore:
         return cost
 
     def _absorb(self, X: np.ndarray, w: np.ndarray, S: np.ndarray | None) -> np.ndarray:
-        """Merge the new points whose Ward-cheapest stored partner is among the
-        chunk's b cheapest available merges straight into that partner; returns
-        the mask of absorbed points.
+        """Merge every new point whose Ward-cheapest stored partner costs less than
+        every known stored pair straight into that partner; returns the mask of
+        absorbed points.
 
-        For one point this is sequential Ward's choice (its pair is cheaper than
-        every known stored pair); for a chunk it is the batched-merge
-        approximation the merge rounds make anyway (several points absorbed by
-        one stored point are summed with its statistics at once). It costs one cost row
+        For one point this is sequential Ward's choice; for a chunk it is the
+        batched-merge approximation the merge rounds make anyway (several points
+        absorbed by one stored point are summed with its statistics at once). It costs one cost row
         per point instead of ~4 and no merge round. Statistics: float64, about
         the partner's old mean (no cancellation).
         """
@@ -397,13 +396,11 @@ class PointStore:
             G /= H
         best = G.argmin(axis=1)
         cost = np.maximum(G[np.arange(b), best], 0.0)
-        # Batched Ward: of the b cheapest merges available (these b point-to-store
-        # pairs and the stored points' links), the point-to-store ones happen now;
-        # the rest of the chunk is inserted and merged by the rounds as before.
-        links = self._nn_cost[:m]
-        pool = np.concatenate([cost, links[np.isfinite(links)]])
-        threshold = np.partition(pool, b - 1)[b - 1] if len(pool) >= b else np.inf
-        take = cost <= threshold
+        # Sequential Ward would merge such a point before any stored pair: its pair
+        # is cheaper than every known link. (Absorbing down to the chunk's b-th
+        # cheapest merge instead doubled the absorbed share but changed PCD's
+        # contexts on the wall world of tests/test_context_map.py.)
+        take = cost < self._nn_cost[:m].min()
         P = np.flatnonzero(take)
         if len(P) == 0:
             return take
