@@ -299,3 +299,31 @@ def test_a_failed_refit_names_the_action_and_changes_no_context():
     with pytest.raises(ValueError, match="custom decomposer"):
         ContextMap.restore(cm.snapshot())
     assert ContextMap.restore(cm.snapshot(), decomposer=_FailingDecomposer).snapshot() == cm.snapshot()
+
+
+def test_format_1_snapshots_still_restore():
+    # format 1 (before the point stores kept refresh_budget/absorb): restored with
+    # the defaults, and the map then ingests like a freshly restored format-2 one
+    import hashlib
+
+    import msgpack
+
+    from classmap.core import context_map as cmod
+
+    s, a, ns, r, done = wall_transitions(1200, seed=4)
+    cm = ContextMap(wall_space(), max_points_per_action=150, refit_every=None)
+    cm.add(s[:600], a[:600], ns[:600], r[:600], done[:600])
+    cm.refit()
+    data = cm.snapshot()
+    body = data[cmod._HEADER.size:-cmod._DIGEST_BYTES]
+    payload = msgpack.unpackb(body, ext_hook=cmod._unpack_ext, raw=False)
+    for st in payload["stores"]:
+        del st["absorb"], st["refresh_budget"]
+    old_body = msgpack.packb(payload, default=cmod._pack_default, use_bin_type=True)
+    old = cmod._HEADER.pack(cmod.SNAPSHOT_MAGIC, 1, len(old_body)) + old_body + hashlib.sha256(old_body).digest()
+    from_old, from_new = ContextMap.restore(old), ContextMap.restore(data)
+    assert from_old.stats() == cm.stats()
+    for m in (from_old, from_new):
+        m.add(s[600:], a[600:], ns[600:], r[600:], done[600:])
+        m.refit()
+    assert from_old.snapshot() == from_new.snapshot()
