@@ -17,6 +17,9 @@ def add_arguments(p) -> None:
                    help="endpoint to listen on (repeatable; default tcp/127.0.0.1:7447)")
     p.add_argument("--connect", default=None, action="append", help="other routers to mesh with")
     p.add_argument("--map", default="default", help="map whose health key the router answers")
+    p.add_argument("--config", default=None,
+                   help="zenoh router config file (JSON5), e.g. from `python -m classmap.services.acl`: "
+                        "authentication, access control, TLS; --listen/--connect still apply")
 
 
 def run(args) -> int:
@@ -27,7 +30,10 @@ def run(args) -> int:
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s router %(levelname)s %(message)s")
     listen = args.listen or ["tcp/127.0.0.1:7447"]
-    session = open_session(connect=args.connect, mode="router", listen=listen)
+    if getattr(args, "config", None):
+        session = _open_with_config(args.config, listen, args.connect)
+    else:
+        session = open_session(connect=args.connect, mode="router", listen=listen)
     stop = threading.Event()
     install_stop_signals(stop)
     started = time.monotonic()
@@ -41,6 +47,20 @@ def run(args) -> int:
         pass
     session.close()
     return 0
+
+
+def _open_with_config(path: str, listen: list[str], connect: list[str] | None):
+    import json
+
+    import zenoh
+
+    conf = zenoh.Config.from_file(path)
+    conf.insert_json5("mode", '"router"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", json.dumps(listen))
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(connect))
+    return zenoh.open(conf)
 
 
 if __name__ == "__main__":
