@@ -254,6 +254,29 @@ def target_lines(rows, M: int = 2048) -> list[str]:
     return lines
 
 
+def cell_occupancy(sizes=(1, 2, 4, 8, 16), blocks=(1024, 8192)) -> list[str]:
+    """Why there is no grid pre-aggregation in front of the stores: distinct cells of
+    side h x eps among consecutive points of one action (maze stream z, d=10, and the
+    16-dim streams' z, d=34). Points per cell ~1 means a cell map saves nothing."""
+    s, a, ns, r, done = maze_stream(3000, seed=1)
+    z_maze = np.c_[s, ns - s, r, done][a == 0]
+    eps_maze = np.r_[np.full(8, 0.05), 0.1, 0.1]
+    s, a, ns, r, done = maze_stream_16d(-(-40_000 // 256), seed=3)
+    z_m16 = np.c_[s, ns - s, r, done][a % 4 == 0]
+    s, a, ns, r, done = iid_stream_16d(40_000, 4, seed=3)
+    z_iid = np.c_[s, ns - s, r, done][a == 0]
+    eps_16 = np.r_[np.full(32, 0.05), 0.1, 0.1]
+    lines = ["| stream (one action's z) | d | cell side | " + " | ".join(f"points per cell, {b:,} points" for b in blocks) + " |",
+             "|---|---:|---:|" + "---:|" * len(blocks)]
+    for name, z, eps in (("maze (4-dim states)", z_maze, eps_maze), ("maze, 16-dim embedding", z_m16, eps_16),
+                         ("i.i.d. Gaussian 16-dim", z_iid, eps_16)):
+        for h in sizes:
+            keys = np.floor(z / (eps * h)).astype(np.int64)
+            ratios = [f"{min(b, len(keys)) / len(np.unique(keys[:b], axis=0)):.2f}" for b in blocks]
+            lines.append(f"| {name} | {z.shape[1]} | {h} eps | " + " | ".join(ratios) + " |")
+    return lines
+
+
 def lookup_rate(cm: ContextMap, space, n_states: int = 1024, repeats: int = 20) -> float:
     rng = np.random.default_rng(2)
     states = np.c_[rng.uniform(0, 10, size=(n_states, 2)), rng.normal(0, 1.5, size=(n_states, 2))]
@@ -274,9 +297,14 @@ def main(argv=None) -> int:
     parser.add_argument("--machine", default=None, help="machine description for the report")
     parser.add_argument("--target-only", action="store_true",
                         help="only the ContextMap.add target rows (16-dim states, batches of 256, M=2048)")
+    parser.add_argument("--cells", action="store_true",
+                        help="only the cell-occupancy table (why no grid pre-aggregation)")
     parser.add_argument("--target-transitions", type=int, default=40_000,
                         help="timed transitions per target row")
     args = parser.parse_args(argv)
+    if args.cells:
+        print("\n".join(cell_occupancy()))
+        return 0
     if args.target_only:
         rows = target_rates(args.target_transitions, args.repeats)
         text = "\n".join([f"Machine: {args.machine or _cpu_name()}; load average {os.getloadavg()[0]:.1f}. Command: "
