@@ -235,3 +235,111 @@ def _netns_available():
         return f"`ip netns add` not permitted here: {r.stderr.strip()}"
     subprocess.run(["ip", "netns", "del", NETNS + "-probe"], capture_output=True)
     return None
+
+
+# A relay run inside the namespace: its own loopback 127.0.0.1:PORT -> the router's unix socket.
+# Everything stays on loopback; the namespace's `lo` going down is the cut.
+RELAY = r"""
+import socket, sys, threading
+port, path = int(sys.argv[1]), sys.argv[2]
+srv = socket.socket(); srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+srv.bind(("127.0.0.1", port)); srv.listen(16)
+print("relay ready", flush=True)
+def pump(a, b):
+    try:
+        while True:
+            data = a.recv(65536)
+            if not data:
+                break
+            b.sendall(data)
+    except OSError:
+        pass
+    for s in (a, b):
+        try:
+            s.shutdown(socket.SHUT_RDWR)
+        except OSError:
+            pass
+while True:
+    c, _ = srv.accept()
+    u = socket.socket(socket.AF_UNIX); u.connect(path)
+    threading.Thread(target=pump, args=(c, u), daemon=True).start()
+    threading.Thread(target=pump, args=(u, c), daemon=True).start()
+"""
+
+
+def test_a_worker_cut_off_in_a_network_namespace_reconnects_and_loses_nothing(procs, tmp_path):
+    reason = _netns_available()
+    if reason:
+        pytest.skip(reason)
+    ns = f"{NETNS}-{os.getpid()}"
+    sock = f"/tmp/classmap-faults-{os.getpid()}.sock"
+    subprocess.run(["ip", "netns", "add", ns], check=True)
+    try:
+        subprocess.run(["ip", "netns", "exec", ns, "ip", "link", "set", "lo", "up"], check=True)
+        endpoint = free_endpoint()
+        procs.start("router", "--listen", endpoint, "--listen", f"unixsock-stream/{sock}", "--map", MAP)
+        session = open_session(endpoint)
+        wait_until(lambda: healthy(session, "router"), 30, "router")
+        procs.start("map", "--connect", endpoint, "--map", MAP, "--refit-every", "1",
+                    "--max-points-per-action", "256")
+        procs.start("policy", "--connect", endpoint, "--map", MAP, "--name", "pol")
+        wait_until(lambda: healthy(session, "map"), 60, "map")
+        inner = 17447
+        relay_log = open(tmp_path / "relay.log", "wb")
+        relay = subprocess.Popen(["ip", "netns", "exec", ns, sys.executable, "-c", RELAY, str(inner), sock],
+                                 stdout=relay_log, stderr=subprocess.STDOUT, start_new_session=True)
+        procs.all.append(relay)
+        wait_until(lambda: b"relay ready" in (tmp_path / "relay.log").read_bytes(), 30, "relay")
+        name = "w-netns"
+        w = start_worker(procs, f"tcp/127.0.0.1:{inner}", name, tmp_path, prefix=("ip", "netns", "exec", ns))
+        wait_until(lambda: applied(session, name) > 200, 90, "the namespaced worker streams")
+        subprocess.run(["ip", "netns", "exec", ns, "ip", "link", "set", "lo", "down"], check=True)  # the cut
+        try:
+            # The router notices at lease expiry (10 s by default) and the token vanishes.
+            wait_until(lambda: name not in _status(endpoint)["live_workers"], 40, "the cut worker to vanish")
+            assert w.poll() is None  # the worker waits, holding what is not acknowledged
+        finally:
+            subprocess.run(["ip", "netns", "exec", ns, "ip", "link", "set", "lo", "up"], check=True)
+        wait_until(lambda: name in _status(endpoint)["live_workers"], 60, "the worker to reconnect")
+        mark = applied(session, name)
+        wait_until(lambda: applied(session, name) > mark + 100, 60, "the stream resumes")
+        summary = finish_worker(w, tmp_path, name)
+        assert_exactly_once(session, {name: summary})
+        session.close()
+    finally:
+        procs.cleanup()
+        subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+        if os.path.exists(sock):
+            os.unlink(sock)
+
+
+def test_a_corrupt_or_foreign_checkpoint_is_refused_and_left_as_it_was(procs, tmp_path):
+    import hashlib
+
+    import msgpack
+
+    from classmap.services.map_service import CHECKPOINT_FORMAT
+
+    endpoint = free_endpoint()
+    procs.start("router", "--listen", endpoint, "--map", MAP)
+    ckpt = tmp_path / "ckpt"
+    ckpt.mkdir()
+    path = ckpt / f"{MAP}.map.ckpt"
+    body = msgpack.packb({"format": CHECKPOINT_FORMAT}, use_bin_type=True)
+    cases = {
+        "not a readable checkpoint": b"\xc1 this is not msgpack",
+        "checksum mismatch": msgpack.packb({"format": CHECKPOINT_FORMAT, "sha256": hashlib.sha256(b"x").hexdigest(),
+                                            "state": body}, use_bin_type=True),
+        "is not a classmap-map-service": msgpack.packb({"format": "someone-else/3"}, use_bin_type=True),
+    }
+    for words, data in cases.items():
+        path.write_bytes(data)
+        proc = procs.start("map", "--connect", endpoint, "--map", MAP, "--checkpoint", str(ckpt), name="bad-map")
+        assert proc.wait(60) != 0, words
+        logs = b"".join(open(os.path.join(procs.log_dir, f), "rb").read()
+                        for f in os.listdir(procs.log_dir) if f.startswith("bad-map"))
+        assert words.encode() in logs, (words, logs[-600:])
+        assert path.read_bytes() == data  # never overwritten
+        for f in os.listdir(procs.log_dir):
+            if f.startswith("bad-map"):
+                os.unlink(os.path.join(procs.log_dir, f))
