@@ -365,8 +365,8 @@ def main(argv=None) -> int:
     lines.append("Rates over wall-clock time and over this process's CPU time (the machine is shared: "
                  "CPU time is what an idle core would give).\n")
     lines.append("Absorption off = the store before this change (every point inserted, merge rounds); "
-                 "on = the default (points absorbed into their Ward-cheapest stored partner when that is "
-                 "among the chunk's cheapest merges).\n")
+                 "on = the default (a point whose Ward-cheapest stored partner is cheaper than every known "
+                 "stored pair is absorbed into it: one cost row, no merge round).\n")
     lines.append("| data | d | cap M | off: points/s (wall) | off: points/s (CPU) | on: points/s (wall) "
                  "| on: points/s (CPU) | merges per point |")
     lines.append("|---|---:|---:|---:|---:|---:|---:|---:|")
@@ -399,6 +399,12 @@ def main(argv=None) -> int:
     lines.append("""
 ## Reading it
 
+- Absorption (default once a store is full): each new point gets one cost row against the
+  stored points; if its Ward-cheapest partner is cheaper than every known stored pair (so
+  sequential Ward would merge it there first), its statistics are summed into that partner
+  (Chan's update about the partner's mean, float64) with no merge round; the rest take the
+  path below. It absorbs 30-90% of points (fewest on the correlated maze streams, where the
+  cheapest stored pair is often two recent light points) and lowers the Ward objective.
 - PointStore pair search: each stored point keeps its Ward-cheapest partner; a batch costs one
   float32 cost row (one augmented GEMM + one division) against all m stored points per new
   point, per merged point and per refreshed stale link (about 4 rows per point at the default
