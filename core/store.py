@@ -19,6 +19,13 @@ partner of points whose partner *was* i or j (their "orphans"); every other
 point keeps a correct partner without being touched, and an orphan's old cost
 stays a valid lower bound of its new cheapest cost. Per added batch:
 
+- once the store is full, absorption first: one float32 cost row per new point
+  against the stored points; a point whose Ward-cheapest stored partner is
+  cheaper than every known stored pair (sequential Ward would merge it there
+  before anything else) is summed into that partner (float64, about the
+  partner's mean) with no merge round; the partner's and its pointers' links
+  become stale with the bound reducibility gives. Typically 30-90% of points;
+  the rest go through the steps below;
 - one float32 cost row per new point against all m stored points (one GEMM of
   augmented coordinates gives the squared distances, a K=2 GEMM gives
   1/w_i + 1/w_j, one division), which also lets every stored point adopt a new
