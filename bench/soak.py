@@ -112,6 +112,8 @@ def main(argv=None) -> int:
                            contexts=s.n_contexts, refits=s.refits, map_memory=s.memory_bytes,
                            success=s.success_rate_last20)
             samples.append(row)
+            with open(os.path.join(args.out, "samples.jsonl"), "a") as f:  # kept if we die
+                f.write(json.dumps(row) + "\n")
             print(f"{row['t']:6.0f}s applied {row.get('applied')} rate {row.get('rate', 0):,.0f}/s "
                   f"contexts {row.get('contexts')} rss MB "
                   + " ".join(f"{n}={v / 1e6:.0f}" for n, v in row["rss"].items()), flush=True)
@@ -164,7 +166,7 @@ def main(argv=None) -> int:
                             "ratio_max": max(series) / base}
     loss = {}
     for w in workers:
-        led = final.workers.get(w)
+        led = final.workers.get(w) if final is not None else None
         loss[w] = {"sent": summaries[w]["sent_transitions"], "applied": led.applied_transitions if led else 0,
                    "missing_batches": led.missing_batches if led else None,
                    "rejected": led.rejected if led else None, "exit_code": codes[w],
@@ -174,9 +176,13 @@ def main(argv=None) -> int:
     zero_loss = all(v["sent"] == v["applied"] and v["missing_batches"] == 0 and v["rejected"] == 0
                     for v in loss.values())
     flat = all(m["ratio_end"] <= 1.2 for m in memory.values())
+    zero_loss = zero_loss and final is not None
     result = {"minutes": args.minutes, "workers": args.workers, "env": args.env, "envs": args.envs,
-              "transitions_applied": final.transitions_applied, "episodes": final.episodes,
-              "n_contexts": final.n_contexts, "refits": final.refits, "memory": memory, "loss": loss,
+              "map_answered_at_end": final is not None,
+              "transitions_applied": final.transitions_applied if final else None,
+              "episodes": final.episodes if final else None,
+              "n_contexts": final.n_contexts if final else None, "refits": final.refits if final else None,
+              "memory": memory, "loss": loss,
               "zero_loss": zero_loss, "memory_flat": flat, "warmup_s": warm_t, "drain_s": drain_s,
               "samples": samples}
     with open(os.path.join(args.out, "soak.json"), "w") as f:
@@ -184,6 +190,12 @@ def main(argv=None) -> int:
     _plot(samples, warm_t, os.path.join(args.out, "soak.png"))
     print(json.dumps({k: v for k, v in result.items() if k != "samples"}, indent=1))
     return 0 if zero_loss and flat else 1
+
+
+def plot_from_file(samples_jsonl: str, path: str, warm_t: float = 150.0) -> None:
+    """Redraw the PNG from a run's samples.jsonl (e.g. after the run died)."""
+    with open(samples_jsonl) as f:
+        _plot([json.loads(line) for line in f if line.strip()], warm_t, path)
 
 
 def _plot(samples, warm_t, path):
