@@ -255,9 +255,6 @@ def test_codec_and_checks_reject_every_generated_bad_message(kind):
     assert verdict(kind, msgpack.packb(good_body(kind), use_bin_type=True)) is None  # good still passes
 
 
-@pytest.mark.xfail(strict=True, reason="schemas.decode compares schema_version with != 1, and True == 1 "
-                   "in Python, so a boolean version passes (fix: require type(version) is int); "
-                   "reported to the lead, schemas/ is not ours")
 def test_a_boolean_schema_version_is_rejected():
     body = good_body("transitions")
     body["schema_version"] = True

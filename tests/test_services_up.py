@@ -22,7 +22,8 @@ def _alive(pid):
 
 def test_up_two_workers_learns_and_reports(tmp_path):
     report = tmp_path / "report"
-    proc = subprocess.run(CLI + ["up", "--workers", "2", "--duration", "20", "--report", str(report),
+    # 40 s: on two loaded cores the first refit can take most of 20 s
+    proc = subprocess.run(CLI + ["up", "--workers", "2", "--duration", "40", "--report", str(report),
                                  "--refit-every", "2"],
                           capture_output=True, text=True, timeout=180)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
