@@ -105,9 +105,10 @@ def start_worker(procs, endpoint, name, tmp_path, batch=32, prefix=()):
                        "--summary", str(tmp_path / f"{name}.json"), name=name, prefix=prefix)
 
 
-def finish_worker(proc, tmp_path, name):
-    """SIGINT the worker; it flushes (waits for its acks) and writes what it sent."""
-    if proc.poll() is None:
+def finish_worker(proc, tmp_path, name, signalled=False):
+    """SIGINT the worker (once: a second one racing its exit would kill the interpreter
+    after Python restored the default handler); it flushes and writes what it sent."""
+    if not signalled and proc.poll() is None:
         proc.send_signal(signal.SIGINT)
     assert proc.wait(60) == 0, f"{name} did not end with every batch acknowledged"
     return json.loads((tmp_path / f"{name}.json").read_text())
@@ -214,7 +215,7 @@ def test_a_stalled_map_holds_workers_back_and_nothing_is_dropped(procs, tmp_path
         time.sleep(1.0)
     finally:
         the_map.send_signal(signal.SIGCONT)
-    summaries = {n: finish_worker(p, tmp_path, n) for n, p in workers.items()}
+    summaries = {n: finish_worker(p, tmp_path, n, signalled=True) for n, p in workers.items()}
     for n in names:
         # What a worker sent during the stall is bounded by its window (+ the last partial batch
         # and what the map acked between our stats query and the SIGSTOP: a few groups).

@@ -168,7 +168,7 @@ def bad_message(draw, kind: str) -> bytes:
         return msgpack.packb(body, use_bin_type=True)
     if how == "schema_version":
         body["schema_version"] = draw(st.one_of(st.integers(-2**63, 2**63 - 1).filter(lambda v: v != 1),
-                                                st.sampled_from(["1", 1.5, None, [1]])))  # True: see the xfail below
+                                                st.sampled_from(["1", 1.5, 1.0, None, [1], True])))
         return msgpack.packb(body, use_bin_type=True)
     if how == "kind":
         body["kind"] = draw(st.one_of(st.text(max_size=12).filter(
