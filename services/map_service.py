@@ -807,6 +807,10 @@ class MapService:
             for proc in list(getattr(self._pool, "_processes", {}).values()):
                 proc.terminate()
             self._pool.shutdown(wait=False, cancel_futures=True)
+        # No thread of ours may still run at interpreter exit: one caught there in
+        # native code aborted the process ("FATAL: exception not rethrown", SIGABRT).
+        for thread in self._threads[1:3]:  # liveliness, refit+checkpoint (ingest joined above)
+            thread.join(10.0)
 
 
 def run(args) -> int:
