@@ -462,7 +462,7 @@ class PCD:
                 continue
             if w[idx].sum() < 2 * m_min or len(idx) < 2:
                 sub_of = np.zeros(len(idx), dtype=np.int64)
-                sub = self._fit_pieces(Z[idx], w[idx], S[idx], N, sub_of, None, tuple(self.families))
+                sub = self._fit_pieces(Z[idx], w[idx], S[idx], N, sub_of)
             else:
                 sub_of, sub = self._pieces_for(Z[idx], w[idx], S[idx], N, m_min, history)
             new_piece_of[idx] = len(new_pieces) + sub_of
@@ -659,7 +659,9 @@ class PCD:
         return nb[:, 1:].astype(np.int64), dist[:, 1:]
 
     # ---------------------------------------------------------------- reassignment
-    def _fit_pieces(self, Z, w, S, N, piece_of, bases, families):
+    def _fit_pieces(self, Z, w, S, N, piece_of):
+        """One piece per label of ``piece_of`` (None for an empty label)."""
+        families = tuple(self.families)
         K = int(piece_of.max()) + 1
         pieces = []
         for p in range(K):
@@ -668,10 +670,26 @@ class PCD:
                 pieces.append(None)
                 continue
             W, mean, cov = weighted_stats(Z[idx], w[idx], None if S is None else S[idx])
-            basis = bases[p] if bases is not None else None
-            _, family = best_family(W, cov, N, families, basis)
-            pieces.append(Piece(W, mean, cov, family, basis))
+            _, family = best_family(W, cov, N, families, None)
+            pieces.append(Piece(W, mean, cov, family, None))
         return pieces
+
+    def _shortest_code(self, Z, w, S, N, rows, cand, pieces, usable):
+        """For each point of ``rows``, the piece among its candidates (the row of
+        ``cand``) that codes it in the fewest bits; returns (piece, bits), with
+        piece -1 and bits inf where no candidate is ``usable``."""
+        best = np.full(len(rows), np.inf)
+        choice = np.full(len(rows), -1, dtype=np.int64)
+        for p in np.unique(cand):
+            if not usable[p]:
+                continue
+            sub = np.flatnonzero((cand == p).any(axis=1))
+            r = rows[sub]
+            c = self._codes(Z[r], w[r], None if S is None else S[r], pieces[p], N)
+            better = c < best[sub]
+            best[sub[better]] = c[better]
+            choice[sub[better]] = p
+        return choice, best
 
     @staticmethod
     def _codes(Zs, ws, Ss, piece, N):
@@ -685,47 +703,24 @@ class PCD:
         return -np.log2(piece.weight / N) + 0.5 * (d * LOG2_2PI + np.log2(lam).sum() + LOG2E * maha)
 
     def _reassign(self, Z, w, S, N, m_min, piece_of, neighbors, history):
-        families = tuple(self.families)
-        bases = None
-        pieces = self._fit_pieces(Z, w, S, N, piece_of, bases, families)
-        n = len(Z)
+        pieces = self._fit_pieces(Z, w, S, N, piece_of)
+        everyone = np.arange(len(Z))
         for it in range(int(self.n_reassign)):
             self._report("reassign", it, int(self.n_reassign))
             cand = np.concatenate([piece_of[:, None], piece_of[neighbors]], axis=1)
-            best = np.full(n, np.inf)
-            new = piece_of.copy()
-            for p in np.unique(cand):
-                pc = pieces[p]
-                if pc is None:
-                    continue
-                rows = np.flatnonzero((cand == p).any(axis=1))
-                c = self._codes(Z[rows], w[rows], None if S is None else S[rows], pc, N)
-                better = c < best[rows]
-                best[rows[better]] = c[better]
-                new[rows[better]] = p
+            usable = np.array([p is not None for p in pieces])
+            new, _ = self._shortest_code(Z, w, S, N, everyone, cand, pieces, usable)
             # Pieces left lighter than the minimum dissolve into their neighbours.
             weight = np.bincount(new, weights=w, minlength=len(pieces))
             light = (weight > 0) & (weight < m_min)
             changed = int((new != piece_of).sum())
             if light.any():
-                for p in np.flatnonzero(light):
-                    pieces[p] = None
                 rows = np.flatnonzero(light[new])
-                best[rows] = np.inf
-                for p in np.unique(cand[rows]):
-                    pc = pieces[p]
-                    if pc is None:
-                        continue
-                    sub = rows[(cand[rows] == p).any(axis=1)]
-                    c = self._codes(Z[sub], w[sub], None if S is None else S[sub], pc, N)
-                    better = c < best[sub]
-                    best[sub[better]] = c[better]
-                    new[sub[better]] = p
-                stuck = rows[~np.isfinite(best[rows])]
-                if len(stuck):  # no neighbouring piece survived: keep the old piece
-                    new[stuck] = piece_of[stuck]
+                moved, bits = self._shortest_code(Z, w, S, N, rows, cand[rows], pieces, usable & ~light)
+                # where no neighbouring piece survived, the point keeps its old piece
+                new[rows] = np.where(np.isfinite(bits), moved, piece_of[rows])
             piece_of = self._relabel(new)
-            pieces = self._fit_pieces(Z, w, S, N, piece_of, None, families)
+            pieces = self._fit_pieces(Z, w, S, N, piece_of)
             history.append(Step("reassign", {"round": it, "moved": changed, "pieces": len(pieces)}))
             if changed == 0 and not light.any():
                 break
@@ -821,7 +816,7 @@ class PCD:
 
         roots = np.array([find(p) for p in range(len(pieces))])
         piece_of = self._relabel(roots[piece_of])
-        pieces = self._fit_pieces(Z, w, S, N, piece_of, None, tuple(self.families))
+        pieces = self._fit_pieces(Z, w, S, N, piece_of)
         return piece_of, pieces
 
     def _dissolve_light(self, Z, w, S, N, piece_of, pieces, neighbors, history):
@@ -836,24 +831,13 @@ class PCD:
         if not light.any() or light.all():
             return piece_of, pieces
         rows = np.flatnonzero(light[piece_of])
-        cand = piece_of[neighbors[rows]]
-        best = np.full(len(rows), np.inf)
-        new = piece_of[rows].copy()
-        for p in np.unique(cand):
-            if light[p]:
-                continue
-            sub = np.flatnonzero((cand == p).any(axis=1))
-            r = rows[sub]
-            c = self._codes(Z[r], w[r], None if S is None else S[r], pieces[p], N)
-            better = c < best[sub]
-            best[sub[better]] = c[better]
-            new[sub[better]] = p
-        moved = np.isfinite(best)
+        choice, bits = self._shortest_code(Z, w, S, N, rows, piece_of[neighbors[rows]], pieces, ~light)
+        moved = np.isfinite(bits)
         piece_of = piece_of.copy()
-        piece_of[rows[moved]] = new[moved]
+        piece_of[rows[moved]] = choice[moved]
         history.append(Step("dissolve", {"pieces": int(light.sum()), "moved": int(moved.sum())}))
         piece_of = self._relabel(piece_of)
-        return piece_of, self._fit_pieces(Z, w, S, N, piece_of, None, tuple(self.families))
+        return piece_of, self._fit_pieces(Z, w, S, N, piece_of)
 
     # ---------------------------------------------------------------- MERGE 2: linking
     def _link(self, Z, w, N, piece_of, pieces, neighbors, distances, m_min, history):

@@ -58,7 +58,7 @@ def test_severed_fragments_are_merged_back():
     Z = (X - m.center_) / m.epsilon_
     w = np.ones(len(X))
     halves = (X[:, 0] > 0.3).astype(np.int64)
-    pieces = m._fit_pieces(Z, w, None, float(len(X)), halves, None, m.families)
+    pieces = m._fit_pieces(Z, w, None, float(len(X)), halves)
     nb, _ = m._knn(Z, w)
     piece_of, merged = m._repair(Z, w, None, float(len(X)), halves, pieces, nb, [])
     assert len(merged) == 1 and set(piece_of) == {0}
