@@ -458,10 +458,9 @@ def run(args) -> int:
     return 0
 
 
-if __name__ == "__main__":
-    import argparse
+if __name__ == "__main__":  # `python -m classmap.services.policy_service` is `classmap policy`
     import sys
 
-    _parser = argparse.ArgumentParser(prog=f"classmap {__name__.rsplit('.', 1)[-1]}")
-    add_arguments(_parser)
-    sys.exit(run(_parser.parse_args()))
+    from classmap.services.cli import main
+
+    sys.exit(main(["policy", *sys.argv[1:]]))

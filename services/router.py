@@ -63,10 +63,9 @@ def _open_with_config(path: str, listen: list[str], connect: list[str] | None):
     return zenoh.open(conf)
 
 
-if __name__ == "__main__":
-    import argparse
+if __name__ == "__main__":  # `python -m classmap.services.router` is `classmap router`
     import sys
 
-    _parser = argparse.ArgumentParser(prog=f"classmap {__name__.rsplit('.', 1)[-1]}")
-    add_arguments(_parser)
-    sys.exit(run(_parser.parse_args()))
+    from classmap.services.cli import main
+
+    sys.exit(main(["router", *sys.argv[1:]]))
