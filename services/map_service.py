@@ -837,6 +837,6 @@ def run(args) -> int:
 if __name__ == "__main__":  # `python -m classmap.services.map_service` is `classmap map`
     import sys
 
-    from classmap.services.cli import main
+    from classmap.services.cli import console_main
 
-    sys.exit(main(["map", *sys.argv[1:]]))
+    console_main(["map", *sys.argv[1:]])

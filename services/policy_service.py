@@ -461,6 +461,6 @@ def run(args) -> int:
 if __name__ == "__main__":  # `python -m classmap.services.policy_service` is `classmap policy`
     import sys
 
-    from classmap.services.cli import main
+    from classmap.services.cli import console_main
 
-    sys.exit(main(["policy", *sys.argv[1:]]))
+    console_main(["policy", *sys.argv[1:]])

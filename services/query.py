@@ -97,6 +97,6 @@ def run(args) -> int:
 if __name__ == "__main__":  # `python -m classmap.services.query` is `classmap query`
     import sys
 
-    from classmap.services.cli import main
+    from classmap.services.cli import console_main
 
-    sys.exit(main(["query", *sys.argv[1:]]))
+    console_main(["query", *sys.argv[1:]])

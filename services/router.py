@@ -66,6 +66,6 @@ def _open_with_config(path: str, listen: list[str], connect: list[str] | None):
 if __name__ == "__main__":  # `python -m classmap.services.router` is `classmap router`
     import sys
 
-    from classmap.services.cli import main
+    from classmap.services.cli import console_main
 
-    sys.exit(main(["router", *sys.argv[1:]]))
+    console_main(["router", *sys.argv[1:]])

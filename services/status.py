@@ -78,6 +78,6 @@ def run(args) -> int:
 if __name__ == "__main__":  # `python -m classmap.services.status` is `classmap status`
     import sys
 
-    from classmap.services.cli import main
+    from classmap.services.cli import console_main
 
-    sys.exit(main(["status", *sys.argv[1:]]))
+    console_main(["status", *sys.argv[1:]])

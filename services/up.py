@@ -351,8 +351,6 @@ def run(args) -> int:
 
 
 if __name__ == "__main__":
-    import argparse
+    from classmap.services.cli import console_main
 
-    _parser = argparse.ArgumentParser(prog="classmap up")
-    add_arguments(_parser)
-    sys.exit(run(_parser.parse_args()))
+    console_main(["up", *sys.argv[1:]])

@@ -225,8 +225,6 @@ def run(args) -> int:
 
 
 if __name__ == "__main__":
-    import argparse
+    from classmap.services.cli import console_main
 
-    parser = argparse.ArgumentParser(prog="classmap worker")
-    add_arguments(parser)
-    sys.exit(run(parser.parse_args()))
+    console_main(["worker", *sys.argv[1:]])
