@@ -23,6 +23,7 @@ from .messages import (
     WorkerIngest,
     array_from_wire,
     array_to_wire,
+    arrays_checksum,
     decode,
     encode,
 )
@@ -32,5 +33,5 @@ __all__ = [
     "Ack", "ActReply", "ActRequest", "DimensionSpec", "EpisodeSummary", "ErrorReply", "Health",
     "LookupReply", "LookupRequest", "MapVersion", "Message", "MessageError", "SnapshotReply",
     "SpaceDeclaration", "Stats", "TransitionBatch", "WorkerIngest",
-    "array_from_wire", "array_to_wire", "decode", "encode",
+    "array_from_wire", "array_to_wire", "arrays_checksum", "decode", "encode",
 ]

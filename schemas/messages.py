@@ -11,6 +11,7 @@ says why; nothing is half-accepted.
 from __future__ import annotations
 
 import math
+import zlib
 from typing import Annotated, Any, ClassVar, Literal
 
 import msgpack
@@ -48,12 +49,25 @@ class MessageError(ValueError):
 
 # ---------------------------------------------------------------- arrays
 
-def array_to_wire(arr: np.ndarray) -> list:
-    """ndarray -> [dtype, shape, bytes] (little-endian, C order)."""
+def _wire_layout(arr) -> np.ndarray:
+    """The array as it travels: little-endian, C order."""
     arr = np.asarray(arr)
     if arr.dtype.byteorder == ">":
         arr = arr.astype(arr.dtype.newbyteorder("<"))
-    arr = np.ascontiguousarray(arr)
+    return np.ascontiguousarray(arr)
+
+
+def arrays_checksum(*arrays) -> int:
+    """CRC-32 (zlib's) of the arrays' wire bytes, one after the other."""
+    crc = 0
+    for arr in arrays:
+        crc = zlib.crc32(memoryview(_wire_layout(arr)).cast("B"), crc)
+    return crc
+
+
+def array_to_wire(arr: np.ndarray) -> list:
+    """ndarray -> [dtype, shape, bytes] (little-endian, C order)."""
+    arr = _wire_layout(arr)
     dtype = arr.dtype.str
     if dtype not in ALLOWED_DTYPES:
         raise ValueError(f"dtype {dtype} cannot go on the wire; use one of {sorted(ALLOWED_DTYPES)}")
@@ -184,6 +198,9 @@ class TransitionBatch(Message):
     of transitions in this worker's batches before this one. ``incarnation`` is
     fresh each time the worker process starts (its seq restarts at 0), so a
     restarted worker that keeps its id is not taken for a stream of duplicates.
+    ``checksum`` (optional) is the CRC-32 of the five arrays' bytes in field order
+    (`arrays_checksum`): a batch whose bytes changed on the way is refused rather
+    than applied, even where the damage leaves valid msgpack.
     """
 
     KIND: ClassVar[str] = "transitions"
@@ -199,6 +216,7 @@ class TransitionBatch(Message):
     done: NDArray
     episodes: list[EpisodeSummary] = Field(default_factory=list, max_length=100000)
     sent_at: float = Field(default=0.0, allow_inf_nan=False)
+    checksum: int | None = Field(default=None, ge=0, le=0xFFFFFFFF)
 
     @model_validator(mode="after")
     def _shapes(self):
@@ -214,6 +232,11 @@ class TransitionBatch(Message):
             raise ValueError("actions must be >= 0")
         _vector(self.rewards, "rewards", n, "fiu")
         _vector(self.done, "done", n, "bui")
+        if self.checksum is not None:
+            crc = arrays_checksum(self.states, self.actions, self.next_states, self.rewards, self.done)
+            if crc != self.checksum:
+                raise ValueError(f"checksum {self.checksum:#010x} does not match the arrays ({crc:#010x}): "
+                                 "the batch was damaged on the way")
         return self
 
     @property

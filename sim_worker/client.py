@@ -29,6 +29,7 @@ from classmap.schemas import (
     MessageError,
     SpaceDeclaration,
     TransitionBatch,
+    arrays_checksum,
     check_name,
     decode,
     encode,
@@ -61,10 +62,25 @@ def zenoh_config(
     return conf
 
 
+_zenoh_log_on = False
+
+
+def _init_zenoh_log() -> None:
+    global _zenoh_log_on
+    if not _zenoh_log_on:
+        zenoh.init_log_from_env_or("error")
+        _zenoh_log_on = True
+
+
 def open_session(connect: str | Sequence[str] | None = None, mode: str = "client",
                  listen: str | Sequence[str] | None = None,
                  connect_timeout_s: float | None = None) -> zenoh.Session:
-    """A zenoh session; raises zenoh.ZError if `connect_timeout_s` passes with no router."""
+    """A zenoh session; raises zenoh.ZError if `connect_timeout_s` passes with no router.
+
+    zenoh's own errors (a link closed because a peer stopped reading, ...) go to
+    stderr; RUST_LOG overrides the level.
+    """
+    _init_zenoh_log()
     return zenoh.open(zenoh_config(mode=mode, connect=connect, listen=listen,
                                    connect_timeout_s=connect_timeout_s))
 
@@ -185,25 +201,48 @@ class MapClient:
         return True
 
     # ---------------------------------------------------------- transitions
+    # zenoh fragments messages bigger than its 64 KiB batches, and fragments of big
+    # messages from several publishers relayed by one router arrived spliced
+    # together (bench/transport.py); below this size a batch is never fragmented.
+    max_payload_bytes = 48 * 1024
+
     def send(self, states, actions, next_states, rewards, done,
              episodes: Iterable[EpisodeSummary] = ()) -> int:
-        """Publish one batch; returns its seq. Raises ValueError (nothing sent) on bad input.
+        """Publish transitions; returns the seq of the last batch. Raises ValueError (nothing sent) on bad input.
 
-        Blocks while `max_unacked_batches` batches wait for their ack. With no map
-        subscribed the batch is only kept: the matching listener resends it when a
-        map appears (a put with no matching subscriber would just vanish).
+        Rows go out in as many numbered batches as keep each encoded batch under
+        `max_payload_bytes` (the episodes ride on the last one). Blocks while
+        `max_unacked_batches` batches wait for their ack. With no map subscribed
+        a batch is only kept: the matching listener resends it when a map appears
+        (a put with no matching subscriber would just vanish).
         """
+        arrays = [np.asarray(states), np.asarray(actions), np.asarray(next_states),
+                  np.asarray(rewards), np.asarray(done)]
+        episodes = list(episodes)
+        whole = self._batch(arrays, episodes, seq=self.next_seq)  # validates everything first
+        row_bytes = sum(a[:1].nbytes for a in arrays) or 1
+        rows = max(1, (self.max_payload_bytes - 1024) // row_bytes)
+        if whole.n <= rows:
+            return self._publish(whole)
+        seq = -1
+        for lo in range(0, whole.n, rows):
+            last = lo + rows >= whole.n
+            seq = self._publish(self._batch([a[lo:lo + rows] for a in arrays],
+                                            episodes if last else [], seq=self.next_seq))
+        return seq
+
+    def _batch(self, arrays, episodes, seq: int) -> TransitionBatch:
         with self._cond:
-            seq = self.next_seq
             first_unacked = next(iter(self._unacked), seq)
-            batch = TransitionBatch(
+            return TransitionBatch(
                 worker=self.worker_id, incarnation=self.incarnation, seq=seq, first_unacked=first_unacked,
-                sent_before=self.sent_transitions,
-                states=np.asarray(states), actions=np.asarray(actions),
-                next_states=np.asarray(next_states), rewards=np.asarray(rewards),
-                done=np.asarray(done), episodes=list(episodes), sent_at=time.time(),
-            )
+                sent_before=self.sent_transitions, states=arrays[0], actions=arrays[1],
+                next_states=arrays[2], rewards=arrays[3], done=arrays[4], episodes=episodes,
+                sent_at=time.time(), checksum=arrays_checksum(*arrays))
+
+    def _publish(self, batch: TransitionBatch) -> int:
         payload = encode(batch)
+        seq = batch.seq
         self._wait_for_room()
         with self._cond:
             self._unacked[seq] = payload

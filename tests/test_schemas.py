@@ -6,7 +6,7 @@ import pytest
 from classmap.schemas import (
     SCHEMA_VERSION, Ack, ActReply, ActRequest, DimensionSpec, EpisodeSummary, ErrorReply, Health,
     LookupReply, LookupRequest, MapKeys, MapVersion, MessageError, SnapshotReply, SpaceDeclaration,
-    Stats, TransitionBatch, WorkerIngest, array_from_wire, array_to_wire, decode, encode,
+    Stats, TransitionBatch, WorkerIngest, array_from_wire, array_to_wire, arrays_checksum, decode, encode,
 )
 
 
@@ -124,6 +124,8 @@ def test_bad_bytes_and_envelopes_are_rejected_with_reasons():
     (lambda b: b.update(first_unacked=9), "first_unacked"),
     (lambda b: b.update(extra=1), "extra"),
     (lambda b: b.pop("states"), "states"),
+    (lambda b: b.update(checksum=arrays_checksum(np.ones((8, 3)))), "damaged on the way"),
+    (lambda b: b.update(checksum=-1), "checksum"),
 ])
 def test_invalid_batches_are_rejected_as_a_whole(change, words):
     body = raw(batch())
@@ -138,3 +140,19 @@ def test_keys_refuse_wildcards_and_separators():
     for bad in ("a/b", "*", "", "x" * 65, "a$b"):
         with pytest.raises(ValueError):
             keys.transitions(bad)
+
+
+def test_checksum_covers_the_array_bytes_a_sender_computes():
+    b = batch()
+    crc = arrays_checksum(b.states, b.actions, b.next_states, b.rewards, b.done)
+    signed = b.model_copy(update={"checksum": crc})
+    back = decode(encode(signed), TransitionBatch)
+    assert back.checksum == crc
+    # one flipped bit inside a float leaves valid msgpack; the checksum catches it
+    body = raw(signed)
+    damaged = bytearray(body["states"][2])
+    damaged[5] ^= 0x10
+    body["states"] = [body["states"][0], body["states"][1], bytes(damaged)]
+    assert "damaged on the way" in _reason(msgpack.packb(body, use_bin_type=True), TransitionBatch)
+    # big-endian input checks against the little-endian wire bytes
+    assert arrays_checksum(b.states.astype(">f8")) == arrays_checksum(b.states)

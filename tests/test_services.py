@@ -158,12 +158,16 @@ def test_bad_messages_are_rejected_and_counted_while_good_ones_flow(cluster):
             "states": np.zeros((n, 4)), "next_states": np.zeros((n, 4)), "actions": np.full(n, 8)})
         spoofed = wrong_dim.model_copy(update={"worker": "probe", "states": np.zeros((n, 4)),
                                                "next_states": np.zeros((n, 4))})
+        damaged = wrong_dim.model_copy(update={"states": np.zeros((n, 4)), "next_states": np.zeros((n, 4)),
+                                               "checksum": 12345})
         bad_payloads = [b"\xc1not msgpack", msgpack.packb({"kind": "transitions"}), encode(wrong_dim),
-                        msgpack.packb(nan_body, use_bin_type=True), encode(bad_action), encode(spoofed)]
+                        msgpack.packb(nan_body, use_bin_type=True), encode(bad_action), encode(spoofed),
+                        encode(damaged)]
         for i in range(30):
-            client.send(rng.normal(size=(n, 4)), rng.integers(0, 8, n), rng.normal(size=(n, 4)),
-                        np.zeros(n), np.zeros(n, bool))
-            good += n
+            rows = 1500 if i == 3 else n  # 1500 rows encode to ~100 KB: sent as several batches
+            client.send(rng.normal(size=(rows, 4)), rng.integers(0, 8, rows), rng.normal(size=(rows, 4)),
+                        np.zeros(rows), np.zeros(rows, bool))
+            good += rows
             if i < len(bad_payloads):
                 bad_client.put_raw(bad_payloads[i])
         assert client.flush(20)
@@ -175,7 +179,9 @@ def test_bad_messages_are_rejected_and_counted_while_good_ones_flow(cluster):
         assert probe.applied_transitions == good == client.sent_transitions
         assert probe.duplicate_batches == 0 and probe.missing_batches == 0
         reasons = " | ".join(after.recent_reject_reasons)
-        for words in ("not msgpack", "the map declares 4", "NaN or Inf", "out of range", "differs from key"):
+        assert client.sent_batches >= 30 + 2 and client.sent_batches == client.next_seq
+        for words in ("not msgpack", "the map declares 4", "NaN or Inf", "out of range", "differs from key",
+                      "damaged on the way"):
             assert words in reasons
         # queries with bad input get an error reply, and the service keeps answering
         with pytest.raises(RemoteError, match="dimensions"):
