@@ -36,6 +36,7 @@ from dataclasses import dataclass
 import msgpack
 import numpy as np
 
+from .pcd import scatter_sum
 from .spaces import StateSpace
 from .store import PointStore
 
@@ -43,8 +44,9 @@ __all__ = ["ContextMap", "LookupResult", "SNAPSHOT_FORMAT_VERSION"]
 
 SNAPSHOT_MAGIC = b"CLSMAPv\x00"
 # 2: PointStore states carry refresh_budget and absorb (format 1 still reads: the defaults)
-SNAPSHOT_FORMAT_VERSION = 2
-_READABLE_FORMATS = (1, 2)
+# 3: stores may keep diagonal scatters (params.scatter; formats 1-2 read as full)
+SNAPSHOT_FORMAT_VERSION = 3
+_READABLE_FORMATS = (1, 2, 3)
 _HEADER = struct.Struct("<8sIQ")  # magic, format version, payload length
 _DIGEST_BYTES = 32  # sha256 of the payload
 _NDARRAY_EXT = 1
@@ -146,10 +148,18 @@ class ContextMap:
     flush_size : int or None
         Buffered transitions per action before compressing into the store
         (default ``min(1024, max_points_per_action)``).
+    scatter : {"auto", "full", "diagonal"}
+        What each stored point keeps of its own scatter (see ``PointStore``).
+        "auto": full up to ``FULL_SCATTER_MAX_FEATURES`` features of z, diagonal
+        above (a 38-dimension coloured-maze space encodes to 206 features: full
+        scatters would take 347 MB per action at 1024 points, diagonal 1.7 MB).
     """
 
+    FULL_SCATTER_MAX_FEATURES = 32
+
     def __init__(self, space: StateSpace, max_points_per_action: int = 2048, refit_every: int | None = 20000,
-                 reward_resolution: float = 0.1, seed: int = 0, decomposer=None, flush_size: int | None = None):
+                 reward_resolution: float = 0.1, seed: int = 0, decomposer=None, flush_size: int | None = None,
+                 scatter: str = "auto"):
         if not isinstance(space, StateSpace):
             raise ValueError(f"space must be a StateSpace, got {type(space).__name__}")
         if int(max_points_per_action) != max_points_per_action or max_points_per_action < 2:
@@ -167,6 +177,9 @@ class ContextMap:
         self.flush_size = int(flush_size) if flush_size is not None else min(1024, self.max_points_per_action)
         if self.flush_size < 1:
             raise ValueError(f"flush_size must be >= 1, got {flush_size!r}")
+        if scatter not in ("auto", *PointStore.SCATTER_MODES):
+            raise ValueError(f"scatter must be 'auto', 'full' or 'diagonal', got {scatter!r}")
+        self.scatter = scatter
 
         F = space.n_features
         n_change = len(space.change_dims)
@@ -184,8 +197,10 @@ class ContextMap:
             [self.reward_resolution, self.reward_resolution],
         ])
         A = space.n_actions
-        self._stores = [PointStore(self._dz, self.max_points_per_action, resolution=self.z_resolution)
-                        for _ in range(A)]
+        self.scatter_mode_ = (scatter if scatter != "auto" else
+                              "full" if self._dz <= self.FULL_SCATTER_MAX_FEATURES else "diagonal")
+        self._stores = [PointStore(self._dz, self.max_points_per_action, resolution=self.z_resolution,
+                                   scatter=self.scatter_mode_) for _ in range(A)]
         self._pending = [np.empty((self.flush_size, self._dz)) for _ in range(A)]
         self._n_pending = np.zeros(A, dtype=np.int64)
         self._models: list[_ActionModel | None] = [None] * A
@@ -348,7 +363,7 @@ class ContextMap:
         else:  # one point: one context, one piece
             piece_w = w.copy()
             piece_mu = Z.copy()
-            piece_cov = (S / w[:, None, None]).copy()
+            piece_cov = (S / w[:, None, None]).copy() if S.ndim == 3 else (np.eye(S.shape[1]) * (S / w[:, None])[:, None, :])
             piece_coll = np.zeros(1, dtype=np.int64)
             labels = np.zeros(m, dtype=np.int64)
             n_ctx = 1
@@ -372,7 +387,12 @@ class ContextMap:
         ctx_mean /= np.maximum(ctx_w, 1e-300)[:, None]
         dev = Z - ctx_mean[labels]
         ctx_scatter = np.zeros((n_ctx, dz, dz))
-        np.add.at(ctx_scatter, labels, S + w[:, None, None] * (dev[:, :, None] * dev[:, None, :]))
+        # one (dz, dz) product per context: no (m, dz, dz) temporary
+        for c in range(n_ctx):
+            rows = np.flatnonzero(labels == c)
+            if len(rows):
+                dc = dev[rows]
+                ctx_scatter[c] = (dc * w[rows, None]).T @ dc + scatter_sum(S[rows])
         return _ActionModel(
             n_contexts=n_ctx, piece_collection=piece_coll[order],
             piece_log_weight=np.log(piece_w[order] / piece_w.sum()), piece_mean=piece_mu[order][:, :F].copy(),
@@ -569,7 +589,7 @@ class ContextMap:
             "space": self.space.to_dict(),
             "params": {"max_points_per_action": self.max_points_per_action, "refit_every": self.refit_every,
                        "reward_resolution": self.reward_resolution, "seed": self.seed,
-                       "flush_size": self.flush_size, "decomposer": decomposer},
+                       "flush_size": self.flush_size, "decomposer": decomposer, "scatter": self.scatter},
             "version": self.version, "n_transitions": self.n_transitions, "since_refit": self._since_refit,
             "stores": [s.to_state() for s in self._stores],
             "pending": [self._pending[a][: int(self._n_pending[a])] for a in range(self.space.n_actions)],
@@ -607,7 +627,8 @@ class ContextMap:
                 raise ValueError("this snapshot was made with a custom decomposer; pass it to restore()")
             cm = cls(space, max_points_per_action=params["max_points_per_action"],
                      refit_every=params["refit_every"], reward_resolution=params["reward_resolution"],
-                     seed=params["seed"], decomposer=decomposer, flush_size=params["flush_size"])
+                     seed=params["seed"], decomposer=decomposer, flush_size=params["flush_size"],
+                     scatter=params.get("scatter", "full"))  # format 1-2 maps had full scatters
             A = space.n_actions
             if len(p["stores"]) != A or len(p["pending"]) != A or len(p["models"]) != A:
                 raise ValueError("snapshot does not hold one store per action")

@@ -96,11 +96,37 @@ def validate_points(X, sample_weight=None, point_scatter=None, min_points: int =
     S = None
     if point_scatter is not None:
         S = np.asarray(point_scatter, dtype=np.float64)
-        if S.shape != (n, d, d):
-            raise ValueError(f"point_scatter must have shape ({n}, {d}, {d}); got {S.shape}")
+        if S.shape not in ((n, d, d), (n, d)):
+            raise ValueError(f"point_scatter must have shape ({n}, {d}, {d}) or, diagonal only, ({n}, {d}); "
+                             f"got {S.shape}")
         if not np.all(np.isfinite(S)):
             raise ValueError("point_scatter contains NaN or Inf")
+        diag = S if S.ndim == 2 else np.diagonal(S, axis1=1, axis2=2)
+        if (diag < 0).any():
+            raise ValueError("point_scatter must be positive semi-definite (negative diagonal entries)")
     return X, w, S
+
+
+# Own scatters of weighted points are (n, d, d) matrices or, from a diagonal
+# PointStore, their (n, d) diagonals; these three helpers are the only places
+# that tell the two layouts apart.
+
+def scatter_sum(S) -> np.ndarray:
+    """Sum of the points' own scatters as a (d, d) matrix."""
+    total = S.sum(axis=0)
+    return np.diag(total) if S.ndim == 2 else total
+
+
+def scatter_in_axes(S, V) -> np.ndarray:
+    """(n, k): diag(V^T S_i V), each point's own scatter along the columns of V."""
+    if S.ndim == 2:
+        return S @ (V * V)
+    return np.einsum("ji,njk,ki->ni", V, S, V)
+
+
+def scatter_scaled(S, eps) -> np.ndarray:
+    """Own scatters in units of eps (per-dimension resolution)."""
+    return S / (eps * eps) if S.ndim == 2 else S / np.outer(eps, eps)
 
 
 def default_epsilon(X: np.ndarray) -> np.ndarray:
@@ -128,7 +154,7 @@ def weighted_stats(Z, w, S=None):
     D = Z - mean
     M = (D * w[:, None]).T @ D
     if S is not None:
-        M = M + S.sum(axis=0)
+        M = M + scatter_sum(S)
     return W, mean, M / W
 
 
@@ -320,7 +346,8 @@ class PCD:
         """Decompose ``X`` (n_samples, n_features), optionally weighted.
 
         ``point_scatter`` (n, d, d): each weighted point's own scatter about its
-        mean, for points that stand for several raw points.
+        mean, for points that stand for several raw points; (n, d) gives only its
+        diagonal (what a ``PointStore(scatter="diagonal")`` keeps).
         """
         self._check_params()
         X, w, S = validate_points(X, sample_weight, point_scatter)
@@ -332,7 +359,7 @@ class PCD:
         self.epsilon_ = self._resolve_epsilon(X)
         self.center_ = (w @ X) / w.sum()
         Z = (X - self.center_) / self.epsilon_
-        Sz = None if S is None else S / np.outer(self.epsilon_, self.epsilon_)
+        Sz = None if S is None else scatter_scaled(S, self.epsilon_)
         N = float(w.sum())
         m_min = float(self.min_piece_size) if self.min_piece_size is not None else float(max(d + 2, 8))
         if m_min <= 0:
@@ -408,7 +435,7 @@ class PCD:
             st["piece_of_id"].pop(int(i), None)
         Z = (np.asarray(store.means_) - self.center_) / self.epsilon_
         w = np.asarray(store.weights_, dtype=np.float64)
-        S = np.asarray(store.scatters_) / np.outer(self.epsilon_, self.epsilon_)
+        S = scatter_scaled(np.asarray(store.scatters_), self.epsilon_)
         ids = np.asarray(store.ids_)
         N = float(w.sum())
         m_min = self.min_piece_size_
@@ -510,7 +537,7 @@ class PCD:
     def _exact_piece_dl(self, piece, Zp, wp, Sp, N):
         V, lam = piece.code_params()
         Y = (Zp - piece.mean) @ V
-        sdiag = None if Sp is None else np.einsum("ji,njk,ki->ni", V, Sp, V)
+        sdiag = None if Sp is None else scatter_in_axes(Sp, V)
         data = float(exact_point_codes(Y, lam, sdiag, wp).sum())
         d = len(piece.mean)
         return data + float(model_dl(piece.weight, N, d, piece.family)) + float(membership_dl(piece.weight, N))
@@ -554,7 +581,7 @@ class PCD:
                 for nd in splittable:
                     Ys.append((Z[nd.idx] - nd.mean) @ nd.V)
                     if S is not None:
-                        sdiags.append(np.einsum("ji,njk,ki->ni", nd.V, S[nd.idx], nd.V))
+                        sdiags.append(scatter_in_axes(S[nd.idx], nd.V))
                     offsets.append(offsets[-1] + len(nd.idx))
                 Y = np.concatenate(Ys)
                 res = scan(Y, np.concatenate([w[nd.idx] for nd in splittable]), np.asarray(offsets),
@@ -698,7 +725,7 @@ class PCD:
         Y = (Zs - piece.mean) @ V
         maha = (Y * Y / lam).sum(axis=1)
         if Ss is not None:
-            maha = maha + np.einsum("ji,njk,ki->n", V / lam, Ss, V) / np.maximum(ws, 1e-300)
+            maha = maha + (scatter_in_axes(Ss, V) / lam).sum(axis=1) / np.maximum(ws, 1e-300)
         d = len(piece.mean)
         return -np.log2(piece.weight / N) + 0.5 * (d * LOG2_2PI + np.log2(lam).sum() + LOG2E * maha)
 

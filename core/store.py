@@ -138,10 +138,19 @@ class PointStore:
         stored partner when that pair is cheaper than every known stored pair
         (one cost row, no merge round; see ``_absorb``). Off with
         ``refresh_budget=inf`` (exact greedy rounds) or ``absorb=False``.
+    scatter : {"full", "diagonal"}
+        What each point keeps of its own scatter. "full": the (d, d) matrix, so
+        totals and every subset's covariance are exact. "diagonal": its diagonal
+        only, d numbers instead of d^2 (a 206-feature context map needs 1.7 MB per
+        thousand points instead of 347 MB); weights, means, variances and the
+        between-point part of every covariance stay exact, only the correlations
+        *inside* merged points are dropped.
     """
 
+    SCATTER_MODES = ("full", "diagonal")
+
     def __init__(self, dim: int, max_points: int, resolution=None, chunk_size: int = 256,
-                 refresh_budget: float = 2.0, absorb: bool = True):
+                 refresh_budget: float = 2.0, absorb: bool = True, scatter: str = "full"):
         if int(dim) != dim or dim < 1:
             raise ValueError(f"dim must be a positive integer, got {dim!r}")
         if int(max_points) != max_points or max_points < 2:
@@ -155,13 +164,16 @@ class PointStore:
             raise ValueError(f"refresh_budget must be >= 0, got {refresh_budget!r}")
         self.refresh_budget = float(refresh_budget)
         self.absorb = bool(absorb)
+        if scatter not in self.SCATTER_MODES:
+            raise ValueError(f"scatter must be one of {self.SCATTER_MODES}, got {scatter!r}")
+        self.scatter = scatter
         self.resolution = (np.ones(self.dim) if resolution is None
                            else _as_positive_vector(resolution, self.dim, "resolution"))
         cap = self.max_points + self.chunk_size
         d = self.dim
         self._w = np.zeros(cap)
         self._mu = np.zeros((cap, d))
-        self._S = np.zeros((cap, d, d))
+        self._S = np.zeros(self._scatter_shape(cap))
         self._ids = np.zeros(cap, dtype=np.int64)
         # pair-selection mirror of the statistics (float32, eps units, centred)
         # Augmented rows [x, 1, |x|^2] and columns [-2x, |y|^2, 1]: one GEMM gives
@@ -174,7 +186,7 @@ class PointStore:
         self._inv_row = np.zeros((cap, 2), dtype=np.float32)
         self._inv_colT = np.zeros((2, cap), dtype=np.float32)
         self._buf_a = self._buf_b = np.zeros(0, dtype=np.float32)
-        self._sbuf_a = self._sbuf_b = np.zeros((0, self.dim, self.dim))
+        self._sbuf_a = self._sbuf_b = np.zeros(self._scatter_shape(0))
         self._nn = np.zeros(cap, dtype=np.int64)
         self._nn_cost = np.full(cap, np.inf, dtype=np.float32)  # cost to _nn (exact unless stale)
         self._lb = np.full(cap, np.inf, dtype=np.float32)  # lower bound of the cheapest cost
@@ -185,6 +197,9 @@ class PointStore:
         self._n_merges = 0
         self._last_ids = np.zeros(0, dtype=np.int64)
         self._watermark = 0
+
+    def _scatter_shape(self, n: int) -> tuple:
+        return (n, self.dim) if self.scatter == "diagonal" else (n, self.dim, self.dim)
 
     # ------------------------------------------------------------------ views
     @property
@@ -211,7 +226,8 @@ class PointStore:
 
     @property
     def scatters_(self) -> np.ndarray:
-        """Own scatter of each stored point about its own mean, (m, d, d)."""
+        """Own scatter of each stored point about its own mean: (m, d, d), or its
+        diagonal (m, d) with ``scatter="diagonal"``."""
         return self._view(self._S)
 
     @property
@@ -243,7 +259,10 @@ class PointStore:
             raise ValueError("the store is empty")
         w = self._w[:m]
         centred = self._mu[:m] - self.total_mean()
-        return self._S[:m].sum(axis=0) + (centred * w[:, None]).T @ centred
+        own = self._S[:m].sum(axis=0)
+        if self.scatter == "diagonal":
+            own = np.diag(own)
+        return own + (centred * w[:, None]).T @ centred
 
     def total_covariance(self) -> np.ndarray:
         """Weighted population covariance (divides by the total weight)."""
@@ -251,7 +270,8 @@ class PointStore:
 
     # ---------------------------------------------------------------- add
     def add(self, X, sample_weight=None, point_scatter=None) -> "PointStore":
-        """Add points (n, dim); optional weights (n,) >= 0 and own scatters (n, dim, dim).
+        """Add points (n, dim); optional weights (n,) >= 0 and own scatters (n, dim, dim)
+        or their diagonals (n, dim) (a diagonal store keeps only the diagonal).
 
         Everything is validated before anything is stored; a ValueError leaves
         the store unchanged. Zero-weight points carry nothing and are skipped.
@@ -270,19 +290,7 @@ class PointStore:
                 raise ValueError(f"sample_weight must have shape ({n},), got {w.shape}")
             if not np.all(np.isfinite(w)) or np.any(w < 0):
                 raise ValueError("sample_weight must be finite and >= 0")
-        if point_scatter is None:
-            S = None
-        else:
-            S = np.asarray(point_scatter, dtype=np.float64)
-            if S.shape != (n, self.dim, self.dim):
-                raise ValueError(f"point_scatter must have shape ({n}, {self.dim}, {self.dim}), got {S.shape}")
-            if not np.all(np.isfinite(S)):
-                raise ValueError("point_scatter contains NaN or infinite values")
-            scale = np.abs(S).max(axis=(1, 2)) if n else np.zeros(0)
-            if np.any(np.abs(S - S.transpose(0, 2, 1)).max(axis=(1, 2), initial=0.0) > 1e-9 * (scale + 1e-300)):
-                raise ValueError("point_scatter must be symmetric")
-            if np.any(np.diagonal(S, axis1=1, axis2=2) < 0):
-                raise ValueError("point_scatter must be positive semi-definite (negative diagonal)")
+        S = None if point_scatter is None else self._checked_scatter(point_scatter, n)
         keep = w > 0
         if not np.all(keep):
             X, w = X[keep], w[keep]
@@ -294,6 +302,29 @@ class PointStore:
                 stop = start + self.chunk_size
                 self._add_chunk(X[start:stop], w[start:stop], None if S is None else S[start:stop])
         return self
+
+    def _checked_scatter(self, point_scatter, n: int) -> np.ndarray:
+        """Validated own scatters in this store's layout."""
+        d = self.dim
+        S = np.asarray(point_scatter, dtype=np.float64)
+        if S.shape not in ((n, d, d), (n, d)):
+            raise ValueError(f"point_scatter must have shape ({n}, {d}, {d}) or ({n}, {d}), got {S.shape}")
+        if not np.all(np.isfinite(S)):
+            raise ValueError("point_scatter contains NaN or infinite values")
+        if S.ndim == 3:
+            scale = np.abs(S).max(axis=(1, 2)) if n else np.zeros(0)
+            if np.any(np.abs(S - S.transpose(0, 2, 1)).max(axis=(1, 2), initial=0.0) > 1e-9 * (scale + 1e-300)):
+                raise ValueError("point_scatter must be symmetric")
+        diag = S if S.ndim == 2 else np.diagonal(S, axis1=1, axis2=2)
+        if np.any(diag < 0):
+            raise ValueError("point_scatter must be positive semi-definite (negative diagonal)")
+        if self.scatter == "diagonal":
+            return np.ascontiguousarray(diag)
+        if S.ndim == 2:  # a diagonal scatter into a full store
+            full = np.zeros((n, d, d))
+            full[:, np.arange(d), np.arange(d)] = S
+            return full
+        return S
 
     def _set_mirror(self, idx: np.ndarray) -> None:
         pos = (self._mu[idx] - self._origin) / self.resolution
@@ -320,11 +351,10 @@ class PointStore:
         return self._buf_a[: k * n].reshape(k, n), self._buf_b[: k * n].reshape(k, n)
 
     def _scatter_scratch(self, n: int) -> tuple[np.ndarray, np.ndarray]:
-        """Two reusable (n, d, d) float64 buffers for absorption (n <= chunk_size)."""
+        """Two reusable (n, d, d) (or (n, d)) float64 buffers for absorption (n <= chunk_size)."""
         if self._sbuf_a.shape[0] < n:
-            d = self.dim
-            self._sbuf_a = np.empty((self.chunk_size, d, d))
-            self._sbuf_b = np.empty((self.chunk_size, d, d))
+            self._sbuf_a = np.empty(self._scatter_shape(self.chunk_size))
+            self._sbuf_b = np.empty(self._scatter_shape(self.chunk_size))
         return self._sbuf_a[:n], self._sbuf_b[:n]
 
     def _cost_rows(self, rows: np.ndarray, m: int) -> np.ndarray:
@@ -420,13 +450,28 @@ class PointStore:
         wy = y * wp[:, None]
         n_p, n_k = len(P), len(tk)
         outer, acc = self._scatter_scratch(n_p)
+        diagonal = self.scatter == "diagonal"
         if n_k == n_p:  # one point per partner (the usual case): Chan's rank-1 update
             wsum, ysum = wp, wy
             w_new = self._w[tk] + wsum
-            np.multiply((y * (wp * self._w[tk] / w_new)[:, None])[:, :, None], y[:, None, :], out=outer)
+            if diagonal:
+                np.multiply(y * (wp * self._w[tk] / w_new)[:, None], y, out=outer)
+            else:
+                np.multiply((y * (wp * self._w[tk] / w_new)[:, None])[:, :, None], y[:, None, :], out=outer)
             if S is not None:
                 outer += S[P]
             delta = outer
+        elif diagonal:
+            group = np.cumsum(np.r_[False, K[1:] != K[:-1]])
+            member = _sparse.csr_matrix((np.ones(n_p), (group, np.arange(n_p))), shape=(n_k, n_p))
+            wsum = member @ wp
+            ysum = member @ wy
+            np.multiply(wy, y, out=outer)
+            if S is not None:
+                outer += S[P]
+            delta = np.asarray(member @ outer)
+            w_new = self._w[tk] + wsum
+            delta -= ysum * (ysum / w_new[:, None])
         else:
             # group sums as one sparse (groups x points) product: ~3x faster than
             # np.add.reduceat over (n, d, d) outer products
@@ -550,7 +595,10 @@ class PointStore:
         wk = wi + wj
         diff = self._mu[J] - self._mu[I]
         self._mu[I] = self._mu[I] + diff * (wj / wk)[:, None]
-        self._S[I] = self._S[I] + self._S[J] + (wi * wj / wk)[:, None, None] * (diff[:, :, None] * diff[:, None, :])
+        if self.scatter == "diagonal":
+            self._S[I] = self._S[I] + self._S[J] + (wi * wj / wk)[:, None] * (diff * diff)
+        else:
+            self._S[I] = self._S[I] + self._S[J] + (wi * wj / wk)[:, None, None] * (diff[:, :, None] * diff[:, None, :])
         self._w[I] = wk
         self._ids[I] = np.arange(self._next_id, self._next_id + len(I))
         self._next_id += len(I)
@@ -604,7 +652,7 @@ class PointStore:
         m = self._m
         return {
             "dim": self.dim, "max_points": self.max_points, "chunk_size": self.chunk_size,
-            "refresh_budget": self.refresh_budget, "absorb": self.absorb,
+            "refresh_budget": self.refresh_budget, "absorb": self.absorb, "scatter": self.scatter,
             "resolution": self.resolution.copy(),
             "origin": None if self._origin is None else self._origin.copy(),
             "next_id": self._next_id, "n_merges": self._n_merges, "watermark": self._watermark,
@@ -621,11 +669,12 @@ class PointStore:
             store = cls(int(state["dim"]), int(state["max_points"]), resolution=state["resolution"],
                         chunk_size=int(state["chunk_size"]),
                         refresh_budget=float(state.get("refresh_budget", 2.0)),
-                        absorb=bool(state.get("absorb", True)))
+                        absorb=bool(state.get("absorb", True)),
+                        scatter=str(state.get("scatter", "full")))
             arrays = {k: np.asarray(state[k]) for k in _STATE_ARRAYS}
             m = len(arrays["weights"])
             d = store.dim
-            shapes = {"weights": (m,), "means": (m, d), "scatters": (m, d, d), "ids": (m,), "nn": (m,),
+            shapes = {"weights": (m,), "means": (m, d), "scatters": store._scatter_shape(m), "ids": (m,), "nn": (m,),
                       "nn_cost": (m,), "lb": (m,), "stale": (m,)}
             for k, shape in shapes.items():
                 if arrays[k].shape != shape:

@@ -327,3 +327,32 @@ def test_format_1_snapshots_still_restore():
         m.add(s[600:], a[600:], ns[600:], r[600:], done[600:])
         m.refit()
     assert from_old.snapshot() == from_new.snapshot()
+
+
+def test_wide_spaces_keep_diagonal_scatters_and_stay_small():
+    # 40 continuous dimensions encode to 82 features of z: over the full-scatter limit
+    dims = [Dimension(f"x{i}", resolution=0.1) for i in range(40)]
+    space = StateSpace(dims, actions=["a", "b"])
+    auto = ContextMap(space, max_points_per_action=300, refit_every=None)
+    assert auto.scatter_mode_ == "diagonal"
+    assert ContextMap(wall_space()).scatter_mode_ == "full"
+    rng = np.random.default_rng(5)
+    n = 3000
+    s = rng.normal(size=(n, 40))
+    a = rng.integers(0, 2, n)
+    ns = s + np.where(a[:, None] == 0, 0.5, -0.5) * (s[:, :1] > 0)
+    auto.add(s, a, ns, np.zeros(n), np.zeros(n, bool))
+    assert auto.refit()
+    stats = auto.stats()
+    assert sum(stats["weights"]) == n and max(stats["points_stored"]) <= 300
+    # diagonal scatters: (points, features) floats per store, not (points, features, features)
+    dz = auto._dz
+    assert stats["memory_bytes"] < 2 * 2 * (300 + 1024) * dz * 8 * 8
+    back = ContextMap.restore(auto.snapshot())
+    assert back.scatter_mode_ == "diagonal"
+    np.testing.assert_array_equal(back.lookup(s[:50]).contexts, auto.lookup(s[:50]).contexts)
+    # what action "a" does on each side of x0 = 0 is told apart
+    ctx = auto.lookup(np.c_[np.full((2, 1), [[-2.0], [2.0]]), np.zeros((2, 39))]).contexts[:, 0]
+    assert ctx[0] != ctx[1]
+    with pytest.raises(ValueError, match="scatter"):
+        ContextMap(space, scatter="low-rank")

@@ -270,3 +270,38 @@ def test_state_carries_the_ingest_options():
     old = store.to_state()
     del old["absorb"], old["refresh_budget"]  # a state written before these options existed
     assert PointStore.from_state(old).absorb is True
+
+
+@pytest.mark.parametrize("absorb", [True, False])
+def test_a_diagonal_store_keeps_the_diagonal_of_the_full_stores_statistics(absorb):
+    rng = np.random.default_rng(21)
+    d, M = 5, 80
+    X = rng.normal(size=(2500, d)) @ rng.normal(size=(d, d)) + 50.0  # correlated features
+    w = rng.uniform(0.5, 2.0, size=len(X))
+    full = PointStore(d, M, absorb=absorb)
+    diag = PointStore(d, M, absorb=absorb, scatter="diagonal")
+    for start in range(0, len(X), 64):
+        full.add(X[start:start + 64], sample_weight=w[start:start + 64])
+        diag.add(X[start:start + 64], sample_weight=w[start:start + 64])
+    # the pair choice never looks at the scatters: the same points, merged the same way
+    np.testing.assert_array_equal(diag.weights_, full.weights_)
+    np.testing.assert_allclose(diag.means_, full.means_, rtol=1e-12)
+    assert diag.scatters_.shape == (M, d)
+    np.testing.assert_allclose(diag.scatters_, np.diagonal(full.scatters_, axis1=1, axis2=2), rtol=1e-9)
+    cov = np.cov(X.T, aweights=w, bias=True)
+    np.testing.assert_allclose(np.diag(diag.total_covariance()), np.diag(cov), rtol=1e-9)
+    # off the diagonal only the between-point part remains, most of the correlation
+    off = ~np.eye(d, dtype=bool)
+    got = diag.total_covariance()[off]
+    assert np.abs(got - cov[off]).max() < 0.2 * np.abs(cov[off]).max()
+    # full (n, d, d) scatters given to a diagonal store keep their diagonals
+    S = np.stack([np.diag([1.0, 2, 3, 4, 5])] * 2) + 0.5
+    one = PointStore(d, 4, scatter="diagonal").add(np.zeros((2, d)), point_scatter=S)
+    np.testing.assert_allclose(one.scatters_, [[1.5, 2.5, 3.5, 4.5, 5.5]] * 2)
+    st = diag.to_state()
+    assert st["scatter"] == "diagonal"
+    assert _state_equal(PointStore.from_state(st).to_state(), st)
+    with pytest.raises(ValueError, match="negative"):
+        PointStore(d, 4, scatter="diagonal").add(np.zeros((1, d)), point_scatter=-np.ones((1, d)))
+    with pytest.raises(ValueError, match="scatter must be one of"):
+        PointStore(d, 4, scatter="sparse")
