@@ -5,6 +5,7 @@ zenoh callbacks never block and never call back into zenoh.
 """
 from __future__ import annotations
 
+import hashlib
 import logging
 import os
 import signal
@@ -13,6 +14,7 @@ import threading
 import time
 from typing import Any, Callable
 
+import msgpack
 import numpy as np
 import zenoh
 
@@ -95,6 +97,36 @@ def atomic_write(path: str, data: bytes) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def seal_checkpoint(fmt: str, body: bytes) -> bytes:
+    """A checkpoint file's bytes: format tag, sha256 of the body, the body (msgpack map)."""
+    return msgpack.packb({"format": fmt, "sha256": hashlib.sha256(body).hexdigest(), "state": body},
+                         use_bin_type=True)
+
+
+def open_checkpoint(path: str, fmt: str) -> bytes:
+    """The body of a checkpoint written by `seal_checkpoint(fmt, ...)`.
+
+    ValueError naming the file and what is wrong (unreadable, another format, a
+    checksum mismatch), so a service refuses to start over it instead of
+    overwriting it with an empty state.
+    """
+    refuse = "; refusing to start over it (move it away to start afresh)"
+    try:
+        with open(path, "rb") as f:
+            envelope = msgpack.unpackb(f.read(), raw=False)
+    except OSError as exc:
+        raise ValueError(f"{path} cannot be read ({exc}){refuse}") from None
+    except Exception as exc:  # noqa: BLE001 - msgpack raises several unrelated types
+        raise ValueError(f"{path} is not a readable checkpoint ({type(exc).__name__}: {exc}){refuse}") from None
+    if not isinstance(envelope, dict) or envelope.get("format") != fmt:
+        found = envelope.get("format") if isinstance(envelope, dict) else type(envelope).__name__
+        raise ValueError(f"{path} is not a {fmt} checkpoint (format {found!r}){refuse}")
+    body = envelope.get("state")
+    if not isinstance(body, bytes) or hashlib.sha256(body).hexdigest() != envelope.get("sha256"):
+        raise ValueError(f"{path}: checksum mismatch, the checkpoint is corrupt{refuse}")
+    return body
 
 
 def install_stop_signals(stop: threading.Event) -> None:

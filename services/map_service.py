@@ -820,11 +820,16 @@ def run(args) -> int:
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s map %(levelname)s %(message)s")
     session = open_session(args.connect)
-    service = MapService(session, args.map, checkpoint_dir=args.checkpoint,
-                         checkpoint_every=args.checkpoint_every,
-                         max_points_per_action=args.max_points_per_action,
-                         refit_every=args.refit_every, refit_min_new=args.refit_min_new,
-                         refit_in=args.refit_in, seed=args.seed)
+    try:
+        service = MapService(session, args.map, checkpoint_dir=args.checkpoint,
+                             checkpoint_every=args.checkpoint_every,
+                             max_points_per_action=args.max_points_per_action,
+                             refit_every=args.refit_every, refit_min_new=args.refit_min_new,
+                             refit_in=args.refit_in, seed=args.seed)
+    except ValueError as exc:  # a checkpoint or log it must not start over: say why, touch nothing
+        log.error("%s", exc)
+        session.close()
+        return 1
     install_stop_signals(service.stop)
     log.info("map %s serving on %s", args.map, args.connect)
     while not service.stop.wait(0.5):

@@ -44,6 +44,8 @@ def add_arguments(p) -> None:
 
 
 POLICY_CHECKPOINT_FORMAT = "classmap-count-policy/1"
+# The file around any policy's state: format tag + sha256 (services.common.seal_checkpoint).
+POLICY_FILE_FORMAT = "classmap-policy-service/1"
 
 
 class Policy(Protocol):
@@ -259,6 +261,14 @@ class PolicyService:
         self.checkpoint_path = (os.path.join(checkpoint_dir, f"{map_name}.{self.name}.policy.ckpt")
                                 if checkpoint_dir else None)
         self.checkpoint_every = checkpoint_every
+        # Checked before anything is served: a corrupt or foreign file stops the start
+        # (ValueError) and is never overwritten.
+        self._restored_state = None
+        if self.checkpoint_path and os.path.exists(self.checkpoint_path):
+            from .common import open_checkpoint
+
+            self._restored_state = open_checkpoint(self.checkpoint_path, POLICY_FILE_FORMAT)
+        self.failure: str | None = None  # why the service stopped by itself
         self.policy_factory = policy_factory or (lambda n_actions: CountPolicy(n_actions, seed=seed))
         self.observe_max_rate = observe_max_rate
         self.policy = None
@@ -336,9 +346,15 @@ class PolicyService:
             if self.policy is None:
                 self.space = snap.space
                 policy = self.policy_factory(len(snap.space.actions))
-                if self.checkpoint_path and os.path.exists(self.checkpoint_path) and hasattr(policy, "load_state"):
-                    with open(self.checkpoint_path, "rb") as f:
-                        policy.load_state(f.read())
+                if self._restored_state is not None and hasattr(policy, "load_state"):
+                    try:
+                        policy.load_state(self._restored_state)
+                    except Exception as exc:  # noqa: BLE001 - any failure: refuse, keep the file
+                        self.failure = (f"{self.checkpoint_path} does not fit this policy and map ({exc}); "
+                                        "refusing to start over it (move it away to start afresh)")
+                        log.error("%s", self.failure)
+                        self.stop.set()
+                        return
                     log.info("restored %s", self.checkpoint_path)
                 self.policy = policy
                 log.info("policy %s for map %s: %d actions", self.name, self.keys.map, len(snap.space.actions))
@@ -393,13 +409,13 @@ class PolicyService:
                 last_ckpt = time.monotonic()
 
     def write_checkpoint(self) -> None:
-        from .common import atomic_write
+        from .common import atomic_write, seal_checkpoint
 
         policy = self.policy
-        if self.checkpoint_path and policy is not None and hasattr(policy, "state_bytes"):
+        if self.checkpoint_path and policy is not None and hasattr(policy, "state_bytes") and not self.failure:
             with self._guard(policy):
                 data = policy.state_bytes()
-            atomic_write(self.checkpoint_path, data)
+            atomic_write(self.checkpoint_path, seal_checkpoint(POLICY_FILE_FORMAT, data))
 
     def _on_act(self, query):
         from classmap.schemas import ActReply, ActRequest, decode
@@ -447,15 +463,20 @@ def run(args) -> int:
         def factory(n):
             return CountPolicy(n, gamma=args.gamma, known_after=args.known_after, buffer_size=args.buffer,
                                seed=args.seed)
-    service = PolicyService(
-        session, args.map, name=args.name, observe_max_rate=args.observe_max_rate, seed=args.seed,
-        checkpoint_dir=args.checkpoint, checkpoint_every=args.checkpoint_every, policy_factory=factory)
+    try:
+        service = PolicyService(
+            session, args.map, name=args.name, observe_max_rate=args.observe_max_rate, seed=args.seed,
+            checkpoint_dir=args.checkpoint, checkpoint_every=args.checkpoint_every, policy_factory=factory)
+    except ValueError as exc:  # a checkpoint it must not start over
+        log.error("%s", exc)
+        session.close()
+        return 1
     install_stop_signals(service.stop)
     while not service.stop.wait(0.5):
         pass
     service.write_checkpoint()
     session.close()
-    return 0
+    return 1 if service.failure else 0
 
 
 if __name__ == "__main__":  # `python -m classmap.services.policy_service` is `classmap policy`

@@ -344,3 +344,26 @@ def test_a_corrupt_or_foreign_checkpoint_is_refused_and_left_as_it_was(procs, tm
         for f in os.listdir(procs.log_dir):
             if f.startswith("bad-map"):
                 os.unlink(os.path.join(procs.log_dir, f))
+    # the policy service refuses its own corrupt or foreign checkpoints the same way
+    from classmap.services.common import seal_checkpoint
+    from classmap.services.policy_service import POLICY_FILE_FORMAT
+
+    pol_path = ckpt / f"{MAP}.pol.policy.ckpt"
+    sealed = seal_checkpoint(POLICY_FILE_FORMAT, b"state")
+    cases = {
+        "not a readable checkpoint": b"\xc1 garbage",
+        "checksum mismatch": sealed.replace(b"state", b"stat3"),
+        "is not a classmap-policy-service/1 checkpoint": seal_checkpoint("classmap-count-policy/0", b"x"),
+    }
+    for words, data in cases.items():
+        pol_path.write_bytes(data)
+        proc = procs.start("policy", "--connect", endpoint, "--map", MAP, "--name", "pol",
+                           "--checkpoint", str(ckpt), name="bad-policy")
+        assert proc.wait(60) == 1, words
+        logs = b"".join(open(os.path.join(procs.log_dir, f), "rb").read()
+                        for f in os.listdir(procs.log_dir) if f.startswith("bad-policy"))
+        assert words.encode() in logs and b"Traceback" not in logs, (words, logs[-600:])
+        assert pol_path.read_bytes() == data
+        for f in os.listdir(procs.log_dir):
+            if f.startswith("bad-policy"):
+                os.unlink(os.path.join(procs.log_dir, f))
