@@ -176,18 +176,10 @@ def router_config(map_name: str, users: Iterable[tuple[str, str, str]], dictiona
 def client_config(connect: str | list[str], user: str, password: str, *,
                   tls_root_ca: str | None = None, connect_timeout_s: float | None = None):
     """A zenoh client config that authenticates (and trusts `tls_root_ca` for tls/ endpoints)."""
-    import zenoh
+    from classmap.sim_worker.client import zenoh_config
 
-    eps = [connect] if isinstance(connect, str) else list(connect)
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"client"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("connect/endpoints", json.dumps(eps))
-    conf.insert_json5("connect/timeout_ms", str(-1 if connect_timeout_s is None else int(connect_timeout_s * 1000)))
-    conf.insert_json5("transport/auth/usrpwd", json.dumps({"user": user, "password": password}))
-    if tls_root_ca:
-        conf.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(os.path.abspath(tls_root_ca)))
-    return conf
+    return zenoh_config(connect=connect, connect_timeout_s=connect_timeout_s, user=user, password=password,
+                        tls_root_ca=tls_root_ca)
 
 
 def open_authenticated_session(connect, user: str, password: str, **kw):

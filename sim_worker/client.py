@@ -36,18 +36,60 @@ from classmap.schemas import (
 )
 
 
+# Credentials and TLS trust for every session a classmap command opens (the ACL
+# router of services/acl.py refuses sessions without them). Environment rather
+# than flags: passwords stay out of `ps` and compose files pass them as secrets.
+ENV_USER = "CLASSMAP_ZENOH_USER"
+ENV_PASSWORD = "CLASSMAP_ZENOH_PASSWORD"
+ENV_PASSWORD_FILE = "CLASSMAP_ZENOH_PASSWORD_FILE"
+ENV_ROOT_CA = "CLASSMAP_ZENOH_ROOT_CA"
+
+
+def credentials_from_env(environ=None) -> tuple[str | None, str | None, str | None]:
+    """(user, password, tls root CA path) from the CLASSMAP_ZENOH_* variables; ValueError if inconsistent."""
+    env = os.environ if environ is None else environ
+    user = env.get(ENV_USER) or None
+    password = env.get(ENV_PASSWORD) or None
+    password_file = env.get(ENV_PASSWORD_FILE) or None
+    if password_file:
+        if password:
+            raise ValueError(f"set {ENV_PASSWORD} or {ENV_PASSWORD_FILE}, not both")
+        try:
+            with open(password_file) as f:
+                password = f.read().strip()
+        except OSError as exc:
+            raise ValueError(f"{ENV_PASSWORD_FILE}={password_file} cannot be read: {exc}") from None
+    if bool(user) != bool(password):
+        raise ValueError(f"{ENV_USER} and a password ({ENV_PASSWORD} or {ENV_PASSWORD_FILE}) go together; "
+                         f"only {'the user' if user else 'the password'} is set")
+    root_ca = env.get(ENV_ROOT_CA) or None
+    if root_ca and not os.path.isfile(root_ca):
+        raise ValueError(f"{ENV_ROOT_CA}={root_ca} is not a file")
+    return user, password, root_ca
+
+
 def zenoh_config(
     mode: str = "client",
     connect: str | Sequence[str] | None = None,
     listen: str | Sequence[str] | None = None,
     connect_timeout_s: float | None = None,
+    user: str | None = None,
+    password: str | None = None,
+    tls_root_ca: str | None = None,
 ) -> zenoh.Config:
     """Explicit endpoints, no multicast scouting (it does not cross containers).
 
     A client waits for its router forever (`connect/timeout_ms = -1`) instead of
     failing when it starts first, and reconnects after a router restart.
     `connect_timeout_s` bounds that wait instead (one-shot tools: query, status).
+    `user`/`password` authenticate to an access-controlled router and
+    `tls_root_ca` trusts its certificate for tls/ endpoints; for a client left
+    without them they come from CLASSMAP_ZENOH_USER, CLASSMAP_ZENOH_PASSWORD (or
+    CLASSMAP_ZENOH_PASSWORD_FILE) and CLASSMAP_ZENOH_ROOT_CA.
     """
+    if mode == "client" and user is None and password is None:
+        user, password, env_ca = credentials_from_env()
+        tls_root_ca = tls_root_ca or env_ca
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
@@ -59,6 +101,10 @@ def zenoh_config(
     if listen:
         eps = [listen] if isinstance(listen, str) else list(listen)
         conf.insert_json5("listen/endpoints", json.dumps(eps))
+    if user:
+        conf.insert_json5("transport/auth/usrpwd", json.dumps({"user": user, "password": password}))
+    if tls_root_ca:
+        conf.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(os.path.abspath(tls_root_ca)))
     return conf
 
 

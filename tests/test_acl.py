@@ -10,6 +10,7 @@ import os
 import shutil
 import signal
 import subprocess
+import sys
 import time
 
 import numpy as np
@@ -162,6 +163,24 @@ def test_strangers_are_refused_and_workers_are_confined_to_their_own_keys(tmp_pa
         assert service.ledgers["w1"].incarnation == w1.incarnation  # never switched to the intruder's
         # A worker cannot read the map's stats (observers can), nor declare the map's lookup.
         assert not [r for r in _all_replies(s_w1, KEYS.stats) if r.ok is not None]
+        # The command line authenticates from the environment (CLASSMAP_ZENOH_USER/PASSWORD).
+        argv = [sys.executable, "-m", "classmap.services.query", "stats", "--connect", endpoint, "--map", MAP,
+                "--json", "--timeout", "10"]
+        base = {k: v for k, v in os.environ.items() if not k.startswith("CLASSMAP_ZENOH_")}
+        ok = subprocess.run(argv, env=dict(base, CLASSMAP_ZENOH_USER="obs", CLASSMAP_ZENOH_PASSWORD=PW["obs"]),
+                            capture_output=True, text=True, timeout=60)
+        assert ok.returncode == 0 and '"transitions_applied": %d' % (40 * n) in ok.stdout, ok.stdout + ok.stderr
+        pw_file = tmp_path / "obs.password"
+        pw_file.write_text(PW["obs"] + "\n")
+        ok = subprocess.run(argv, env=dict(base, CLASSMAP_ZENOH_USER="obs", CLASSMAP_ZENOH_PASSWORD_FILE=str(pw_file)),
+                            capture_output=True, text=True, timeout=60)
+        assert ok.returncode == 0, ok.stdout + ok.stderr
+        for env in (base, dict(base, CLASSMAP_ZENOH_USER="obs", CLASSMAP_ZENOH_PASSWORD="wrong")):
+            refused = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=60)
+            assert refused.returncode != 0
+        half = subprocess.run(argv, env=dict(base, CLASSMAP_ZENOH_USER="obs"), capture_output=True, text=True,
+                              timeout=60)
+        assert half.returncode != 0 and "go together" in half.stdout + half.stderr
         fake.undeclare()
         intruder.undeclare()
     finally:
