@@ -49,6 +49,20 @@ def _refit_worker_init() -> None:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG
     except (OSError, AttributeError):
         pass
+    # PDEATHSIG follows the *thread* that started us and is Linux-only; also watch
+    # the parent process itself (orphans of killed maps were seen in CI).
+    import os
+    import threading
+    import time
+
+    parent = os.getppid()
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(0)
+
+    threading.Thread(target=watch, name="watch-map", daemon=True).start()
 
 
 def _refit_snapshot(snapshot: bytes) -> bytes:
