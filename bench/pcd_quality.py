@@ -37,11 +37,16 @@ def find_data_dir(explicit: str | None) -> Path:
 
 def read_catalogue(data: Path):
     """(name, group, preprocessing) of each data set, from the data README's table."""
-    rows = []
+    rows, col = [], None
     for line in (data / "README.md").read_text().splitlines():
-        if line.startswith("| `") and "/" in line:
-            cells = [c.strip() for c in line.split("|")]
-            rows.append((cells[1].strip("`"), cells[2], cells[9]))
+        cells = [c.strip() for c in line.split("|")]
+        if line.startswith("| dataset |"):
+            # columns by their header: a fixed index once read the licence column as preproc
+            col = {c: i for i, c in enumerate(cells)}
+        elif line.startswith("| `") and "/" in line and col is not None:
+            rows.append((cells[col["dataset"]].strip("`"), cells[col["group"]], cells[col["preproc"]]))
+    if not rows or {p for _, _, p in rows} - {"raw", "z-score"}:
+        raise SystemExit(f"cannot read the data set table of {data / 'README.md'}")
     return rows
 
 
