@@ -341,6 +341,36 @@ class ContextMap:
         self._compute_next_signatures()
         return True
 
+    def adopt_contexts(self, fitted: "ContextMap") -> bool:
+        """Take the contexts of ``fitted``, a copy of this map refitted elsewhere.
+
+        A service refits a snapshot in another process while this map goes on
+        ingesting; adopting keeps this map's stores (nothing is replayed or
+        buffered, so memory stays flat however long the refit takes) and takes
+        the copy's contexts, signatures and outcome statistics as of the copy's
+        points. Actions whose points changed since the copy was taken stay due
+        for the next refit. Returns whether the contexts changed; ValueError if
+        ``fitted`` is not a copy of this map's space.
+        """
+        if not isinstance(fitted, ContextMap) or fitted.space.to_dict() != self.space.to_dict():
+            raise ValueError("adopt_contexts needs a refitted copy of this map (same space)")
+        if fitted.n_transitions > self.n_transitions:
+            raise ValueError(f"the copy has seen {fitted.n_transitions} transitions, this map only "
+                             f"{self.n_transitions}: it is not a copy of this map")
+        if fitted.version <= self.version:
+            return False
+        for a in range(self.space.n_actions):
+            mine, theirs = self._stores[a], fitted._stores[a]
+            # new points here since the copy (its refit flushed and fitted everything it had)
+            self._dirty[a] = bool(fitted._dirty[a] or mine._next_id != theirs._next_id
+                                  or self._n_pending[a] > 0)
+        self._models = list(fitted._models)
+        self._signatures = dict(fitted._signatures)
+        self.version = fitted.version
+        self._since_refit = self.n_transitions - fitted.n_transitions
+        self._build_lookup_tables()
+        return True
+
     def _fit_action(self, a: int) -> _ActionModel:
         store = self._stores[a]
         Z = np.array(store.means_)

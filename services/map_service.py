@@ -215,7 +215,7 @@ class MapService:
         self.refits = 0
         self.last_refit_s = 0.0
         self.added_since_refit = 0
-        self._replay: list[tuple] | None = None  # adds made while a refit runs
+        self._refit_running = False
         self._sample_states: np.ndarray | None = None  # reservoir for plots
         self._sample_seen = 0
         self._rng = np.random.default_rng(seed)
@@ -225,10 +225,6 @@ class MapService:
         self.stop = threading.Event()
         self._closing = False
         self.max_group_batches = 4
-        self.max_replay_rows = 1_000_000
-        self._replayed_rows = 0
-        self._replay_overflow = False
-        self.refits_abandoned = 0
         self._pool = None
         self.timing = {"decode_s": 0.0, "ledger_s": 0.0, "add_s": 0.0, "ack_s": 0.0}
 
@@ -432,15 +428,6 @@ class MapService:
         d = np.asarray(d, bool)
         self.cmap.add(s, a, s2, r, d)
         self.added_since_refit += len(a)
-        if self._replay is not None:
-            if self._replayed_rows + len(a) > self.max_replay_rows:
-                # The refit in flight is too slow for this ingest rate: drop it rather than let
-                # the backlog grow without bound; the next refit starts from a fresh snapshot.
-                self._replay = None
-                self._replay_overflow = True
-            else:
-                self._replay.append((s, a, s2, r, d))
-                self._replayed_rows += len(a)
 
     def _sample(self, states: np.ndarray, size: int = 4096, per_call: int = 64) -> None:
         """Reservoir sample of ingested states (for the report's context plot).
@@ -520,17 +507,19 @@ class MapService:
                 last_ckpt = now
 
     def refit_now(self) -> bool:
-        """Refit a copy off the ingest path, replay what arrived meanwhile, swap. True if swapped."""
+        """Refit a copy off the ingest path, then adopt its contexts. True if they changed.
+
+        The live map keeps ingesting while the copy is decomposed (in the refit
+        process by default); adopting takes only the copy's contexts, so nothing is
+        buffered or replayed however long the refit takes.
+        """
         t0 = time.monotonic()
         with self.map_lock:
             if self.cmap is None:
                 return False
             snap = self.cmap.snapshot()
-            old_version = self.cmap.version
-            self._replay = []
-            self._replayed_rows = 0
-            self._replay_overflow = False
             self.added_since_refit = 0
+            self._refit_running = True
         try:
             if self.refit_in == "process":
                 if self._pool is None:
@@ -541,36 +530,16 @@ class MapService:
             else:
                 new_map = self.map_restore(snap)
                 new_map.refit()
-            # Replay the backlog without the lock for a few rounds (ingest goes on), then the
-            # rest under it: with add() as fast as ingest, the unlocked rounds need not converge.
-            rounds = 0
-            while True:
-                with self.map_lock:
-                    if self._replay_overflow:
-                        self.refits_abandoned += 1
-                        log.warning("refit abandoned: more than %d transitions arrived while it ran",
-                                    self.max_replay_rows)
-                        return False
-                    backlog, self._replay = self._replay, []
-                    rounds += 1
-                    if rounds > 3 or sum(len(c[1]) for c in backlog) <= 4096:
-                        for cols in backlog:
-                            new_map.add(*cols)
-                        self.cmap = new_map
-                        self._replay = None
-                        version = new_map.version
-                        break
-                for cols in backlog:
-                    new_map.add(*cols)
-        except BaseException:
+            del snap
             with self.map_lock:
-                self._replay = None
-            raise
+                changed = self.cmap.adopt_contexts(new_map)
+        finally:
+            self._refit_running = False
         self.refits += 1
         self.last_refit_s = time.monotonic() - t0
-        if version != old_version:
+        if changed:
             self._publish_version()
-        return True
+        return changed
 
     def _publish_version(self) -> None:
         from classmap.schemas import MapVersion, encode
@@ -774,7 +743,7 @@ class MapService:
                 success_rate_last20=float(np.mean(self.recent_success)) if self.recent_success else None,
                 learning_curve=list(self.learning_curve),
                 refits=self.refits, last_refit_s=self.last_refit_s,
-                pending_refit=self._replay is not None,
+                pending_refit=self._refit_running,
                 uptime_s=now - self.started, space=self.space, map_stats=map_stats,
                 timing=dict(self.timing))
 

@@ -356,3 +356,28 @@ def test_wide_spaces_keep_diagonal_scatters_and_stay_small():
     assert ctx[0] != ctx[1]
     with pytest.raises(ValueError, match="scatter"):
         ContextMap(space, scatter="low-rank")
+
+
+def test_a_copy_refitted_elsewhere_hands_its_contexts_to_the_live_map():
+    s, a, ns, r, done = wall_transitions(6000, seed=3)
+    live = ContextMap(wall_space(), max_points_per_action=300, refit_every=None)
+    live.add(s[:4000], a[:4000], ns[:4000], r[:4000], done[:4000])
+    copy = ContextMap.restore(live.snapshot())
+    # the live map goes on ingesting while the copy is refitted
+    live.add(s[4000:], a[4000:], ns[4000:], r[4000:], done[4000:])
+    assert copy.refit()
+    stores_before = [st.to_state() for st in live._stores]
+    assert live.adopt_contexts(copy)
+    assert live.version == copy.version and live.n_transitions == 6000
+    probe = np.c_[np.linspace(0.5, 9.0, 40), np.full(40, 5.0)]
+    np.testing.assert_array_equal(live.lookup(probe).contexts, copy.lookup(probe).contexts)
+    np.testing.assert_array_equal(live.signature_table(), copy.signature_table())
+    # its own stores (with the 2000 later transitions) are untouched, and due for a refit
+    assert all(np.array_equal(b["ids"], st.ids_) for b, st in zip(stores_before, live._stores))
+    assert sum(live.stats()["weights"]) == 6000
+    assert live._dirty.all()
+    assert not live.adopt_contexts(copy)  # nothing newer to adopt
+    assert live.refit() and live.version == copy.version + 1
+    other = ContextMap(StateSpace([Dimension("x", resolution=0.1)], actions=["a"]))
+    with pytest.raises(ValueError, match="same space"):
+        live.adopt_contexts(other)
