@@ -38,7 +38,7 @@ import numpy as np
 
 from .pcd import scatter_sum
 from .spaces import StateSpace
-from .store import PointStore
+from .store import PointStore, _single_threaded_blas
 
 __all__ = ["ContextMap", "LookupResult", "SNAPSHOT_FORMAT_VERSION"]
 
@@ -380,7 +380,10 @@ class ContextMap:
         if m >= 2:
             est = self._make_decomposer()
             try:
-                est.fit(Z, sample_weight=w, point_scatter=S)
+                # one BLAS thread: PCD's matrices are small, and a multi-threaded BLAS
+                # beside ingest threads on a busy machine made a refit 10x slower
+                with _single_threaded_blas():
+                    est.fit(Z, sample_weight=w, point_scatter=S)
             except Exception as exc:  # name the action; the map itself stays as it was
                 raise RuntimeError(f"decomposing action {self.space.actions[a]!r} ({m} stored points) failed: "
                                    f"{type(exc).__name__}: {exc}") from exc

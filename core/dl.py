@@ -78,7 +78,9 @@ def family_eigenvalues(cov: np.ndarray, family: str, parent_basis: np.ndarray | 
     if family == "diag":
         if parent_basis is None:
             return np.diagonal(cov, axis1=-2, axis2=-1).copy()
-        return np.einsum("ji,...jk,ki->...i", parent_basis, cov, parent_basis)
+        # diag(B^T C B) through one matrix product: a three-operand einsum does not use
+        # BLAS and was 37 of a 50 s fit at d = 206
+        return ((cov @ parent_basis) * parent_basis).sum(axis=-2)
     if family == "spherical":
         tr = np.trace(cov, axis1=-2, axis2=-1)
         return np.repeat((tr / d)[..., None], d, axis=-1)

@@ -127,7 +127,8 @@ def test_epsilon_barely_matters_on_blobs():
     (np.ones((4, 2)), {"sample_weight": np.ones(3)}, "shape"),
     (np.ones((1, 2)), {}, "at least 2"),
     ([["a", "b"], ["c", "d"]], {}, "numeric"),
-    (np.ones((4, 2)), {"point_scatter": np.ones((4, 2))}, "point_scatter"),
+    (np.ones((4, 2)), {"point_scatter": np.ones((4, 3))}, "point_scatter"),
+    (np.ones((4, 2)), {"point_scatter": -np.ones((4, 2))}, "negative"),
 ])
 def test_bad_input_raises_clear_error(X, kwargs, message):
     with pytest.raises(ValueError, match=message):
