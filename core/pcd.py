@@ -11,15 +11,21 @@ The estimator follows ``shared/design/pcd.md``:
    coded by the cheapest covariance family (full, diagonal in its parent's
    eigenbasis, spherical) with the exact discretised-Gaussian code.
 2. **Hard reassignment.** A few rounds of: each point to the piece (among its
-   neighbours' pieces) that codes it in the fewest bits, then refit.
+   neighbours' pieces) that codes it in the fewest bits, then refit. Before
+   linking, every piece is made one connected region of the kNN graph (a
+   stray part across a gap goes to the neighbouring piece that codes it
+   shortest).
 3. **MERGE, fragment repair.** Two adjacent pieces are merged while one
    Gaussian describes their union in fewer bits than the two apart.
 4. **MERGE, non-convex linking.** Pieces are linked by how dense the data stays
    across their common boundary, relative to the pieces' own density
    (mutual-reachability distances of the points' k-nearest-neighbour graph).
-   The links form a hierarchy over the pieces; collections are chosen from it
-   by their stability across link strengths (excess of mass, as HDBSCAN chooses
-   clusters from its density tree), so no single threshold decides.
+   The boundary is compared with the denser piece's density, or with the
+   density reached on both sides where that is denser (a valley between two
+   overlapping blobs). The links form a hierarchy over the pieces; collections
+   are chosen from it by their stability across link strengths (excess of
+   mass, as HDBSCAN chooses clusters from its density tree, each collection's
+   levels capped at the median link inside it), so no single threshold decides.
 
 All statistics are weighted float64 sufficient statistics (weight, Σx, Σxxᵀ), so
 a compressed data set (weighted points with their own scatter) decomposes like
@@ -32,6 +38,8 @@ import inspect
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from .cutscan import cut_scan
@@ -52,7 +60,7 @@ __all__ = ["PCD", "default_epsilon", "validate_points", "select_collections"]
 # Fixed choices, each measured on the 31 benchmark data sets with one default for
 # all (bench/RESULTS.md); none is tuned per data set.
 LIGHT_FRACTION = 0.6  # pieces lighter than this times the median piece dissolve before linking
-LEAF_LEVEL = 0.95  # link strength of a piece's own inside in the excess-of-mass selection
+LEAF_LEVEL = 0.95  # link strength of a lone piece's own inside in the excess-of-mass selection
 DEPTH_FACTOR = 6.0  # CHOP grows at most DEPTH_FACTOR * log2(N / min_piece_size) + 4 levels
 
 
@@ -385,6 +393,7 @@ class PCD:
         self._report("knn graph", 1, 1)
         if self.link and len(pieces) > 1:
             piece_of, pieces = self._dissolve_light(Z, w, S, N, piece_of, pieces, neighbors, history)
+            piece_of, pieces = self._connect(Z, w, S, N, piece_of, pieces, neighbors, history)
             collection_of_piece = self._link(Z, w, N, piece_of, pieces, neighbors, distances, m_min, history)
         else:
             collection_of_piece = np.arange(len(pieces))
@@ -866,6 +875,58 @@ class PCD:
         piece_of = self._relabel(piece_of)
         return piece_of, self._fit_pieces(Z, w, S, N, piece_of)
 
+    def _connect(self, Z, w, S, N, piece_of, pieces, neighbors, history, rounds=3):
+        """Make every piece one connected region of the k-nearest-neighbour graph.
+
+        Hard reassignment by code length can give a large piece a few points
+        across an empty gap (a wide Gaussian codes them shorter than the small
+        piece beside them); such a piece then bridges two collections in the
+        link hierarchy. Each part of a piece that its own kNN edges do not reach
+        from the piece's heaviest part moves, as a whole, to the neighbouring
+        piece that codes it shortest.
+        """
+        n, k = neighbors.shape
+        src = np.repeat(np.arange(n), k)
+        dst = neighbors.ravel()
+        moved_total = 0
+        for _ in range(rounds):
+            inside = piece_of[src] == piece_of[dst]
+            G = coo_matrix((np.ones(int(inside.sum())), (src[inside], dst[inside])), shape=(n, n))
+            n_comp, comp = connected_components(G, directed=True, connection="weak")
+            if n_comp == len(pieces):
+                break  # one component per piece
+            # the heaviest component of each piece stays; the others are strays
+            cw = np.bincount(comp, weights=w, minlength=n_comp)
+            comp_piece = np.empty(n_comp, dtype=np.int64)
+            comp_piece[comp] = piece_of  # a component never leaves its piece
+            order = np.lexsort((-cw, comp_piece))
+            first_piece, first = np.unique(comp_piece[order], return_index=True)
+            main = np.full(len(pieces), -1)
+            main[first_piece] = order[first]
+            stray = main[piece_of] != comp
+            if not stray.any():
+                break
+            new = piece_of.copy()
+            usable = np.array([p is not None for p in pieces])
+            for c in np.unique(comp[stray]):
+                rows = np.flatnonzero(comp == c)
+                own = piece_of[rows[0]]
+                cand = np.unique(piece_of[neighbors[rows]])
+                cand = cand[(cand != own) & usable[cand]]
+                if len(cand) == 0:
+                    continue  # an island with no other piece around: it stays
+                Ss = None if S is None else S[rows]
+                bits = [float((w[rows] * self._codes(Z[rows], w[rows], Ss, pieces[q], N)).sum()) for q in cand]
+                new[rows] = cand[int(np.argmin(bits))]
+                moved_total += len(rows)
+            if np.array_equal(new, piece_of):
+                break
+            piece_of = self._relabel(new)
+            pieces = self._fit_pieces(Z, w, S, N, piece_of)
+        if moved_total:
+            history.append(Step("connect", {"moved": moved_total, "pieces": len(pieces)}))
+        return piece_of, pieces
+
     # ---------------------------------------------------------------- MERGE 2: linking
     def _link(self, Z, w, N, piece_of, pieces, neighbors, distances, m_min, history):
         K = len(pieces)
@@ -898,16 +959,33 @@ class PCD:
             first = np.ones(len(slo), dtype=bool)
             first[1:] = (slo[1:] != slo[:-1]) | (shi[1:] != shi[:-1])
             counts = np.diff(np.r_[np.flatnonzero(first), len(slo)])
+            dips = {}
+            for i0 in np.flatnonzero(first):
+                li, hj = int(slo[i0]), int(shi[i0])
+                dips[(li, hj)] = self._dip_strength(Z, w, members[li], members[hj], pieces[li], pieces[hj])
+            nbr: dict[int, list] = {}
+            for (li, hj) in dips:
+                nbr.setdefault(li, []).append(hj)
+                nbr.setdefault(hj, []).append(li)
+
+            def side(i, other):
+                """Densest scale reachable from piece i without crossing to ``other``."""
+                return min([ref[i]] + [ref[q] for q in nbr[i] if q != other])
+
             for (i0, c) in zip(np.flatnonzero(first), counts):
                 li, hj = int(slo[i0]), int(shi[i0])
                 # Boundary density: the third-smallest crossing mutual reachability
-                # (one stray pair is no bridge) against the pieces' own scale ...
+                # (one stray pair is no bridge) against the denser piece's own
+                # scale, or against the density reached on both sides where that
+                # is denser still: two sparse pieces in the shared fringe of two
+                # overlapping blobs sit in a valley, though neither is denser
+                # than the other ...
                 q = smrd[i0:i0 + c]
-                knn = min(1.0, min(ref[li], ref[hj]) / max(q[min(len(q) - 1, 2)], 1e-300))
+                scale = min(ref[li], ref[hj], max(side(li, hj), side(hj, li)))
+                knn = min(1.0, scale / max(q[min(len(q) - 1, 2)], 1e-300))
                 # ... times the density dip between them (sees gaps in high d,
                 # where k-NN distances all look alike).
-                dip = self._dip_strength(Z, w, members[li], members[hj], pieces[li], pieces[hj])
-                strength[(li, hj)] = knn * dip
+                strength[(li, hj)] = knn * dips[(li, hj)]
         for (i, j), s in strength.items():
             history.append(Step("link", {"a": i, "b": j, "strength": s}))
         weights = np.array([p.weight for p in pieces])
@@ -1023,9 +1101,16 @@ def select_collections(K: int, strength: dict, weights: np.ndarray, min_cluster_
     dendrogram over pieces with levels in (0, 1]). Walking it from the top, a
     split counts only where both sides weigh at least ``min_cluster_size``;
     lighter parts fall out of the collection at that level. A collection's
-    stability is Σ weight × (level it leaves − level it was born at), a piece
-    staying to ``leaf_level`` (its own inside counts as about fully connected;
-    just below 1, so a split must beat its parent clearly, not by a tie). Collections are
+    stability is Σ weight × (level it leaves − level it was born at), levels
+    capped at the collection's own inside level: the median strength of the
+    links inside it (``leaf_level`` for a collection of a single piece, whose
+    inside counts as about fully connected; just below 1, so a split must beat
+    its parent clearly, not by a tie). The cap matters in uniform regions (a
+    ring, a band), whose inside links scatter well below 1 by chance: there a
+    sub-collection that sheds its light pieces down to one heavy piece counted
+    that piece up to ``leaf_level``, which bought a split for every such
+    scatter (the uniform ring of wut/smile fell into 16 collections in one of
+    three 97% subsamples; with the cap it stays whole in all six tried). Collections are
     chosen bottom-up by excess of mass: children replace their parent when their
     summed stability is larger. Pieces that fell out join the collection they
     fell from.
@@ -1070,27 +1155,43 @@ def select_collections(K: int, strength: dict, weights: np.ndarray, min_cluster_
     clusters = []  # dicts: birth, stability, kids (condensed ids), pieces (all pieces it holds)
     fell_from = np.full(K, -1)
 
+    def edges(node):
+        out, stack = [], [node]
+        while stack:
+            x = stack.pop()
+            if x >= K:
+                a, b, s = children[x]
+                out.append(s)
+                stack.extend((a, b))
+        return out
+
     def grow(node, birth):
         cid = len(clusters)
         clusters.append({"birth": birth, "stability": 0.0, "kids": [], "pieces": leaves(node)})
+        # How connected the collection's own inside is: the median of its links
+        # (a lone piece: leaf_level). Links weaker than that by chance alone do
+        # not make a split worth more than the whole (capped below).
+        inside = edges(node)
+        top = float(np.median(inside)) if inside else leaf_level
         cur = node
         while True:
-            if cur < K:  # a single piece stays to level 1
-                clusters[cid]["stability"] += node_weight[cur] * max(leaf_level - birth, 0.0)
+            if cur < K:  # a single piece stays to the collection's inside level
+                clusters[cid]["stability"] += node_weight[cur] * max(top - birth, 0.0)
                 return cid
             a, b, s = children[cur]
+            sc = max(min(s, top) - birth, 0.0)
             wa, wb = node_weight[a], node_weight[b]
             if wa >= min_cluster_size and wb >= min_cluster_size:
-                clusters[cid]["stability"] += (wa + wb) * (s - birth)
+                clusters[cid]["stability"] += (wa + wb) * sc
                 clusters[cid]["kids"] = [grow(a, s), grow(b, s)]
                 return cid
             if wa < min_cluster_size and wb < min_cluster_size:
-                clusters[cid]["stability"] += (wa + wb) * (s - birth)
+                clusters[cid]["stability"] += (wa + wb) * sc
                 for p in leaves(cur):
                     fell_from[p] = cid
                 return cid
             small, big = (a, b) if wa < wb else (b, a)
-            clusters[cid]["stability"] += node_weight[small] * (s - birth)
+            clusters[cid]["stability"] += node_weight[small] * sc
             for p in leaves(small):
                 fell_from[p] = cid
             cur = big

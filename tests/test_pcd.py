@@ -72,6 +72,40 @@ def test_yinyang_is_separated():
     assert min(scores) >= 0.9
 
 
+def test_yinyang_seeds_that_used_to_over_split():
+    """Seeds 7 and 9 gave 6 and 10 collections (ARI 0.67, 0.27): a piece held a few
+    points across the empty S band and bridged the two halves."""
+    for seed in (7, 9):
+        X, y = make_yinyang(1500, random_state=seed)
+        m = PCD().fit(X)
+        assert m.n_clusters_ == 2
+        assert adjusted_rand(y, m.labels_) > 0.9
+
+
+def test_stray_part_of_a_piece_across_a_gap_joins_the_piece_beside_it():
+    rng = np.random.default_rng(8)
+    A = rng.normal(size=(300, 2))
+    B = rng.normal(size=(300, 2)) + [12.0, 0.0]
+    X = np.vstack([A, B])
+    m = PCD().fit(X)
+    Z = (X - m.center_) / m.epsilon_
+    w = np.ones(len(X))
+    N = float(len(X))
+    piece_of = np.r_[np.zeros(300), np.ones(300)].astype(np.int64)
+    stray = np.argsort(B[:, 0])[:6] + 300  # B's six points nearest A, handed to A's piece
+    piece_of[stray] = 0
+    pieces = m._fit_pieces(Z, w, None, N, piece_of)
+    nb, _ = m._knn(Z, w)
+    history = []
+    fixed, fixed_pieces = m._connect(Z, w, None, N, piece_of, pieces, nb, history)
+    assert np.array_equal(fixed, np.r_[np.zeros(300), np.ones(300)].astype(np.int64))
+    assert [p.weight for p in fixed_pieces] == [300.0, 300.0]
+    assert history[-1].kind == "connect" and history[-1].detail["moved"] == 6
+    # a piece that is already one connected region is left alone
+    again, _ = m._connect(Z, w, None, N, fixed, fixed_pieces, nb, [])
+    assert np.array_equal(again, fixed)
+
+
 def test_compressed_data_decomposes_alike():
     """Pairs of nearest points replaced by one weighted point with its own scatter."""
     X, y = make_blobs(2000, centers=[[0, 0], [10, 0], [5, 8]], cluster_std=1.2, random_state=4)
