@@ -110,10 +110,12 @@ WRONG = {
         st.builds(lambda k: ["<f8", [k, D], b"\x00" * (8 * k * D + 1)], st.integers(0, 4))),
     "float": st.sampled_from(["abc", None, [1.0], {"a": 1}, math.nan, math.inf, -math.inf]),
     "list": st.sampled_from(["x", 5, None, [{"length": 0}], [{"nope": 1}], [1, 2], {"a": 1}]),
+    # an optional CRC-32: a wrong type, out of range, or a well-formed one that does not match
+    "crc32": st.sampled_from(["abc", -1, 2**32, 1.5, [1], {"a": 1}, 12345]),
 }
 FIELD_TYPE = {"worker": "str", "seq": "int", "first_unacked": "int", "sent_before": "int",
               "incarnation": "str", "sent_at": "float", "episodes": "list", "map": "str", "sender": "str",
-              "dims": "list", "actions": "list", "mode": "str"}
+              "dims": "list", "actions": "list", "mode": "str", "checksum": "crc32"}
 
 
 def msgpack_values():
