@@ -121,6 +121,8 @@ def main(argv=None) -> int:
     ap.add_argument("--max-scaling-n", type=int, default=1_000_000)
     ap.add_argument("--results", default=str(Path(__file__).with_name("RESULTS.md")))
     ap.add_argument("--plot", default=str(Path(__file__).with_name("pcd_quality.png")))
+    ap.add_argument("--subsamples", type=int, default=2,
+                    help="PCD is also scored on this many 97%% subsamples of each data set (mean row)")
     args = ap.parse_args(argv)
     from sklearn.metrics import adjusted_rand_score, normalized_mutual_info_score
 
@@ -131,6 +133,7 @@ def main(argv=None) -> int:
     names = ["pcd", "hdbscan", "hdbscan_nn", "hdbscan10_nn", "gmm_bic", "kmeans_true_k"]
     scores = {}  # (dataset, method) -> (ari, nmi, seconds)
     eps_scores = {}  # (dataset, scale) -> ari
+    sub_scores = {}  # dataset -> PCD's mean ari over the full data and its subsamples
     print(f"{'data set':22s} {'group':9s} " + " ".join(f"{m:>13s}" for m in names) + "   (ARI)", flush=True)
     for i, (name, group, pre) in enumerate(catalogue):
         X, y = load(data, name, pre)
@@ -146,6 +149,15 @@ def main(argv=None) -> int:
         for scale in (0.1, 10.0):
             lab = PCD(epsilon=base.epsilon_ * scale).fit(X).labels_
             eps_scores[(name, scale)] = adjusted_rand_score(y[keep], lab[keep])
+        # One draw of the data is a noisy score where clusters overlap (sipu/s4
+        # ranged 0.05-0.43 over 97% subsamples): PCD also on a few subsamples.
+        draws = [scores[(name, "pcd")][0]]
+        for j in range(1, args.subsamples + 1):
+            sub = np.sort(np.random.default_rng(j).choice(len(X), int(0.97 * len(X)), replace=False))
+            ks = keep[sub]
+            lab = PCD().fit(X[sub]).labels_
+            draws.append(adjusted_rand_score(y[sub][ks], lab[ks]))
+        sub_scores[name] = float(np.mean(draws))
         print(f"{name:22s} {group:9s} " + " ".join(f"{scores[(name, m)][0]:13.3f}" for m in names)
               + f"   [{i + 1}/{len(catalogue)}]", flush=True)
 
@@ -158,7 +170,8 @@ def main(argv=None) -> int:
     lines = []
     lines.append(f"### PCD quality, {time.strftime('%Y-%m-%d')}, {machine()}")
     lines.append("")
-    lines.append("Command: `python -m classmap.bench.pcd_quality`. Mean ARI (NMI) per group, labels0, noise left out.")
+    command = " ".join(["python -m classmap.bench.pcd_quality"] + list(sys.argv[1:] if argv is None else argv))
+    lines.append(f"Command: `{command}`. Mean ARI (NMI) per group, labels0, noise left out.")
     lines.append("")
     lines.append("| method | " + " | ".join(f"{g} ({len(by_group[g])})" for g in groups) + " | fit s (sum) |")
     lines.append("|---|" + "---|" * (len(groups) + 1))
@@ -170,16 +183,20 @@ def main(argv=None) -> int:
         vals = [float(np.mean([eps_scores[(n, scale)] for n in by_group[g]])) for g in groups]
         lines.append(f"| pcd, ε × {scale:g} | " + " | ".join(
             f"{v:.3f} (Δ {v - mean(0, 'pcd', g):+.3f})" for v, g in zip(vals, groups)) + " | |")
+    vals = [float(np.mean([sub_scores[n] for n in by_group[g]])) for g in groups]
+    lines.append(f"| pcd, mean of full + {args.subsamples} subsamples (97%) | "
+                 + " | ".join(f"{v:.3f}" for v in vals) + " | |")
     lines.append("")
     lines.append("Targets (issue 2): above the best peer in every group: non-convex > 0.806, blobs > 0.850, "
                  "high-dim > 0.588; ε × 0.1 / × 10 moves each group's mean by ≤ 0.05.")
     lines.append("")
     lines.append("<details><summary>per data set (ARI)</summary>")
     lines.append("")
-    lines.append("| data set | group | " + " | ".join(names) + " |")
-    lines.append("|---|---|" + "---|" * len(names))
+    lines.append("| data set | group | " + " | ".join(names) + " | pcd, mean of draws |")
+    lines.append("|---|---|" + "---|" * (len(names) + 1))
     for n, g, _ in catalogue:
-        lines.append(f"| {n} | {g} | " + " | ".join(f"{scores[(n, m)][0]:.3f}" for m in names) + " |")
+        lines.append(f"| {n} | {g} | " + " | ".join(f"{scores[(n, m)][0]:.3f}" for m in names)
+                     + f" | {sub_scores[n]:.3f} |")
     lines.append("")
     lines.append("</details>")
     lines.append("")
