@@ -111,7 +111,7 @@ class _ActionModel:
         self.ctx_weight = ctx_weight                  # (C,)
         self.ctx_n_points = ctx_n_points              # (C,)
         self.ctx_mean = ctx_mean                      # (C, dz) pooled mean of z
-        self.ctx_scatter = ctx_scatter                # (C, dz, dz) pooled scatter of z
+        self.ctx_scatter = ctx_scatter                # (C, k, k) pooled scatter of z[:k] = [phi(s), s' - s]
         self.next_context = next_context              # (P,) context of each (context, next signature) pair
         self.next_signature = next_signature          # (P,)
         self.next_weight = next_weight                # (P,)
@@ -341,8 +341,25 @@ class ContextMap:
         self._compute_next_signatures()
         return True
 
-    def adopt_contexts(self, fitted: "ContextMap") -> bool:
-        """Take the contexts of ``fitted``, a copy of this map refitted elsewhere.
+    _CONTEXTS_MAGIC = b"CLSCTXv\x00"
+
+    def export_contexts(self) -> bytes:
+        """The contexts alone (models, signatures, version; no stored points), for
+        ``adopt_contexts`` on the map this one was copied from: what a refit process
+        sends back (a fraction of a snapshot), with a sha256 like snapshots."""
+        payload = {
+            "space": self.space.to_dict(), "version": self.version, "n_transitions": self.n_transitions,
+            "dirty": self._dirty, "next_ids": [int(st._next_id) for st in self._stores],
+            "models": [None if m is None else m.to_state() for m in self._models],
+            "signatures": self.signature_table(),
+        }
+        body = msgpack.packb(payload, default=_pack_default, use_bin_type=True)
+        return (_HEADER.pack(self._CONTEXTS_MAGIC, SNAPSHOT_FORMAT_VERSION, len(body)) + body
+                + hashlib.sha256(body).digest())
+
+    def adopt_contexts(self, fitted) -> bool:
+        """Take the contexts of ``fitted``: a copy of this map refitted elsewhere, or
+        its ``export_contexts()`` bytes.
 
         A service refits a snapshot in another process while this map goes on
         ingesting; adopting keeps this map's stores (nothing is replayed or
@@ -350,24 +367,43 @@ class ContextMap:
         the copy's contexts, signatures and outcome statistics as of the copy's
         points. Actions whose points changed since the copy was taken stay due
         for the next refit. Returns whether the contexts changed; ValueError if
-        ``fitted`` is not a copy of this map's space.
+        ``fitted`` is not a refitted copy of this map.
         """
-        if not isinstance(fitted, ContextMap) or fitted.space.to_dict() != self.space.to_dict():
+        if isinstance(fitted, ContextMap):
+            fitted = fitted.export_contexts()
+        if not isinstance(fitted, (bytes, bytearray, memoryview)):
+            raise ValueError("adopt_contexts needs a refitted copy of this map or its export_contexts() bytes")
+        data = bytes(fitted)
+        if len(data) < _HEADER.size + _DIGEST_BYTES:
+            raise ValueError("not exported contexts (too short)")
+        magic, fmt, length = _HEADER.unpack_from(data)
+        if magic != self._CONTEXTS_MAGIC or fmt not in _READABLE_FORMATS:
+            raise ValueError("not exported contexts of a ContextMap (bad magic or format)")
+        body = data[_HEADER.size:_HEADER.size + length]
+        if len(data) != _HEADER.size + length + _DIGEST_BYTES or \
+                hashlib.sha256(body).digest() != data[_HEADER.size + length:]:
+            raise ValueError("corrupt exported contexts (length or checksum mismatch)")
+        p = msgpack.unpackb(body, ext_hook=_unpack_ext, raw=False, strict_map_key=True)
+        if p["space"] != self.space.to_dict():
             raise ValueError("adopt_contexts needs a refitted copy of this map (same space)")
-        if fitted.n_transitions > self.n_transitions:
-            raise ValueError(f"the copy has seen {fitted.n_transitions} transitions, this map only "
+        if p["n_transitions"] > self.n_transitions:
+            raise ValueError(f"the copy has seen {p['n_transitions']} transitions, this map only "
                              f"{self.n_transitions}: it is not a copy of this map")
-        if fitted.version <= self.version:
+        if p["version"] <= self.version:
             return False
-        for a in range(self.space.n_actions):
-            mine, theirs = self._stores[a], fitted._stores[a]
+        A = self.space.n_actions
+        models = [None if m is None else _ActionModel.from_state(m) for m in p["models"]]
+        if len(models) != A:
+            raise ValueError("exported contexts do not hold one model per action")
+        theirs_dirty = np.asarray(p["dirty"], dtype=bool).reshape(A)
+        for a in range(A):
             # new points here since the copy (its refit flushed and fitted everything it had)
-            self._dirty[a] = bool(fitted._dirty[a] or mine._next_id != theirs._next_id
+            self._dirty[a] = bool(theirs_dirty[a] or self._stores[a]._next_id != p["next_ids"][a]
                                   or self._n_pending[a] > 0)
-        self._models = list(fitted._models)
-        self._signatures = dict(fitted._signatures)
-        self.version = fitted.version
-        self._since_refit = self.n_transitions - fitted.n_transitions
+        self._models = models
+        self._signatures = {tuple(int(c) for c in row): i for i, row in enumerate(p["signatures"])}
+        self.version = int(p["version"])
+        self._since_refit = self.n_transitions - int(p["n_transitions"])
         self._build_lookup_tables()
         return True
 
@@ -418,14 +454,18 @@ class ContextMap:
         ctx_mean = np.zeros((n_ctx, dz))
         np.add.at(ctx_mean, labels, Z * w[:, None])
         ctx_mean /= np.maximum(ctx_w, 1e-300)[:, None]
-        dev = Z - ctx_mean[labels]
-        ctx_scatter = np.zeros((n_ctx, dz, dz))
-        # one (dz, dz) product per context: no (m, dz, dz) temporary
+        # pooled scatter of [phi(s), s' - s] only: all that outcomes() uses (the one-hot
+        # next categories, r and done would make it (dz, dz): 2.8x more in the coloured maze)
+        k = self._n_features + self._n_change
+        dev = Z[:, :k] - ctx_mean[labels, :k]
+        Sk = S[:, :k] if S.ndim == 2 else S[:, :k, :k]
+        ctx_scatter = np.zeros((n_ctx, k, k))
+        # one (k, k) product per context: no (m, k, k) temporary
         for c in range(n_ctx):
             rows = np.flatnonzero(labels == c)
             if len(rows):
                 dc = dev[rows]
-                ctx_scatter[c] = (dc * w[rows, None]).T @ dc + scatter_sum(S[rows])
+                ctx_scatter[c] = (dc * w[rows, None]).T @ dc + scatter_sum(Sk[rows])
         return _ActionModel(
             n_contexts=n_ctx, piece_collection=piece_coll[order],
             piece_log_weight=np.log(piece_w[order] / piece_w.sum()), piece_mean=piece_mu[order][:, :F].copy(),
@@ -574,7 +614,8 @@ class ContextMap:
         c = int(context)
         W = float(model.ctx_weight[c])
         mean = model.ctx_mean[c]
-        cov = model.ctx_scatter[c] / max(W, 1e-300) + np.diag(self.z_resolution ** 2 / 12.0)
+        k = F + C  # maps before format 3 kept the whole (dz, dz) scatter: its leading block is this one
+        cov = model.ctx_scatter[c][:k, :k] / max(W, 1e-300) + np.diag(self.z_resolution[:k] ** 2 / 12.0)
         s_idx = slice(0, F)
         d_idx = slice(F, F + C)
         css = cov[s_idx, s_idx]

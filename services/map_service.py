@@ -66,12 +66,12 @@ def _refit_worker_init() -> None:
 
 
 def _refit_snapshot(snapshot: bytes) -> bytes:
-    """Runs in the refit process: restore, re-decompose, return the new snapshot."""
+    """Runs in the refit process: restore, re-decompose, return the new contexts only."""
     from classmap.core.context_map import ContextMap
 
     cmap = ContextMap.restore(snapshot)
     cmap.refit()
-    return cmap.snapshot()
+    return cmap.export_contexts()
 
 
 def default_map_factory(space, max_points_per_action: int, seed: int):
@@ -526,13 +526,16 @@ class MapService:
                     # spawn, not fork: this process runs zenoh threads.
                     self._pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
                                                      initializer=_refit_worker_init)
-                new_map = self.map_restore(self._pool.submit(_refit_snapshot, snap).result())
+                future = self._pool.submit(_refit_snapshot, snap)
+                del snap  # on its way to the refit process; not ours to keep
+                fitted = future.result()
             else:
-                new_map = self.map_restore(snap)
-                new_map.refit()
-            del snap
+                fitted = self.map_restore(snap)
+                del snap
+                fitted.refit()
             with self.map_lock:
-                changed = self.cmap.adopt_contexts(new_map)
+                changed = self.cmap.adopt_contexts(fitted)
+            del fitted
         finally:
             self._refit_running = False
         self.refits += 1

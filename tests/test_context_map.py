@@ -377,6 +377,14 @@ def test_a_copy_refitted_elsewhere_hands_its_contexts_to_the_live_map():
     assert sum(live.stats()["weights"]) == 6000
     assert live._dirty.all()
     assert not live.adopt_contexts(copy)  # nothing newer to adopt
+    # what a refit process sends back: the contexts alone, checksummed
+    exported = copy.export_contexts()
+    assert len(exported) < len(copy.snapshot()) / 2
+    assert not live.adopt_contexts(exported)
+    with pytest.raises(ValueError, match="checksum"):
+        live.adopt_contexts(exported[:-1] + bytes([exported[-1] ^ 1]))
+    with pytest.raises(ValueError, match="bad magic"):
+        live.adopt_contexts(copy.snapshot())
     assert live.refit() and live.version == copy.version + 1
     other = ContextMap(StateSpace([Dimension("x", resolution=0.1)], actions=["a"]))
     with pytest.raises(ValueError, match="same space"):
