@@ -20,9 +20,8 @@ The estimator follows ``shared/design/pcd.md``:
 4. **MERGE, non-convex linking.** Pieces are linked by how dense the data stays
    across their common boundary, relative to the pieces' own density
    (mutual-reachability distances of the points' k-nearest-neighbour graph).
-   The boundary is compared with the denser piece's density, or with the
-   density reached on both sides where that is denser (a valley between two
-   overlapping blobs). The links form a hierarchy over the pieces; collections
+   The boundary is compared with the denser piece's density. The links form
+   a hierarchy over the pieces; collections
    are chosen from it by their stability across link strengths (excess of
    mass, as HDBSCAN chooses clusters from its density tree, each collection's
    levels capped at the median link inside it), so no single threshold decides.
@@ -959,33 +958,21 @@ class PCD:
             first = np.ones(len(slo), dtype=bool)
             first[1:] = (slo[1:] != slo[:-1]) | (shi[1:] != shi[:-1])
             counts = np.diff(np.r_[np.flatnonzero(first), len(slo)])
-            dips = {}
-            for i0 in np.flatnonzero(first):
-                li, hj = int(slo[i0]), int(shi[i0])
-                dips[(li, hj)] = self._dip_strength(Z, w, members[li], members[hj], pieces[li], pieces[hj])
-            nbr: dict[int, list] = {}
-            for (li, hj) in dips:
-                nbr.setdefault(li, []).append(hj)
-                nbr.setdefault(hj, []).append(li)
-
-            def side(i, other):
-                """Densest scale reachable from piece i without crossing to ``other``."""
-                return min([ref[i]] + [ref[q] for q in nbr[i] if q != other])
-
             for (i0, c) in zip(np.flatnonzero(first), counts):
                 li, hj = int(slo[i0]), int(shi[i0])
                 # Boundary density: the third-smallest crossing mutual reachability
                 # (one stray pair is no bridge) against the denser piece's own
-                # scale, or against the density reached on both sides where that
-                # is denser still: two sparse pieces in the shared fringe of two
-                # overlapping blobs sit in a valley, though neither is denser
-                # than the other ...
+                # scale ... (Comparing it with the densest scale reachable on
+                # either side instead, to see valleys between overlapping blobs,
+                # raised the blobs' mean but split uniform regions at chance
+                # density differences: the wall world of tests/test_context_map.py
+                # then held in 2 of 6 seeds instead of 5; bench/RESULTS_pcd.md.)
                 q = smrd[i0:i0 + c]
-                scale = min(ref[li], ref[hj], max(side(li, hj), side(hj, li)))
-                knn = min(1.0, scale / max(q[min(len(q) - 1, 2)], 1e-300))
+                knn = min(1.0, min(ref[li], ref[hj]) / max(q[min(len(q) - 1, 2)], 1e-300))
                 # ... times the density dip between them (sees gaps in high d,
                 # where k-NN distances all look alike).
-                strength[(li, hj)] = knn * dips[(li, hj)]
+                dip = self._dip_strength(Z, w, members[li], members[hj], pieces[li], pieces[hj])
+                strength[(li, hj)] = knn * dip
         for (i, j), s in strength.items():
             history.append(Step("link", {"a": i, "b": j, "strength": s}))
         weights = np.array([p.weight for p in pieces])
