@@ -274,7 +274,7 @@ def run_bench(args) -> dict:
 
         # -- act latency and visibility while one publisher ingests
         procs["policy"] = subprocess.Popen(service_command("policy", "--connect", endpoint, "--map", "bench",
-                                                           "--name", "policy"), stdout=log, stderr=log,
+                                                           "--name", "policy", "--policy", "counts"), stdout=log, stderr=log,
                                            start_new_session=True)
         querier_states = np.random.default_rng(5).normal(size=(64, DIMS))
         deadline = time.monotonic() + 90

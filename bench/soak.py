@@ -54,6 +54,8 @@ def main(argv=None) -> int:
     p.add_argument("--envs", type=int, default=2, help="environments per worker")
     p.add_argument("--env", default=ENV)
     p.add_argument("--every", type=float, default=5.0, help="seconds between samples")
+    p.add_argument("--policy", choices=["counts", "class"], default="counts",
+                   help="policy service's policy (the recorded runs used counts)")
     p.add_argument("--out", default="bench/soak-out")
     args = p.parse_args(argv)
     os.makedirs(args.out, exist_ok=True)
@@ -90,7 +92,7 @@ def main(argv=None) -> int:
         wait(lambda: healthy("router"), 60)
         start("map", "map", "--connect", endpoint, "--map", "soak", "--checkpoint", os.path.join(args.out, "ckpt"),
               "--checkpoint-every", "30", "--max-points-per-action", "1024")
-        start("policy", "policy", "--connect", endpoint, "--map", "soak", "--name", "policy")
+        start("policy", "policy", "--connect", endpoint, "--map", "soak", "--name", "policy", "--policy", args.policy)
         wait(lambda: healthy("map"), 60)
         workers = [f"soak-w{i}" for i in range(args.workers)]
         for i, w in enumerate(workers):

@@ -94,7 +94,7 @@ services:
     init: true
     stop_signal: SIGTERM
     stop_grace_period: 30s
-    command: ["classmap", "policy", "--connect", "tcp/router:7447", "--map", "${CLASSMAP_MAP:-default}", "--name", "policy", "--policy", "${CLASSMAP_POLICY:-counts}", "--checkpoint", "/var/lib/classmap/checkpoints", "--checkpoint-every", "${CLASSMAP_CHECKPOINT_EVERY:-30}", "--seed", "${CLASSMAP_SEED:-0}"]
+    command: ["classmap", "policy", "--connect", "tcp/router:7447", "--map", "${CLASSMAP_MAP:-default}", "--name", "policy", "--policy", "${CLASSMAP_POLICY:-class}", "--checkpoint", "/var/lib/classmap/checkpoints", "--checkpoint-every", "${CLASSMAP_CHECKPOINT_EVERY:-30}", "--seed", "${CLASSMAP_SEED:-0}"]
     volumes:
       - checkpoints:/var/lib/classmap/checkpoints
     depends_on:

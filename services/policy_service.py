@@ -30,9 +30,9 @@ def add_arguments(p) -> None:
     p.add_argument("--connect", required=True, help="router endpoint, e.g. tcp/127.0.0.1:7447")
     p.add_argument("--map", default="default", help="name of the shared map")
     p.add_argument("--name", default=None, help="replica name for health (default: policy-<pid>)")
-    p.add_argument("--policy", choices=["counts", "class"], default="counts",
-                   help="counts: R-max planning over the map's signatures (built in); "
-                        "class: classmap.core.agent.ClassPolicy")
+    p.add_argument("--policy", choices=["counts", "class"], default="class",
+                   help="class: classmap.core.agent.ClassPolicy (learns UMaze in `classmap up`); "
+                        "counts: R-max planning over the map's signatures")
     p.add_argument("--gamma", type=float, default=0.97)
     p.add_argument("--known-after", type=int, default=3, help="trials after which a pair is known")
     p.add_argument("--buffer", type=int, default=50000, help="transitions kept to relabel on new versions")

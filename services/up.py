@@ -42,7 +42,8 @@ def add_arguments(p) -> None:
     p.add_argument("--progress-every", type=float, default=1.0)
     p.add_argument("--drain-timeout", type=float, default=120.0,
                    help="on stop, seconds the workers wait for the map to apply what they sent")
-    p.add_argument("--policy", choices=["counts", "class"], default="counts", help="policy service's policy")
+    p.add_argument("--policy", choices=["counts", "class"], default="class",
+                   help="policy service's policy: class (the CLASS agent) or counts (counts over the map's signatures)")
     p.add_argument("--quiet", action="store_true", help="no live progress lines")
 
 
