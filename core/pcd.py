@@ -534,9 +534,17 @@ class PCD:
     def _node_stats(self, node, Z, w, S, families, N):
         idx = node.idx
         node.W, node.mean, node.cov = weighted_stats(Z[idx], w[idx], None if S is None else S[idx])
-        lam, V = np.linalg.eigh(node.cov)
-        node.V = V[:, ::-1]  # decreasing eigenvalue order
         _, node.family = best_family(node.W, node.cov, N, families, node.parent_basis)
+
+    @staticmethod
+    def _node_axes(node):
+        """The node's eigenvectors, decreasing eigenvalue order; computed only for nodes
+        that are scanned (leaves never need them: half the eigendecompositions and
+        half the (d, d) arrays of a deep tree in high d)."""
+        if node.V is None:
+            _, V = np.linalg.eigh(node.cov)
+            node.V = V[:, ::-1]
+        return node.V
 
     def _node_exact_dl(self, node, Z, w, S, N):
         piece = Piece(node.W, node.mean, node.cov, node.family, node.parent_basis)
@@ -587,7 +595,7 @@ class PCD:
                 # Project each collection onto its eigenvectors; scan all at once.
                 Ys, offsets, sdiags = [], [0], []
                 for nd in splittable:
-                    Ys.append((Z[nd.idx] - nd.mean) @ nd.V)
+                    Ys.append((Z[nd.idx] - nd.mean) @ self._node_axes(nd))
                     if S is not None:
                         sdiags.append(scatter_in_axes(S[nd.idx], nd.V))
                     offsets.append(offsets[-1] + len(nd.idx))
