@@ -7,9 +7,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import os
 import sys
-import traceback
 
 # subcommand -> (module, one-line help). Each module provides
 # `add_arguments(parser)` and `run(args) -> int`.
@@ -50,32 +48,11 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def console_main(argv: list[str] | None = None) -> None:
-    """The `classmap` script: run `main`, then leave without interpreter finalisation.
+    """The `classmap` script: `main`, then exit without interpreter finalisation
+    (`classmap.schemas.process.run_then_exit` says why)."""
+    from classmap.schemas.process import run_then_exit
 
-    zenoh and warp own native threads; if one of them (or a daemon thread blocked in
-    zenoh) touches the interpreter while it finalises, CPython ends that thread with
-    a forced unwind through Rust frames and the process aborts (SIGABRT, "FATAL:
-    exception not rethrown") after having shut down cleanly. Every service has
-    written its checkpoint and closed its session by the time `main` returns, so
-    flushing stdio and calling `os._exit` loses nothing and keeps the exit status.
-    """
-    try:
-        code = main(argv)
-    except SystemExit as exc:  # argparse errors, --help, explicit exits
-        code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
-        if exc.code is not None and not isinstance(exc.code, int):
-            print(exc.code, file=sys.stderr)
-    except KeyboardInterrupt:
-        code = 130
-    except BaseException:  # noqa: BLE001 - print it like Python would, then exit 1
-        traceback.print_exc()
-        code = 1
-    for stream in (sys.stdout, sys.stderr):
-        try:
-            stream.flush()
-        except Exception:  # noqa: BLE001 - a closed pipe must not change the status
-            pass
-    os._exit(code)
+    run_then_exit(lambda: main(argv))
 
 
 if __name__ == "__main__":

@@ -224,7 +224,14 @@ def run(args) -> int:
     return 0 if summary.get("all_acked") else 1
 
 
-if __name__ == "__main__":
-    from classmap.services.cli import console_main
+if __name__ == "__main__":  # `classmap worker` without importing the services
+    import argparse
 
-    console_main(["worker", *sys.argv[1:]])
+    from classmap.schemas.process import run_then_exit
+
+    def _main() -> int:
+        parser = argparse.ArgumentParser(prog="classmap worker")
+        add_arguments(parser)
+        return run(parser.parse_args())
+
+    run_then_exit(_main)
