@@ -94,6 +94,37 @@ def _unpack_ext(code, data):
     return np.frombuffer(body, dtype=dtype).reshape(shape).copy()
 
 
+def _seal(magic: bytes, payload: dict) -> bytes:
+    """magic, format version, msgpack payload, sha256 of the payload."""
+    body = msgpack.packb(payload, default=_pack_default, use_bin_type=True)
+    return _HEADER.pack(magic, SNAPSHOT_FORMAT_VERSION, len(body)) + body + hashlib.sha256(body).digest()
+
+
+def _unseal(data, magic: bytes, what: str) -> dict:
+    """The payload of ``_seal(magic, ...)`` bytes; ValueError saying what is wrong."""
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise ValueError(f"{what} must be bytes, got {type(data).__name__}")
+    data = bytes(data)
+    if len(data) < _HEADER.size + _DIGEST_BYTES:
+        raise ValueError(f"not a {what} (too short)")
+    found, fmt, length = _HEADER.unpack_from(data)
+    if found != magic:
+        raise ValueError(f"not a {what} (bad magic bytes)")
+    if fmt not in _READABLE_FORMATS:
+        raise ValueError(f"{what} format {fmt} is not supported (this code reads {list(_READABLE_FORMATS)})")
+    if len(data) != _HEADER.size + length + _DIGEST_BYTES:
+        raise ValueError(f"corrupt {what} (length mismatch)")
+    body = data[_HEADER.size:_HEADER.size + length]
+    if hashlib.sha256(body).digest() != data[_HEADER.size + length:]:
+        raise ValueError(f"corrupt {what} (checksum mismatch)")
+    try:
+        return msgpack.unpackb(body, ext_hook=_unpack_ext, raw=False, strict_map_key=True)
+    except ValueError:
+        raise
+    except Exception as exc:  # malformed payload behind a valid checksum (foreign writer)
+        raise ValueError(f"corrupt {what}: {exc!r}") from exc
+
+
 class _ActionModel:
     """The fitted contexts of one action, in the arrays lookup and outcomes need."""
 
@@ -353,9 +384,7 @@ class ContextMap:
             "models": [None if m is None else m.to_state() for m in self._models],
             "signatures": self.signature_table(),
         }
-        body = msgpack.packb(payload, default=_pack_default, use_bin_type=True)
-        return (_HEADER.pack(self._CONTEXTS_MAGIC, SNAPSHOT_FORMAT_VERSION, len(body)) + body
-                + hashlib.sha256(body).digest())
+        return _seal(self._CONTEXTS_MAGIC, payload)
 
     def adopt_contexts(self, fitted) -> bool:
         """Take the contexts of ``fitted``: a copy of this map refitted elsewhere, or
@@ -371,19 +400,7 @@ class ContextMap:
         """
         if isinstance(fitted, ContextMap):
             fitted = fitted.export_contexts()
-        if not isinstance(fitted, (bytes, bytearray, memoryview)):
-            raise ValueError("adopt_contexts needs a refitted copy of this map or its export_contexts() bytes")
-        data = bytes(fitted)
-        if len(data) < _HEADER.size + _DIGEST_BYTES:
-            raise ValueError("not exported contexts (too short)")
-        magic, fmt, length = _HEADER.unpack_from(data)
-        if magic != self._CONTEXTS_MAGIC or fmt not in _READABLE_FORMATS:
-            raise ValueError("not exported contexts of a ContextMap (bad magic or format)")
-        body = data[_HEADER.size:_HEADER.size + length]
-        if len(data) != _HEADER.size + length + _DIGEST_BYTES or \
-                hashlib.sha256(body).digest() != data[_HEADER.size + length:]:
-            raise ValueError("corrupt exported contexts (length or checksum mismatch)")
-        p = msgpack.unpackb(body, ext_hook=_unpack_ext, raw=False, strict_map_key=True)
+        p = _unseal(fitted, self._CONTEXTS_MAGIC, "ContextMap contexts export")
         if p["space"] != self.space.to_dict():
             raise ValueError("adopt_contexts needs a refitted copy of this map (same space)")
         if p["n_transitions"] > self.n_transitions:
@@ -671,30 +688,14 @@ class ContextMap:
             "models": [None if m is None else m.to_state() for m in self._models],
             "signatures": self.signature_table(),
         }
-        body = msgpack.packb(payload, default=_pack_default, use_bin_type=True)
-        return _HEADER.pack(SNAPSHOT_MAGIC, SNAPSHOT_FORMAT_VERSION, len(body)) + body + hashlib.sha256(body).digest()
+        return _seal(SNAPSHOT_MAGIC, payload)
 
     @classmethod
     def restore(cls, data: bytes, decomposer=None) -> "ContextMap":
         """Rebuild a map from ``snapshot()`` bytes; ValueError if they are foreign or corrupt.
         A map built with a custom decomposer needs it passed again."""
-        if not isinstance(data, (bytes, bytearray, memoryview)):
-            raise ValueError(f"snapshot must be bytes, got {type(data).__name__}")
-        data = bytes(data)
-        if len(data) < _HEADER.size + _DIGEST_BYTES:
-            raise ValueError("not a ContextMap snapshot (too short)")
-        magic, fmt, length = _HEADER.unpack_from(data)
-        if magic != SNAPSHOT_MAGIC:
-            raise ValueError("not a ContextMap snapshot (bad magic bytes)")
-        if fmt not in _READABLE_FORMATS:
-            raise ValueError(f"ContextMap snapshot format {fmt} is not supported (this code reads {list(_READABLE_FORMATS)})")
-        if len(data) != _HEADER.size + length + _DIGEST_BYTES:
-            raise ValueError("corrupt ContextMap snapshot (length mismatch)")
-        body = data[_HEADER.size:_HEADER.size + length]
-        if hashlib.sha256(body).digest() != data[_HEADER.size + length:]:
-            raise ValueError("corrupt ContextMap snapshot (checksum mismatch)")
+        p = _unseal(data, SNAPSHOT_MAGIC, "ContextMap snapshot")
         try:
-            p = msgpack.unpackb(body, ext_hook=_unpack_ext, raw=False, strict_map_key=True)
             space = StateSpace.from_dict(p["space"])
             params = p["params"]
             if params["decomposer"] == "custom" and decomposer is None:
