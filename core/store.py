@@ -450,28 +450,19 @@ class PointStore:
         wy = y * wp[:, None]
         n_p, n_k = len(P), len(tk)
         outer, acc = self._scatter_scratch(n_p)
-        diagonal = self.scatter == "diagonal"
+        if self.scatter == "diagonal":  # own scatters keep the diagonal of each outer product
+            def outer_product(a, b, out=None):
+                return np.multiply(a, b, out=out)
+        else:
+            def outer_product(a, b, out=None):
+                return np.multiply(a[:, :, None], b[:, None, :], out=out)
         if n_k == n_p:  # one point per partner (the usual case): Chan's rank-1 update
             wsum, ysum = wp, wy
             w_new = self._w[tk] + wsum
-            if diagonal:
-                np.multiply(y * (wp * self._w[tk] / w_new)[:, None], y, out=outer)
-            else:
-                np.multiply((y * (wp * self._w[tk] / w_new)[:, None])[:, :, None], y[:, None, :], out=outer)
+            outer_product(y * (wp * self._w[tk] / w_new)[:, None], y, out=outer)
             if S is not None:
                 outer += S[P]
             delta = outer
-        elif diagonal:
-            group = np.cumsum(np.r_[False, K[1:] != K[:-1]])
-            member = _sparse.csr_matrix((np.ones(n_p), (group, np.arange(n_p))), shape=(n_k, n_p))
-            wsum = member @ wp
-            ysum = member @ wy
-            np.multiply(wy, y, out=outer)
-            if S is not None:
-                outer += S[P]
-            delta = np.asarray(member @ outer)
-            w_new = self._w[tk] + wsum
-            delta -= ysum * (ysum / w_new[:, None])
         else:
             # group sums as one sparse (groups x points) product: ~3x faster than
             # np.add.reduceat over (n, d, d) outer products
@@ -479,12 +470,12 @@ class PointStore:
             member = _sparse.csr_matrix((np.ones(n_p), (group, np.arange(n_p))), shape=(n_k, n_p))
             wsum = member @ wp
             ysum = member @ wy
-            np.multiply(wy[:, :, None], y[:, None, :], out=outer)
+            outer_product(wy, y, out=outer)
             if S is not None:
                 outer += S[P]
-            delta = (member @ outer.reshape(n_p, d * d)).reshape(n_k, d, d)
+            delta = (member @ outer.reshape(n_p, -1)).reshape((n_k,) + outer.shape[1:])
             w_new = self._w[tk] + wsum
-            delta -= ysum[:, :, None] * (ysum / w_new[:, None])[:, None, :]
+            delta -= outer_product(ysum, ysum / w_new[:, None])
         # gather, add, scatter through a reused buffer (a fresh (n, d, d) temporary
         # per chunk costs more in page faults than the arithmetic)
         acc = acc[:n_k]

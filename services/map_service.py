@@ -570,10 +570,10 @@ class MapService:
                 "sample_states": (None if self._sample_states is None
                                   else [list(self._sample_states.shape), self._sample_states.tobytes()]),
             }
-        body = msgpack.packb(state, use_bin_type=True)
+        from .common import seal_checkpoint
+
         # A checksum over the state: a torn or altered file is refused, not half-restored.
-        return msgpack.packb({"format": CHECKPOINT_FORMAT, "sha256": hashlib.sha256(body).hexdigest(),
-                              "state": body}, use_bin_type=True)
+        return seal_checkpoint(CHECKPOINT_FORMAT, msgpack.packb(state, use_bin_type=True))
 
     def write_checkpoint(self) -> None:
         from .common import atomic_write
