@@ -265,10 +265,12 @@ class MapClient:
         arrays = [np.asarray(states), np.asarray(actions), np.asarray(next_states),
                   np.asarray(rewards), np.asarray(done)]
         episodes = list(episodes)
-        whole = self._batch(arrays, episodes, seq=self.next_seq)  # validates everything first
-        row_bytes = sum(a[:1].nbytes for a in arrays) or 1
+        row_bytes = sum(a[:1].nbytes for a in arrays if a.ndim) or 1
         rows = max(1, (self.max_payload_bytes - 1024) // row_bytes)
-        if whole.n <= rows:
+        split = arrays[0].ndim > 0 and len(arrays[0]) > rows
+        # validates everything before anything is sent (signed only when it is sent whole)
+        whole = self._batch(arrays, episodes, seq=self.next_seq, signed=not split)
+        if not split:
             return self._publish(whole)
         seq = -1
         for lo in range(0, whole.n, rows):
@@ -277,14 +279,14 @@ class MapClient:
                                             episodes if last else [], seq=self.next_seq))
         return seq
 
-    def _batch(self, arrays, episodes, seq: int) -> TransitionBatch:
+    def _batch(self, arrays, episodes, seq: int, signed: bool = True) -> TransitionBatch:
         with self._cond:
             first_unacked = next(iter(self._unacked), seq)
             return TransitionBatch(
                 worker=self.worker_id, incarnation=self.incarnation, seq=seq, first_unacked=first_unacked,
                 sent_before=self.sent_transitions, states=arrays[0], actions=arrays[1],
                 next_states=arrays[2], rewards=arrays[3], done=arrays[4], episodes=episodes,
-                sent_at=time.time(), checksum=arrays_checksum(*arrays))
+                sent_at=time.time(), checksum=arrays_checksum(*arrays) if signed else None)
 
     def _publish(self, batch: TransitionBatch) -> int:
         payload = encode(batch)
