@@ -24,6 +24,7 @@ from classmap.services.acl import open_authenticated_session, read_users, router
 from classmap.services.map_service import MapService
 from classmap.services.up import free_endpoint, service_command
 from classmap.sim_worker.client import MapClient, query
+from waiting import wait_until as _wait
 
 MAP = "guarded"
 KEYS = MapKeys(MAP)
@@ -33,16 +34,6 @@ PW = {n: p for n, p, _ in USERS}
 D, A = 3, 4
 SPACE = SpaceDeclaration(map=MAP, sender="w1", actions=[f"a{i}" for i in range(A)],
                          dims=[DimensionSpec(name=f"x{i}", resolution=0.1) for i in range(D)])
-
-
-def _wait(predicate, timeout, what):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.1)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 def _start_router(tmp_path, endpoint, **tls):

@@ -20,6 +20,7 @@ import pytest
 from classmap.schemas import Health, LookupReply, LookupRequest, MapKeys, Stats, encode
 from classmap.services.up import free_endpoint, service_command
 from classmap.sim_worker.client import RemoteError, open_session, query
+from waiting import wait_until
 
 ENV = "PointMaze_UMaze-v3"  # real MuJoCo, 4 dims, 8 actions
 MAP = "faults"
@@ -53,16 +54,6 @@ def procs(tmp_path):
     p = Procs(str(tmp_path))
     yield p
     p.cleanup()
-
-
-def wait_until(predicate, timeout, what, every=0.1):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(every)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 def healthy(session, service):

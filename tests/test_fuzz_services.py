@@ -13,7 +13,6 @@ import math
 import os
 import signal
 import subprocess
-import time
 from types import SimpleNamespace
 
 import msgpack
@@ -30,6 +29,7 @@ from classmap.schemas.messages import MAX_ARRAY_BYTES
 from classmap.services.map_service import MapService
 from classmap.services.up import free_endpoint, service_command
 from classmap.sim_worker.client import MapClient, RemoteError, open_session, query
+from waiting import wait_until as _wait
 
 D, A = 4, 8
 MAP = "fuzz"
@@ -268,16 +268,6 @@ def _start(kind, *args, log_dir):
     log = open(os.path.join(log_dir, f"{kind}.log"), "ab")
     return subprocess.Popen(service_command(kind, *args), stdout=log, stderr=subprocess.STDOUT,
                             env=dict(os.environ, PYTHONUNBUFFERED="1"), start_new_session=True)
-
-
-def _wait(predicate, timeout, what):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.1)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 def _healthy(session, keys, service):

@@ -20,6 +20,7 @@ from classmap.schemas import (
 )
 from classmap.services.up import free_endpoint, service_command
 from classmap.sim_worker.client import MapClient, RemoteError, open_session, query
+from waiting import wait_until
 
 ENV = "PointMaze_UMaze-v3"  # real MuJoCo through the sim_worker adapter: 4 dims, 8 actions
 
@@ -63,16 +64,6 @@ def stop(proc, sig=signal.SIGTERM, timeout=20):
     except subprocess.TimeoutExpired:
         proc.kill()
         return proc.wait(5)
-
-
-def wait_until(predicate, timeout, what, every=0.1):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(every)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 def cli(*args, timeout=60):
