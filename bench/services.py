@@ -193,7 +193,7 @@ def _pct(xs, q):
 
 def run_bench(args) -> dict:
     from classmap.schemas import ActReply, ActRequest, LookupReply, LookupRequest, MapKeys, Stats, encode
-    from classmap.services.up import free_endpoint, service_command
+    from classmap.services.up import free_endpoint, service_command, stop_processes
     from classmap.sim_worker.client import MapClient, open_session, query
 
     tmp = tempfile.mkdtemp(prefix="classmap-bench-")
@@ -373,14 +373,8 @@ def run_bench(args) -> dict:
         setup.close()
         session.close()
     finally:
-        for name in ("policy", "map", "router"):
-            p = procs.get(name)
-            if p is not None and p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-                try:
-                    p.wait(30)
-                except subprocess.TimeoutExpired:
-                    p.kill()
+        for name in ("policy", "map", "router"):  # in this order, each given 30 s
+            stop_processes(procs, [name], signal.SIGTERM, timeout=30.0)
         log.close()
     results["log"] = os.path.join(tmp, "services.log")
     return results

@@ -45,7 +45,7 @@ def rss_bytes(pid: int) -> int:
 
 def main(argv=None) -> int:
     from classmap.schemas import Health, MapKeys, Stats
-    from classmap.services.up import free_endpoint, service_command
+    from classmap.services.up import free_endpoint, service_command, stop_processes
     from classmap.sim_worker.client import RemoteError, open_session, query
 
     p = argparse.ArgumentParser(prog="python -m classmap.bench.soak", description=__doc__.splitlines()[0])
@@ -144,14 +144,8 @@ def main(argv=None) -> int:
     finally:
         if session is not None:
             session.close()
-        for name in ("policy", "map", "router"):
-            pr = procs.get(name)
-            if pr is not None and pr.poll() is None:
-                pr.send_signal(signal.SIGTERM)
-                try:
-                    pr.wait(30)
-                except subprocess.TimeoutExpired:
-                    pr.kill()
+        for name in ("policy", "map", "router"):  # in this order, each given 30 s
+            stop_processes(procs, [name], signal.SIGTERM, timeout=30.0)
         for pr in procs.values():
             if pr.poll() is None:
                 pr.kill()

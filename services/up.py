@@ -58,6 +58,23 @@ def service_command(kind: str, *args: str) -> list[str]:
     return [sys.executable, "-m", MODULES[kind], *args]
 
 
+def stop_processes(procs: dict, names, sig=signal.SIGINT, timeout: float = 15.0) -> None:
+    """Signal the named processes of `procs` (absent names skipped), wait up to
+    `timeout` s for all of them together, and kill whichever is still running."""
+    names = [n for n in names if procs.get(n) is not None]
+    for n in names:
+        if procs[n].poll() is None:
+            procs[n].send_signal(sig)
+    deadline = time.monotonic() + timeout
+    for n in names:
+        p = procs[n]
+        try:
+            p.wait(max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(5)
+
+
 class Fleet:
     """The processes of one `up`, each in its own session so Ctrl-C reaches only us."""
 
@@ -76,18 +93,7 @@ class Fleet:
         return proc
 
     def stop(self, names, sig=signal.SIGINT, timeout: float = 15.0) -> None:
-        names = [n for n in names if n in self.procs]
-        for n in names:
-            if self.procs[n].poll() is None:
-                self.procs[n].send_signal(sig)
-        deadline = time.monotonic() + timeout
-        for n in names:
-            p = self.procs[n]
-            try:
-                p.wait(max(0.1, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(5)
+        stop_processes(self.procs, names, sig, timeout)
 
     def stop_all(self) -> None:
         workers = [n for n in self.procs if n.startswith("worker")]
