@@ -19,6 +19,7 @@ import pytest
 
 from classmap.services.cli import SUBCOMMANDS, build_parser
 from classmap.services.up import free_endpoint
+from waiting import wait_until
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 COMPOSE = os.path.join(ROOT, "docker", "compose.yaml")
@@ -296,6 +297,9 @@ def test_compose_commands_and_healthchecks_work_when_run_directly(compose, tmp_p
         r = wait_healthy("sim-worker")
         assert r.returncode == 0, (r.stdout + r.stderr)[-2000:]
         assert worker.poll() is None
+        # The policy has a policy to checkpoint once it has the map (health says ready); the
+        # class policy can take longer to get there than the worker takes to be healthy.
+        wait_until(lambda: "ready: True" in healthcheck("policy").stdout, 90, "the policy's first map")
         # SIGTERM (compose's stop signal) stops each service cleanly; the map leaves its checkpoint.
         for proc in reversed(procs):
             proc.send_signal(signal.SIGTERM)
