@@ -400,15 +400,16 @@ class PointStore:
         return cost
 
     def _absorb(self, X: np.ndarray, w: np.ndarray, S: np.ndarray | None) -> np.ndarray:
-        """Merge every new point whose Ward-cheapest stored partner costs less than
+        """Merge every new point whose Ward-cheapest stored partner costs no more than
         every known stored pair straight into that partner; returns the mask of
         absorbed points.
 
-        For one point this is sequential Ward's choice; for a chunk it is the
+        For one point this is sequential Ward's choice (a tie with the cheapest
+        stored pair is an equally greedy choice); for a chunk it is the
         batched-merge approximation the merge rounds make anyway (several points
-        absorbed by one stored point are summed with its statistics at once). It costs one cost row
-        per point instead of ~4 and no merge round. Statistics: float64, about
-        the partner's old mean (no cancellation).
+        absorbed by one stored point are summed with its statistics at once). It
+        costs one cost row per point instead of ~4 and no merge round.
+        Statistics: float64, about the partner's old mean (no cancellation).
         """
         m = self._m
         b = len(X)
@@ -418,9 +419,6 @@ class PointStore:
         row[:, :d] = pos
         row[:, d] = 1.0
         row[:, d + 1] = np.einsum("ij,ij->i", pos, pos)
-        inv = np.empty((b, 2), dtype=np.float32)
-        inv[:, 0] = 1.0 / w
-        inv[:, 1] = 1.0
         G, H = self._scratch(b, m)
         if np.all(w == w[0]):
             # equal weights (the usual case: raw transitions): scale the columns by
@@ -428,22 +426,32 @@ class PointStore:
             scale = (1.0 / (1.0 / w[0] + 1.0 / self._w[:m])).astype(np.float32)
             np.matmul(row, self._aug_colT[:, :m] * scale, out=G)
         else:
+            inv = np.empty((b, 2), dtype=np.float32)
+            inv[:, 0] = 1.0 / w
+            inv[:, 1] = 1.0
             np.matmul(row, self._aug_colT[:, :m], out=G)
             np.matmul(inv, self._inv_colT[:, :m], out=H)
             G /= H
         best = G.argmin(axis=1)
-        cost = np.maximum(G[np.arange(b), best], 0.0)
+        # The chosen pair's cost again from the coordinate difference: the GEMM's
+        # |x|^2 + |y|^2 - 2 x.y cancels digits (~1e-3 eps^2 at |x| ~ 20 eps), more than
+        # a duplicate's true cost of 0, so an exact repeat of a stored point (a reset
+        # state, a grid cell) lost to the noise of stored duplicates' links and took
+        # the ~4-row merge path instead of one row.
+        diff = row[:, :d] - self._aug_row[best, :d]
+        cost = (np.einsum("ij,ij->i", diff, diff) / (1.0 / w + 1.0 / self._w[best])).astype(np.float32)
         # Sequential Ward would merge such a point before any stored pair: its pair
-        # is cheaper than every known link. (Absorbing down to the chunk's b-th
+        # costs no more than every known link. (Absorbing down to the chunk's b-th
         # cheapest merge instead doubled the absorbed share but changed PCD's
         # contexts on the wall world of tests/test_context_map.py.)
-        take = cost < self._nn_cost[:m].min()
+        take = cost <= self._nn_cost[:m].min()
         P = np.flatnonzero(take)
         if len(P) == 0:
             return take
         order = np.argsort(best[P], kind="stable")
         P, K = P[order], best[P[order]]
-        starts = np.flatnonzero(np.r_[True, K[1:] != K[:-1]])
+        new_group = np.r_[True, K[1:] != K[:-1]]
+        starts = np.flatnonzero(new_group)
         tk = K[starts]
         wp = w[P]
         y = X[P] - self._mu[K]
@@ -464,16 +472,19 @@ class PointStore:
                 outer += S[P]
             delta = outer
         else:
-            # group sums as one sparse (groups x points) product: ~3x faster than
-            # np.add.reduceat over (n, d, d) outer products
-            group = np.cumsum(np.r_[False, K[1:] != K[:-1]])
-            member = _sparse.csr_matrix((np.ones(n_p), (group, np.arange(n_p))), shape=(n_k, n_p))
-            wsum = member @ wp
-            ysum = member @ wy
+            wsum = np.add.reduceat(wp, starts)
+            ysum = np.add.reduceat(wy, starts, axis=0)
             outer_product(wy, y, out=outer)
             if S is not None:
                 outer += S[P]
-            delta = (member @ outer.reshape(n_p, -1)).reshape((n_k,) + outer.shape[1:])
+            if self.scatter == "diagonal":  # (n, d) rows: a segment sum is cheap
+                delta = np.add.reduceat(outer, starts, axis=0)
+            else:
+                # group sums of (n, d, d) outer products as one sparse (groups x points)
+                # product: ~3x faster than np.add.reduceat over them
+                group = np.cumsum(new_group) - 1
+                member = _sparse.csr_matrix((np.ones(n_p), (group, np.arange(n_p))), shape=(n_k, n_p))
+                delta = (member @ outer.reshape(n_p, -1)).reshape((n_k,) + outer.shape[1:])
             w_new = self._w[tk] + wsum
             delta -= outer_product(ysum, ysum / w_new[:, None])
         # gather, add, scatter through a reused buffer (a fresh (n, d, d) temporary
@@ -493,7 +504,7 @@ class PointStore:
         # lower bound for the grown point and for whoever pointed at it. Their link
         # costs are recomputed (a true pair cost, possibly no longer the cheapest:
         # stale, refreshed when a merge round depends on it).
-        cmin = np.minimum.reduceat(cost[P], starts).astype(np.float32)
+        cmin = np.minimum.reduceat(cost[P], starts)
         grown = np.zeros(m, dtype=bool)
         grown[tk] = True
         bound = np.full(m, np.inf, dtype=np.float32)
