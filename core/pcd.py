@@ -374,8 +374,11 @@ class PCD:
         self.min_piece_size_ = m_min
         history: list[Step] = []
 
-        piece_of, pieces = self._pieces_for(Z, w, Sz, N, m_min, history)
-        self._finish(Z, w, Sz, N, m_min, piece_of, pieces, history)
+        try:
+            piece_of, pieces = self._pieces_for(Z, w, Sz, N, m_min, history)
+            self._finish(Z, w, Sz, N, m_min, piece_of, pieces, history)
+        finally:
+            self._knn_memo = None  # the graph of this fit's points only
         return self
 
     def _pieces_for(self, Z, w, S, N, m_min, history):
@@ -432,7 +435,10 @@ class PCD:
                             "piece_of_id": {}, "pieces": [], "base": [], "history": []}
         st = self._stream
         st["store"].add(X, w)
-        self._stream_update()
+        try:
+            self._stream_update()
+        finally:
+            self._knn_memo = None
         return self
 
     def _stream_update(self):
@@ -631,8 +637,7 @@ class PCD:
                 # the node's points shorter than one Gaussian: overlapping
                 # Gaussians (or a uniform-looking region) are not one Gaussian
                 # even where no hard cut pays its membership bits (pcd.md §4).
-                soft = self._soft_split_gain(nd, Z, w, S, N) > 0
-                nd.keep_split = split_dl < nd.leaf_dl or soft
+                nd.keep_split = split_dl < nd.leaf_dl or self._soft_split_gain(nd, Z, w, S, N) > 0
                 nd.best_dl = min(split_dl, nd.leaf_dl)
         piece_of = np.full(n, -1, dtype=np.int64)
         count = 0
@@ -695,11 +700,22 @@ class PCD:
 
     # ---------------------------------------------------------------- kNN graph
     def _knn(self, Z, w):
+        # One fit asks twice for the graph of the same points (reassignment, then
+        # linking); it is the most expensive stage after CHOP at 100k points.
+        memo = getattr(self, "_knn_memo", None)
+        if memo is not None and memo[0] is Z:
+            return memo[1]
         n = len(Z)
         k = min(int(self.n_neighbors), n - 1)
-        tree = cKDTree(Z)
-        dist, nb = tree.query(Z, k=k + 1)
-        return nb[:, 1:].astype(np.int64), dist[:, 1:]
+        tree = cKDTree(Z, leafsize=32, balanced_tree=False)
+        # Queries in the tree's own order walk the same leaves one after another
+        # (about 2x faster at 100k points than in input order).
+        order = tree.indices
+        dist, nb = np.empty((n, k + 1)), np.empty((n, k + 1), dtype=np.int64)
+        dist[order], nb[order] = tree.query(Z[order], k=k + 1, workers=-1)
+        result = (nb[:, 1:].astype(np.int64), dist[:, 1:])
+        self._knn_memo = (Z, result)
+        return result
 
     # ---------------------------------------------------------------- reassignment
     def _fit_pieces(self, Z, w, S, N, piece_of):
