@@ -330,17 +330,23 @@ class PointStore:
         pos = (self._mu[idx] - self._origin) / self.resolution
         sq = np.einsum("ij,ij->i", pos, pos)
         d = self.dim
-        self._aug_row[idx, :d] = pos
-        self._aug_row[idx, d] = 1.0
-        self._aug_row[idx, d + 1] = sq
-        self._aug_colT[:d, idx] = -2.0 * pos.T
-        self._aug_colT[d, idx] = sq
-        self._aug_colT[d + 1, idx] = 1.0
-        inv = 1.0 / self._w[idx]
-        self._inv_row[idx, 0] = inv
-        self._inv_row[idx, 1] = 1.0
-        self._inv_colT[0, idx] = 1.0
-        self._inv_colT[1, idx] = inv
+        # one fancy-indexed write per array: column scatters into the transposed
+        # arrays cost more per call than the arithmetic (2.5x slower as six writes)
+        row = np.empty((len(idx), d + 2), dtype=np.float32)
+        row[:, :d] = pos
+        row[:, d] = 1.0
+        row[:, d + 1] = sq
+        self._aug_row[idx] = row
+        col = np.empty((d + 2, len(idx)), dtype=np.float32)
+        np.multiply(row[:, :d].T, -2.0, out=col[:d])  # exact: same as rounding -2 pos
+        col[d] = row[:, d + 1]
+        col[d + 1] = 1.0
+        self._aug_colT[:, idx] = col
+        inv = np.empty((len(idx), 2), dtype=np.float32)
+        inv[:, 0] = 1.0 / self._w[idx]
+        inv[:, 1] = 1.0
+        self._inv_row[idx] = inv
+        self._inv_colT[:, idx] = inv[:, ::-1].T
 
     def _scratch(self, k: int, n: int) -> tuple[np.ndarray, np.ndarray]:
         """Two reusable contiguous (k, n) float32 buffers (fresh large arrays would
