@@ -113,6 +113,32 @@ def log2_bin_probability(y: np.ndarray, sigma: np.ndarray) -> np.ndarray:
     return (hi + np.log1p(-np.exp(lo - hi))) * LOG2E
 
 
+MOMENT_CODE_MIN_VAR = 64.0  # variances (in bins²) above which the exact code follows from moments
+
+
+def moment_code_bits(weight, second_moments, eigenvalues):
+    """Total exact data code (bits) of weighted points, from their moments alone.
+
+    For a centred normal of variance λ ≥ ``MOMENT_CODE_MIN_VAR`` (σ ≥ 8 bins), the
+    probability of a unit bin around y is φ(y)·(1 + (y²/λ − 1)/(24λ) + O(λ⁻²))
+    (the midpoint rule's error term), so summed over points with Σ w = W and
+    Σ w·y² = Q along an axis the code is
+
+        W/2·log2(2πλ) + log2(e)·[Q/(2λ) − (Q/λ − W)/(24λ)]
+
+    up to W·O(λ⁻²) bits: below 1e-6 bit per point and axis at σ = 8. It is what
+    ``exact_point_codes(...).sum()`` gives, without touching the points (the
+    prune of a deep CHOP tree codes every node, most of them large).
+    ``second_moments`` (d,) are the Q along the axes (with the points' own
+    scatter), ``eigenvalues`` (d,) the piece's variances along them.
+    """
+    lam = floored(np.asarray(eigenvalues, dtype=np.float64))
+    Q = np.asarray(second_moments, dtype=np.float64)
+    W = float(weight)
+    per_axis = 0.5 * W * np.log2(2.0 * np.pi * lam) + LOG2E * (Q / (2.0 * lam) - (Q / lam - W) / (24.0 * lam))
+    return float(per_axis.sum())
+
+
 def exact_point_codes(Y: np.ndarray, eigenvalues: np.ndarray, scatter_diag: np.ndarray | None = None,
                       weights: np.ndarray | None = None) -> np.ndarray:
     """Exact discretised-Gaussian code (bits) of each (weighted) point.

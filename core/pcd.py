@@ -46,12 +46,14 @@ from .dl import (
     FAMILIES,
     LOG2_2PI,
     LOG2E,
+    MOMENT_CODE_MIN_VAR,
     exact_point_codes,
     family_eigenvalues,
     floored,
     gaussian_data_dl,
     membership_dl,
     model_dl,
+    moment_code_bits,
 )
 
 __all__ = ["PCD", "default_epsilon", "validate_points", "select_collections"]
@@ -558,9 +560,15 @@ class PCD:
 
     def _exact_piece_dl(self, piece, Zp, wp, Sp, N):
         V, lam = piece.code_params()
-        Y = (Zp - piece.mean) @ V
-        sdiag = None if Sp is None else scatter_in_axes(Sp, V)
-        data = float(exact_point_codes(Y, lam, sdiag, wp).sum())
+        if lam.min() >= MOMENT_CODE_MIN_VAR:
+            # wide along every axis: the exact code follows from the piece's moments
+            # (the piece's covariance already holds the points' own scatter)
+            Q = piece.weight * np.einsum("ji,jk,ki->i", V, piece.cov, V)
+            data = moment_code_bits(piece.weight, Q, lam)
+        else:
+            Y = (Zp - piece.mean) @ V
+            sdiag = None if Sp is None else scatter_in_axes(Sp, V)
+            data = float(exact_point_codes(Y, lam, sdiag, wp).sum())
         d = len(piece.mean)
         return data + float(model_dl(piece.weight, N, d, piece.family)) + float(membership_dl(piece.weight, N))
 

@@ -5,7 +5,8 @@ from scipy import integrate, stats
 
 from classmap.core import PCD
 from classmap.core.datasets import make_blobs, make_yinyang
-from classmap.core.dl import exact_point_codes, gaussian_data_dl, log2_bin_probability
+from classmap.core.dl import (MOMENT_CODE_MIN_VAR, exact_point_codes, gaussian_data_dl, log2_bin_probability,
+                              moment_code_bits)
 from classmap.services.pcd_demo import adjusted_rand
 
 
@@ -31,6 +32,23 @@ def test_small_epsilon_closed_form_agrees_with_exact_code():
     exact = exact_point_codes((Y - Y.mean(0)) @ V, lam).sum()
     closed = gaussian_data_dl(len(Y), lam)
     assert exact == pytest.approx(closed, rel=2e-3)
+
+
+@pytest.mark.parametrize("sigma", [8.0, 20.0, 300.0])
+def test_moment_code_equals_the_exact_code_of_wide_pieces(sigma):
+    """The prune codes large nodes from their moments: that must be the exact
+    per-point code (not the small-eps closed form, which is off by the bin term)."""
+    rng = np.random.default_rng(int(sigma))
+    lam = (sigma * np.exp(rng.uniform(0.0, 1.0, 4))) ** 2
+    assert lam.min() >= MOMENT_CODE_MIN_VAR
+    Y = rng.normal(size=(4000, 4)) * np.sqrt(lam) * rng.uniform(0.7, 1.3, 4)  # not exactly lam
+    Y -= Y.mean(axis=0)
+    w = rng.uniform(0.5, 2.0, len(Y))
+    exact = exact_point_codes(Y, lam, None, w).sum()
+    moments = moment_code_bits(w.sum(), (w[:, None] * Y * Y).sum(axis=0), lam)
+    assert abs(moments - exact) <= 1e-6 * len(Y) * 4  # bits: below 1e-6 per point and axis
+    closed_form = float(gaussian_data_dl(w.sum(), lam))
+    assert abs(closed_form - exact) > abs(moments - exact)
 
 
 def test_one_gaussian_is_not_chopped():
