@@ -63,6 +63,7 @@ __all__ = ["PCD", "default_epsilon", "validate_points", "select_collections"]
 LIGHT_FRACTION = 0.6  # pieces lighter than this times the median piece dissolve before linking
 LEAF_LEVEL = 0.95  # link strength of a lone piece's own inside in the excess-of-mass selection
 DEPTH_FACTOR = 6.0  # CHOP grows at most DEPTH_FACTOR * log2(N / min_piece_size) + 4 levels
+SLIVER_RATIO = 16  # a cut's smaller side is a sliver when it has 1/SLIVER_RATIO of the points or fewer
 
 
 # --------------------------------------------------------------------------- input checks
@@ -539,9 +540,21 @@ class PCD:
         return self.fit(X, sample_weight=sample_weight, point_scatter=point_scatter).labels_
 
     # ---------------------------------------------------------------- CHOP
-    def _node_stats(self, node, Z, w, S, families, N):
+    def _node_stats(self, node, Z, w, S, families, N, parent=None, sibling=None):
         idx = node.idx
-        node.W, node.mean, node.cov = weighted_stats(Z[idx], w[idx], None if S is None else S[idx])
+        if parent is None:
+            node.W, node.mean, node.cov = weighted_stats(Z[idx], w[idx], None if S is None else S[idx])
+        else:
+            # parallel-axis theorem about the parent's mean: M_parent = M_node + W_node δ_node δ_nodeᵀ
+            # + M_sibling + W_sibling δ_sibling δ_siblingᵀ, with δ = mean − parent mean
+            W = parent.W - sibling.W
+            if not W > 1e-9 * parent.W:  # the node holds (almost) nothing: no cancellation to trust
+                node.W, node.mean, node.cov = weighted_stats(Z[idx], w[idx], None if S is None else S[idx])
+            else:
+                ds = sibling.mean - parent.mean
+                dn = -(sibling.W / W) * ds
+                M = parent.W * parent.cov - sibling.W * sibling.cov - sibling.W * np.outer(ds, ds) - W * np.outer(dn, dn)
+                node.W, node.mean, node.cov = W, parent.mean + dn, 0.5 * (M + M.T) / W
         _, node.family = best_family(node.W, node.cov, N, families, node.parent_basis)
 
     @staticmethod
@@ -624,12 +637,16 @@ class PCD:
                     y = Ys[j][:, k]
                     left, right = nd.idx[y <= t], nd.idx[y > t]
                     nd.cut = (k, t)
-                    kids = []
-                    for part in (left, right):
-                        child = _Node(idx=part, depth=nd.depth + 1, parent_basis=nd.V)
-                        self._node_stats(child, Z, w, S, families, N)
-                        kids.append(child)
-                        nodes.append(child)
+                    kids = [_Node(idx=part, depth=nd.depth + 1, parent_basis=nd.V) for part in (left, right)]
+                    small = 0 if len(left) <= len(right) else 1
+                    self._node_stats(kids[small], Z, w, S, families, N)
+                    # Where the cut peels a sliver off a big node, the rest's statistics are
+                    # the node's minus the sliver's: the cost of the sliver only. (Not for
+                    # balanced cuts: there the difference of large moments could cancel.)
+                    sliver = len(kids[small].idx) * SLIVER_RATIO <= len(nd.idx)
+                    self._node_stats(kids[1 - small], Z, w, S, families, N,
+                                     parent=nd if sliver else None, sibling=kids[small])
+                    nodes.extend(kids)
                     nd.children = tuple(kids)
                     next_frontier.extend(kids)
             frontier = next_frontier
