@@ -202,7 +202,8 @@ def run_bench(args) -> dict:
     keys = MapKeys("bench")
     procs = {}
     results = {"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
-               "endpoint": endpoint, "seconds": args.seconds}
+               "endpoint": endpoint, "seconds": args.seconds, "log": os.path.join(tmp, "services.log"),
+               "load_average_start": os.getloadavg()}
     try:
         procs["router"] = subprocess.Popen(service_command("router", "--listen", endpoint), stdout=log,
                                            stderr=log, start_new_session=True)
@@ -271,6 +272,11 @@ def run_bench(args) -> dict:
             ingest.append(row)
             print(json.dumps(row), flush=True)
         results["ingest"] = ingest
+        if args.ingest_only:
+            results["map_final"] = _map_final(stats())
+            setup.close()
+            session.close()
+            return results  # the finally below stops the services
 
         # -- act latency and visibility while one publisher ingests
         procs["policy"] = subprocess.Popen(service_command("policy", "--connect", endpoint, "--map", "bench",
@@ -364,11 +370,7 @@ def run_bench(args) -> dict:
         print(json.dumps(results["visibility"]), flush=True)
         pacer.send_signal(signal.SIGTERM)
         pacer.wait(60)
-        final = stats()
-        results["map_final"] = {"transitions_applied": final.transitions_applied, "refits": final.refits,
-                                "batches_applied": final.batches_applied, "timing": final.timing,
-                                "last_refit_s": final.last_refit_s, "n_contexts": final.n_contexts,
-                                "memory_bytes": final.memory_bytes, "rejected": final.rejected_total}
+        results["map_final"] = _map_final(stats())
         probe.close()
         setup.close()
         session.close()
@@ -376,8 +378,14 @@ def run_bench(args) -> dict:
         for name in ("policy", "map", "router"):  # in this order, each given 30 s
             stop_processes(procs, [name], signal.SIGTERM, timeout=30.0)
         log.close()
-    results["log"] = os.path.join(tmp, "services.log")
     return results
+
+
+def _map_final(final) -> dict:
+    return {"transitions_applied": final.transitions_applied, "refits": final.refits,
+            "batches_applied": final.batches_applied, "timing": final.timing,
+            "last_refit_s": final.last_refit_s, "n_contexts": final.n_contexts,
+            "memory_bytes": final.memory_bytes, "rejected": final.rejected_total}
 
 
 def table(results: dict) -> str:
@@ -389,7 +397,9 @@ def table(results: dict) -> str:
         lines.append(f"| {r['publishers']} | {r['applied_per_s']:,.0f} | {r['received_per_s']:,.0f} | "
                      f"{r['raw_per_s']:,.0f} | {r['raw_decode_per_s']:,.0f} | {r['ratio_to_raw']:.3f} | "
                      f"{r['sent']:,} | {r['applied']:,} | {r['lost']} |")
-    a = results["act"]
+    a = results.get("act")
+    if a is None:  # --ingest-only
+        return "\n".join(lines + _map_lines(results))
     lines += ["", "| act query | p50 ms | p99 ms | achieved q/s | failures |", "|---|---|---|---|---|"]
     for k in ("idle_single", "idle_batch64", "ingest_single", "ingest_batch64"):
         v = a[k]
@@ -400,6 +410,12 @@ def table(results: dict) -> str:
     lines.append(f"visibility (put -> lookup reports it applied): p50 {v['p50_ms']:.1f} ms, "
                  f"p99 {v['p99_ms']:.1f} ms over {v['n']} probes, while another publisher sends "
                  f"{v['paced_transitions_per_s']:,.0f} transitions/s (half the 1-publisher rate)")
+    return "\n".join(lines + _map_lines(results))
+
+
+def _map_lines(results: dict) -> list[str]:
+    lines = [f"load average (1 min) at the start {results['load_average_start'][0]:.2f}, "
+             f"at the end {results['load_average_end'][0]:.2f}"]
     m = results["map_final"]
     lines.append(f"map at the end: {m['transitions_applied']:,} transitions, {m['refits']} refits "
                  f"(last {m['last_refit_s']:.2f} s), {m['n_contexts']} contexts, {m['rejected']} rejected")
@@ -409,7 +425,7 @@ def table(results: dict) -> str:
         total = sum(per.values())
         lines.append("map ingest thread, per applied batch of 256: " + ", ".join(
             f"{k[:-2]} {v:,.0f} us ({v / total:.0%})" for k, v in per.items()))
-    return "\n".join(lines)
+    return lines
 
 
 def main(argv=None) -> int:
@@ -431,6 +447,7 @@ def main(argv=None) -> int:
     parser.add_argument("--publishers", type=int, nargs="+", default=[1, 2, 4])
     parser.add_argument("--refit-every", type=float, default=2.0)
     parser.add_argument("--max-points", type=int, default=2048)
+    parser.add_argument("--ingest-only", action="store_true", help="only the ingest runs (no act, no visibility)")
     parser.add_argument("--out", default=None, help="also write the results as JSON here")
     comp = sub.add_parser("components", help="in-process costs: decode, ContextMap.add and lookup")
     comp.add_argument("--seconds", type=float, default=5.0)
@@ -444,6 +461,7 @@ def main(argv=None) -> int:
     if args.cmd == "rawsub":
         return rawsub_main(args)
     results = run_bench(args)
+    results["load_average_end"] = os.getloadavg()
     if args.out:
         with open(args.out, "w") as f:
             json.dump(results, f, indent=1)

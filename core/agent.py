@@ -656,14 +656,21 @@ class ClassAgent:
     def q_values(self, states, greedy: bool = False) -> np.ndarray:
         """(n, A) action values of states: one step of the local models, then the planned values."""
         X = self._check_states(states)
-        pl = self._planner
-        if pl is None:
+        if self._planner is None:
             return np.zeros((len(X), self.n_actions))
+        return self._q_from(self._step(X), greedy)
+
+    def _step(self, X):
+        """One step of the local models from states X (validated): what both q-values need."""
         leaves = self.tree.apply(X)
         j, unsure, rew, done = self._successors(X, leaves)
+        return leaves, j, unsure, rew, done
+
+    def _q_from(self, step, greedy: bool) -> np.ndarray:
+        leaves, j, unsure, rew, done = step
+        pl = self._planner
         tries = self._tries[leaves]
-        reward = self.mode == "reward"
-        if reward:
+        if self.mode == "reward":
             rew = np.clip(rew, *pl["r_clip"])
         else:
             rew, done = np.zeros_like(rew), np.zeros_like(done)
@@ -678,15 +685,22 @@ class ClassAgent:
         """Action for one state (int), or for a batch of states ((n,) int64). Ties keep the previous
         action (single stream), else go to the least-tried action, then at random."""
         X = self._check_states(observation)
-        q = self.q_values(X, greedy)
-        if not greedy and self.mode == "reward" and self._seen_reward and self._planner is not None:
-            # Exploit where the model already knows a way to the reward from here; explore (the
-            # optimistic values) only where it knows none. Where the plan is wrong, the outcomes it
-            # meets replace the model's guesses (local outcomes win), and the plan changes.
-            q_exploit = self.q_values(X, True)
-            use = q_exploit.max(1) > 0
-            q = np.where(use[:, None], q_exploit, q)
-        tries = self._tries[self.tree.apply(X)]
+        if self._planner is None:
+            q = np.zeros((len(X), self.n_actions))
+            leaves = self.tree.apply(X)
+        else:
+            # one step of the models (tree, neighbour queries) serves both values below
+            step = self._step(X)
+            leaves = step[0]
+            q = self._q_from(step, greedy)
+            if not greedy and self.mode == "reward" and self._seen_reward:
+                # Exploit where the model already knows a way to the reward from here; explore (the
+                # optimistic values) only where it knows none. Where the plan is wrong, the outcomes it
+                # meets replace the model's guesses (local outcomes win), and the plan changes.
+                q_exploit = self._q_from(step, True)
+                use = q_exploit.max(1) > 0
+                q = np.where(use[:, None], q_exploit, q)
+        tries = self._tries[leaves]
         if np.ndim(observation) == 2:
             noise = 0.0 if greedy else 1e-9 * self.rng.random(q.shape)
             return (q - 1e-6 * tries + noise).argmax(1).astype(np.int64)
