@@ -224,7 +224,9 @@ class MapService:
         self._rate_samples: list[tuple[float, int]] = []
         self.stop = threading.Event()
         self._closing = False
-        self.max_group_batches = 4
+        # Batches drained into one add() when the map is behind: fewer calls and one ack per
+        # worker per group; 16 x 256 transitions hold map_lock ~10-20 ms at most.
+        self.max_group_batches = 16
         self._pool = None
         self.timing = {"decode_s": 0.0, "ledger_s": 0.0, "add_s": 0.0, "ack_s": 0.0}
 
