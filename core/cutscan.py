@@ -73,23 +73,30 @@ def cut_scan(Y: np.ndarray, weights: np.ndarray, offsets: np.ndarray, n_total: f
     tot_w = np.add.reduceat(w, offsets[:-1]) if n_seg else np.zeros(0)
     tot_1 = np.add.reduceat(wy, offsets[:-1], axis=0)
     tot_2 = np.add.reduceat(wy2, offsets[:-1], axis=0)
-    empty = np.diff(offsets) == 0
+    counts = np.diff(offsets)
+    empty = counts == 0
     tot_w[empty], tot_1[empty], tot_2[empty] = 0.0, 0.0, 0.0
+    # Sorted rows stay grouped by collection, in collection order, on every axis:
+    # each row's collection totals (and the prefix before its collection) line up once.
+    row_w, row_1, row_2 = tot_w[seg], tot_1[seg], tot_2[seg]
+    before = offsets[:-1] - 1
+    has_before = before >= 0
+    before = np.maximum(before, 0)
     for k in range(d if n_axes is None else min(int(n_axes), d)):
         order = np.lexsort((Y[:, k], seg))  # by collection, then projection on axis k
         yk = Y[order, k]
-        cw = np.cumsum(w[order])
-        c1 = np.cumsum(wy[order], axis=0)
-        c2 = np.cumsum(wy2[order], axis=0)
-        # Prefix sums restart at each collection: subtract what came before it.
-        start = offsets[:-1][seg]
-        before = start - 1
-        has_before = before >= 0
-        bw = np.where(has_before, cw[np.maximum(before, 0)], 0.0)
-        b1 = np.where(has_before[:, None], c1[np.maximum(before, 0)], 0.0)
-        b2 = np.where(has_before[:, None], c2[np.maximum(before, 0)], 0.0)
-        LW, L1, L2 = cw - bw, c1 - b1, c2 - b2
-        RW, R1, R2 = tot_w[seg] - LW, tot_1[seg] - L1, tot_2[seg] - L2
+        LW = np.cumsum(w[order])
+        L1 = np.cumsum(wy[order], axis=0)
+        L2 = np.cumsum(wy2[order], axis=0)
+        if n_seg > 1:
+            # Prefix sums restart at each collection: subtract what came before it.
+            bw = np.where(has_before, LW[before], 0.0)
+            b1 = np.where(has_before[:, None], L1[before], 0.0)
+            b2 = np.where(has_before[:, None], L2[before], 0.0)
+            LW -= np.repeat(bw, counts)
+            L1 -= np.repeat(b1, counts, axis=0)
+            L2 -= np.repeat(b2, counts, axis=0)
+        RW, R1, R2 = row_w - LW, row_1 - L1, row_2 - L2
         total = side_cost(LW, L1, L2, d, n_total) + side_cost(RW, R1, R2, d, n_total)
         # A cut after row i is allowed when row i+1 is in the same collection and
         # has a strictly larger projection, and both sides are heavy enough.
