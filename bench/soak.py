@@ -8,7 +8,9 @@ workers are stopped with SIGINT (they flush: every batch acknowledged) and their
 summaries are compared with the map's per-worker counters. Verdicts: memory of
 each service at the end <= 1.2 x its level after warm-up (the first quarter of
 the run, at least 60 s), and zero loss (every worker's sent == applied, no gaps,
-no rejects). Writes `soak.json` and `soak.png` (rates and memory over time).
+no rejects). Also reported: the refit child's share, and the ratio of the peaks
+of the last and the first window after warm-up. Writes `soak.json` and
+`soak.png` (rates and memory over time).
 """
 from __future__ import annotations
 
@@ -23,24 +25,32 @@ import time
 ENV = "classmap/ColorMaze-v0"
 
 
-def rss_bytes(pid: int) -> int:
-    """Resident memory of a process and its descendants (Linux /proc)."""
-    total = 0
-    stack = [pid]
+def rss_parts(pid: int) -> tuple[int, int]:
+    """Resident memory (bytes) of a process itself and of all its descendants (Linux /proc)."""
+    own = descendants = 0
+    stack = [(pid, True)]
     while stack:
-        p = stack.pop()
+        p, is_root = stack.pop()
         try:
             with open(f"/proc/{p}/status") as f:
                 for line in f:
                     if line.startswith("VmRSS:"):
-                        total += int(line.split()[1]) * 1024
+                        if is_root:
+                            own = int(line.split()[1]) * 1024
+                        else:
+                            descendants += int(line.split()[1]) * 1024
                         break
             for tid in os.listdir(f"/proc/{p}/task"):
                 with open(f"/proc/{p}/task/{tid}/children") as f:
-                    stack.extend(int(c) for c in f.read().split())
+                    stack.extend((int(c), False) for c in f.read().split())
         except (FileNotFoundError, ProcessLookupError, PermissionError):
             continue
-    return total
+    return own, descendants
+
+
+def rss_bytes(pid: int) -> int:
+    """Resident memory of a process and its descendants (Linux /proc)."""
+    return sum(rss_parts(pid))
 
 
 def main(argv=None) -> int:
@@ -106,8 +116,12 @@ def main(argv=None) -> int:
                 s = query(session, keys.stats, None, Stats, timeout=5.0)
             except RemoteError:
                 s = None
+            parts = {n: rss_parts(pr.pid) for n, pr in procs.items() if pr.poll() is None}
+            # "rss" (what the verdict uses) counts each service with its children (the map's
+            # refit process); "rss_children" says how much of it the children hold.
             row = {"t": time.monotonic() - t0,
-                   "rss": {n: rss_bytes(pr.pid) for n, pr in procs.items() if pr.poll() is None},
+                   "rss": {n: own + kids for n, (own, kids) in parts.items()},
+                   "rss_children": {n: kids for n, (own, kids) in parts.items() if kids},
                    "dead": sorted(n for n, pr in procs.items() if pr.poll() is not None)}
             if s is not None:
                 row.update(applied=s.transitions_applied, rate=s.ingest_rate, episodes=s.episodes,
@@ -118,7 +132,8 @@ def main(argv=None) -> int:
                 f.write(json.dumps(row) + "\n")
             print(f"{row['t']:6.0f}s applied {row.get('applied')} rate {row.get('rate', 0):,.0f}/s "
                   f"contexts {row.get('contexts')} rss MB "
-                  + " ".join(f"{n}={v / 1e6:.0f}" for n, v in row["rss"].items()), flush=True)
+                  + " ".join(f"{n}={v / 1e6:.0f}" for n, v in row["rss"].items())
+                  + "".join(f" ({n} children {v / 1e6:.0f})" for n, v in row["rss_children"].items()), flush=True)
         for w in workers:
             procs[w].send_signal(signal.SIGINT)
         codes = {w: procs[w].wait(120) for w in workers}
@@ -153,13 +168,27 @@ def main(argv=None) -> int:
     warm_t = max(60.0, 0.25 * args.minutes * 60)
     warm = [s for s in samples if s["t"] >= warm_t]
     memory = {}
+    # Besides end / first sample after warm-up (the verdict), the peaks of the first and the
+    # last `window_s` after warm-up: a process with a periodic job (the map's refit process
+    # comes and goes) is compared at like phases there, and growth still shows.
+    window_s = max(60.0, 0.2 * args.minutes * 60)
+    t_end = samples[-1]["t"] if samples else 0.0
     for name in ("router", "map", "policy", *workers):
         series = [s["rss"][name] for s in warm if name in s["rss"]]
         if series:
             base = series[0]
+            first = [s["rss"][name] for s in warm if name in s["rss"] and s["t"] < warm_t + window_s]
+            last = [s["rss"][name] for s in warm if name in s["rss"] and s["t"] >= t_end - window_s]
             memory[name] = {"after_warmup_mb": base / 1e6, "end_mb": series[-1] / 1e6,
                             "max_mb": max(series) / 1e6, "ratio_end": series[-1] / base,
-                            "ratio_max": max(series) / base}
+                            "ratio_max": max(series) / base,
+                            "first_window_peak_mb": max(first) / 1e6, "last_window_peak_mb": max(last) / 1e6,
+                            "ratio_window_peaks": max(last) / max(first)}
+            kids = [s.get("rss_children", {}).get(name, 0) for s in warm if name in s["rss"]]
+            if any(kids):
+                memory[name]["children_after_warmup_mb"] = kids[0] / 1e6
+                memory[name]["children_end_mb"] = kids[-1] / 1e6
+                memory[name]["children_max_mb"] = max(kids) / 1e6
     loss = {}
     for w in workers:
         led = final.workers.get(w) if final is not None else None
@@ -179,7 +208,8 @@ def main(argv=None) -> int:
               "episodes": final.episodes if final else None,
               "n_contexts": final.n_contexts if final else None, "refits": final.refits if final else None,
               "memory": memory, "loss": loss,
-              "zero_loss": zero_loss, "memory_flat": flat, "warmup_s": warm_t, "drain_s": drain_s,
+              "zero_loss": zero_loss, "memory_flat": flat, "warmup_s": warm_t, "window_s": window_s,
+              "drain_s": drain_s,
               "samples": samples}
     with open(os.path.join(args.out, "soak.json"), "w") as f:
         json.dump(result, f, indent=1)
@@ -214,6 +244,9 @@ def _plot(samples, warm_t, path):
     names = sorted({n for s in samples for n in s["rss"]})
     for n in names:
         ax2.plot(t, [s["rss"].get(n, float("nan")) / 1e6 for s in samples], label=n)
+    for n in sorted({n for s in samples for n in s.get("rss_children", {})}):
+        ax2.plot(t, [s.get("rss_children", {}).get(n, 0) / 1e6 for s in samples], ls="--",
+                 label=f"{n}: its refit process (included above)")
     ax2.axvline(warm_t, color="k", ls=":", label="end of warm-up")
     ax2.set_ylabel("resident memory (MB)")
     ax2.set_xlabel("seconds")

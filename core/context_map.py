@@ -114,7 +114,7 @@ def _unseal(data, magic: bytes, what: str) -> dict:
         raise ValueError(f"{what} format {fmt} is not supported (this code reads {list(_READABLE_FORMATS)})")
     if len(data) != _HEADER.size + length + _DIGEST_BYTES:
         raise ValueError(f"corrupt {what} (length mismatch)")
-    body = data[_HEADER.size:_HEADER.size + length]
+    body = memoryview(data)[_HEADER.size:_HEADER.size + length]  # a view: no copy of a large payload
     if hashlib.sha256(body).digest() != data[_HEADER.size + length:]:
         raise ValueError(f"corrupt {what} (checksum mismatch)")
     try:
@@ -279,6 +279,7 @@ class ContextMap:
         first: on a ValueError the map is unchanged. When this batch triggers the
         automatic refit (``refit_every``) and that fails, the RuntimeError comes
         after the batch was stored (it is not lost; do not resend it)."""
+        self._refuse_if_serving("add transitions")
         sp = self.space
         states = sp.validate_states(states, "states")
         n = states.shape[0]
@@ -352,6 +353,7 @@ class ContextMap:
         """Flush buffers and re-decompose every action whose points changed.
         Returns whether the contexts changed (then ``version`` was bumped). If a
         decomposition fails, RuntimeError names the action and no context changes."""
+        self._refuse_if_serving("refit")
         for a in range(self.space.n_actions):
             self._flush(a)
         self._since_refit = 0
@@ -378,13 +380,50 @@ class ContextMap:
         """The contexts alone (models, signatures, version; no stored points), for
         ``adopt_contexts`` on the map this one was copied from: what a refit process
         sends back (a fraction of a snapshot), with a sha256 like snapshots."""
+        self._refuse_if_serving("export contexts")
         payload = {
             "space": self.space.to_dict(), "version": self.version, "n_transitions": self.n_transitions,
             "dirty": self._dirty, "next_ids": [int(st._next_id) for st in self._stores],
             "models": [None if m is None else m.to_state() for m in self._models],
             "signatures": self.signature_table(),
+            "reward_resolution": self.reward_resolution,  # (for serving_copy; adopt_contexts ignores it)
         }
         return _seal(self._CONTEXTS_MAGIC, payload)
+
+    _serving_only = False
+
+    @classmethod
+    def serving_copy(cls, data) -> "ContextMap":
+        """A read-only map from ``export_contexts()`` bytes: ``lookup``, ``outcomes``,
+        ``n_contexts``, ``signature_table`` and ``version`` as on the exporting map, without
+        its stores (what a replica that answers queries needs; a fraction of a snapshot's
+        memory). ``add``, ``refit``, ``snapshot`` and ``export_contexts`` raise ValueError.
+        ValueError too if the bytes are foreign or corrupt."""
+        p = _unseal(data, cls._CONTEXTS_MAGIC, "ContextMap contexts export")
+        try:
+            space = StateSpace.from_dict(p["space"])
+            # smallest stores and buffers: a serving copy never adds
+            cm = cls(space, max_points_per_action=2, refit_every=None, flush_size=1,
+                     reward_resolution=float(p.get("reward_resolution", 0.1)))
+            A = space.n_actions
+            if len(p["models"]) != A:
+                raise ValueError("exported contexts do not hold one model per action")
+            cm._models = [None if m is None else _ActionModel.from_state(m) for m in p["models"]]
+            cm._signatures = {tuple(int(c) for c in row): i for i, row in enumerate(p["signatures"])}
+            cm.version = int(p["version"])
+            cm.n_transitions = int(p["n_transitions"])
+            cm._build_lookup_tables()
+        except ValueError:
+            raise
+        except Exception as exc:  # malformed payload behind a valid checksum (foreign writer)
+            raise ValueError(f"corrupt ContextMap contexts export: {exc!r}") from exc
+        cm._serving_only = True
+        return cm
+
+    def _refuse_if_serving(self, what: str) -> None:
+        if self._serving_only:
+            raise ValueError(f"this is a serving copy (ContextMap.serving_copy: contexts only, no stores); "
+                             f"it cannot {what}")
 
     def adopt_contexts(self, fitted) -> bool:
         """Take the contexts of ``fitted``: a copy of this map refitted elsewhere, or
@@ -537,6 +576,15 @@ class ContextMap:
         self._lk_const = np.concatenate(consts) if consts else np.zeros(0)
         self._lk_seg = np.concatenate(segs) if segs else np.zeros(0, dtype=np.int64)
         self._lk_actions = coll_action
+        # The models' piece arrays become views of the stacked tables (the same values): one
+        # copy of the (K, F, F) inverse Cholesky factors, not two (83 KB a piece at F = 102).
+        k = 0
+        for a in self._fitted_actions:
+            model = self._models[a]
+            n_pieces = len(model.piece_collection)
+            model.piece_mean = self._lk_mean[k:k + n_pieces]
+            model.piece_chol_inv = self._lk_chol[k:k + n_pieces]
+            k += n_pieces
 
     def lookup(self, states) -> LookupResult:
         """Context, margin (bits) and signature of each state (n, n_dims)."""
@@ -672,6 +720,7 @@ class ContextMap:
     def snapshot(self) -> bytes:
         """Bytes that ``ContextMap.restore`` turns back into an identical map
         (magic, format version, msgpack payload, sha256 checksum)."""
+        self._refuse_if_serving("be snapshot")
         if self.decomposer is not None:
             decomposer = "custom"
         else:

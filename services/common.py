@@ -43,13 +43,16 @@ def reply_error(query: zenoh.Query, reason: str) -> None:
 
 
 def serve_queryable(session: zenoh.Session, key: str, handle: Callable[[zenoh.Query], Message],
-                    stop: threading.Event, capacity: int = 256, complete: bool = False) -> threading.Thread:
+                    stop: threading.Event, capacity: int = 256, complete: bool = False,
+                    after_reply: Callable[[], None] | None = None) -> threading.Thread:
     """Declare a queryable; answer each query on a dedicated thread.
 
     `handle(query)` returns the reply message; a MessageError/ValueError becomes an
     error reply with its reason; any other exception is logged and answered too,
     so one bad query never stops the service. `complete=True` tells zenoh one
     replica answers fully, so a BEST_MATCHING get goes to one of several replicas.
+    `after_reply()` runs once each reply is sent and dropped (e.g. `release_free_memory`
+    after a large one).
     """
     queryable = session.declare_queryable(key, zenoh.handlers.FifoChannel(capacity), complete=complete)
 
@@ -69,6 +72,8 @@ def serve_queryable(session: zenoh.Session, key: str, handle: Callable[[zenoh.Qu
                 except Exception as exc:  # noqa: BLE001 - keep serving
                     log.exception("query on %s failed", key)
                     reply_error(query, f"internal error: {type(exc).__name__}: {exc}")
+            if after_reply is not None:
+                after_reply()
 
     t = threading.Thread(target=loop, name=f"q:{key}", daemon=True)
     t._queryable = queryable  # keep it declared as long as the thread lives
@@ -82,14 +87,20 @@ def query_payload(query: zenoh.Query) -> bytes:
     return query.payload.to_bytes()
 
 
-def atomic_write(path: str, data: bytes) -> None:
-    """Write to a temporary file in the same folder, fsync, then rename over `path`."""
+def atomic_write(path: str, data) -> None:
+    """Write to a temporary file in the same folder, fsync, then rename over `path`.
+
+    `data`: bytes, or a list of bytes-like parts written one after the other (a large
+    file is then never joined into one more copy in memory).
+    """
+    parts = [data] if isinstance(data, (bytes, bytearray, memoryview)) else list(data)
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=folder)
     try:
         with os.fdopen(fd, "wb") as f:
-            f.write(data)
+            for part in parts:
+                f.write(part)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
@@ -101,8 +112,72 @@ def atomic_write(path: str, data: bytes) -> None:
 
 def seal_checkpoint(fmt: str, body: bytes) -> bytes:
     """A checkpoint file's bytes: format tag, sha256 of the body, the body (msgpack map)."""
-    return msgpack.packb({"format": fmt, "sha256": hashlib.sha256(body).hexdigest(), "state": body},
-                         use_bin_type=True)
+    return b"".join(seal_checkpoint_parts(fmt, [body]))
+
+
+def _bin_header(n: int) -> bytes:
+    """msgpack's bin 8/16/32 header for n bytes (what packb writes before a bytes value)."""
+    if n < 1 << 8:
+        return b"\xc4" + n.to_bytes(1, "big")
+    if n < 1 << 16:
+        return b"\xc5" + n.to_bytes(2, "big")
+    if n < 1 << 32:
+        return b"\xc6" + n.to_bytes(4, "big")
+    raise ValueError(f"{n} bytes do not fit one msgpack bin")
+
+
+def seal_checkpoint_parts(fmt: str, body_parts: list) -> list:
+    """`seal_checkpoint(fmt, b"".join(body_parts))` as parts (the same bytes once joined):
+    the sha256 runs over the parts, so a checkpoint of a large map costs no copy of it."""
+    digest = hashlib.sha256()
+    size = 0
+    for part in body_parts:
+        digest.update(part)
+        size += len(part)
+    packer = msgpack.Packer(use_bin_type=True)
+    head = (packer.pack_map_header(3) + packer.pack("format") + packer.pack(fmt) + packer.pack("sha256")
+            + packer.pack(digest.hexdigest()) + packer.pack("state") + _bin_header(size))
+    return [head, *body_parts]
+
+
+def pack_map_parts(state: dict, big: int = 1 << 20) -> list:
+    """`msgpack.packb(state, use_bin_type=True)` as parts (the same bytes once joined):
+    top-level bytes values of `big` bytes or more are referenced, not copied."""
+    packer = msgpack.Packer(use_bin_type=True)
+    parts = [packer.pack_map_header(len(state))]
+    for key, value in state.items():
+        if isinstance(value, bytes) and len(value) >= big:
+            parts.append(packer.pack(key) + _bin_header(len(value)))
+            parts.append(value)
+        else:
+            parts.append(packer.pack(key) + packer.pack(value))
+    return parts
+
+
+_libc_trim = None
+
+
+def release_free_memory() -> bool:
+    """Hand the allocator's free pages back to the OS (glibc `malloc_trim(0)`; elsewhere a no-op).
+
+    A service that builds and drops tens of MB at a time (snapshots, checkpoints, refit
+    hand-overs) leaves glibc's per-thread arenas holding the freed pages, fragmented
+    between live blocks: its resident memory then follows the largest transients seen so
+    far on every thread, not what is live. Returns whether a trim ran.
+    """
+    global _libc_trim
+    if _libc_trim is None:
+        try:
+            import ctypes
+
+            _libc_trim = ctypes.CDLL("libc.so.6").malloc_trim
+            _libc_trim.argtypes = [ctypes.c_size_t]
+        except (OSError, AttributeError):
+            _libc_trim = False
+    if _libc_trim is False:
+        return False
+    _libc_trim(0)
+    return True
 
 
 def open_checkpoint(path: str, fmt: str) -> bytes:

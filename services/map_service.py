@@ -65,13 +65,28 @@ def _refit_worker_init() -> None:
     threading.Thread(target=watch, name="watch-map", daemon=True).start()
 
 
-def _refit_snapshot(snapshot: bytes) -> bytes:
-    """Runs in the refit process: restore, re-decompose, return the new contexts only."""
+def _refit_snapshot(snapshot: bytes | str) -> bytes:
+    """Runs in the refit process: restore, re-decompose, return the new contexts only.
+
+    `snapshot`: the map's snapshot, or the path of a file holding it (read, then removed).
+    """
     from classmap.core.context_map import ContextMap
 
+    from .common import release_free_memory
+
+    if isinstance(snapshot, str):
+        path = snapshot
+        with open(path, "rb") as f:
+            snapshot = f.read()
+        os.unlink(path)
     cmap = ContextMap.restore(snapshot)
+    del snapshot
+    release_free_memory()  # restoring's transient copies, before the fit's own working set
     cmap.refit()
-    return cmap.export_contexts()
+    exported = cmap.export_contexts()
+    del cmap
+    release_free_memory()  # the fit's working set, before the process waits for the next one
+    return exported
 
 
 def default_map_factory(space, max_points_per_action: int, seed: int):
@@ -263,12 +278,16 @@ class MapService:
             threading.Thread(target=self._liveliness_loop, name="liveliness", daemon=True),
             threading.Thread(target=self._background_loop, name="refit+checkpoint", daemon=True),
         ]
+        from .common import release_free_memory
+
         for key, handler in ((self.keys.declare, self._on_declare),
                              (self.keys.lookup, self._on_lookup),
                              (self.keys.stats, self._on_stats),
                              (self.keys.snapshot, self._on_snapshot),
                              (self.keys.health("map"), self._on_health)):
-            self._threads.append(serve_queryable(session, key, handler, self.stop))
+            # a snapshot reply is tens of MB, built and dropped: give its pages back
+            after = release_free_memory if key == self.keys.snapshot else None
+            self._threads.append(serve_queryable(session, key, handler, self.stop, after_reply=after))
         for t in self._threads[:3]:
             t.start()
 
@@ -515,6 +534,8 @@ class MapService:
         process by default); adopting takes only the copy's contexts, so nothing is
         buffered or replayed however long the refit takes.
         """
+        from .common import release_free_memory
+
         t0 = time.monotonic()
         with self.map_lock:
             if self.cmap is None:
@@ -525,26 +546,47 @@ class MapService:
         try:
             if self.refit_in == "process":
                 if self._pool is None:
-                    # spawn, not fork: this process runs zenoh threads.
+                    # spawn, not fork: this process runs zenoh threads. One refit per process:
+                    # a fit's working set (hundreds of MB on wide spaces) leaves with it.
                     self._pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
-                                                     initializer=_refit_worker_init)
-                future = self._pool.submit(_refit_snapshot, snap)
-                del snap  # on its way to the refit process; not ours to keep
-                fitted = future.result()
+                                                     initializer=_refit_worker_init, max_tasks_per_child=1)
+                # Handed over in a file, not as an argument: the pool would keep the argument
+                # (tens of MB) for the whole refit, plus a pickled copy of it on the way.
+                handover = self._write_refit_handover(snap)
+                del snap
+                try:
+                    future = self._pool.submit(_refit_snapshot, handover)
+                    fitted = future.result()
+                    del future  # it holds the result too
+                finally:
+                    if os.path.exists(handover):  # the refit process died before reading it
+                        os.unlink(handover)
             else:
                 fitted = self.map_restore(snap)
                 del snap
                 fitted.refit()
             with self.map_lock:
                 changed = self.cmap.adopt_contexts(fitted)
-            del fitted
         finally:
             self._refit_running = False
+        del fitted
+        release_free_memory()  # the hand-over's copies (tens of MB) are garbage now
         self.refits += 1
         self.last_refit_s = time.monotonic() - t0
         if changed:
             self._publish_version()
         return changed
+
+    def _write_refit_handover(self, snap: bytes) -> str:
+        """The snapshot for the refit process, in a file of the temporary folder (not the
+        checkpoint folder: a map killed mid-refit would leave it there); the refit process
+        removes it once read, `refit_now` if it was not."""
+        import tempfile
+
+        fd, path = tempfile.mkstemp(prefix=f"classmap-{self.map_name}-refit-", suffix=".snapshot")
+        with os.fdopen(fd, "wb") as f:
+            f.write(snap)
+        return path
 
     def _publish_version(self) -> None:
         from classmap.schemas import MapVersion, encode
@@ -555,6 +597,11 @@ class MapService:
         self._version_pub.put(encode(msg))
 
     def checkpoint_bytes(self) -> bytes:
+        return b"".join(self.checkpoint_parts())
+
+    def checkpoint_parts(self) -> list:
+        """The checkpoint file's bytes as parts (joined: `checkpoint_bytes()`): the map's
+        snapshot is referenced, not copied twice more into the state and its seal."""
         with self.map_lock, self.lock:
             state = {
                 "format": CHECKPOINT_FORMAT,
@@ -572,16 +619,16 @@ class MapService:
                 "sample_states": (None if self._sample_states is None
                                   else [list(self._sample_states.shape), self._sample_states.tobytes()]),
             }
-        from .common import seal_checkpoint
+        from .common import pack_map_parts, seal_checkpoint_parts
 
         # A checksum over the state: a torn or altered file is refused, not half-restored.
-        return seal_checkpoint(CHECKPOINT_FORMAT, msgpack.packb(state, use_bin_type=True))
+        return seal_checkpoint_parts(CHECKPOINT_FORMAT, pack_map_parts(state))
 
     def write_checkpoint(self) -> None:
-        from .common import atomic_write
+        from .common import atomic_write, release_free_memory
 
         with self.map_lock:
-            data = self.checkpoint_bytes()
+            data = self.checkpoint_parts()
             if self.wal_path and self._wal is not None:
                 # Everything logged so far is in `data`: start a new log; keep the old one
                 # until the checkpoint is on disk (a crash in between replays both).
@@ -589,8 +636,10 @@ class MapService:
                 os.replace(self.wal_path, self.wal_path + ".prev")
                 self._wal = open(self.wal_path, "ab")
         atomic_write(self.checkpoint_path, data)
+        del data
         if self.wal_path and os.path.exists(self.wal_path + ".prev"):
             os.unlink(self.wal_path + ".prev")
+        release_free_memory()  # the snapshot in it was tens of MB
 
     def _replay_wal(self) -> int:
         """Apply the logged batches (older log first); the ledgers skip what the checkpoint has."""
@@ -756,15 +805,25 @@ class MapService:
         return self.stats()
 
     def _on_snapshot(self, query):
+        """The map's snapshot; with `?part=contexts` its contexts alone (`export_contexts`, no
+        stored points and no state sample: what a serving replica needs, about half the bytes)."""
         from classmap.schemas import SnapshotReply
 
+        part = query.parameters.get("part") if query.parameters is not None else None
+        if part not in (None, "all", "contexts"):
+            raise ValueError(f"part must be 'all' or 'contexts', got {part!r}")
         with self.map_lock:
             if self.cmap is None:
                 raise ValueError("no space declared on this map yet")
-            sample = self._sample_states if self._sample_states is not None else np.zeros((0, len(self.space.dims)))
+            if part == "contexts":
+                data = self.cmap.export_contexts()
+                sample = np.zeros((0, len(self.space.dims)))
+            else:
+                data = self.cmap.snapshot()
+                sample = (self._sample_states.copy() if self._sample_states is not None
+                          else np.zeros((0, len(self.space.dims))))
             return SnapshotReply(version=int(self.cmap.version), n_transitions=self.transitions_applied,
-                                 space=self.space, snapshot=self.cmap.snapshot(),
-                                 sample_states=sample.copy())
+                                 space=self.space, snapshot=data, sample_states=sample)
 
     def _on_health(self, query):
         from classmap.schemas import Health

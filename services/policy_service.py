@@ -245,6 +245,17 @@ class CountPolicy:
         return score.argmax(1).astype(np.int64)
 
 
+def replica_from_reply(data: bytes):
+    """The policy's replica of the map from a snapshot reply's bytes: a serving copy
+    (`ContextMap.serving_copy`: contexts and lookup tables, no stored points) from
+    exported contexts, or a full map from a snapshot (a map that ignores `?part=contexts`)."""
+    from classmap.core.context_map import SNAPSHOT_MAGIC, ContextMap
+
+    if bytes(data[:len(SNAPSHOT_MAGIC)]) == SNAPSHOT_MAGIC:
+        return ContextMap.restore(data)
+    return ContextMap.serving_copy(data)
+
+
 class PolicyService:
     def __init__(self, session, map_name: str = "default", *, name: str | None = None,
                  policy_factory=None, observe_max_rate: float = 50000.0, seed: int = 0,
@@ -325,7 +336,7 @@ class PolicyService:
         from classmap.schemas import SnapshotReply
         from classmap.sim_worker.client import RemoteError, query
 
-        from .map_service import default_map_restore
+        from .common import release_free_memory
 
         while not self.stop.is_set():
             if not self._refresh.wait(1.0):
@@ -333,7 +344,9 @@ class PolicyService:
                     continue
             self._refresh.clear()
             try:
-                snap = query(self.session, self.keys.snapshot, None, SnapshotReply, timeout=10.0)
+                # the contexts alone: lookups need no stored points (about half a snapshot)
+                snap = query(self.session, self.keys.snapshot + "?part=contexts", None, SnapshotReply,
+                             timeout=10.0)
             except RemoteError:  # no space declared yet
                 snap = None
             except Exception:  # noqa: BLE001
@@ -359,10 +372,16 @@ class PolicyService:
                 self.policy = policy
                 log.info("policy %s for map %s: %d actions", self.name, self.keys.map, len(snap.space.actions))
             if snap.version != self.map_version or self.policy.map_version == 0:
-                cmap = default_map_restore(snap.snapshot)
+                cmap = replica_from_reply(snap.snapshot)
+                version = snap.version
+                del snap  # its bytes are in cmap now
                 with self._guard(self.policy):
                     self.policy.set_map(cmap)
-                self.map_version = snap.version
+                del cmap
+                self.map_version = version
+            else:
+                del snap
+            release_free_memory()  # the reply and the previous replica (tens of MB) are garbage now
 
     def _observe_loop(self) -> None:
         from classmap.schemas import MessageError, TransitionBatch, decode

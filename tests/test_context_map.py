@@ -389,3 +389,37 @@ def test_a_copy_refitted_elsewhere_hands_its_contexts_to_the_live_map():
     other = ContextMap(StateSpace([Dimension("x", resolution=0.1)], actions=["a"]))
     with pytest.raises(ValueError, match="same space"):
         live.adopt_contexts(other)
+
+
+def test_a_serving_copy_answers_like_its_map_and_holds_no_stores(wall_map):
+    exported = wall_map.export_contexts()
+    served = ContextMap.serving_copy(exported)
+    probe = np.c_[np.linspace(0.2, 9.8, 60), np.linspace(9.8, 0.2, 60)]
+    ours, theirs = wall_map.lookup(probe), served.lookup(probe)
+    np.testing.assert_array_equal(theirs.contexts, ours.contexts)
+    np.testing.assert_array_equal(theirs.margins, ours.margins)
+    np.testing.assert_array_equal(theirs.signatures, ours.signatures)
+    np.testing.assert_array_equal(served.signature_table(), wall_map.signature_table())
+    assert served.version == wall_map.version and served.n_contexts() == wall_map.n_contexts()
+    for a in range(wall_map.space.n_actions):
+        for c in range(wall_map.n_contexts(a)):
+            mine, copy = wall_map.outcomes(a, c), served.outcomes(a, c)
+            assert copy["count"] == mine["count"] and copy["next_signatures"] == mine["next_signatures"]
+            np.testing.assert_array_equal(copy["model"]["coef"], mine["model"]["coef"])
+    # no stored points: a fraction of the map's memory
+    assert served.stats()["memory_bytes"] < wall_map.stats()["memory_bytes"] / 2
+    assert sum(served.stats()["points_stored"]) == 0
+    # read-only: what would need the stores is refused, and the copy stays as it was
+    s, a, ns, r, done = wall_transitions(10, seed=5)
+    for refused in (lambda: served.add(s, a, ns, r, done), served.refit, served.snapshot,
+                    served.export_contexts):
+        with pytest.raises(ValueError, match="serving copy"):
+            refused()
+    np.testing.assert_array_equal(served.lookup(probe).contexts, ours.contexts)
+    # foreign or damaged bytes
+    with pytest.raises(ValueError, match="bad magic"):
+        ContextMap.serving_copy(wall_map.snapshot())
+    with pytest.raises(ValueError, match="checksum"):
+        ContextMap.serving_copy(exported[:-1] + bytes([exported[-1] ^ 1]))
+    with pytest.raises(ValueError, match="must be bytes"):
+        ContextMap.serving_copy("contexts")

@@ -350,3 +350,87 @@ def test_a_restarted_worker_with_the_same_id_is_not_taken_for_duplicates(cluster
     w = stats_of(session, keys).workers["phoenix"]
     assert w.applied_transitions == w.sent_transitions == sent
     assert w.applied_batches == 6 and w.missing_batches == 0
+
+
+def test_the_policy_replicates_the_maps_contexts_alone(cluster):
+    """`snapshot?part=contexts` is the map's contexts without its stored points: a serving copy
+    built from it answers lookups like the map; the policy service serves from one."""
+    from classmap.core.context_map import ContextMap
+    from classmap.schemas import SnapshotReply
+    from classmap.services.policy_service import replica_from_reply
+
+    session, keys = cluster["session"], cluster["keys"]
+    client = MapClient(session, "svc", "replicated", liveliness=False)
+    try:
+        assert client.wait_for_map(10)
+        rng = np.random.default_rng(7)
+        n = 256
+        for _ in range(8):  # enough new transitions for a refit
+            s = rng.uniform(-1, 1, (n, 4))
+            client.send(s, rng.integers(0, 8, n), s + rng.normal(0, 0.05, (n, 4)), np.zeros(n), np.zeros(n, bool))
+        assert client.flush(30)
+    finally:
+        client.close()
+
+    def settled():  # both parts of one map version (a refit may land between two queries)
+        st = stats_of(session, keys)
+        if st is None or st.version < 1 or st.pending_refit:
+            return None
+        full = query(session, keys.snapshot, None, SnapshotReply, timeout=10.0)
+        part = query(session, keys.snapshot + "?part=contexts", None, SnapshotReply, timeout=10.0)
+        return (full, part) if full.version == part.version else None
+
+    full, part = wait_until(settled, 60, "a refitted map")
+    assert len(part.snapshot) < len(full.snapshot) and len(part.sample_states) == 0
+    served, whole = replica_from_reply(part.snapshot), replica_from_reply(full.snapshot)
+    assert served._serving_only and not whole._serving_only
+    probe = rng.uniform(-1, 1, (50, 4))
+    reply = query(session, keys.lookup, encode(LookupRequest(states=probe)), LookupReply, timeout=10.0)
+    if reply.version == part.version:
+        np.testing.assert_array_equal(served.lookup(probe).contexts, reply.contexts)
+    np.testing.assert_array_equal(served.lookup(probe).contexts, whole.lookup(probe).contexts)
+    np.testing.assert_array_equal(served.signature_table(), whole.signature_table())
+    with pytest.raises(ValueError, match="serving copy"):
+        served.add(probe, np.zeros(50, np.int64), probe, np.zeros(50), np.zeros(50, bool))
+    with pytest.raises(RemoteError, match="part must be"):
+        query(session, keys.snapshot + "?part=stores", None, SnapshotReply, timeout=10.0)
+    with pytest.raises(ValueError, match="contexts export"):
+        ContextMap.serving_copy(b"\x00" * 64)
+    # the policy took a replica of this map (its act answers: test_late_worker_...)
+    def policy_on_a_refitted_map():
+        try:
+            h = query(session, keys.health("policy"), None, Health, timeout=5.0)
+        except RemoteError:
+            return None
+        return h if h is not None and h.ready and h.info["map_version"] >= 1 else None
+
+    wait_until(policy_on_a_refitted_map, 60, "policy on a refitted map")
+
+
+def test_checkpoints_and_snapshots_are_built_in_parts_without_extra_copies(tmp_path):
+    """seal_checkpoint_parts / pack_map_parts are the same bytes as sealing a packed state,
+    with the large values referenced; atomic_write writes the parts."""
+    import hashlib
+
+    from classmap.services.common import (
+        atomic_write, open_checkpoint, pack_map_parts, release_free_memory, seal_checkpoint,
+        seal_checkpoint_parts)
+
+    rng = np.random.default_rng(3)
+    for size in (0, 200, 60_000, 3_000_000):
+        blob = rng.bytes(size)
+        state = {"format": "x/1", "snapshot": blob, "ledgers": {"w": {"contiguous": 3, "above": [5, 7]}},
+                 "sample": None, "curve": [[1.0, 2.0, 0.5]]}
+        body = msgpack.packb(state, use_bin_type=True)
+        parts = pack_map_parts(state)
+        assert b"".join(parts) == body
+        if size >= 1 << 20:
+            assert any(p is blob for p in parts)  # referenced, not copied
+        sealed = seal_checkpoint_parts("x/1", parts)
+        assert b"".join(sealed) == seal_checkpoint("x/1", body) == msgpack.packb(
+            {"format": "x/1", "sha256": hashlib.sha256(body).hexdigest(), "state": body}, use_bin_type=True)
+        path = str(tmp_path / f"c{size}.ckpt")
+        atomic_write(path, sealed)
+        assert msgpack.unpackb(open_checkpoint(path, "x/1"), raw=False)["snapshot"] == blob
+    assert release_free_memory() in (True, False)
+    assert release_free_memory() is True or not sys.platform.startswith("linux")
