@@ -187,6 +187,28 @@ def _spawn(argv, log):
                             env=dict(os.environ, PYTHONUNBUFFERED="1"))
 
 
+def _cpu_seconds(pid: int) -> tuple[float, float]:
+    """(CPU seconds of process pid, of its live child processes) from /proc: the map's own
+    threads and its refit process, a measure of work that does not grow with the machine's load."""
+    tick = os.sysconf("SC_CLK_TCK")
+
+    def own(p):
+        try:
+            with open(f"/proc/{p}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except OSError:
+            return 0.0, None
+        return (int(fields[11]) + int(fields[12])) / tick, int(fields[1])  # utime + stime, ppid
+
+    children = 0.0
+    for entry in os.listdir("/proc"):
+        if entry.isdigit() and int(entry) != pid:
+            t, ppid = own(int(entry))
+            if ppid == pid:
+                children += t
+    return own(pid)[0], children
+
+
 def _pct(xs, q):
     return float(np.percentile(np.asarray(xs), q)) if len(xs) else float("nan")
 
@@ -221,12 +243,14 @@ def run_bench(args) -> dict:
         for p in args.publishers:
             # -- through the services
             before = stats()
+            cpu_before = _cpu_seconds(procs["map"].pid)
             pubs = [_spawn(_module_cmd("publish", "--connect", endpoint, "--mode", "service",
                                        "--id", f"svc-{p}-{i}", "--seconds", str(args.seconds)), log)
                     for i in range(p)]
             outs = [json.loads(pr.communicate(timeout=args.seconds + 120)[0].strip().splitlines()[-1])
                     for pr in pubs]
             after = stats()
+            cpu_after = _cpu_seconds(procs["map"].pid)
             t0 = min(o["t_start"] for o in outs)
             t1 = max(o["t_end"] for o in outs)
             sent = sum(o["sent_transitions"] for o in outs)
@@ -267,7 +291,9 @@ def run_bench(args) -> dict:
                    "received_per_s": received / (t1 - t0),
                    "raw_per_s": raw_rate, "raw_decode_per_s": raw_rates["decode"],
                    "raw_sent": raw_sent * BATCH, "raw_received": raw_received * BATCH,
-                   "payload_bytes": routs[0]["payload_bytes"]}
+                   "payload_bytes": routs[0]["payload_bytes"],
+                   "map_cpu_s": cpu_after[0] - cpu_before[0], "refit_cpu_s": cpu_after[1] - cpu_before[1]}
+            row["map_cpu_us_per_transition"] = 1e6 * row["map_cpu_s"] / max(1, applied)
             row["ratio_to_raw"] = row["applied_per_s"] / raw_rate if raw_rate else float("nan")
             ingest.append(row)
             print(json.dumps(row), flush=True)
@@ -392,11 +418,13 @@ def table(results: dict) -> str:
     lines = [f"machine: {results['machine']}; {results['seconds']} s per ingest run; batches of {BATCH} "
              f"transitions, {DIMS}-dim float32 states; loopback through one router", "",
              "| publishers | applied/s (map service) | received/s | raw zenoh/s (same bytes) | raw + decode/validate /s "
-             "| applied / raw | sent | applied | lost |", "|---|---|---|---|---|---|---|---|---|"]
+             "| applied / raw | sent | applied | lost | map CPU us / transition | refit CPU s |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in results["ingest"]:
         lines.append(f"| {r['publishers']} | {r['applied_per_s']:,.0f} | {r['received_per_s']:,.0f} | "
                      f"{r['raw_per_s']:,.0f} | {r['raw_decode_per_s']:,.0f} | {r['ratio_to_raw']:.3f} | "
-                     f"{r['sent']:,} | {r['applied']:,} | {r['lost']} |")
+                     f"{r['sent']:,} | {r['applied']:,} | {r['lost']} | "
+                     f"{r.get('map_cpu_us_per_transition', float('nan')):.2f} | {r.get('refit_cpu_s', float('nan')):.1f} |")
     a = results.get("act")
     if a is None:  # --ingest-only
         return "\n".join(lines + _map_lines(results))
