@@ -84,6 +84,7 @@ def main(argv=None) -> int:
     ap.add_argument("--n", default="10k,30k,100k", help="sizes, comma-separated (k, M suffixes)")
     ap.add_argument("--d", type=int, default=8)
     ap.add_argument("--device", default="cpu", help="PCD(device=...): cpu, cuda, warp-cpu, auto")
+    ap.add_argument("--n-jobs", type=int, default=-1, help="PCD(n_jobs=...) for the k-NN queries")
     ap.add_argument("--out", default=None, help="append the table (markdown) to this file")
     args = ap.parse_args(argv)
     sizes = [parse_size(x) for x in args.n.split(",") if x.strip()]
@@ -97,7 +98,7 @@ def main(argv=None) -> int:
     rows = []
     for n in sizes:
         X, _ = blobs(n, args.d)
-        model = PCD(device=args.device)
+        model = PCD(device=args.device, n_jobs=args.n_jobs)
         timer = StageTimes(model, echo)
         echo(f"n = {n:,}, d = {args.d}, device {args.device}")
         t0 = time.perf_counter()
@@ -105,6 +106,10 @@ def main(argv=None) -> int:
         total = time.perf_counter() - t0
         echo(f"  fit {total:.2f} s: {model.n_clusters_} clusters, {model.n_pieces_} pieces, "
              f"CHOP tree {model.chop_tree_size_} nodes, {timer.scan_rows / n:.1f} scanned rows per point")
+        sec = timer.seconds
+        echo(f"  inside CHOP: cut scans {timer.scan_seconds:.2f} s, child statistics "
+             f"{sec.get('_node_stats', 0.0):.2f} s, prune codes {sec.get('_node_exact_dl', 0.0):.2f} s, "
+             f"soft splits {sec.get('_soft_split_gain', 0.0):.2f} s")
         rows.append((n, total, dict(timer.seconds), timer.scan_seconds, timer.scan_rows / n,
                      model.n_clusters_, model.n_pieces_))
     lines = [f"\n### PCD fit by stage: {args.d}-d blobs (16 centres), device {args.device}\n",

@@ -271,13 +271,16 @@ class PCD:
         ``"cuda"`` the warp kernels on the GPU, ``"auto"`` the GPU when warp sees
         one and numpy otherwise, ``"warp-cpu"`` the same warp kernels on warp's
         CPU device (for testing them without a GPU).
+    n_jobs : int or None
+        Threads for the k-nearest-neighbour queries (scikit-learn's convention:
+        ``None`` is 1, ``-1`` every core).
     progress : callable or None
         Called as ``progress(stage, done, total)`` during long fits.
     """
 
     def __init__(self, epsilon=None, *, min_piece_size=None, min_cluster_size=None, n_neighbors=10,
                  n_reassign=5, link=True, families=FAMILIES, max_pieces=4096, max_points=None,
-                 rechop_fraction=0.25, max_scan_axes=8, device="cpu", progress=None):
+                 rechop_fraction=0.25, max_scan_axes=8, device="cpu", n_jobs=None, progress=None):
         self.epsilon = epsilon
         self.min_piece_size = min_piece_size
         self.min_cluster_size = min_cluster_size
@@ -290,6 +293,7 @@ class PCD:
         self.rechop_fraction = rechop_fraction
         self.max_scan_axes = max_scan_axes
         self.device = device
+        self.n_jobs = n_jobs
         self.progress = progress
 
     # ---------------------------------------------------------------- sklearn plumbing
@@ -322,6 +326,7 @@ class PCD:
             self.progress(stage, done, total)
 
     def _check_params(self):
+        self._workers()
         if self.n_neighbors is None or int(self.n_neighbors) < 1:
             raise ValueError(f"n_neighbors must be a positive integer; got {self.n_neighbors!r}")
         if int(self.n_reassign) < 0:
@@ -569,16 +574,20 @@ class PCD:
 
     def _node_exact_dl(self, node, Z, w, S, N):
         piece = Piece(node.W, node.mean, node.cov, node.family, node.parent_basis)
-        return self._exact_piece_dl(piece, Z[node.idx], w[node.idx], None if S is None else S[node.idx], N)
+        return self._exact_piece_dl(piece, Z, w, S, N, node.idx)
 
-    def _exact_piece_dl(self, piece, Zp, wp, Sp, N):
+    def _exact_piece_dl(self, piece, Z, w, S, N, idx=None):
+        """Exact DL of the piece coding its points (rows ``idx`` of Z, w, S; all rows if None)."""
         V, lam = piece.code_params()
         if lam.min() >= MOMENT_CODE_MIN_VAR:
             # wide along every axis: the exact code follows from the piece's moments
-            # (the piece's covariance already holds the points' own scatter)
+            # (the piece's covariance already holds the points' own scatter); the
+            # points are not even gathered
             Q = piece.weight * np.einsum("ji,jk,ki->i", V, piece.cov, V)
             data = moment_code_bits(piece.weight, Q, lam)
         else:
+            Zp, wp = (Z, w) if idx is None else (Z[idx], w[idx])
+            Sp = S if S is None or idx is None else S[idx]
             Y = (Zp - piece.mean) @ V
             sdiag = None if Sp is None else scatter_in_axes(Sp, V)
             data = float(exact_point_codes(Y, lam, sdiag, wp).sum())
@@ -711,8 +720,11 @@ class PCD:
         Ss = None if S is None else S[idx]
         leaves = self._kept_leaves(nd, limit) or list(nd.children)
         d = Z.shape[1]
-        one = float((ws * self._codes(Zs, ws, Ss, self._as_piece(nd), N)).sum()
-                    + model_dl(nd.W, N, d, nd.family))
+        # The node's own closed-form code summed over its points follows from its moments.
+        V, lam = self._as_piece(nd).code_params()
+        Q = nd.W * np.einsum("ji,jk,ki->i", V, nd.cov, V)
+        one = float(nd.W * (-np.log2(nd.W / N) + 0.5 * (d * LOG2_2PI + np.log2(lam).sum()))
+                    + 0.5 * LOG2E * (Q / lam).sum() + model_dl(nd.W, N, d, nd.family))
         return one - self._mixture_dl(Zs, ws, Ss, [self._as_piece(x) for x in leaves], N)
 
     def _mixture_dl(self, Zs, ws, Ss, parts, N):
@@ -724,6 +736,14 @@ class PCD:
         return float((ws * soft).sum() + sum(float(model_dl(p.weight, N, d, p.family)) for p in parts))
 
     # ---------------------------------------------------------------- kNN graph
+    def _workers(self):
+        if self.n_jobs is None:
+            return 1
+        jobs = int(self.n_jobs)
+        if jobs == 0 or jobs < -1:
+            raise ValueError(f"n_jobs must be None, -1 or a positive integer; got {self.n_jobs!r}")
+        return jobs
+
     def _knn(self, Z, w):
         # One fit asks twice for the graph of the same points (reassignment, then
         # linking); it is the most expensive stage after CHOP at 100k points.
@@ -737,7 +757,7 @@ class PCD:
         # (about 2x faster at 100k points than in input order).
         order = tree.indices
         dist, nb = np.empty((n, k + 1)), np.empty((n, k + 1), dtype=np.int64)
-        dist[order], nb[order] = tree.query(Z[order], k=k + 1, workers=-1)
+        dist[order], nb[order] = tree.query(Z[order], k=k + 1, workers=self._workers())
         result = (nb[:, 1:].astype(np.int64), dist[:, 1:])
         self._knn_memo = (Z, result)
         return result
@@ -1090,7 +1110,7 @@ class PCD:
             piece_dl = np.empty(K)
             for p in range(K):
                 idx = np.flatnonzero(piece_of == p)
-                piece_dl[p] = self._exact_piece_dl(pieces[p], Z[idx], w[idx], None if S is None else S[idx], N)
+                piece_dl[p] = self._exact_piece_dl(pieces[p], Z, w, S, N, idx)
             # Reference: one Gaussian for everything (what CHOP started from).
             W, mean, cov = weighted_stats(Z, w, S)
             self.null_description_length_ = self._exact_piece_dl(Piece(W, mean, cov, "full"), Z, w, S, N)

@@ -198,6 +198,10 @@ def test_bad_parameters_and_unfitted_use_raise():
         PCD(epsilon=[1.0, 2.0, 3.0]).fit(X)
     with pytest.raises(ValueError, match="family"):
         PCD(families=("cubic",)).fit(X)
+    with pytest.raises(ValueError, match="n_jobs"):
+        PCD(n_jobs=0).fit(X)
+    # every thread count gives the same decomposition (the k-NN graph is exact)
+    assert np.array_equal(PCD(n_jobs=2).fit(X).labels_, PCD().fit(X).labels_)
     with pytest.raises(ValueError, match="not fitted"):
         PCD().predict(X)
     m = PCD().fit(X)
