@@ -2,6 +2,7 @@
 
     .venv/bin/python -m classmap.bench.services [--seconds 5] [--publishers 1 2 4] [--out FILE]
     .venv/bin/python -m classmap.bench.services components   # the same costs in-process, no network
+                                                             # (lookups after one refit: a map with contexts)
 
 1. ingest: P publisher processes send 256-transition batches (16-dim float32
    states) as fast as the map's acknowledgements allow, through the real
@@ -123,6 +124,13 @@ def components_main(args) -> dict:
         cmap.add(s.astype(np.float64), a, s2.astype(np.float64), r.astype(np.float64), d)
         n += BATCH
     out["contextmap_add_per_s"] = n / (time.perf_counter() - t0)
+    if args.refit:
+        # lookups of a map with contexts (an unfitted map has no pieces: a lookup costs nothing)
+        t0 = time.perf_counter()
+        cmap.refit()
+        out["refit_s"] = time.perf_counter() - t0
+        out["lookup_pieces"] = int(len(cmap._lk_const))
+        out["contexts"] = cmap.n_contexts()
     states = data[0][0].astype(np.float64)
     t0 = time.perf_counter()
     for i in range(500):
@@ -480,6 +488,8 @@ def main(argv=None) -> int:
     comp = sub.add_parser("components", help="in-process costs: decode, ContextMap.add and lookup")
     comp.add_argument("--seconds", type=float, default=5.0)
     comp.add_argument("--max-points", type=int, default=2048)
+    comp.add_argument("--no-refit", dest="refit", action="store_false",
+                      help="time lookups on the unfitted map (no contexts yet), as before")
     args = parser.parse_args(argv)
     if args.cmd == "components":
         print(json.dumps(components_main(args)))
