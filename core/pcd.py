@@ -730,7 +730,7 @@ class PCD:
     def _mixture_dl(self, Zs, ws, Ss, parts, N):
         """DL of points coded by a mixture of pieces (soft membership), plus the pieces' models."""
         d = Zs.shape[1]
-        codes = np.stack([self._codes(Zs, ws, Ss, p, N) for p in parts], axis=1)
+        codes = self._codes_of_parts(Zs, ws, Ss, parts, N)
         lo = codes.min(axis=1)
         soft = lo - np.log2(np.exp2(lo[:, None] - codes).sum(axis=1))
         return float((ws * soft).sum() + sum(float(model_dl(p.weight, N, d, p.family)) for p in parts))
@@ -805,6 +805,30 @@ class PCD:
             maha = maha + (scatter_in_axes(Ss, V) / lam).sum(axis=1) / np.maximum(ws, 1e-300)
         d = len(piece.mean)
         return -np.log2(piece.weight / N) + 0.5 * (d * LOG2_2PI + np.log2(lam).sum() + LOG2E * maha)
+
+    @staticmethod
+    def _codes_of_parts(Zs, ws, Ss, parts, N):
+        """(n, L): ``_codes`` of the points under each of L pieces, in one pass over the
+        points: one product with all the pieces' axes side by side, about their common
+        centre (the pieces of one node lie around its mean: no cancellation)."""
+        d = Zs.shape[1]
+        params = [p.code_params() for p in parts]
+        centre = Zs.mean(axis=0)
+        Vs = np.concatenate([V for V, _ in params], axis=1)  # (d, L·d)
+        lam = np.concatenate([lam for _, lam in params])
+        shift = np.concatenate([(p.mean - centre) @ V for p, (V, _) in zip(parts, params)])
+        Y = (Zs - centre) @ Vs
+        Y -= shift
+        np.square(Y, out=Y)
+        Y /= lam
+        maha = Y.reshape(len(Zs), len(parts), d).sum(axis=2)
+        if Ss is not None:
+            sc = Ss @ (Vs * Vs) if Ss.ndim == 2 else np.concatenate(
+                [scatter_in_axes(Ss, V) for V, _ in params], axis=1)
+            maha += (sc / lam).reshape(len(Zs), len(parts), d).sum(axis=2) / np.maximum(ws, 1e-300)[:, None]
+        const = np.array([-np.log2(p.weight / N) + 0.5 * (d * LOG2_2PI + np.log2(lam_p).sum())
+                          for p, (_, lam_p) in zip(parts, params)])
+        return const + 0.5 * LOG2E * maha
 
     def _reassign(self, Z, w, S, N, m_min, piece_of, neighbors, history):
         pieces = self._fit_pieces(Z, w, S, N, piece_of)
