@@ -180,6 +180,24 @@ def release_free_memory() -> bool:
     return True
 
 
+def release_free_memory_every(seconds: float, stop: threading.Event | None = None) -> threading.Thread:
+    """`release_free_memory()` every `seconds` on a daemon thread (until `stop` is set).
+
+    Besides the large transients, steady traffic (batches decoded on several threads) leaves
+    freed pages in the arenas: glibc gives a heap's top back only above a threshold that
+    rises to 64 MB, per arena.
+    """
+    stop = stop if stop is not None else threading.Event()
+
+    def loop():
+        while not stop.wait(seconds):
+            release_free_memory()
+
+    thread = threading.Thread(target=loop, name="release-free-memory", daemon=True)
+    thread.start()
+    return thread
+
+
 def open_checkpoint(path: str, fmt: str) -> bytes:
     """The body of a checkpoint written by `seal_checkpoint(fmt, ...)`.
 

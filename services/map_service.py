@@ -63,6 +63,10 @@ def _refit_worker_init() -> None:
         os._exit(0)
 
     threading.Thread(target=watch, name="watch-map", daemon=True).start()
+    # a fit goes through the actions one after the other: free pages of one go back before the next
+    from .common import release_free_memory_every
+
+    release_free_memory_every(2.0)
 
 
 def _refit_snapshot(snapshot: bytes | str) -> bytes:
@@ -512,10 +516,16 @@ class MapService:
 
     # ------------------------------------------------------------ refit, checkpoint
     def _background_loop(self) -> None:
+        from .common import release_free_memory
+
         last_ckpt = time.monotonic()
         last_refit = time.monotonic()
+        last_release = time.monotonic()
         while not self.stop.wait(0.1):
             now = time.monotonic()
+            if now - last_release >= 5.0:  # what ingest and queries freed (see release_free_memory_every)
+                release_free_memory()
+                last_release = now
             if (self.refit_in != "off" and self.cmap is not None and now - last_refit >= self.refit_every
                     and self.added_since_refit >= self.refit_min_new):
                 try:

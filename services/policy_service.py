@@ -417,8 +417,14 @@ class PolicyService:
                 self.rejected += 1
 
     def _plan_loop(self) -> None:
+        from .common import release_free_memory
+
         last_ckpt = time.monotonic()
+        last_release = time.monotonic()
         while not self.stop.wait(0.2):
+            if time.monotonic() - last_release >= 5.0:  # what decoding and acting freed
+                release_free_memory()
+                last_release = time.monotonic()
             policy = self.policy
             if policy is not None and hasattr(policy, "replan"):
                 with self._guard(policy):
