@@ -205,16 +205,18 @@ def _cpu_seconds(pid: int) -> tuple[float, float]:
             with open(f"/proc/{p}/stat") as f:
                 fields = f.read().rsplit(")", 1)[1].split()
         except OSError:
-            return 0.0, None
-        return (int(fields[11]) + int(fields[12])) / tick, int(fields[1])  # utime + stime, ppid
+            return 0.0, None, 0.0
+        # utime + stime, ppid, cutime + cstime (children already waited for: ended refit processes)
+        return (int(fields[11]) + int(fields[12])) / tick, int(fields[1]), (int(fields[13]) + int(fields[14])) / tick
 
-    children = 0.0
+    mine, _, ended_children = own(pid)
+    children = ended_children
     for entry in os.listdir("/proc"):
         if entry.isdigit() and int(entry) != pid:
-            t, ppid = own(int(entry))
+            t, ppid, _ = own(int(entry))
             if ppid == pid:
                 children += t
-    return own(pid)[0], children
+    return mine, children
 
 
 def _pct(xs, q):
