@@ -82,7 +82,8 @@ def _refit_snapshot(snapshot: bytes | str) -> bytes:
         path = snapshot
         with open(path, "rb") as f:
             snapshot = f.read()
-        os.unlink(path)
+        if not path.startswith("/proc/"):  # (a /proc/<pid>/fd path names a file already unlinked)
+            os.unlink(path)
     cmap = ContextMap.restore(snapshot)
     del snapshot
     release_free_memory()  # restoring's transient copies, before the fit's own working set
@@ -562,14 +563,16 @@ class MapService:
                                                      initializer=_refit_worker_init, max_tasks_per_child=1)
                 # Handed over in a file, not as an argument: the pool would keep the argument
                 # (tens of MB) for the whole refit, plus a pickled copy of it on the way.
-                handover = self._write_refit_handover(snap)
+                handover, held = self._write_refit_handover(snap)
                 del snap
                 try:
                     future = self._pool.submit(_refit_snapshot, handover)
                     fitted = future.result()
                     del future  # it holds the result too
                 finally:
-                    if os.path.exists(handover):  # the refit process died before reading it
+                    if held is not None:
+                        held.close()  # the unlinked file goes with it
+                    elif os.path.exists(handover):  # the refit process died before reading it
                         os.unlink(handover)
             else:
                 fitted = self.map_restore(snap)
@@ -587,16 +590,31 @@ class MapService:
             self._publish_version()
         return changed
 
-    def _write_refit_handover(self, snap: bytes) -> str:
-        """The snapshot for the refit process, in a file of the temporary folder (not the
-        checkpoint folder: a map killed mid-refit would leave it there); the refit process
-        removes it once read, `refit_now` if it was not."""
+    def _write_refit_handover(self, snap: bytes):
+        """The snapshot for the refit process in a temporary file: (path for it, open file or None).
+
+        On Linux the file is unlinked at once and the refit process opens it as
+        /proc/<our pid>/fd/<n>: it disappears with our descriptor, so a map killed mid-refit
+        leaves nothing behind. Elsewhere the refit process removes it once read (`refit_now`
+        if it was not).
+        """
         import tempfile
 
         fd, path = tempfile.mkstemp(prefix=f"classmap-{self.map_name}-refit-", suffix=".snapshot")
-        with os.fdopen(fd, "wb") as f:
+        f = os.fdopen(fd, "wb")
+        try:
             f.write(snap)
-        return path
+            f.flush()
+        except BaseException:
+            f.close()
+            os.unlink(path)
+            raise
+        by_fd = f"/proc/{os.getpid()}/fd/{fd}"
+        if os.path.exists(by_fd):
+            os.unlink(path)
+            return by_fd, f
+        f.close()
+        return path, None
 
     def _publish_version(self) -> None:
         from classmap.schemas import MapVersion, encode

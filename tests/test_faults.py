@@ -128,6 +128,11 @@ def test_sigkill_of_the_map_mid_stream_restores_contexts_and_applies_everything_
     procs.all[1].send_signal(signal.SIGKILL)  # the map
     procs.all[1].wait(10)
     time.sleep(1.0)  # the worker goes on stepping, holding what is not acknowledged
+    # a refit's snapshot hand-over (a temporary file) does not outlive the killed map
+    import glob
+    import tempfile
+
+    assert glob.glob(os.path.join(tempfile.gettempdir(), f"classmap-{MAP}-refit-*")) == []
     procs.start("map", *map_args)
     restored = wait_until(lambda: stats(session), 60, "map back")
     assert restored.n_contexts > 0 and restored.transitions_applied > 0  # from the checkpoint
