@@ -807,28 +807,36 @@ class PCD:
         return -np.log2(piece.weight / N) + 0.5 * (d * LOG2_2PI + np.log2(lam).sum() + LOG2E * maha)
 
     @staticmethod
-    def _codes_of_parts(Zs, ws, Ss, parts, N):
-        """(n, L): ``_codes`` of the points under each of L pieces, in one pass over the
-        points: one product with all the pieces' axes side by side, about their common
-        centre (the pieces of one node lie around its mean: no cancellation)."""
-        d = Zs.shape[1]
-        params = [p.code_params() for p in parts]
+    def _codes_of_parts(Zs, ws, Ss, parts, N, max_temp=1 << 22):
+        """(n, L): ``_codes`` of the points under each of L pieces, several pieces per pass
+        over the points: one product with their axes side by side, about the points'
+        centre (the pieces of one node lie around its mean: no cancellation). A pass
+        holds at most ``max_temp`` floats (n x pieces x d) besides the result."""
+        n, d = Zs.shape
         centre = Zs.mean(axis=0)
-        Vs = np.concatenate([V for V, _ in params], axis=1)  # (d, L·d)
-        lam = np.concatenate([lam for _, lam in params])
-        shift = np.concatenate([(p.mean - centre) @ V for p, (V, _) in zip(parts, params)])
-        Y = (Zs - centre) @ Vs
-        Y -= shift
-        np.square(Y, out=Y)
-        Y /= lam
-        maha = Y.reshape(len(Zs), len(parts), d).sum(axis=2)
-        if Ss is not None:
-            sc = Ss @ (Vs * Vs) if Ss.ndim == 2 else np.concatenate(
-                [scatter_in_axes(Ss, V) for V, _ in params], axis=1)
-            maha += (sc / lam).reshape(len(Zs), len(parts), d).sum(axis=2) / np.maximum(ws, 1e-300)[:, None]
-        const = np.array([-np.log2(p.weight / N) + 0.5 * (d * LOG2_2PI + np.log2(lam_p).sum())
-                          for p, (_, lam_p) in zip(parts, params)])
-        return const + 0.5 * LOG2E * maha
+        Zc = Zs - centre
+        inv_w = 1.0 / np.maximum(ws, 1e-300)
+        out = np.empty((n, len(parts)))
+        group = max(1, int(max_temp) // max(n * d, 1))
+        for g0 in range(0, len(parts), group):
+            chunk = parts[g0:g0 + group]
+            params = [p.code_params() for p in chunk]
+            Vs = np.concatenate([V for V, _ in params], axis=1)  # (d, g·d)
+            lam = np.concatenate([lam for _, lam in params])
+            shift = np.concatenate([(p.mean - centre) @ V for p, (V, _) in zip(chunk, params)])
+            Y = Zc @ Vs
+            Y -= shift
+            np.square(Y, out=Y)
+            Y /= lam
+            maha = Y.reshape(n, len(chunk), d).sum(axis=2)
+            if Ss is not None:
+                sc = Ss @ (Vs * Vs) if Ss.ndim == 2 else np.concatenate(
+                    [scatter_in_axes(Ss, V) for V, _ in params], axis=1)
+                maha += (sc / lam).reshape(n, len(chunk), d).sum(axis=2) * inv_w[:, None]
+            const = np.array([-np.log2(p.weight / N) + 0.5 * (d * LOG2_2PI + np.log2(lam_p).sum())
+                              for p, (_, lam_p) in zip(chunk, params)])
+            out[:, g0:g0 + len(chunk)] = const + 0.5 * LOG2E * maha
+        return out
 
     def _reassign(self, Z, w, S, N, m_min, piece_of, neighbors, history):
         pieces = self._fit_pieces(Z, w, S, N, piece_of)

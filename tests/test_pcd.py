@@ -219,3 +219,23 @@ def test_warp_cut_scans_give_the_same_decomposition():
     assert warp_fit.description_length_ == pytest.approx(ref.description_length_, rel=1e-9)
     with pytest.raises(ValueError, match="device"):
         PCD(device="tpu").fit(X)
+
+
+def test_codes_of_several_pieces_at_once_match_one_by_one():
+    """Soft splits code the points under many leaves in grouped passes (memory-bounded):
+    every grouping gives the per-piece codes."""
+    from classmap.core.pcd import Piece, weighted_stats
+    rng = np.random.default_rng(3)
+    Z = rng.normal(size=(3000, 5)) * 20 + 500
+    w = rng.uniform(0.5, 2.0, len(Z))
+    S = rng.uniform(0.0, 1.0, (len(Z), 5))
+    basis = np.linalg.qr(rng.normal(size=(5, 5)))[0]
+    parts = []
+    for family in ("full", "diag", "spherical", "full"):
+        idx = rng.choice(len(Z), 600, replace=False)
+        W, mean, cov = weighted_stats(Z[idx], w[idx], S[idx])
+        parts.append(Piece(W, mean, cov, family, basis))
+    one_by_one = np.stack([PCD._codes(Z, w, S, p, 3000.0) for p in parts], axis=1)
+    for max_temp in (1, 2 * 3000 * 5, 1 << 22):
+        grouped = PCD._codes_of_parts(Z, w, S, parts, 3000.0, max_temp=max_temp)
+        assert np.allclose(grouped, one_by_one, rtol=1e-12, atol=0.0)
