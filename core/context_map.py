@@ -52,6 +52,7 @@ _DIGEST_BYTES = 32  # sha256 of the payload
 _NDARRAY_EXT = 1
 _LN2 = np.log(2.0)
 _LOOKUP_CHUNK_ELEMENTS = 1 << 18  # pieces x states x features per lookup pass
+_QUADRATIC_MAX_FEATURES = 64  # lookups by one GEMM of quadratic features up to here (see _build_lookup_tables)
 
 
 @dataclass(frozen=True)
@@ -585,6 +586,30 @@ class ContextMap:
             model.piece_mean = self._lk_mean[k:k + n_pieces]
             model.piece_chol_inv = self._lk_chol[k:k + n_pieces]
             k += n_pieces
+        # Every piece's quadratic form as one matrix: (x - mu)' P (x - mu) = [x_i x_j (i <= j), x, 1] . q
+        # with P = L'L (L = piece_chol_inv), so a lookup is one (n, F(F+1)/2 + F + 1) x (.., K) GEMM
+        # instead of K small (n, F) x (F, F) products and a (K, n, F) temporary. Up to
+        # _QUADRATIC_MAX_FEATURES features (the table has F(F+1)/2 + F + 1 rows per piece).
+        K = len(self._lk_const)
+        self._lk_quad = None
+        if K and F <= _QUADRATIC_MAX_FEATURES:
+            L = self._lk_chol
+            P = np.einsum("kji,kjl->kil", L, L)
+            iu = np.triu_indices(F)
+            # About the pieces' common centre, not the origin: the expanded form cancels
+            # x'Px against mu'Pmu, so it must not be taken far from where the pieces are.
+            self._lk_centre = self._lk_mean.mean(axis=0)
+            mu = self._lk_mean - self._lk_centre
+            Pmu = np.einsum("kij,kj->ki", P, mu)
+            self._lk_quad = np.ascontiguousarray(np.concatenate([
+                (P[:, iu[0], iu[1]] * np.where(iu[0] == iu[1], 1.0, 2.0)).T,  # x_i x_j terms, i <= j
+                -2.0 * Pmu.T,
+                np.einsum("ki,ki->k", mu, Pmu)[None, :],
+            ]))
+            self._lk_iu = iu
+            # collection of every piece: the max-shift of each collection's log-sum-exp
+            self._lk_piece_coll = np.repeat(np.arange(len(self._lk_seg)), np.diff(np.r_[self._lk_seg, K]))
+
 
     def lookup(self, states) -> LookupResult:
         """Context, margin (bits) and signature of each state (n, n_dims)."""
@@ -599,26 +624,54 @@ class ContextMap:
         if len(self._lk_const) and n:
             phi = self.space.features(states)
             K, F = self._lk_mean.shape
-            step = max(1, _LOOKUP_CHUNK_ELEMENTS // max(1, K * F))  # bounds the (K, chunk, F) temporaries
-            chol_t = self._lk_chol.transpose(0, 2, 1)
-            for lo in range(0, n, step):
-                hi = min(n, lo + step)
-                diff = phi[None, lo:hi, :] - self._lk_mean[:, None, :]        # (K, b, F)
-                y = np.matmul(diff, chol_t)                                   # (K, b, F)
-                log_p = self._lk_const[:, None] - 0.5 * np.einsum("kbf,kbf->kb", y, y)  # (K, b) nats
-                coll = np.logaddexp.reduceat(log_p, self._lk_seg, axis=0)     # (C, b)
-                cols = np.arange(hi - lo)
-                for a, c0, c1 in self._lk_actions:
-                    if c1 - c0 == 1:
-                        continue
-                    block = coll[c0:c1]
-                    best = np.argmax(block, axis=0)
-                    top = block[best, cols]
-                    block[best, cols] = -np.inf  # coll is a fresh array: reuse it for the runner-up
-                    contexts[lo:hi, a] = best
-                    margins[lo:hi, a] = (top - block.max(axis=0)) / _LN2
+            if self._lk_quad is not None:
+                step = max(1, _LOOKUP_CHUNK_ELEMENTS // max(1, self._lk_quad.shape[0], K))
+            else:
+                step = max(1, _LOOKUP_CHUNK_ELEMENTS // max(1, K * F))  # bounds the (K, chunk, F) temporaries
+            # one BLAS thread: the GEMMs are small, and a multi-threaded OpenBLAS on a busy 2-core
+            # machine made a 64-state lookup 3-6x slower than one thread
+            with _single_threaded_blas():
+                for lo in range(0, n, step):
+                    hi = min(n, lo + step)
+                    coll = self._collection_log_densities(self._log_densities(phi[lo:hi]))  # (b, C)
+                    rows = np.arange(hi - lo)
+                    for a, c0, c1 in self._lk_actions:
+                        if c1 - c0 == 1:
+                            continue
+                        block = coll[:, c0:c1]
+                        best = np.argmax(block, axis=1)
+                        top = block[rows, best]
+                        block[rows, best] = -np.inf  # coll is a fresh array: reuse it for the runner-up
+                        contexts[lo:hi, a] = best
+                        margins[lo:hi, a] = (top - block.max(axis=1)) / _LN2
         sigs, tuples = self._signature_ids(contexts)
         return LookupResult(contexts=contexts, margins=margins, signatures=sigs, signature_tuples=tuples)
+
+    def _log_densities(self, phi: np.ndarray) -> np.ndarray:
+        """(b, K) log of each piece's weighted s-marginal density at each phi row."""
+        if self._lk_quad is not None:
+            F = phi.shape[1]
+            iu = self._lk_iu
+            nq = len(iu[0])
+            phi = phi - self._lk_centre
+            feat = np.empty((len(phi), nq + F + 1))
+            np.multiply(phi[:, iu[0]], phi[:, iu[1]], out=feat[:, :nq])
+            feat[:, nq:nq + F] = phi
+            feat[:, nq + F] = 1.0
+            return self._lk_const - 0.5 * (feat @ self._lk_quad)
+        diff = phi[None, :, :] - self._lk_mean[:, None, :]                   # (K, b, F)
+        y = np.matmul(diff, self._lk_chol.transpose(0, 2, 1))                 # (K, b, F)
+        return (self._lk_const[:, None] - 0.5 * np.einsum("kbf,kbf->kb", y, y)).T
+
+    def _collection_log_densities(self, log_p: np.ndarray) -> np.ndarray:
+        """(b, C) log-sum-exp of each collection's pieces: shifted by the collection's max, then
+        one exp, one segment sum and one log (np.logaddexp.reduceat is ~10x slower)."""
+        seg = self._lk_seg
+        top = np.maximum.reduceat(log_p, seg, axis=1)
+        piece_coll = getattr(self, "_lk_piece_coll", None)
+        if piece_coll is None:
+            piece_coll = np.repeat(np.arange(len(seg)), np.diff(np.r_[seg, log_p.shape[1]]))
+        return top + np.log(np.add.reduceat(np.exp(log_p - top[:, piece_coll]), seg, axis=1))
 
     def _signature_ids(self, contexts: np.ndarray):
         n, A = contexts.shape

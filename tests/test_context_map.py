@@ -423,3 +423,23 @@ def test_a_serving_copy_answers_like_its_map_and_holds_no_stores(wall_map):
         ContextMap.serving_copy(exported[:-1] + bytes([exported[-1] ^ 1]))
     with pytest.raises(ValueError, match="must be bytes"):
         ContextMap.serving_copy("contexts")
+
+
+def test_lookup_by_quadratic_features_matches_the_per_piece_form(wall_map):
+    """Lookups up to 64 features take one GEMM of quadratic features; states far from
+    every piece too must get the contexts (and nearly the margins) of the direct form."""
+    cm = wall_map
+    assert cm._lk_quad is not None
+    rng = np.random.default_rng(5)
+    probe = np.r_[rng.uniform(-5, 15, (2000, 2)), rng.uniform(-1e3, 1e3, (200, 2))]
+    fast = cm.lookup(probe)
+    table, cm._lk_quad = cm._lk_quad, None
+    try:
+        direct = cm.lookup(probe)
+    finally:
+        cm._lk_quad = table
+    assert np.array_equal(fast.contexts, direct.contexts)
+    assert np.array_equal(fast.signatures, direct.signatures)
+    finite = np.isfinite(direct.margins)
+    assert np.array_equal(finite, np.isfinite(fast.margins))
+    assert np.allclose(fast.margins[finite], direct.margins[finite], rtol=1e-6, atol=1e-6)
