@@ -70,6 +70,13 @@ def gaussian_data_dl(weight, eigenvalues):
     return np.asarray(weight, dtype=np.float64) * (0.5 * d * LOG2_2PIE + 0.5 * np.log2(lam).sum(axis=-1))
 
 
+def variances_along(cov, V):
+    """diag(Vᵀ C V): the variance along each column of V."""
+    # one matrix product: a three-operand einsum does not use BLAS (it was 37 of a
+    # 50 s fit at d = 206, and ~56 us a call at d = 8)
+    return ((cov @ V) * V).sum(axis=-2)
+
+
 def family_eigenvalues(cov: np.ndarray, family: str, parent_basis: np.ndarray | None = None):
     """Variances that a piece of covariance ``cov`` has under a covariance family."""
     d = cov.shape[-1]
@@ -78,9 +85,7 @@ def family_eigenvalues(cov: np.ndarray, family: str, parent_basis: np.ndarray | 
     if family == "diag":
         if parent_basis is None:
             return np.diagonal(cov, axis1=-2, axis2=-1).copy()
-        # diag(B^T C B) through one matrix product: a three-operand einsum does not use
-        # BLAS and was 37 of a 50 s fit at d = 206
-        return ((cov @ parent_basis) * parent_basis).sum(axis=-2)
+        return variances_along(cov, parent_basis)
     if family == "spherical":
         tr = np.trace(cov, axis1=-2, axis2=-1)
         return np.repeat((tr / d)[..., None], d, axis=-1)

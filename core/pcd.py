@@ -54,6 +54,7 @@ from .dl import (
     membership_dl,
     model_dl,
     moment_code_bits,
+    variances_along,
 )
 
 __all__ = ["PCD", "default_epsilon", "validate_points", "select_collections"]
@@ -131,7 +132,7 @@ def scatter_in_axes(S, V) -> np.ndarray:
     """(n, k): diag(V^T S_i V), each point's own scatter along the columns of V."""
     if S.ndim == 2:
         return S @ (V * V)
-    return np.einsum("ji,njk,ki->ni", V, S, V)
+    return ((S @ V) * V).sum(axis=-2)  # matmul, not a three-operand einsum (no BLAS)
 
 
 def scatter_scaled(S, eps) -> np.ndarray:
@@ -583,7 +584,7 @@ class PCD:
             # wide along every axis: the exact code follows from the piece's moments
             # (the piece's covariance already holds the points' own scatter); the
             # points are not even gathered
-            Q = piece.weight * np.einsum("ji,jk,ki->i", V, piece.cov, V)
+            Q = piece.weight * variances_along(piece.cov, V)
             data = moment_code_bits(piece.weight, Q, lam)
         else:
             Zp, wp = (Z, w) if idx is None else (Z[idx], w[idx])
@@ -722,7 +723,7 @@ class PCD:
         d = Z.shape[1]
         # The node's own closed-form code summed over its points follows from its moments.
         V, lam = self._as_piece(nd).code_params()
-        Q = nd.W * np.einsum("ji,jk,ki->i", V, nd.cov, V)
+        Q = nd.W * variances_along(nd.cov, V)
         one = float(nd.W * (-np.log2(nd.W / N) + 0.5 * (d * LOG2_2PI + np.log2(lam).sum()))
                     + 0.5 * LOG2E * (Q / lam).sum() + model_dl(nd.W, N, d, nd.family))
         return one - self._mixture_dl(Zs, ws, Ss, [self._as_piece(x) for x in leaves], N)
