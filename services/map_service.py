@@ -593,13 +593,33 @@ class MapService:
     def _write_refit_handover(self, snap: bytes):
         """The snapshot for the refit process in a temporary file: (path for it, open file or None).
 
-        On Linux the file is unlinked at once and the refit process opens it as
+        On Linux the file never has a name (O_TMPFILE; or, where the file system lacks it,
+        it is unlinked right after it is written) and the refit process opens it as
         /proc/<our pid>/fd/<n>: it disappears with our descriptor, so a map killed mid-refit
         leaves nothing behind. Elsewhere the refit process removes it once read (`refit_now`
         if it was not).
         """
         import tempfile
 
+        if hasattr(os, "O_TMPFILE"):
+            # A file that never has a name: a SIGKILL at any moment, even mid-write,
+            # leaves nothing behind (mkstemp + unlink left one when killed in between).
+            try:
+                fd = os.open(tempfile.gettempdir(), os.O_TMPFILE | os.O_RDWR, 0o600)
+            except OSError:  # the file system does not support it: the named route below
+                fd = None
+            if fd is not None:
+                f = os.fdopen(fd, "wb")
+                try:
+                    f.write(snap)
+                    f.flush()
+                except BaseException:
+                    f.close()
+                    raise
+                by_fd = f"/proc/{os.getpid()}/fd/{fd}"
+                if os.path.exists(by_fd):
+                    return by_fd, f
+                f.close()
         fd, path = tempfile.mkstemp(prefix=f"classmap-{self.map_name}-refit-", suffix=".snapshot")
         f = os.fdopen(fd, "wb")
         try:
