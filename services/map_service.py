@@ -283,7 +283,7 @@ class MapService:
             threading.Thread(target=self._liveliness_loop, name="liveliness", daemon=True),
             threading.Thread(target=self._background_loop, name="refit+checkpoint", daemon=True),
         ]
-        from .common import release_free_memory
+        from .common import release_free_memory, release_free_memory_every
 
         for key, handler in ((self.keys.declare, self._on_declare),
                              (self.keys.lookup, self._on_lookup),
@@ -295,6 +295,8 @@ class MapService:
             self._threads.append(serve_queryable(session, key, handler, self.stop, after_reply=after))
         for t in self._threads[:3]:
             t.start()
+        # what ingest and queries freed, besides the large transients released where they end
+        self._threads.append(release_free_memory_every(5.0, self.stop))
 
     # ------------------------------------------------------------ ingest
     def _reject(self, sender: str, reason: str) -> None:
@@ -517,16 +519,10 @@ class MapService:
 
     # ------------------------------------------------------------ refit, checkpoint
     def _background_loop(self) -> None:
-        from .common import release_free_memory
-
         last_ckpt = time.monotonic()
         last_refit = time.monotonic()
-        last_release = time.monotonic()
         while not self.stop.wait(0.1):
             now = time.monotonic()
-            if now - last_release >= 5.0:  # what ingest and queries freed (see release_free_memory_every)
-                release_free_memory()
-                last_release = now
             if (self.refit_in != "off" and self.cmap is not None and now - last_refit >= self.refit_every
                     and self.added_since_refit >= self.refit_min_new):
                 try:
@@ -601,39 +597,32 @@ class MapService:
         """
         import tempfile
 
-        if hasattr(os, "O_TMPFILE"):
+        fd_dir = f"/proc/{os.getpid()}/fd"
+        fd = path = None
+        if hasattr(os, "O_TMPFILE") and os.path.isdir(fd_dir):
             # A file that never has a name: a SIGKILL at any moment, even mid-write,
             # leaves nothing behind (mkstemp + unlink left one when killed in between).
             try:
                 fd = os.open(tempfile.gettempdir(), os.O_TMPFILE | os.O_RDWR, 0o600)
-            except OSError:  # the file system does not support it: the named route below
+            except OSError:  # the file system does not support it: a named file
                 fd = None
-            if fd is not None:
-                f = os.fdopen(fd, "wb")
-                try:
-                    f.write(snap)
-                    f.flush()
-                except BaseException:
-                    f.close()
-                    raise
-                by_fd = f"/proc/{os.getpid()}/fd/{fd}"
-                if os.path.exists(by_fd):
-                    return by_fd, f
-                f.close()
-        fd, path = tempfile.mkstemp(prefix=f"classmap-{self.map_name}-refit-", suffix=".snapshot")
+        if fd is None:
+            fd, path = tempfile.mkstemp(prefix=f"classmap-{self.map_name}-refit-", suffix=".snapshot")
         f = os.fdopen(fd, "wb")
         try:
             f.write(snap)
             f.flush()
         except BaseException:
             f.close()
-            os.unlink(path)
+            if path is not None:
+                os.unlink(path)
             raise
-        by_fd = f"/proc/{os.getpid()}/fd/{fd}"
+        by_fd = f"{fd_dir}/{fd}"
         if os.path.exists(by_fd):
-            os.unlink(path)
+            if path is not None:
+                os.unlink(path)
             return by_fd, f
-        f.close()
+        f.close()  # (only a named file gets here: a nameless one needs /proc, checked above)
         return path, None
 
     def _publish_version(self) -> None:
