@@ -264,7 +264,7 @@ class PolicyService:
 
         from classmap.schemas import MapKeys
 
-        from .common import serve_queryable
+        from .common import release_free_memory_every, serve_queryable
 
         self.session = session
         self.keys = MapKeys(map_name)
@@ -310,6 +310,8 @@ class PolicyService:
         self._threads.append(serve_queryable(session, self.keys.act, self._on_act, self.stop, complete=True))
         self._threads.append(serve_queryable(session, self.keys.health(self.name), self._on_health,
                                              self.stop))
+        # what decoding and acting freed, besides the replicas released where they are dropped
+        self._threads.append(release_free_memory_every(5.0, self.stop))
 
     def _guard(self, policy):
         import contextlib
@@ -417,14 +419,8 @@ class PolicyService:
                 self.rejected += 1
 
     def _plan_loop(self) -> None:
-        from .common import release_free_memory
-
         last_ckpt = time.monotonic()
-        last_release = time.monotonic()
         while not self.stop.wait(0.2):
-            if time.monotonic() - last_release >= 5.0:  # what decoding and acting freed
-                release_free_memory()
-                last_release = time.monotonic()
             policy = self.policy
             if policy is not None and hasattr(policy, "replan"):
                 with self._guard(policy):
