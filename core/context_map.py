@@ -591,6 +591,8 @@ class ContextMap:
         # instead of K small (n, F) x (F, F) products and a (K, n, F) temporary. Up to
         # _QUADRATIC_MAX_FEATURES features (the table has F(F+1)/2 + F + 1 rows per piece).
         K = len(self._lk_const)
+        # collection of every piece: the max-shift of each collection's log-sum-exp
+        self._lk_piece_coll = np.repeat(np.arange(len(self._lk_seg)), np.diff(np.r_[self._lk_seg, K]))
         self._lk_quad = None
         if K and F <= _QUADRATIC_MAX_FEATURES:
             L = self._lk_chol
@@ -607,9 +609,6 @@ class ContextMap:
                 np.einsum("ki,ki->k", mu, Pmu)[None, :],
             ]))
             self._lk_iu = iu
-            # collection of every piece: the max-shift of each collection's log-sum-exp
-            self._lk_piece_coll = np.repeat(np.arange(len(self._lk_seg)), np.diff(np.r_[self._lk_seg, K]))
-
 
     def lookup(self, states) -> LookupResult:
         """Context, margin (bits) and signature of each state (n, n_dims)."""
@@ -668,10 +667,7 @@ class ContextMap:
         one exp, one segment sum and one log (np.logaddexp.reduceat is ~10x slower)."""
         seg = self._lk_seg
         top = np.maximum.reduceat(log_p, seg, axis=1)
-        piece_coll = getattr(self, "_lk_piece_coll", None)
-        if piece_coll is None:
-            piece_coll = np.repeat(np.arange(len(seg)), np.diff(np.r_[seg, log_p.shape[1]]))
-        return top + np.log(np.add.reduceat(np.exp(log_p - top[:, piece_coll]), seg, axis=1))
+        return top + np.log(np.add.reduceat(np.exp(log_p - top[:, self._lk_piece_coll]), seg, axis=1))
 
     def _signature_ids(self, contexts: np.ndarray):
         n, A = contexts.shape
