@@ -724,8 +724,8 @@ class PCD:
         # The node's own closed-form code summed over its points follows from its moments.
         V, lam = self._as_piece(nd).code_params()
         Q = nd.W * variances_along(nd.cov, V)
-        one = float(nd.W * (-np.log2(nd.W / N) + 0.5 * (d * LOG2_2PI + np.log2(lam).sum()))
-                    + 0.5 * LOG2E * (Q / lam).sum() + model_dl(nd.W, N, d, nd.family))
+        one = float(nd.W * self._code_offset(nd.W, lam, N) + 0.5 * LOG2E * (Q / lam).sum()
+                    + model_dl(nd.W, N, d, nd.family))
         return one - self._mixture_dl(Zs, ws, Ss, [self._as_piece(x) for x in leaves], N)
 
     def _mixture_dl(self, Zs, ws, Ss, parts, N):
@@ -797,6 +797,12 @@ class PCD:
         return choice, best
 
     @staticmethod
+    def _code_offset(weight, lam, N):
+        """The part of a point's closed-form code that does not depend on the point:
+        membership plus the Gaussian's normalisation (bits)."""
+        return -np.log2(weight / N) + 0.5 * (len(lam) * LOG2_2PI + np.log2(lam).sum())
+
+    @staticmethod
     def _codes(Zs, ws, Ss, piece, N):
         """Bits to code each point with ``piece`` (closed form, incl. membership)."""
         V, lam = piece.code_params()
@@ -804,8 +810,7 @@ class PCD:
         maha = (Y * Y / lam).sum(axis=1)
         if Ss is not None:
             maha = maha + (scatter_in_axes(Ss, V) / lam).sum(axis=1) / np.maximum(ws, 1e-300)
-        d = len(piece.mean)
-        return -np.log2(piece.weight / N) + 0.5 * (d * LOG2_2PI + np.log2(lam).sum() + LOG2E * maha)
+        return PCD._code_offset(piece.weight, lam, N) + 0.5 * LOG2E * maha
 
     @staticmethod
     def _codes_of_parts(Zs, ws, Ss, parts, N, max_temp=1 << 22):
@@ -834,8 +839,7 @@ class PCD:
                 sc = Ss @ (Vs * Vs) if Ss.ndim == 2 else np.concatenate(
                     [scatter_in_axes(Ss, V) for V, _ in params], axis=1)
                 maha += (sc / lam).reshape(n, len(chunk), d).sum(axis=2) * inv_w[:, None]
-            const = np.array([-np.log2(p.weight / N) + 0.5 * (d * LOG2_2PI + np.log2(lam_p).sum())
-                              for p, (_, lam_p) in zip(chunk, params)])
+            const = np.array([PCD._code_offset(p.weight, lam_p, N) for p, (_, lam_p) in zip(chunk, params)])
             out[:, g0:g0 + len(chunk)] = const + 0.5 * LOG2E * maha
         return out
 
