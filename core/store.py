@@ -326,16 +326,22 @@ class PointStore:
             return full
         return S
 
+    def _augmented_rows(self, X: np.ndarray) -> np.ndarray:
+        """(n, d + 2) float32 rows [x, 1, |x|²] of points in resolution units about the
+        origin: one side of the GEMM that gives all pair distances."""
+        pos = (X - self._origin) / self.resolution
+        d = self.dim
+        row = np.empty((len(X), d + 2), dtype=np.float32)
+        row[:, :d] = pos
+        row[:, d] = 1.0
+        row[:, d + 1] = np.einsum("ij,ij->i", pos, pos)
+        return row
+
     def _set_mirror(self, idx: np.ndarray) -> None:
-        pos = (self._mu[idx] - self._origin) / self.resolution
-        sq = np.einsum("ij,ij->i", pos, pos)
         d = self.dim
         # one fancy-indexed write per array: column scatters into the transposed
         # arrays cost more per call than the arithmetic (2.5x slower as six writes)
-        row = np.empty((len(idx), d + 2), dtype=np.float32)
-        row[:, :d] = pos
-        row[:, d] = 1.0
-        row[:, d + 1] = sq
+        row = self._augmented_rows(self._mu[idx])
         self._aug_row[idx] = row
         col = np.empty((d + 2, len(idx)), dtype=np.float32)
         np.multiply(row[:, :d].T, -2.0, out=col[:d])  # exact: same as rounding -2 pos
@@ -420,11 +426,7 @@ class PointStore:
         m = self._m
         b = len(X)
         d = self.dim
-        pos = (X - self._origin) / self.resolution
-        row = np.empty((b, d + 2), dtype=np.float32)
-        row[:, :d] = pos
-        row[:, d] = 1.0
-        row[:, d + 1] = np.einsum("ij,ij->i", pos, pos)
+        row = self._augmented_rows(X)
         G, H = self._scratch(b, m)
         if np.all(w == w[0]):
             # equal weights (the usual case: raw transitions): scale the columns by
