@@ -39,9 +39,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
-from scipy.spatial import cKDTree
 
 from .cutscan import cut_scan
+from .knn import knn_graph
 from .dl import (
     FAMILIES,
     LOG2_2PI,
@@ -751,15 +751,7 @@ class PCD:
         memo = getattr(self, "_knn_memo", None)
         if memo is not None and memo[0] is Z:
             return memo[1]
-        n = len(Z)
-        k = min(int(self.n_neighbors), n - 1)
-        tree = cKDTree(Z, leafsize=32, balanced_tree=False)
-        # Queries in the tree's own order walk the same leaves one after another
-        # (about 2x faster at 100k points than in input order).
-        order = tree.indices
-        dist, nb = np.empty((n, k + 1)), np.empty((n, k + 1), dtype=np.int64)
-        dist[order], nb[order] = tree.query(Z[order], k=k + 1, workers=self._workers())
-        result = (nb[:, 1:].astype(np.int64), dist[:, 1:])
+        result = knn_graph(Z, self.n_neighbors, device=self.device, workers=self._workers())
         self._knn_memo = (Z, result)
         return result
 
