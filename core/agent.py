@@ -44,9 +44,11 @@ next_states, rewards, done), set_map, replan, state_bytes / load_state).
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 import math
+import threading
 
 import numpy as np
 
@@ -494,8 +496,10 @@ class ClassAgent:
         if slow is not None:
             weight[:self.dim] = 0.0
             weight[slow] = 1.0
-        self.tree.fit(self._S[:n], self._A[:n], self._outcomes(n), cut_dims=slow, z_weight=weight,
-                      resolution=self.epsilon)
+        # A new tree, not the old one refitted in place: a published copy of this agent (ClassPolicy)
+        # may be acting on the old one in another thread.
+        self.tree = ContextTree(self.n_actions, self.min_context_size, self.max_contexts, min_gain=self.min_gain).fit(
+            self._S[:n], self._A[:n], self._outcomes(n), cut_dims=slow, z_weight=weight, resolution=self.epsilon)
         self._fitted_at = n
         self._tries = np.zeros((self.tree.n_leaves, self.n_actions))
         if n:
@@ -875,10 +879,15 @@ class ClassPolicy:
     at the first batch it observes (observation dims from that batch, unbounded Box). The shared
     context map is kept for its version only: the agent decomposes its own transitions.
 
+    act() never waits for observe(): observe() learns on the agent under a lock and, once its contexts
+    and plan are rebuilt, publishes a shallow copy of it; act() answers from the last published copy
+    (a refit builds a new tree and plan instead of changing the published ones).
+
         PolicyService(session, map_name, policy_factory=lambda n: ClassPolicy(n, seed=seed))
     """
 
     name = "class-agent"
+    thread_safe = True  # act reads the published copy; observe, load_state and state_bytes take the lock
 
     def __init__(self, n_actions: int, seed: int = 0, **agent_kwargs):
         if int(n_actions) < 1:
@@ -887,8 +896,11 @@ class ClassPolicy:
         self.seed = seed
         self.agent_kwargs = agent_kwargs
         self.agent: ClassAgent | None = None
+        self._acting: ClassAgent | None = None
+        self._lock = threading.Lock()
         self._map = None
         self.observed = 0
+        self.busy = False  # observe() is learning (tests and status read it)
 
     @property
     def map_version(self) -> int:
@@ -907,28 +919,45 @@ class ClassPolicy:
             raise ValueError(f"states have {d} dimensions, the agent {self.agent.dim}")
         return self.agent
 
+    def _publish(self, agent: ClassAgent) -> None:
+        # Shallow: the copy shares the arrays the learner only appends to, and holds on to the
+        # tree, tries and plan of this moment, which the learner replaces (never edits) when it refits.
+        self._acting = copy.copy(agent)
+
     def observe(self, states, actions, next_states, rewards, done) -> None:
         states = np.atleast_2d(np.asarray(states, np.float64))
-        agent = self._ensure(states.shape[1])
-        self.observed += agent.observe_batch(states, actions, next_states, rewards, done)
+        with self._lock:
+            agent = self._ensure(states.shape[1])
+            self.busy = True
+            try:
+                planned = agent._planned_at
+                self.observed += agent.observe_batch(states, actions, next_states, rewards, done)
+            finally:
+                self.busy = False
+            if self._acting is None or agent._planned_at != planned:
+                self._publish(agent)
 
     def act(self, states, mode: str = "explore") -> np.ndarray:
         if mode not in ("explore", "exploit"):
             raise ValueError(f"mode must be 'explore' or 'exploit', got {mode!r}")
         states = np.atleast_2d(np.asarray(states, np.float64))
-        if self.agent is None:
+        acting = self._acting
+        if acting is None:
             return np.random.default_rng(self.seed).integers(self.n_actions, size=len(states)).astype(np.int64)
-        return self.agent.act(states, greedy=(mode == "exploit"))
+        return acting.act(states, greedy=(mode == "exploit"))
 
     def replan(self) -> None:
         pass  # observe() replans as it learns
 
     def state_bytes(self) -> bytes:
-        return self.agent.snapshot() if self.agent is not None else b""
+        with self._lock:
+            return self.agent.snapshot() if self.agent is not None else b""
 
     def load_state(self, data: bytes) -> None:
         if data:
             agent = ClassAgent.restore(data)
             if agent.n_actions != self.n_actions:
                 raise ValueError(f"checkpoint has {agent.n_actions} actions, the map {self.n_actions}")
-            self.agent = agent
+            with self._lock:
+                self.agent = agent
+                self._publish(agent)

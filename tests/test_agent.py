@@ -165,3 +165,43 @@ def test_goal_less_mode_explores_and_policy_service_shape():
     np.testing.assert_array_equal(clone.act(states, "exploit"), acts)
     with pytest.raises(ValueError, match="actions"):
         ClassPolicy(4).load_state(policy.state_bytes())
+
+
+def test_class_policy_acts_while_it_learns():
+    """act() answers from the published copy while observe() refits in another thread (the policy
+    service calls them from different threads); the copy is consistent with the learner afterwards."""
+    import threading
+
+    env = sw.make_env("PointMaze_UMaze-v3")
+    explorer = ClassAgent(env.observation_space, env.action_space, mode="explore", seed=0)
+    _train(env, explorer, 800, seed=5)
+    n = explorer.n_transitions
+    S, A, S2, R, D = explorer._S[:n], explorer._A[:n], explorer._S2[:n], explorer._R[:n], explorer._D[:n]
+    policy = ClassPolicy(8, seed=0)
+    policy.observe(S[:40], A[:40], S2[:40], R[:40], D[:40])
+    states = np.random.default_rng(1).uniform(-1, 1, size=(16, 4))
+    errors, done = [], threading.Event()
+
+    def learn():
+        try:
+            for i in range(40, n, 20):
+                policy.observe(S[i:i + 20], A[i:i + 20], S2[i:i + 20], R[i:i + 20], D[i:i + 20])
+        except Exception as exc:  # noqa: BLE001 - reported below
+            errors.append(exc)
+        finally:
+            done.set()
+
+    learner = threading.Thread(target=learn)
+    learner.start()
+    answered_while_busy = answered = 0
+    while not done.is_set() and answered < 100_000:
+        acts = policy.act(states, "explore")
+        assert acts.shape == (16,) and acts.min() >= 0 and acts.max() < 8
+        answered += 1
+        answered_while_busy += policy.busy
+    learner.join(timeout=120)
+    assert not errors, errors
+    assert not learner.is_alive()
+    assert policy.agent.n_transitions == n and policy.agent.n_contexts >= 1
+    assert answered_while_busy > 0  # acts did not wait for the refits
+    np.testing.assert_array_equal(policy.act(states, "exploit"), policy.agent.act(states, greedy=True))
