@@ -2,25 +2,382 @@
 
 ``knn_graph(Z, k, device=..., workers=...)`` returns, for every point, its ``k``
 nearest other points (int64 indices) and their Euclidean distances (float64),
-nearest first. On the CPU it is scipy's cKDTree.
+nearest first.
+
+The answer is defined exactly, so every device gives the same arrays bit for bit:
+the squared distance of a pair is the *canonical* float64 sum
+``((0 + t_0²) + t_1²) + ...`` of ``t_j = Z[j'] - Z[i]`` (numpy, one rounding per
+operation, see ``_squared_distances``); a row's neighbours are the ``k`` other
+points smallest in (canonical squared distance, index), in that order. So ties
+go to the lower index, and a point's duplicates are its neighbours, never
+itself. (scipy's cKDTree on its own returns tied points in an unspecified order
+and, for a duplicated point, sometimes the point itself instead of its twin.)
+
+Two ways to find the candidates, both made exact by the same finish:
+
+* ``device="cpu"``: scipy's cKDTree, queried for ``k + 2`` points (self and one
+  beyond the ``k``-th).
+* ``device="cuda"``, ``"auto"`` (with CUDA) and ``"warp-cpu"``: a brute-force
+  warp kernel (every query against every point, float64, top ``KP`` per query
+  kept in registers, ``KP > k``). ``"warp-cpu"`` runs the same kernel on warp's
+  CPU device, so CI tests it. ``k`` above ``MAX_WARP_K`` (32) runs the cKDTree
+  path instead (``knn_path`` says which path a call takes).
+
+The finish recomputes the candidates' squared distances canonically on the
+host and sorts them by (distance, index). A row is exact when its ``k``-th
+canonical distance is below the search's bound (the squared distance of the
+first point the search left out) by more than the rounding gap between the
+search's own arithmetic and the canonical sum (relative ``BOUND_REL``); every
+point not returned is then strictly farther. Rows that fail this (exact ties at
+the boundary: duplicates, grids) are searched again with more candidates, until
+the bound clears or every point is a candidate.
 """
-from __future__ import annotations
+
+import math
 
 import numpy as np
 from scipy.spatial import cKDTree
 
+DEVICES = ("cpu", "cuda", "auto", "warp-cpu")
+MAX_WARP_K = 32  # the kernel keeps KP <= 64 candidates per query in registers; k + 1 <= 33 fits the first pass
+MAX_ABS = 1.0e150  # a squared difference of larger coordinates overflows float64
+_MAX_KP = 64  # most candidates per query a warp re-search keeps; rows still tied go to the tree
+_QUERY_BATCH = 1 << 20  # queries per kernel launch (bounds the candidate arrays: 12 bytes x KP each)
+_MAX_UNROLL = 64  # unroll the loops over columns and kept candidates (registers, not local memory)
+QUERIES_PER_THREAD: int | None = None  # override of _queries_per_thread (benchmarks try 1, 2, 4)
+
+
+def _bound_rel(d: int) -> float:
+    # |search's d² - canonical d²| <= (d + 2) u d² for either order of summation and with or
+    # without fused multiply-adds (u = 2^-53, all terms positive); 4x that, and never below 1e-12.
+    return max(1.0e-12, 4.0 * (d + 2) * 2.0 ** -53)
+
+
+_TINY = 1.0e-300  # absolute slack: squared distances this small are compared as ties (subnormal rounding)
+
+
+def knn_path(k: int, device: str = "cpu") -> str:
+    """Which search ``knn_graph(Z, k, device=device)`` runs: "ckdtree", "warp-cuda" or "warp-cpu"."""
+    if not isinstance(device, str) or device not in DEVICES:
+        raise ValueError(f"device must be one of {DEVICES}, got {device!r}")
+    if device == "cpu" or int(k) > MAX_WARP_K:
+        return "ckdtree"
+    if device == "warp-cpu":
+        return "warp-cpu"
+    from .backend import resolve_device
+    return "warp-cuda" if resolve_device(device) == "cuda" else "ckdtree"
+
 
 def knn_graph(Z: np.ndarray, k: int, *, device: str = "cpu", workers: int = 1):
-    """Neighbours (n, k) int64 and distances (n, k) float64 of every row of ``Z``, self excluded."""
+    """Neighbours (n, k) int64 and distances (n, k) float64 of every row of ``Z``, self excluded.
+
+    ``k`` is capped at ``n - 1``. ``workers`` is cKDTree's (-1: all cores); the
+    warp kernels ignore it. Raises ValueError for a ``Z`` that is not 2-D with
+    at least one column, non-finite or larger than 1e150 in absolute value, a
+    ``k`` that is not a positive integer, or an unknown device.
+    """
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or int(k) < 1:
+        raise ValueError(f"k must be a positive integer, got {k!r}")
+    if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or not (workers == -1 or workers >= 1):
+        raise ValueError(f"workers must be -1 or a positive integer, got {workers!r}")
+    path = knn_path(int(k), device)  # validates the device
     Z = np.asarray(Z, dtype=np.float64)
+    if Z.ndim != 2 or Z.shape[1] < 1:
+        raise ValueError(f"Z must be a 2-D array (n points, d >= 1 columns), got shape {Z.shape}")
+    if Z.size and not np.isfinite(Z).all():
+        raise ValueError("Z has NaN or infinite values")
+    if Z.size and np.abs(Z).max() > MAX_ABS:
+        raise ValueError(f"Z has values above {MAX_ABS:g} in absolute value (squared distances would overflow)")
     n = len(Z)
     k = min(int(k), n - 1)
     if k < 1:
         return np.empty((n, 0), dtype=np.int64), np.empty((n, 0))
-    tree = cKDTree(Z, leafsize=32, balanced_tree=False)
+    Z = np.ascontiguousarray(Z)
+    if path == "ckdtree":
+        nb, d2 = _tree_search(Z, k, workers)
+    else:
+        nb, d2 = _warp_search(Z, k, "cuda" if path == "warp-cuda" else "cpu", workers)
+    return nb, np.sqrt(d2)
+
+
+# ---------------------------------------------------------------- the exact finish
+def _squared_distances(Zt, rows, cand):
+    """Canonical squared distances of ``rows[i]`` to ``cand[i, :]`` (``Zt`` = Z.T, contiguous).
+
+    One numpy operation per step, so each is rounded once (no fused multiply-add):
+    the value both devices agree on. Entries of ``cand`` below 0 get +inf.
+    """
+    acc = np.zeros(cand.shape)
+    safe = np.where(cand >= 0, cand, 0)
+    for col in Zt:
+        t = col[safe]
+        t -= col[rows][:, None]
+        t *= t
+        acc += t
+    acc[cand < 0] = np.inf
+    return acc
+
+
+def _finish(Zt, rows, cand, bound_d2, k):
+    """Exact top-``k`` of each row among its candidates, and which rows are proven exact.
+
+    ``cand`` (m, c): candidate indices (-1 = none; the row's own index is dropped),
+    ``bound_d2`` (m,): every point not among a row's candidates is at least this far
+    (squared, in the search's arithmetic); +inf when the candidates are all points.
+    Returns (neighbours (m, k), squared distances (m, k), exact (m,) bool).
+    """
+    m, c = cand.shape
+    nb = np.empty((m, k), dtype=np.int64)
+    d2k = np.empty((m, k))
+    # The tree lists a point first among its own hits, unless a duplicate ties it: the
+    # common rows drop column 0; the rest mask themselves out and are sorted below.
+    first = cand[:, 0] == rows
+    groups = [(np.flatnonzero(first), 1), (np.flatnonzero(~first), 0)]
+    for at, skip in groups:
+        if not len(at):
+            continue
+        cg, rg = cand[at, skip:], rows[at]
+        if skip == 0:
+            cg = np.where(cg == rg[:, None], -1, cg)
+        d2 = _squared_distances(Zt, rg, cg)
+        key = np.where(cg >= 0, cg, np.iinfo(np.int64).max)
+        # the search's order is the canonical one but where ties or last-bit differences swap two
+        in_order = ((d2[:, 1:] > d2[:, :-1]) | ((d2[:, 1:] == d2[:, :-1]) & (key[:, 1:] > key[:, :-1]))).all(axis=1)
+        redo = np.flatnonzero(~in_order)
+        if len(redo):
+            order = np.lexsort((key[redo], d2[redo]), axis=-1)
+            cg[redo] = np.take_along_axis(cg[redo], order, axis=1)
+            d2[redo] = np.take_along_axis(d2[redo], order, axis=1)
+        nb[at], d2k[at] = cg[:, :k], d2[:, :k]
+    rel = _bound_rel(Zt.shape[0])
+    exact = (nb[:, -1] >= 0) & (d2k[:, -1] * (1.0 + rel) + _TINY < bound_d2 * (1.0 - rel))
+    return nb, d2k, exact
+
+
+# ---------------------------------------------------------------- cKDTree candidates
+def _tree_search(Z, k, workers, rows=None, tree=None):
+    n = len(Z)
+    Zt = np.ascontiguousarray(Z.T)
+    tree = cKDTree(Z, leafsize=32, balanced_tree=False) if tree is None else tree
     # Queries in the tree's own order walk the same leaves one after another
     # (about 2x faster at 100k points than in input order).
-    order = tree.indices
-    dist, nb = np.empty((n, k + 1)), np.empty((n, k + 1), dtype=np.int64)
-    dist[order], nb[order] = tree.query(Z[order], k=k + 1, workers=workers)
-    return nb[:, 1:].astype(np.int64), dist[:, 1:]
+    todo = tree.indices.astype(np.int64) if rows is None else np.asarray(rows, dtype=np.int64)
+    nb_out = np.empty((n, k), dtype=np.int64)
+    d2_out = np.empty((n, k))
+    want = k + 2  # self, the k neighbours, and one more for the bound
+    while len(todo):
+        q = min(want, n)
+        dist, cand = tree.query(Z[todo], k=q, workers=workers)
+        dist, cand = dist.reshape(len(todo), q), cand.reshape(len(todo), q).astype(np.int64)
+        bound = np.full(len(todo), np.inf) if q == n else dist[:, -1] ** 2
+        nb, d2, exact = _finish(Zt, todo, cand, bound, k)
+        nb_out[todo[exact]], d2_out[todo[exact]] = nb[exact], d2[exact]
+        todo = todo[~exact]
+        want *= 2
+    return nb_out, d2_out
+
+
+# ---------------------------------------------------------------- warp brute force
+_kernels: dict = {}
+
+
+def _padded_dim(d: int) -> int:
+    # zero columns add exactly 0 to every squared distance; few distinct kernels to compile
+    for p in (4, 8, 16, 32, 64):
+        if d <= p:
+            return p
+    return 64 * math.ceil(d / 64)
+
+
+def _kernel(dp: int, kp: int, qpt: int):
+    """Brute-force top-``kp`` kernel for ``dp`` columns, ``qpt`` queries per thread."""
+    key = (dp, kp, qpt)
+    if key in _kernels:
+        return _kernels[key]
+    from .backend import import_warp
+    wp = import_warp()
+    f64 = wp.float64
+    qmat = wp.types.matrix(shape=(qpt, dp), dtype=f64)
+    dmat = wp.types.matrix(shape=(qpt, kp), dtype=f64)
+    imat = wp.types.matrix(shape=(qpt, kp), dtype=wp.int32)
+    rvec = wp.types.vector(length=dp, dtype=f64)
+    ivec = wp.types.vector(length=qpt, dtype=wp.int32)
+    inf = wp.constant(f64(math.inf))
+
+    @wp.kernel(enable_backward=False, module="unique", module_options={"max_unroll": _MAX_UNROLL})
+    def brute_knn(X: wp.array2d(dtype=f64), rows: wp.array(dtype=wp.int32), n_ref: int,
+                  out_d2: wp.array2d(dtype=f64), out_nb: wp.array2d(dtype=wp.int32)):
+        t = wp.tid()
+        m = rows.shape[0]
+        q = qmat()
+        me = ivec()
+        best = dmat()
+        who = imat()
+        for a in range(wp.static(qpt)):
+            slot = wp.min(t * qpt + a, m - 1)  # a short last thread repeats its last query
+            me[a] = rows[slot]
+            for j in range(wp.static(dp)):
+                q[a, j] = X[me[a], j]
+            for s in range(wp.static(kp)):
+                best[a, s] = inf
+                who[a, s] = -1
+        for r in range(n_ref):
+            x = rvec()
+            for j in range(wp.static(dp)):
+                x[j] = X[r, j]
+            for a in range(wp.static(qpt)):
+                acc = f64(0.0)
+                for j in range(wp.static(dp)):
+                    diff = q[a, j] - x[j]
+                    acc = acc + diff * diff
+                # strict <: of equal distances the lower index (seen first) stays ahead
+                if acc < best[a, kp - 1] and r != me[a]:
+                    carry_d = acc
+                    carry_i = r
+                    for s in range(wp.static(kp)):
+                        take = carry_d < best[a, s]
+                        old_d = best[a, s]
+                        old_i = who[a, s]
+                        best[a, s] = wp.where(take, carry_d, old_d)
+                        who[a, s] = wp.where(take, carry_i, old_i)
+                        carry_d = wp.where(take, old_d, carry_d)
+                        carry_i = wp.where(take, old_i, carry_i)
+        for a in range(wp.static(qpt)):
+            slot = t * qpt + a
+            if slot < m:
+                for s in range(wp.static(kp)):
+                    out_d2[slot, s] = best[a, s]
+                    out_nb[slot, s] = who[a, s]
+
+    _kernels[key] = brute_knn
+    return brute_knn
+
+
+_ADD_SQUARE = """
+#if defined(__CUDA_ARCH__)
+    return __dadd_rn(acc, __dmul_rn(t, t));
+#else
+    volatile double sq = t * t;
+    return acc + sq;
+#endif
+"""
+
+
+def _finish_kernel(dp: int, k: int):
+    """The exact finish (see ``_finish``) as a kernel: one thread per query row.
+
+    The squared distances are the canonical sum with one rounding per operation:
+    ``__dmul_rn``/``__dadd_rn`` on CUDA (never fused into an fma), a volatile product
+    on the CPU, so they equal numpy's bit for bit.
+    """
+    key = ("finish", dp, k)
+    if key in _kernels:
+        return _kernels[key]
+    from .backend import import_warp
+    wp = import_warp()
+    f64 = wp.float64
+    inf = wp.constant(f64(math.inf))
+    tiny = wp.constant(f64(_TINY))
+
+    @wp.func_native(_ADD_SQUARE)
+    def add_square(acc: wp.float64, t: wp.float64) -> wp.float64: ...
+
+    @wp.func
+    def before(d_a: wp.float64, i_a: wp.int32, d_b: wp.float64, i_b: wp.int32):
+        # (distance, index) order; an empty slot (-1) after every point
+        if d_a < d_b:
+            return True
+        if d_a > d_b:
+            return False
+        if i_b < 0:
+            return i_a >= 0
+        return i_a >= 0 and i_a < i_b
+
+    @wp.kernel(enable_backward=False, module="unique", module_options={"max_unroll": _MAX_UNROLL})
+    def finish(X: wp.array2d(dtype=f64), rows: wp.array(dtype=wp.int32), cand: wp.array2d(dtype=wp.int32),
+               cd2: wp.array2d(dtype=f64), n_cand: int, rel: f64, out_nb: wp.array2d(dtype=wp.int32),
+               out_d2: wp.array2d(dtype=f64), exact: wp.array(dtype=wp.int32)):
+        i = wp.tid()
+        me = rows[i]
+        bound = inf
+        if cand[i, n_cand - 1] >= 0:
+            bound = cd2[i, n_cand - 1]
+        for s in range(n_cand):  # a runtime bound: a loop, not kp unrolled copies of the dp-term sum
+            c = cand[i, s]
+            v = inf
+            if c >= 0:
+                v = f64(0.0)
+                for j in range(wp.static(dp)):
+                    v = add_square(v, X[c, j] - X[me, j])
+            cd2[i, s] = v
+        for s in range(1, n_cand):  # insertion sort: the kernel's order is nearly canonical already
+            j = s
+            while j > 0 and before(cd2[i, j], cand[i, j], cd2[i, j - 1], cand[i, j - 1]):
+                dj = cd2[i, j]
+                cj = cand[i, j]
+                cd2[i, j] = cd2[i, j - 1]
+                cand[i, j] = cand[i, j - 1]
+                cd2[i, j - 1] = dj
+                cand[i, j - 1] = cj
+                j -= 1
+        for s in range(wp.static(k)):
+            out_nb[i, s] = cand[i, s]
+            out_d2[i, s] = cd2[i, s]
+        last = cd2[i, k - 1]
+        ok = 0
+        if cand[i, k - 1] >= 0 and last * (f64(1.0) + rel) + tiny < bound * (f64(1.0) - rel):
+            ok = 1
+        exact[i] = ok
+
+    _kernels[key] = finish
+    return finish
+
+
+def _queries_per_thread(dp: int) -> int:
+    # two queries share each loaded point (halves the loads) while their state fits in registers
+    return 2 if dp <= 16 else 1
+
+
+def _warp_search(Z, k, target, workers):
+    from .backend import import_warp
+    wp = import_warp()
+    device = wp.get_device("cuda:0" if target == "cuda" else "cpu")
+    n, d = Z.shape
+    dp = _padded_dim(d)
+    Zp = np.zeros((n, dp))
+    Zp[:, :d] = Z
+    X = wp.array(Zp, dtype=wp.float64, device=device)
+    nb_out = np.empty((n, k), dtype=np.int64)
+    d2_out = np.empty((n, k))
+    todo = np.arange(n, dtype=np.int64)
+    kp = 4 * math.ceil((k + 1) / 4)
+    qpt = QUERIES_PER_THREAD or _queries_per_thread(dp)
+    rel = _bound_rel(d)
+    while len(todo):
+        kernel = _kernel(dp, kp, qpt)
+        left = []
+        for lo in range(0, len(todo), _QUERY_BATCH):
+            batch = todo[lo:lo + _QUERY_BATCH]
+            m = len(batch)
+            rows = wp.array(batch.astype(np.int32), dtype=wp.int32, device=device)
+            out_d2 = wp.empty((m, kp), dtype=wp.float64, device=device)
+            out_nb = wp.empty((m, kp), dtype=wp.int32, device=device)
+            wp.launch(kernel, dim=(m + qpt - 1) // qpt, inputs=[X, rows, n, out_d2, out_nb], device=device)
+            fin_nb = wp.empty((m, k), dtype=wp.int32, device=device)
+            fin_d2 = wp.empty((m, k), dtype=wp.float64, device=device)
+            fin_ok = wp.empty(m, dtype=wp.int32, device=device)
+            wp.launch(_finish_kernel(dp, k), dim=m, device=device,
+                      inputs=[X, rows, out_nb, out_d2, kp, rel, fin_nb, fin_d2, fin_ok])
+            exact = fin_ok.numpy().astype(bool)
+            nb_out[batch[exact]] = fin_nb.numpy()[exact]
+            d2_out[batch[exact]] = fin_d2.numpy()[exact]
+            left.append(batch[~exact])
+        todo = np.concatenate(left)
+        if kp == _MAX_KP:
+            break
+        # the rows left have ties at their boundary: search them again keeping more candidates
+        kp, qpt = min(2 * kp, _MAX_KP), 1
+    if len(todo):  # more than _MAX_KP points tie at these rows' boundary: the tree finds them all
+        nb, d2 = _tree_search(Z, k, workers, rows=todo)
+        nb_out[todo], d2_out[todo] = nb[todo], d2[todo]
+    return nb_out, d2_out
