@@ -1,22 +1,31 @@
 """Where a PCD fit spends its time, stage by stage, as n grows.
 
-    python -m classmap.bench.pcd_profile --n 10k,100k --d 8 [--device cpu|cuda] [--out FILE]
+    python -m classmap.bench.pcd_profile --n 10k,100k --d 8 [--device cpu|cuda] [--knn-device cpu] [--out FILE]
+    python -m classmap.bench.pcd_profile --knn-only --n 100k,1M --dims 4,16 [--qpt 1,2,4] [--out FILE]
 
 Fits PCD to Gaussian blobs (16 centres, unit spread, centres ~6 apart) and times
 each stage of the fit: CHOP's growth (cut scans, and the host work around them),
 the prune, the k-NN graph, reassignment, fragment repair, and the linking stages.
 Each stage's line is printed as soon as it ends, so a fit stopped by a time limit
 still shows where it was. The table ends with the growth exponent between sizes
-(time ∝ n^a; n log n is a ≈ 1.1 over a decade).
+(time ∝ n^a; n log n is a ≈ 1.1 over a decade). The k-NN line names the search
+that ran (ckdtree, warp-cuda, warp-cpu); ``--knn-device cpu`` makes a fit on
+another device build its graph with the cKDTree (the "before" of a comparison).
+
+``--knn-only`` times ``knn_graph`` alone on the same blobs: the warp kernel on
+CUDA (for each ``--qpt`` queries per thread) against the cKDTree on all host
+cores, in one run, checks that both return the same arrays, and prints a table.
 """
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 
 import numpy as np
 
+from classmap.core import knn
 from classmap.core.pcd import PCD
 
 STAGES = ("_chop", "_knn", "_reassign", "_repair", "_dissolve_light", "_connect", "_link", "_store")
@@ -40,9 +49,10 @@ def blobs(n: int, d: int, seed: int = 0):
 class StageTimes:
     """Wraps a PCD's stage methods (on the instance only) to time them."""
 
-    def __init__(self, model: PCD, echo):
+    def __init__(self, model: PCD, echo, knn_device=None):
         self.seconds: dict[str, float] = {}
         self.echo = echo
+        self.knn_path = knn.knn_path(model.n_neighbors, knn_device or model.device)
         for name in STAGES:
             self._wrap(model, name, echo=True)
         for name in SUBSTAGES:
@@ -75,22 +85,101 @@ class StageTimes:
                 dt = time.perf_counter() - t0
                 self.seconds[name] = self.seconds.get(name, 0.0) + dt
                 if echo:
-                    self.echo(f"    {name.strip('_'):15s} {dt:8.2f} s")
+                    what = f"  ({self.knn_path})" if name == "_knn" else ""
+                    self.echo(f"    {name.strip('_'):15s} {dt:8.2f} s{what}")
         setattr(model, name, timed)
+
+
+def force_knn_device(model: PCD, device: str):
+    """Make ``model`` build its k-NN graph on ``device`` (same memo as PCD._knn)."""
+    def graph(Z, w):
+        memo = getattr(model, "_knn_memo", None)
+        if memo is not None and memo[0] is Z:
+            return memo[1]
+        result = knn.knn_graph(Z, model.n_neighbors, device=device, workers=model._workers())
+        model._knn_memo = (Z, result)
+        return result
+    model._knn = graph
+
+
+def knn_only(sizes, dims, qpts, k, out, echo, device="cuda") -> int:
+    """knn_graph on CUDA (per queries-per-thread setting) against the cKDTree on all host cores.
+
+    ``device="warp-cpu"`` runs the same kernels on warp's CPU device (a dry run of this bench).
+    """
+    from classmap.core.backend import import_warp
+    if device not in ("cuda", "warp-cpu"):
+        raise SystemExit("--knn-only times the warp kernels: --device cuda (or warp-cpu for a dry run)")
+    card = import_warp().get_device("cuda:0").name if device == "cuda" else "warp's CPU device"
+    cores = os.cpu_count()
+    echo(f"knn_graph, k = {k}: warp brute force on {card} vs cKDTree (workers = all {cores} host cores)")
+    rows = []
+    for d in dims:
+        for qpt in qpts:  # compile each kernel once, untimed
+            knn.QUERIES_PER_THREAD = qpt
+            knn.knn_graph(blobs(3000, d)[0], k, device=device)
+        for n in sizes:
+            Z = blobs(n, d)[0]
+            cuda_s, ref = {}, None
+            for qpt in qpts:
+                knn.QUERIES_PER_THREAD = qpt
+                best = np.inf
+                for _ in range(2 if n <= 300_000 else 1):
+                    t0 = time.perf_counter()
+                    got = knn.knn_graph(Z, k, device=device)
+                    best = min(best, time.perf_counter() - t0)
+                cuda_s[qpt] = best
+                if ref is not None and not (np.array_equal(got[0], ref[0]) and np.array_equal(got[1], ref[1])):
+                    raise SystemExit(f"qpt={qpt} differs from qpt={qpts[0]} at n={n}, d={d}")
+                ref = got
+                echo(f"  n = {n:,}, d = {d}: {device} (qpt {qpt}) {best:.3f} s")
+            t0 = time.perf_counter()
+            tree = knn.knn_graph(Z, k, device="cpu", workers=-1)
+            tree_s = time.perf_counter() - t0
+            same = bool(np.array_equal(tree[0], ref[0]) and np.array_equal(tree[1], ref[1]))
+            echo(f"  n = {n:,}, d = {d}: cKDTree {tree_s:.2f} s; same arrays: {same}")
+            rows.append((n, d, cuda_s, tree_s, same))
+    knn.QUERIES_PER_THREAD = None
+    head = " | ".join(f"{device} qpt={q or 'default'} (s)" for q in qpts)
+    lines = [f"\n### knn_graph (k = {k}): warp brute force on {card} vs cKDTree on {cores} host cores\n",
+             f"| n | d | {head} | cKDTree (s) | speed-up | pairs/s (best {device}) | same arrays |",
+             "|---|---|" + "---|" * len(qpts) + "---|---|---|---|"]
+    for n, d, cuda_s, tree_s, same in rows:
+        fastest = min(cuda_s.values())
+        cells = " | ".join(f"{cuda_s[q]:.3f}" for q in qpts)
+        lines.append(f"| {n:,} | {d} | {cells} | {tree_s:.2f} | {tree_s / fastest:.1f}x | "
+                     f"{float(n) * (n - 1) / fastest:.2e} | {'yes' if same else 'NO'} |")
+    text = "\n".join(lines)
+    print(text)
+    if out:
+        with open(out, "a") as fh:
+            fh.write(text + "\n")
+    return 0 if all(r[-1] for r in rows) else 1
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", default="10k,30k,100k", help="sizes, comma-separated (k, M suffixes)")
     ap.add_argument("--d", type=int, default=8)
-    ap.add_argument("--device", default="cpu", help="PCD(device=...): cpu, cuda, warp-cpu, auto")
+    ap.add_argument("--device", default="cpu", help="PCD(device=...): cpu, cuda, warp-cpu, auto "
+                    "(--knn-only: cuda, the default there, or warp-cpu)")
     ap.add_argument("--n-jobs", type=int, default=-1, help="PCD(n_jobs=...) for the k-NN queries")
+    ap.add_argument("--knn-device", default=None, help="build the k-NN graph on this device instead (e.g. cpu)")
     ap.add_argument("--out", default=None, help="append the table (markdown) to this file")
+    ap.add_argument("--knn-only", action="store_true", help="time knn_graph alone: cuda vs cKDTree")
+    ap.add_argument("--dims", default="4,16", help="--knn-only: dimensions, comma-separated")
+    ap.add_argument("--qpt", default="", help="--knn-only: queries per thread to try, comma-separated")
+    ap.add_argument("--k", type=int, default=10, help="--knn-only: neighbours per point")
     args = ap.parse_args(argv)
     sizes = [parse_size(x) for x in args.n.split(",") if x.strip()]
 
     def echo(line):
         print(line, flush=True)
+
+    if args.knn_only:
+        dims = [int(x) for x in args.dims.split(",") if x.strip()]
+        qpts = [int(x) for x in args.qpt.split(",") if x.strip()] or [None]
+        return knn_only(sizes, dims, qpts, args.k, args.out, echo, "cuda" if args.device == "cpu" else args.device)
 
     if args.device not in ("cpu",):
         # kernels load on first use: a small fit first, not timed
@@ -99,8 +188,10 @@ def main(argv=None) -> int:
     for n in sizes:
         X, _ = blobs(n, args.d)
         model = PCD(device=args.device, n_jobs=args.n_jobs)
-        timer = StageTimes(model, echo)
-        echo(f"n = {n:,}, d = {args.d}, device {args.device}")
+        if args.knn_device:
+            force_knn_device(model, args.knn_device)
+        timer = StageTimes(model, echo, args.knn_device)
+        echo(f"n = {n:,}, d = {args.d}, device {args.device}, k-NN graph by {timer.knn_path}")
         t0 = time.perf_counter()
         model.fit(X)
         total = time.perf_counter() - t0
@@ -112,7 +203,8 @@ def main(argv=None) -> int:
              f"soft splits {sec.get('_soft_split_gain', 0.0):.2f} s")
         rows.append((n, total, dict(timer.seconds), timer.scan_seconds, timer.scan_rows / n,
                      model.n_clusters_, model.n_pieces_))
-    lines = [f"\n### PCD fit by stage: {args.d}-d blobs (16 centres), device {args.device}\n",
+    knn_by = knn.knn_path(10, args.knn_device or args.device)
+    lines = [f"\n### PCD fit by stage: {args.d}-d blobs (16 centres), device {args.device}, k-NN by {knn_by}\n",
              "| n | fit (s) | CHOP (s) | cut scans | child stats | prune codes | soft splits | k-NN (s) "
              "| reassign (s) | repair (s) | link stages (s) | store (s) | scanned rows / point | clusters "
              "| pieces | growth a |",

@@ -44,6 +44,7 @@ MAX_ABS = 1.0e150  # a squared difference of larger coordinates overflows float6
 _MAX_KP = 64  # most candidates per query a warp re-search keeps; rows still tied go to the tree
 _QUERY_BATCH = 1 << 20  # queries per kernel launch (bounds the candidate arrays: 12 bytes x KP each)
 _MAX_UNROLL = 64  # unroll the loops over columns and kept candidates (registers, not local memory)
+CUDA_BLOCK_DIM = 128  # threads per block of the search kernel (~180 registers each at qpt 2)
 QUERIES_PER_THREAD: int | None = None  # override of _queries_per_thread (benchmarks try 1, 2, 4)
 
 
@@ -362,7 +363,8 @@ def _warp_search(Z, k, target, workers):
             rows = wp.array(batch.astype(np.int32), dtype=wp.int32, device=device)
             out_d2 = wp.empty((m, kp), dtype=wp.float64, device=device)
             out_nb = wp.empty((m, kp), dtype=wp.int32, device=device)
-            wp.launch(kernel, dim=(m + qpt - 1) // qpt, inputs=[X, rows, n, out_d2, out_nb], device=device)
+            wp.launch(kernel, dim=(m + qpt - 1) // qpt, inputs=[X, rows, n, out_d2, out_nb], device=device,
+                      block_dim=CUDA_BLOCK_DIM if target == "cuda" else 256)
             fin_nb = wp.empty((m, k), dtype=wp.int32, device=device)
             fin_d2 = wp.empty((m, k), dtype=wp.float64, device=device)
             fin_ok = wp.empty(m, dtype=wp.int32, device=device)
