@@ -62,6 +62,7 @@ __all__ = ["PCD", "default_epsilon", "validate_points", "select_collections"]
 # Fixed choices, each measured on the 31 benchmark data sets with one default for
 # all (bench/RESULTS.md); none is tuned per data set.
 LIGHT_FRACTION = 0.6  # pieces lighter than this times the median piece dissolve before linking
+BRIDGE_WEIGHT = 3.0  # weight that must cross between two pieces for their boundary density to count
 LEAF_LEVEL = 0.95  # link strength of a lone piece's own inside in the excess-of-mass selection
 DEPTH_FACTOR = 6.0  # CHOP grows at most DEPTH_FACTOR * log2(N / min_piece_size) + 4 levels
 SLIVER_RATIO = 16  # a cut's smaller side is a sliver when it has 1/SLIVER_RATIO of the points or fewer
@@ -154,6 +155,14 @@ def default_epsilon(X: np.ndarray) -> np.ndarray:
         if len(u) > 1:
             eps[j] = float(np.median(np.diff(u)))
     return eps
+
+
+# Fitted attributes that partial_fit leaves to be computed when first read.
+_STREAM_PUBLISHED = frozenset((
+    "labels_", "piece_labels_", "piece_collection_", "n_clusters_", "n_pieces_", "piece_weights_",
+    "piece_means_", "piece_covariances_", "piece_families_", "piece_description_lengths_",
+    "collection_description_lengths_", "description_length_", "null_description_length_",
+    "total_weight_", "history_", "n_refits_", "_pieces", "_log2_total"))
 
 
 # --------------------------------------------------------------------------- statistics
@@ -279,6 +288,8 @@ class PCD:
         Called as ``progress(stage, done, total)`` during long fits.
     """
 
+    _stream_decomposition = False  # True while partial_fit's store is being decomposed
+
     def __init__(self, epsilon=None, *, min_piece_size=None, min_cluster_size=None, n_neighbors=10,
                  n_reassign=5, link=True, families=FAMILIES, max_pieces=4096, max_points=None,
                  rechop_fraction=0.25, max_scan_axes=8, device="cpu", n_jobs=None, progress=None):
@@ -368,6 +379,7 @@ class PCD:
         self._check_params()
         X, w, S = validate_points(X, sample_weight, point_scatter)
         n, d = X.shape
+        self.__dict__.pop("_stream", None)  # fit starts over (a later partial_fit starts a new stream)
         positive = w > 0
         if positive.sum() < 2:
             raise ValueError(f"X has {int(positive.sum())} point(s) with positive weight; at least 2 are needed")
@@ -405,7 +417,7 @@ class PCD:
         if self.link and len(pieces) > 1:
             piece_of, pieces = self._dissolve_light(Z, w, S, N, piece_of, pieces, neighbors, history)
             piece_of, pieces = self._connect(Z, w, S, N, piece_of, pieces, neighbors, history)
-            collection_of_piece = self._link(Z, w, N, piece_of, pieces, neighbors, distances, m_min, history)
+            collection_of_piece = self._link(Z, w, N, piece_of, pieces, neighbors, distances, m_min, history, S)
         else:
             collection_of_piece = np.arange(len(pieces))
         self._store(Z, w, S, N, piece_of, pieces, collection_of_piece, history)
@@ -444,11 +456,38 @@ class PCD:
                             "piece_of_id": {}, "pieces": [], "base": [], "history": []}
         st = self._stream
         st["store"].add(X, w)
+        self.n_stored_points_ = st["store"].n_points
+        # Lazy: the decomposition is brought up to date when a fitted attribute
+        # (labels_, predict, ...) is next read, as one update for every batch
+        # since the last read (the same schedule, so a reader after every batch
+        # sees what an eager update would give).
+        for name in _STREAM_PUBLISHED:
+            self.__dict__.pop(name, None)
+        st["pending"] = True
+        return self
+
+    def __getattr__(self, name):
+        # Only reached for attributes that are not set: a stream's fitted
+        # attributes while its decomposition is pending.
+        st = self.__dict__.get("_stream")
+        if name in _STREAM_PUBLISHED and st is not None and st.get("pending"):
+            self._stream_flush()
+            return getattr(self, name)
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+
+    def _stream_flush(self):
+        """Bring the stream's decomposition up to date with its store."""
+        st = self._stream
+        st["pending"] = False
+        self._stream_decomposition = True
         try:
             self._stream_update()
+        except BaseException:
+            st["pending"] = True
+            raise
         finally:
             self._knn_memo = None
-        return self
+            self._stream_decomposition = False
 
     def _stream_update(self):
         st = self._stream
@@ -463,6 +502,7 @@ class PCD:
         N = float(w.sum())
         m_min = self.min_piece_size_
         self.n_stored_points_ = len(ids)
+        self.n_refits_ = st.get("n_refits", 0)
         if len(ids) < 2:
             return
         history = st["history"]
@@ -535,7 +575,8 @@ class PCD:
         st["piece_of_id"] = {int(i): int(p) for i, p in zip(ids, self.piece_labels_)}
         st["collection_of_piece"] = self.piece_collection_.copy()
         st["base"] = np.array([p.weight for p in st["pieces"]])
-        self.n_refits_ = getattr(self, "n_refits_", 0) + 1
+        st["n_refits"] = st.get("n_refits", 0) + 1
+        self.n_refits_ = st["n_refits"]
 
     def _stream_publish(self, ids, Z, w, S, N, piece_of, pieces, collection_of_piece):
         """Fitted attributes from the current pieces, without relinking."""
@@ -1025,12 +1066,22 @@ class PCD:
         return piece_of, pieces
 
     # ---------------------------------------------------------------- MERGE 2: linking
-    def _link(self, Z, w, N, piece_of, pieces, neighbors, distances, m_min, history):
+    def _link(self, Z, w, N, piece_of, pieces, neighbors, distances, m_min, history, S=None):
         K = len(pieces)
         k = neighbors.shape[1]
-        # Weighted core distance: distance at which the neighbourhood holds k units of weight.
+        # Weighted core distance: distance at which the neighbourhood holds k units
+        # of weight. A stream's store holds lumps of mean weight w̄ = N / M, and a
+        # density read off the 2-3 lumps that hold k units is as noisy as one from
+        # 2-3 raw points: there the target is k·sqrt(w̄) units (k·w̄, i.e. k lumps,
+        # smoothed the small circles of yin-yang away at M = n/10; measured in
+        # bench/RESULTS.md, streaming section). Batch fits, weighted or not, keep k
+        # (the context map's refits of its stores too: its wall-world test fails
+        # with the stream's rule).
         cum = w[:, None] + np.cumsum(w[neighbors], axis=1)
-        reach = np.argmax(cum >= min(k, cum[:, -1].min()), axis=1)
+        target = float(k)
+        if self._stream_decomposition:
+            target = k * max(1.0, float(w.sum()) / len(w)) ** 0.5
+        reach = np.argmax(cum >= min(target, cum[:, -1].min()), axis=1)
         core = distances[np.arange(len(Z)), reach]
         # Each piece's own density scale: the weighted median core distance of its points.
         ref = np.empty(K)
@@ -1053,6 +1104,8 @@ class PCD:
             members = [np.flatnonzero(piece_of == p) for p in range(K)]
             order = np.lexsort((mrd, hi, lo))
             slo, shi, smrd = lo[order], hi[order], mrd[order]
+            # an edge is as thick as the lighter of its two points
+            sew = np.minimum(w[a], w[b])[order]
             first = np.ones(len(slo), dtype=bool)
             first[1:] = (slo[1:] != slo[:-1]) | (shi[1:] != shi[:-1])
             counts = np.diff(np.r_[np.flatnonzero(first), len(slo)])
@@ -1065,11 +1118,15 @@ class PCD:
                 # raised the blobs' mean but split uniform regions at chance
                 # density differences: the wall world of tests/test_context_map.py
                 # then held in 2 of 6 seeds instead of 5; bench/RESULTS_pcd.md.)
+                # In weight: the crossing edge at which 3 units of weight cross
+                # (the third edge for unit weights; a stored point of weight >= 3
+                # is a bridge on its own).
                 q = smrd[i0:i0 + c]
-                knn = min(1.0, min(ref[li], ref[hj]) / max(q[min(len(q) - 1, 2)], 1e-300))
+                third = min(int(np.searchsorted(np.cumsum(sew[i0:i0 + c]), BRIDGE_WEIGHT - 1e-9)), len(q) - 1)
+                knn = min(1.0, min(ref[li], ref[hj]) / max(q[third], 1e-300))
                 # ... times the density dip between them (sees gaps in high d,
                 # where k-NN distances all look alike).
-                dip = self._dip_strength(Z, w, members[li], members[hj], pieces[li], pieces[hj])
+                dip = self._dip_strength(Z, w, members[li], members[hj], pieces[li], pieces[hj], S=S)
                 strength[(li, hj)] = knn * dip
         for (i, j), s in strength.items():
             history.append(Step("link", {"a": i, "b": j, "strength": s}))
@@ -1079,7 +1136,7 @@ class PCD:
         return select_collections(K, strength, weights, mcs, leaf_level=LEAF_LEVEL)
 
     @staticmethod
-    def _dip_strength(Z, w, ia, ib, pa, pb, grid=48):
+    def _dip_strength(Z, w, ia, ib, pa, pb, grid=48, S=None):
         """How little the density dips between two pieces, in (0, 1].
 
         Both pieces' points are projected on their discriminant direction
@@ -1111,7 +1168,17 @@ class PCD:
             return 1.0
         ma, mb = pa.mean @ u, pb.mean @ u
         g = np.linspace(ma, mb, grid)
-        dens = (wt[None, :] * np.exp(-0.5 * ((g[:, None] - t[None, :]) / h) ** 2)).sum(axis=1)
+        if S is None:
+            dens = (wt[None, :] * np.exp(-0.5 * ((g[:, None] - t[None, :]) / h) ** 2)).sum(axis=1)
+        else:
+            # A weighted point with own scatter is a small Gaussian, not a spike:
+            # its kernel widens by its own variance along u (else the density of a
+            # compressed store dips between every pair of its points).
+            Si = S[idx]
+            own = (Si @ (u * u)) if Si.ndim == 2 else (Si @ u) @ u
+            var = h * h + np.maximum(own, 0.0) / wt
+            dens = ((wt / np.sqrt(var))[None, :]
+                    * np.exp(-0.5 * (g[:, None] - t[None, :]) ** 2 / var[None, :])).sum(axis=1)
         top = min(dens[0], dens[-1])
         if top <= 0:
             return 0.0
