@@ -319,6 +319,9 @@ class ClassAgent:
     and done. known_after: tries of an action in a context before its model is trusted.
     max_contexts: cap of the partition (the DL decides below it). cut_dims: "slow" (default, see
     slow_dims), "all", or a list of state dims. max_states: representative states the planner keeps.
+    state_dims: the observation dims the agent models (default all; e.g. a robot's pose, leaving out
+    range sensors and the echo of the last command); every other parameter that names or sizes dims
+    (epsilon, cut_dims, expected_change) then speaks of these dims, in this order.
     """
 
     MODES = ("reward", "explore")
@@ -329,8 +332,21 @@ class ClassAgent:
                  refit_growth: float = 0.1, refit_min: int = 40, replan_every: int = 25, max_states: int = 8000,
                  max_transitions: int = 200_000, cut_dims="slow", slow_factor: float = 2.0,
                  fast_weight: float = 0.5, optimism: float = 1.0, local_neighbours: int = 8, novelty: float = 1.0,
-                 seed: int = 0):
-        lo, hi, d = _finite_box(observation_space)
+                 state_dims=None, seed: int = 0):
+        lo, hi, d_obs = _finite_box(observation_space)
+        if state_dims is None:
+            keep = np.arange(d_obs)
+        else:
+            keep = np.asarray(state_dims)
+            if keep.ndim != 1 or len(keep) == 0 or not np.issubdtype(keep.dtype, np.integer) \
+                    or keep.min() < 0 or keep.max() >= d_obs or len(np.unique(keep)) != len(keep):
+                raise ValueError(f"state_dims must be distinct observation dims in [0, {d_obs}), got {state_dims!r}")
+        self.observation_dim = d_obs
+        self.state_dims = None if state_dims is None else [int(j) for j in keep]
+        self._keep = None if state_dims is None else keep.astype(np.int64)
+        full_eps = default_resolution(observation_space)
+        self.observation_low, self.observation_high = lo, hi  # the whole observation box
+        d = len(keep)
         n_actions = getattr(action_space, "n", None)
         if n_actions is None or int(n_actions) < 1:
             raise ValueError(f"action_space must be Discrete(n >= 1), got {action_space!r}")
@@ -347,8 +363,11 @@ class ClassAgent:
             raise ValueError("refit_growth and min_gain must be >= 0, reward_epsilon > 0, fast_weight in [0, 1]")
         if not slow_factor >= 1.0:
             raise ValueError(f"slow_factor must be >= 1, got {slow_factor!r}")
-        eps = default_resolution(observation_space) if epsilon is None else \
-            np.broadcast_to(np.asarray(epsilon, np.float64), (d,)).copy()
+        if epsilon is None:
+            eps = full_eps[keep]
+        else:
+            eps = np.asarray(epsilon, np.float64)
+            eps = eps[keep] if eps.shape == (d_obs,) and d_obs != d else np.broadcast_to(eps, (d,)).copy()
         if not np.all(np.isfinite(eps) & (eps > 0)):
             raise ValueError("epsilon must be positive and finite")
         if not (isinstance(cut_dims, str) and cut_dims in ("slow", "all")):
@@ -359,8 +378,7 @@ class ClassAgent:
                     or dims.min() < 0 or dims.max() >= d:
                 raise ValueError(f'cut_dims must be "slow", "all" or a list of state dims in [0, {d}), got {cut_dims!r}')
             cut_dims = [int(j) for j in dims]
-        self.observation_low, self.observation_high = lo, hi
-        self.dim = d
+        self.dim = d  # modelled state dims
         self.n_actions = int(n_actions)
         self.mode = mode
         self.gamma = float(gamma)
@@ -446,11 +464,14 @@ class ClassAgent:
 
     # -- validation ---------------------------------------------------------------------------
     def _check_states(self, states) -> np.ndarray:
+        """Validated observations as (n, observation dims), reduced to the modelled state_dims."""
         X = np.asarray(states, np.float64)
         if X.ndim == 1:
             X = X[None]
-        if X.ndim != 2 or X.shape[1] != self.dim:
-            raise ValueError(f"states must have {self.dim} dimensions, got shape {np.shape(states)}")
+        if X.ndim != 2 or X.shape[1] != self.observation_dim:
+            raise ValueError(f"states must have {self.observation_dim} dimensions, got shape {np.shape(states)}")
+        if self._keep is not None:
+            X = X[:, self._keep]
         if not np.all(np.isfinite(X)):
             raise ValueError("states must be finite")
         return X
@@ -725,7 +746,8 @@ class ClassAgent:
         """Learn from one transition (validated first; a bad one raises ValueError and changes nothing)."""
         for name, value in (("observation", observation), ("next_observation", next_observation)):
             if np.ndim(value) != 1:
-                raise ValueError(f"{name} must be one state of {self.dim} dimensions, got shape {np.shape(value)}")
+                raise ValueError(f"{name} must be one state of {self.observation_dim} dimensions, "
+                                 f"got shape {np.shape(value)}")
         s = self._check_states(observation)[0]
         s2 = self._check_states(next_observation)[0]
         a = self._check_action(action)
@@ -790,7 +812,7 @@ class ClassAgent:
     # -- snapshot / restore --------------------------------------------------------------------
     _PARAMS = ("mode", "gamma", "known_after", "reward_epsilon", "max_contexts", "min_context_size", "min_gain",
                "refit_growth", "refit_min", "replan_every", "max_states", "max_transitions", "cut_dims", "slow_factor",
-               "fast_weight", "optimism", "local_neighbours", "novelty", "seed")
+               "fast_weight", "optimism", "local_neighbours", "novelty", "state_dims", "seed")
 
     def snapshot(self) -> bytes:
         """Bytes (msgpack, format tag + sha256) holding the parameters, the kept transitions, the
@@ -915,8 +937,8 @@ class ClassPolicy:
 
             self.agent = ClassAgent(spaces.Box(-np.inf, np.inf, (d,), np.float64), spaces.Discrete(self.n_actions),
                                     seed=self.seed, **self.agent_kwargs)
-        elif self.agent.dim != d:
-            raise ValueError(f"states have {d} dimensions, the agent {self.agent.dim}")
+        elif self.agent.observation_dim != d:
+            raise ValueError(f"states have {d} dimensions, the agent {self.agent.observation_dim}")
         return self.agent
 
     def _publish(self, agent: ClassAgent) -> None:

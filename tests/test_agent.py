@@ -205,3 +205,34 @@ def test_class_policy_acts_while_it_learns():
     assert policy.agent.n_transitions == n and policy.agent.n_contexts >= 1
     assert answered_while_busy > 0  # acts did not wait for the refits
     np.testing.assert_array_equal(policy.act(states, "exploit"), policy.agent.act(states, greedy=True))
+
+
+def test_state_dims_model_only_the_named_observation_dims():
+    """An agent told state_dims acts exactly as one fed only those dims (the rest, here noise, is
+    ignored), keeps that through snapshot/restore, and refuses bad dims with a clear error."""
+    env = sw.make_env("PointMaze_UMaze-v3")
+    rng = np.random.default_rng(0)
+    wide = spaces.Box(np.r_[env.observation_space.low, -1.0, -1.0], np.r_[env.observation_space.high, 1.0, 1.0],
+                      dtype=np.float64)
+    narrow = ClassAgent(env.observation_space, env.action_space, seed=3)
+    told = ClassAgent(wide, env.action_space, state_dims=[0, 1, 2, 3], seed=3)
+    obs, _ = env.reset(seed=7)
+    for t in range(300):
+        noisy = np.r_[obs, rng.uniform(-1, 1, 2)]
+        a = narrow.act(obs)
+        assert told.act(noisy) == a
+        nxt, r, term, trunc, _ = env.step(a)
+        narrow.observe(obs, a, r, nxt, term, trunc)
+        told.observe(noisy, a, r, np.r_[nxt, rng.uniform(-1, 1, 2)], term, trunc)
+        obs = nxt
+        if term or trunc:
+            obs, _ = env.reset()
+    assert told.n_contexts == narrow.n_contexts and told.dim == 4 and told.observation_dim == 6
+    clone = ClassAgent.restore(told.snapshot())
+    probe = np.c_[rng.uniform(-1, 1, (32, 4)), rng.uniform(-1, 1, (32, 2))]
+    np.testing.assert_array_equal(clone.act(probe, greedy=True), told.act(probe, greedy=True))
+    with pytest.raises(ValueError, match="dimensions"):
+        told.act(obs)  # 4 dims: the agent observes 6
+    for bad in ([], [0, 0], [6], [1.5]):
+        with pytest.raises(ValueError, match="state_dims"):
+            ClassAgent(wide, env.action_space, state_dims=bad)
