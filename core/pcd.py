@@ -477,11 +477,17 @@ class PCD:
 
     def _stream_flush(self):
         """Bring the stream's decomposition up to date with its store."""
+        from .store import _single_threaded_blas
+
         st = self._stream
         st["pending"] = False
         self._stream_decomposition = True
         try:
-            self._stream_update()
+            # A store holds at most max_points points: its matrices are small, and a
+            # multi-threaded OpenBLAS spends far longer waking threads than computing
+            # (a 30 x 30 eigh: 15 ms on two threads of the shared 2-core box, 0.2 ms on one).
+            with _single_threaded_blas():
+                self._stream_update()
         except BaseException:
             st["pending"] = True
             raise

@@ -3,14 +3,18 @@ import numpy as np
 import pytest
 
 from classmap.core import PCD
+from classmap.core.pcd import Piece, weighted_stats
 from classmap.core.datasets import make_yinyang
 from classmap.services.pcd_demo import adjusted_rand
 
 
-def stream(model, X, batch):
+def stream(model, X, batch, read_every_batch=False):
     for start in range(0, len(X), batch):
         model.partial_fit(X[start:start + batch])
         assert model.n_stored_points_ <= model.max_points
+        # hasattr reads labels_, which brings the decomposition up to date
+        if read_every_batch and hasattr(model, "labels_"):
+            assert len(model.labels_) == model.n_stored_points_
     return model
 
 
@@ -41,15 +45,77 @@ def test_two_gaussians_arriving_one_after_the_other_become_two():
 
 def test_stream_of_yinyang_matches_batch():
     X, y = make_yinyang(3000, random_state=0)
-    scores, refits = [], []
-    for seed in range(3):
-        order = np.random.default_rng(seed).permutation(len(X))
-        m = stream(PCD(max_points=750), X[order], 64)
-        scores.append(adjusted_rand(y, m.predict(X)))
-        refits.append(m.n_refits_)
-    # a floor against regressions (bench/stream.py measures it against batch PCD)
-    assert np.mean(scores) >= 0.8 and max(scores) >= 0.95
-    assert max(refits) < 3000 // 64  # re-decomposes only when collections grew
+    for read_every_batch in (False, True):
+        scores, refits = [], []
+        for seed in range(3):
+            order = np.random.default_rng(seed).permutation(len(X))
+            m = stream(PCD(max_points=750), X[order], 64, read_every_batch)
+            scores.append(adjusted_rand(y, m.predict(X)))
+            refits.append(m.n_refits_)
+        # a floor against regressions (bench/stream.py measures it against batch PCD)
+        assert np.mean(scores) >= 0.8 and max(scores) >= 0.95, (read_every_batch, scores)
+        if read_every_batch:
+            assert max(refits) < 3000 // 64  # re-decomposes only when collections grew
+        else:
+            assert refits == [1, 1, 1]  # one read: one decomposition of the store
+
+
+def test_fitted_attributes_follow_the_stream():
+    rng = np.random.default_rng(5)
+    m = PCD(max_points=300)
+    m.partial_fit(rng.normal(size=(400, 2)))
+    first = m.labels_
+    assert len(first) == m.n_stored_points_ == 300
+    assert m.piece_weights_.sum() == pytest.approx(400)
+    m.partial_fit(rng.normal(size=(400, 2)) + [9.0, 0.0])
+    # read after the second batch: the decomposition includes it, nothing stale
+    assert m.piece_weights_.sum() == pytest.approx(800)
+    assert len(m.labels_) == m.n_stored_points_ == 300
+    assert m.n_clusters_ == 2
+    assert m.predict(np.array([[0.0, 0.0], [9.0, 0.0]])).tolist() in ([0, 1], [1, 0])
+
+
+def test_fit_after_partial_fit_starts_over():
+    rng = np.random.default_rng(6)
+    m = PCD(max_points=100)
+    m.partial_fit(rng.normal(size=(500, 2)))
+    X = rng.normal(size=(120, 2))
+    m.fit(X)
+    assert len(m.labels_) == 120 and m.total_weight_ == pytest.approx(120)
+    m.partial_fit(rng.normal(size=(30, 2)))  # a new stream, not the old store
+    assert m.n_stored_points_ == 30
+    assert m.total_weight_ == pytest.approx(30)
+
+
+def test_partial_fit_then_bad_fit_keeps_the_stream():
+    m = PCD(max_points=100)
+    m.partial_fit(np.random.default_rng(7).normal(size=(200, 2)))
+    with pytest.raises(ValueError, match="NaN"):
+        m.fit(np.array([[np.nan, 1.0], [0.0, 0.0]]))
+    assert m.n_stored_points_ == 100 and m.total_weight_ == pytest.approx(200)
+
+
+def test_dip_sees_lumps_with_their_scatter_as_one_band():
+    # Ten lumps of weight 10^4 spaced one unit apart along x, each a uniform unit
+    # segment (own variance 1/12): together a continuous band. Read as spikes
+    # (the kernel's bandwidth is set by the total weight), the density dips
+    # between lumps; read with their scatter, far less.
+    centres = np.c_[np.arange(10.0), np.zeros(10)]
+    w = np.full(10, 1e4)
+    S = np.zeros((10, 2, 2))
+    S[:, 0, 0] = 1e4 / 12.0
+    S[:, 1, 1] = 1e4 * 0.01
+    left, right = np.arange(5), np.arange(5, 10)
+    pieces = []
+    for idx in (left, right):
+        W, mean, cov = weighted_stats(centres[idx], w[idx], S[idx])
+        pieces.append(Piece(W, mean, cov))
+    spikes = PCD._dip_strength(centres, w, left, right, pieces[0], pieces[1])
+    lumps = PCD._dip_strength(centres, w, left, right, pieces[0], pieces[1], S=S)
+    assert lumps > 0.75 and spikes < 0.5
+    # diagonal scatters (a diagonal store) read the same
+    diag = PCD._dip_strength(centres, w, left, right, pieces[0], pieces[1], S=S[:, [0, 1], [0, 1]])
+    assert diag == pytest.approx(lumps)
 
 
 def test_partial_fit_bad_input_raises_and_keeps_state():
