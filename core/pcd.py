@@ -429,12 +429,18 @@ class PCD:
         The first call fixes the resolution (``epsilon``, or the default derived
         from that batch) and the centre. Points enter a :class:`PointStore` of at
         most ``max_points`` weighted points (the two Ward-closest points merge
-        into one carrying the sum of their statistics). Each new stored point
-        joins the piece that codes it shortest; a collection is re-decomposed
-        (CHOP, reassignment, repair on its own stored points) only once the
-        weight it gained since its last decomposition reaches
-        ``rechop_fraction`` of its weight then; links are then re-evaluated
-        among neighbouring pieces. ``labels_`` are those of the stored points.
+        into one carrying the sum of their statistics). The decomposition is
+        lazy: it is brought up to date when a fitted attribute (``labels_``,
+        ``n_clusters_``, ...) or :meth:`predict` is next read, as one update for
+        all batches since the last read. The first update, and every one after
+        the total weight grew by ``rechop_fraction`` since the last full one,
+        decomposes the whole store; in between, each new stored point joins the
+        piece that codes it shortest, a collection is re-decomposed (CHOP,
+        reassignment, repair on its own stored points) only once the weight it
+        gained since its last decomposition reaches ``rechop_fraction`` of its
+        weight then, and links are re-evaluated among neighbouring pieces.
+        ``labels_`` are those of the stored points; ``n_stored_points_`` is
+        current after every call.
         """
         from .store import PointStore
 
