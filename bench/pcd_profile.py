@@ -1,7 +1,7 @@
 """Where a PCD fit spends its time, stage by stage, as n grows.
 
     python -m classmap.bench.pcd_profile --n 10k,100k --d 8 [--device cpu|cuda] [--knn-device cpu] [--out FILE]
-    python -m classmap.bench.pcd_profile --knn-only --n 100k,1M --dims 4,16 [--qpt 1,2,4] [--out FILE]
+    python -m classmap.bench.pcd_profile --knn-only --n 100k,1M --dims 4,16 [--shapes 2x1,1x2] [--out FILE]
 
 Fits PCD to Gaussian blobs (16 centres, unit spread, centres ~6 apart) and times
 each stage of the fit: CHOP's growth (cut scans, and the host work around them),
@@ -13,7 +13,7 @@ that ran (ckdtree, warp-cuda, warp-cpu); ``--knn-device cpu`` makes a fit on
 another device build its graph with the cKDTree (the "before" of a comparison).
 
 ``--knn-only`` times ``knn_graph`` alone on the same blobs: the warp kernel on
-CUDA (for each ``--qpt`` queries per thread) against the cKDTree on all host
+CUDA (for each ``--shapes`` QxR: Q queries per thread, R points per step) against the cKDTree on all host
 cores, in one run, checks that both return the same arrays, and prints a table.
 """
 from __future__ import annotations
@@ -37,6 +37,15 @@ def parse_size(text: str) -> int:
     text = text.strip().lower()
     scale = {"k": 1_000, "m": 1_000_000}.get(text[-1:], 1)
     return int(float(text.rstrip("km")) * scale)
+
+
+def parse_shape(text: str):
+    q, r = text.strip().lower().split("x")
+    return int(q), int(r)
+
+
+def shape_name(shape) -> str:
+    return "default" if shape is None else f"{shape[0]}x{shape[1]}"
 
 
 def blobs(n: int, d: int, seed: int = 0):
@@ -103,7 +112,7 @@ def force_knn_device(model: PCD, device: str):
 
 
 def knn_only(sizes, dims, qpts, k, out, echo, device="cuda") -> int:
-    """knn_graph on CUDA (per queries-per-thread setting) against the cKDTree on all host cores.
+    """knn_graph on CUDA (per kernel shape, ``qpts`` = [(Q, R) or None]) against the cKDTree on all host cores.
 
     ``device="warp-cpu"`` runs the same kernels on warp's CPU device (a dry run of this bench).
     """
@@ -116,13 +125,13 @@ def knn_only(sizes, dims, qpts, k, out, echo, device="cuda") -> int:
     rows = []
     for d in dims:
         for qpt in qpts:  # compile each kernel once, untimed
-            knn.QUERIES_PER_THREAD = qpt
+            knn.SHAPE = qpt
             knn.knn_graph(blobs(3000, d)[0], k, device=device)
         for n in sizes:
             Z = blobs(n, d)[0]
             cuda_s, ref = {}, None
             for qpt in qpts:
-                knn.QUERIES_PER_THREAD = qpt
+                knn.SHAPE = qpt
                 best = np.inf
                 for _ in range(2 if n <= 300_000 else 1):
                     t0 = time.perf_counter()
@@ -130,17 +139,17 @@ def knn_only(sizes, dims, qpts, k, out, echo, device="cuda") -> int:
                     best = min(best, time.perf_counter() - t0)
                 cuda_s[qpt] = best
                 if ref is not None and not (np.array_equal(got[0], ref[0]) and np.array_equal(got[1], ref[1])):
-                    raise SystemExit(f"qpt={qpt} differs from qpt={qpts[0]} at n={n}, d={d}")
+                    raise SystemExit(f"shape {shape_name(qpt)} differs from {shape_name(qpts[0])} at n={n}, d={d}")
                 ref = got
-                echo(f"  n = {n:,}, d = {d}: {device} (qpt {qpt}) {best:.3f} s")
+                echo(f"  n = {n:,}, d = {d}: {device} (shape {shape_name(qpt)}) {best:.3f} s")
             t0 = time.perf_counter()
             tree = knn.knn_graph(Z, k, device="cpu", workers=-1)
             tree_s = time.perf_counter() - t0
             same = bool(np.array_equal(tree[0], ref[0]) and np.array_equal(tree[1], ref[1]))
             echo(f"  n = {n:,}, d = {d}: cKDTree {tree_s:.2f} s; same arrays: {same}")
             rows.append((n, d, cuda_s, tree_s, same))
-    knn.QUERIES_PER_THREAD = None
-    head = " | ".join(f"{device} qpt={q or 'default'} (s)" for q in qpts)
+    knn.SHAPE = None
+    head = " | ".join(f"{device} {shape_name(q)} (s)" for q in qpts)
     lines = [f"\n### knn_graph (k = {k}): warp brute force on {card} vs cKDTree on {cores} host cores\n",
              f"| n | d | {head} | cKDTree (s) | speed-up | pairs/s (best {device}) | same arrays |",
              "|---|---|" + "---|" * len(qpts) + "---|---|---|---|"]
@@ -168,7 +177,9 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=None, help="append the table (markdown) to this file")
     ap.add_argument("--knn-only", action="store_true", help="time knn_graph alone: cuda vs cKDTree")
     ap.add_argument("--dims", default="4,16", help="--knn-only: dimensions, comma-separated")
-    ap.add_argument("--qpt", default="", help="--knn-only: queries per thread to try, comma-separated")
+    ap.add_argument("--shapes", default="", help="--knn-only: kernel shapes QxR to try (Q queries per thread, "
+                    "R points per step), comma-separated; --shape for a fit")
+    ap.add_argument("--shape", default="", help="kernel shape QxR of the fit's k-NN search (default: knn's own)")
     ap.add_argument("--k", type=int, default=10, help="--knn-only: neighbours per point")
     args = ap.parse_args(argv)
     sizes = [parse_size(x) for x in args.n.split(",") if x.strip()]
@@ -178,9 +189,11 @@ def main(argv=None) -> int:
 
     if args.knn_only:
         dims = [int(x) for x in args.dims.split(",") if x.strip()]
-        qpts = [int(x) for x in args.qpt.split(",") if x.strip()] or [None]
+        qpts = [parse_shape(x) for x in args.shapes.split(",") if x.strip()] or [None]
         return knn_only(sizes, dims, qpts, args.k, args.out, echo, "cuda" if args.device == "cpu" else args.device)
 
+    if args.shape:
+        knn.SHAPE = parse_shape(args.shape)
     if args.device not in ("cpu",):
         # kernels load on first use: a small fit first, not timed
         PCD(device=args.device).fit(blobs(2000, args.d)[0])

@@ -45,7 +45,7 @@ _MAX_KP = 64  # most candidates per query a warp re-search keeps; rows still tie
 _QUERY_BATCH = 1 << 20  # queries per kernel launch (bounds the candidate arrays: 12 bytes x KP each)
 _MAX_UNROLL = 64  # unroll the loops over columns and kept candidates (registers, not local memory)
 CUDA_BLOCK_DIM = 128  # threads per block of the search kernel (~180 registers each at qpt 2)
-QUERIES_PER_THREAD: int | None = None  # override of _queries_per_thread (benchmarks try 1, 2, 4)
+SHAPE: tuple | None = None  # (queries per thread, points per step): overrides _shape (benchmarks)
 
 
 def _bound_rel(d: int) -> float:
@@ -190,20 +190,22 @@ def _padded_dim(d: int) -> int:
     return 64 * math.ceil(d / 64)
 
 
-def _kernel(dp: int, kp: int, qpt: int):
-    """Brute-force top-``kp`` kernel for ``dp`` columns, ``qpt`` queries per thread."""
-    key = (dp, kp, qpt)
+def _kernel(dp: int, kp: int, qpt: int, rpt: int):
+    """Brute-force top-``kp`` kernel: ``dp`` columns (a multiple of 4), ``qpt`` queries per thread,
+    ``rpt`` points per step of the scan."""
+    key = (dp, kp, qpt, rpt)
     if key in _kernels:
         return _kernels[key]
     from .backend import import_warp
     wp = import_warp()
     f64 = wp.float64
     qmat = wp.types.matrix(shape=(qpt, dp), dtype=f64)
+    xmat = wp.types.matrix(shape=(rpt, dp), dtype=f64)
     dmat = wp.types.matrix(shape=(qpt, kp), dtype=f64)
     imat = wp.types.matrix(shape=(qpt, kp), dtype=wp.int32)
-    rvec = wp.types.vector(length=dp, dtype=f64)
     ivec = wp.types.vector(length=qpt, dtype=wp.int32)
     inf = wp.constant(f64(math.inf))
+    quads = dp // 4
 
     @wp.kernel(enable_backward=False, module="unique", module_options={"max_unroll": _MAX_UNROLL})
     def brute_knn(X: wp.array2d(dtype=f64), rows: wp.array(dtype=wp.int32), n_ref: int,
@@ -222,27 +224,42 @@ def _kernel(dp: int, kp: int, qpt: int):
             for s in range(wp.static(kp)):
                 best[a, s] = inf
                 who[a, s] = -1
-        for r in range(n_ref):
-            x = rvec()
-            for j in range(wp.static(dp)):
-                x[j] = X[r, j]
-            for a in range(wp.static(qpt)):
-                acc = f64(0.0)
+        for r0 in range(0, n_ref, rpt):
+            x = xmat()
+            for b in range(wp.static(rpt)):
+                rb = wp.min(r0 + b, n_ref - 1)
                 for j in range(wp.static(dp)):
-                    diff = q[a, j] - x[j]
-                    acc = acc + diff * diff
-                # strict <: of equal distances the lower index (seen first) stays ahead
-                if acc < best[a, kp - 1] and r != me[a]:
-                    carry_d = acc
-                    carry_i = r
-                    for s in range(wp.static(kp)):
-                        take = carry_d < best[a, s]
-                        old_d = best[a, s]
-                        old_i = who[a, s]
-                        best[a, s] = wp.where(take, carry_d, old_d)
-                        who[a, s] = wp.where(take, carry_i, old_i)
-                        carry_d = wp.where(take, old_d, carry_d)
-                        carry_i = wp.where(take, old_i, carry_i)
+                    x[b, j] = X[rb, j]
+            for b in range(wp.static(rpt)):  # points in index order: ties keep the lower index
+                r = r0 + b
+                for a in range(wp.static(qpt)):
+                    # four partial sums: short dependency chains (the finish recomputes exactly)
+                    s0 = f64(0.0)
+                    s1 = f64(0.0)
+                    s2 = f64(0.0)
+                    s3 = f64(0.0)
+                    for u in range(wp.static(quads)):
+                        e0 = q[a, 4 * u] - x[b, 4 * u]
+                        e1 = q[a, 4 * u + 1] - x[b, 4 * u + 1]
+                        e2 = q[a, 4 * u + 2] - x[b, 4 * u + 2]
+                        e3 = q[a, 4 * u + 3] - x[b, 4 * u + 3]
+                        s0 = s0 + e0 * e0
+                        s1 = s1 + e1 * e1
+                        s2 = s2 + e2 * e2
+                        s3 = s3 + e3 * e3
+                    acc = (s0 + s1) + (s2 + s3)
+                    # strict <: of equal distances the lower index (seen first) stays ahead
+                    if acc < best[a, kp - 1] and r != me[a] and r < n_ref:
+                        carry_d = acc
+                        carry_i = r
+                        for s in range(wp.static(kp)):
+                            take = carry_d < best[a, s]
+                            old_d = best[a, s]
+                            old_i = who[a, s]
+                            best[a, s] = wp.where(take, carry_d, old_d)
+                            who[a, s] = wp.where(take, carry_i, old_i)
+                            carry_d = wp.where(take, old_d, carry_d)
+                            carry_i = wp.where(take, old_i, carry_i)
         for a in range(wp.static(qpt)):
             slot = t * qpt + a
             if slot < m:
@@ -334,9 +351,12 @@ def _finish_kernel(dp: int, k: int):
     return finish
 
 
-def _queries_per_thread(dp: int) -> int:
+def _shape(dp: int):
+    """(queries per thread, points per step) of the search kernel for ``dp`` columns."""
+    if SHAPE is not None:
+        return SHAPE
     # two queries share each loaded point (halves the loads) while their state fits in registers
-    return 2 if dp <= 16 else 1
+    return (2, 1) if dp <= 16 else (1, 1)
 
 
 def _warp_search(Z, k, target, workers):
@@ -352,10 +372,10 @@ def _warp_search(Z, k, target, workers):
     d2_out = np.empty((n, k))
     todo = np.arange(n, dtype=np.int64)
     kp = 4 * math.ceil((k + 1) / 4)
-    qpt = QUERIES_PER_THREAD or _queries_per_thread(dp)
+    qpt, rpt = _shape(dp)
     rel = _bound_rel(d)
     while len(todo):
-        kernel = _kernel(dp, kp, qpt)
+        kernel = _kernel(dp, kp, qpt, rpt)
         left = []
         for lo in range(0, len(todo), _QUERY_BATCH):
             batch = todo[lo:lo + _QUERY_BATCH]
@@ -378,7 +398,7 @@ def _warp_search(Z, k, target, workers):
         if kp == _MAX_KP:
             break
         # the rows left have ties at their boundary: search them again keeping more candidates
-        kp, qpt = min(2 * kp, _MAX_KP), 1
+        kp, qpt, rpt = min(2 * kp, _MAX_KP), 1, 1
     if len(todo):  # more than _MAX_KP points tie at these rows' boundary: the tree finds them all
         nb, d2 = _tree_search(Z, k, workers, rows=todo)
         nb_out[todo], d2_out[todo] = nb[todo], d2[todo]

@@ -89,6 +89,19 @@ def test_exact_reference_on_rounded_data(device):
         np.testing.assert_array_equal(dist, ref_dist)
 
 
+@pytest.mark.parametrize("shape", [(1, 1), (4, 1), (1, 3), (2, 2)])
+def test_every_kernel_shape_gives_the_same_answer(shape, monkeypatch):
+    # queries per thread and points per step that do not divide n: the short last thread and step
+    from classmap.core import knn
+    monkeypatch.setattr(knn, "SHAPE", shape)
+    Z = np.random.default_rng(9).normal(size=(203, 5))
+    Z[7] = Z[200]
+    nb, dist = knn_graph(Z, 6, device="warp-cpu")
+    ref_nb, ref_dist = exact_reference(Z, 6)
+    np.testing.assert_array_equal(nb, ref_nb)
+    np.testing.assert_array_equal(dist, ref_dist)
+
+
 @pytest.mark.parametrize("device", ["cpu", "warp-cpu"])
 def test_fewer_points_than_k(device):
     Z = np.array([[0.0, 0.0], [3.0, 0.0], [0.0, 1.0], [0.0, 1.0]])
