@@ -163,6 +163,12 @@ _STREAM_PUBLISHED = frozenset((
     "piece_means_", "piece_covariances_", "piece_families_", "piece_description_lengths_",
     "collection_description_lengths_", "description_length_", "null_description_length_",
     "total_weight_", "history_", "n_refits_", "_pieces", "_log2_total"))
+_STREAM_RESOLUTION = frozenset(("epsilon_", "center_", "min_piece_size_"))
+# partial_fit holds up to this many raw points before compressing them into its
+# store: one store.add costs ~100 numpy calls whatever its size (one point at a
+# time: ~300 us a point; 64 at a time: ~13 us), and the first chunk gives the
+# resolution (a one-point batch has no gaps to measure it from).
+STREAM_CHUNK = 64
 
 
 # --------------------------------------------------------------------------- statistics
@@ -426,10 +432,13 @@ class PCD:
     def partial_fit(self, X, y=None, sample_weight=None):
         """Add a batch of points to a bounded, incrementally decomposed store.
 
-        The first call fixes the resolution (``epsilon``, or the default derived
-        from that batch) and the centre. Points enter a :class:`PointStore` of at
-        most ``max_points`` weighted points (the two Ward-closest points merge
-        into one carrying the sum of their statistics). The decomposition is
+        Points are compressed into a :class:`PointStore` of at most
+        ``max_points`` weighted points (the two Ward-closest points merge into
+        one carrying the sum of their statistics) in chunks of at least
+        ``STREAM_CHUNK`` (64) points: smaller batches wait in a buffer of fewer
+        than 64 raw points, which any read empties first. The first chunk fixes
+        the resolution (``epsilon``, or the default derived from that chunk) and
+        the centre. The decomposition is
         lazy: it is brought up to date when a fitted attribute (``labels_``,
         ``n_clusters_``, ...) or :meth:`predict` is next read, as one update for
         all batches since the last read. The first update, and every one after
@@ -442,8 +451,6 @@ class PCD:
         ``labels_`` are those of the stored points; ``n_stored_points_`` is
         current after every call.
         """
-        from .store import PointStore
-
         self._check_params()
         X, w, _ = validate_points(X, sample_weight)
         d = X.shape[1]
@@ -454,15 +461,14 @@ class PCD:
             if self.max_points is None or int(self.max_points) < 2:
                 raise ValueError(f"partial_fit needs max_points >= 2 (the memory cap); got {self.max_points!r}")
             self.n_features_in_ = d
-            self.epsilon_ = self._resolve_epsilon(X)
-            self.center_ = (w @ X) / w.sum() if w.sum() > 0 else X.mean(axis=0)
-            self.min_piece_size_ = (float(self.min_piece_size) if self.min_piece_size is not None
-                                    else float(max(d + 2, 8)))
-            self._stream = {"store": PointStore(d, int(self.max_points), resolution=self.epsilon_),
+            self.n_stored_points_ = 0
+            self._stream = {"store": None, "buffer": [], "n_buffered": 0,
                             "piece_of_id": {}, "pieces": [], "base": [], "history": []}
         st = self._stream
-        st["store"].add(X, w)
-        self.n_stored_points_ = st["store"].n_points
+        st["buffer"].append((X, w))
+        st["n_buffered"] += len(X)
+        if st["n_buffered"] >= STREAM_CHUNK:
+            self._stream_compress()
         # Lazy: the decomposition is brought up to date when a fitted attribute
         # (labels_, predict, ...) is next read, as one update for every batch
         # since the last read (the same schedule, so a reader after every batch
@@ -472,12 +478,37 @@ class PCD:
         st["pending"] = True
         return self
 
+    def _stream_compress(self):
+        """Move the buffered raw points into the store (created on the first call:
+        the resolution and centre come from these points)."""
+        from .store import PointStore
+
+        st = self._stream
+        if not st["buffer"]:
+            return
+        X = np.concatenate([x for x, _ in st["buffer"]])
+        w = np.concatenate([v for _, v in st["buffer"]])
+        if st["store"] is None:
+            d = X.shape[1]
+            self.epsilon_ = self._resolve_epsilon(X)
+            self.center_ = (w @ X) / w.sum() if w.sum() > 0 else X.mean(axis=0)
+            self.min_piece_size_ = (float(self.min_piece_size) if self.min_piece_size is not None
+                                    else float(max(d + 2, 8)))
+            st["store"] = PointStore(d, int(self.max_points), resolution=self.epsilon_)
+        st["store"].add(X, w)
+        st["buffer"], st["n_buffered"] = [], 0
+        self.n_stored_points_ = st["store"].n_points
+
     def __getattr__(self, name):
         # Only reached for attributes that are not set: a stream's fitted
-        # attributes while its decomposition is pending.
+        # attributes while its decomposition is pending (and its resolution
+        # while its first points are still buffered).
         st = self.__dict__.get("_stream")
         if name in _STREAM_PUBLISHED and st is not None and st.get("pending"):
             self._stream_flush()
+            return getattr(self, name)
+        if name in _STREAM_RESOLUTION and st is not None and st["store"] is None and st["buffer"]:
+            self._stream_compress()
             return getattr(self, name)
         raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 
@@ -486,7 +517,10 @@ class PCD:
         from .store import _single_threaded_blas
 
         st = self._stream
+        self._stream_compress()
         st["pending"] = False
+        if st["store"] is None:
+            return  # nothing but zero weights seen
         self._stream_decomposition = True
         try:
             # A store holds at most max_points points: its matrices are small, and a

@@ -83,8 +83,8 @@ def test_fit_after_partial_fit_starts_over():
     m.fit(X)
     assert len(m.labels_) == 120 and m.total_weight_ == pytest.approx(120)
     m.partial_fit(rng.normal(size=(30, 2)))  # a new stream, not the old store
+    assert m.total_weight_ == pytest.approx(30)  # a read: the buffered 30 enter the store
     assert m.n_stored_points_ == 30
-    assert m.total_weight_ == pytest.approx(30)
 
 
 def test_partial_fit_then_bad_fit_keeps_the_stream():
@@ -118,14 +118,34 @@ def test_dip_sees_lumps_with_their_scatter_as_one_band():
     assert diag == pytest.approx(lumps)
 
 
+def test_one_point_at_a_time_is_compressed_like_batches_of_64():
+    X = np.random.default_rng(8).normal(size=(640, 2)) * [3.0, 1.0]
+    ones = stream(PCD(max_points=100), X, 1)
+    batches = stream(PCD(max_points=100), X, 64)
+    np.testing.assert_array_equal(ones.epsilon_, batches.epsilon_)
+    np.testing.assert_array_equal(ones.labels_, batches.labels_)
+    np.testing.assert_allclose(ones.piece_means_, batches.piece_means_)
+    # a read empties the buffer: the last 10 points count although fewer than 64
+    m = stream(PCD(max_points=100), X[:650 - 10 - 6], 1)
+    m.partial_fit(X[:10])
+    assert m.total_weight_ == pytest.approx(644)
+
+
 def test_partial_fit_bad_input_raises_and_keeps_state():
     m = PCD(max_points=100)
-    m.partial_fit(np.random.default_rng(4).normal(size=(50, 2)))
+    m.partial_fit(np.random.default_rng(4).normal(size=(150, 2)))
     before = m.n_stored_points_
+    assert before == 100
     with pytest.raises(ValueError, match="features"):
         m.partial_fit(np.ones((3, 3)))
     with pytest.raises(ValueError, match="NaN"):
         m.partial_fit(np.array([[np.nan, 1.0]]))
     assert m.n_stored_points_ == before
+    assert m.total_weight_ == pytest.approx(150)
+    # the same while points wait in the buffer
+    m.partial_fit(np.zeros((5, 2)))
+    with pytest.raises(ValueError, match="features"):
+        m.partial_fit(np.ones((3, 3)))
+    assert m.total_weight_ == pytest.approx(155)
     with pytest.raises(ValueError, match="max_points"):
         PCD().partial_fit(np.ones((3, 2)))
