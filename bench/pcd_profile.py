@@ -19,6 +19,7 @@ cores, in one run, checks that both return the same arrays, and prints a table.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 import time
@@ -40,12 +41,15 @@ def parse_size(text: str) -> int:
 
 
 def parse_shape(text: str):
-    q, r = text.strip().lower().split("x")
-    return int(q), int(r)
+    """QxR or QxRxS: queries per thread, points per step, partial sums per distance (1 or 4)."""
+    parts = tuple(int(x) for x in text.strip().lower().split("x"))
+    if len(parts) not in (2, 3) or min(parts) < 1 or (len(parts) == 3 and parts[2] not in (1, 4)):
+        raise SystemExit(f"a kernel shape is QxR or QxRxS (S = 1 or 4), got {text!r}")
+    return parts
 
 
 def shape_name(shape) -> str:
-    return "default" if shape is None else f"{shape[0]}x{shape[1]}"
+    return "default" if shape is None else "x".join(str(v) for v in shape)
 
 
 def blobs(n: int, d: int, seed: int = 0):
@@ -111,7 +115,7 @@ def force_knn_device(model: PCD, device: str):
     model._knn = graph
 
 
-def knn_only(sizes, dims, qpts, k, out, echo, device="cuda") -> int:
+def knn_only(sizes, dims, qpts, k, out, echo, device="cuda", tree=True) -> int:
     """knn_graph on CUDA (per kernel shape, ``qpts`` = [(Q, R) or None]) against the cKDTree on all host cores.
 
     ``device="warp-cpu"`` runs the same kernels on warp's CPU device (a dry run of this bench).
@@ -142,11 +146,13 @@ def knn_only(sizes, dims, qpts, k, out, echo, device="cuda") -> int:
                     raise SystemExit(f"shape {shape_name(qpt)} differs from {shape_name(qpts[0])} at n={n}, d={d}")
                 ref = got
                 echo(f"  n = {n:,}, d = {d}: {device} (shape {shape_name(qpt)}) {best:.3f} s")
-            t0 = time.perf_counter()
-            tree = knn.knn_graph(Z, k, device="cpu", workers=-1)
-            tree_s = time.perf_counter() - t0
-            same = bool(np.array_equal(tree[0], ref[0]) and np.array_equal(tree[1], ref[1]))
-            echo(f"  n = {n:,}, d = {d}: cKDTree {tree_s:.2f} s; same arrays: {same}")
+            tree_s, same = math.nan, None
+            if tree:
+                t0 = time.perf_counter()
+                got = knn.knn_graph(Z, k, device="cpu", workers=-1)
+                tree_s = time.perf_counter() - t0
+                same = bool(np.array_equal(got[0], ref[0]) and np.array_equal(got[1], ref[1]))
+                echo(f"  n = {n:,}, d = {d}: cKDTree {tree_s:.2f} s; same arrays: {same}")
             rows.append((n, d, cuda_s, tree_s, same))
     knn.SHAPE = None
     head = " | ".join(f"{device} {shape_name(q)} (s)" for q in qpts)
@@ -157,13 +163,13 @@ def knn_only(sizes, dims, qpts, k, out, echo, device="cuda") -> int:
         fastest = min(cuda_s.values())
         cells = " | ".join(f"{cuda_s[q]:.3f}" for q in qpts)
         lines.append(f"| {n:,} | {d} | {cells} | {tree_s:.2f} | {tree_s / fastest:.1f}x | "
-                     f"{float(n) * (n - 1) / fastest:.2e} | {'yes' if same else 'NO'} |")
+                     f"{float(n) * (n - 1) / fastest:.2e} | {'not run' if same is None else 'yes' if same else 'NO'} |")
     text = "\n".join(lines)
     print(text)
     if out:
         with open(out, "a") as fh:
             fh.write(text + "\n")
-    return 0 if all(r[-1] for r in rows) else 1
+    return 0 if all(r[-1] is not False for r in rows) else 1
 
 
 def main(argv=None) -> int:
@@ -177,9 +183,10 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=None, help="append the table (markdown) to this file")
     ap.add_argument("--knn-only", action="store_true", help="time knn_graph alone: cuda vs cKDTree")
     ap.add_argument("--dims", default="4,16", help="--knn-only: dimensions, comma-separated")
-    ap.add_argument("--shapes", default="", help="--knn-only: kernel shapes QxR to try (Q queries per thread, "
-                    "R points per step), comma-separated; --shape for a fit")
+    ap.add_argument("--shapes", default="", help="--knn-only: kernel shapes QxR[xS] to try (Q queries per thread, "
+                    "R points per step, S = 1 or 4 partial sums), comma-separated; --shape for a fit")
     ap.add_argument("--shape", default="", help="kernel shape QxR of the fit's k-NN search (default: knn's own)")
+    ap.add_argument("--no-tree", action="store_true", help="--knn-only: skip the cKDTree reference")
     ap.add_argument("--k", type=int, default=10, help="--knn-only: neighbours per point")
     args = ap.parse_args(argv)
     sizes = [parse_size(x) for x in args.n.split(",") if x.strip()]
@@ -190,7 +197,8 @@ def main(argv=None) -> int:
     if args.knn_only:
         dims = [int(x) for x in args.dims.split(",") if x.strip()]
         qpts = [parse_shape(x) for x in args.shapes.split(",") if x.strip()] or [None]
-        return knn_only(sizes, dims, qpts, args.k, args.out, echo, "cuda" if args.device == "cpu" else args.device)
+        return knn_only(sizes, dims, qpts, args.k, args.out, echo, "cuda" if args.device == "cpu" else args.device,
+                        tree=not args.no_tree)
 
     if args.shape:
         knn.SHAPE = parse_shape(args.shape)

@@ -45,7 +45,7 @@ _MAX_KP = 64  # most candidates per query a warp re-search keeps; rows still tie
 _QUERY_BATCH = 1 << 20  # queries per kernel launch (bounds the candidate arrays: 12 bytes x KP each)
 _MAX_UNROLL = 64  # unroll the loops over columns and kept candidates (registers, not local memory)
 CUDA_BLOCK_DIM = 128  # threads per block of the search kernel (~180 registers each at qpt 2)
-SHAPE: tuple | None = None  # (queries per thread, points per step): overrides _shape (benchmarks)
+SHAPE: tuple | None = None  # (queries per thread, points per step[, partial sums]): overrides _shape
 
 
 def _bound_rel(d: int) -> float:
@@ -190,10 +190,11 @@ def _padded_dim(d: int) -> int:
     return 64 * math.ceil(d / 64)
 
 
-def _kernel(dp: int, kp: int, qpt: int, rpt: int):
+def _kernel(dp: int, kp: int, qpt: int, rpt: int, sums: int):
     """Brute-force top-``kp`` kernel: ``dp`` columns (a multiple of 4), ``qpt`` queries per thread,
-    ``rpt`` points per step of the scan."""
-    key = (dp, kp, qpt, rpt)
+    ``rpt`` points per step of the scan, each distance summed in one chain (``sums=1``) or in
+    four partial sums (``sums=4``: shorter FP64 dependency chains)."""
+    key = (dp, kp, qpt, rpt, sums)
     if key in _kernels:
         return _kernels[key]
     from .backend import import_warp
@@ -233,21 +234,27 @@ def _kernel(dp: int, kp: int, qpt: int, rpt: int):
             for b in range(wp.static(rpt)):  # points in index order: ties keep the lower index
                 r = r0 + b
                 for a in range(wp.static(qpt)):
-                    # four partial sums: short dependency chains (the finish recomputes exactly)
-                    s0 = f64(0.0)
-                    s1 = f64(0.0)
-                    s2 = f64(0.0)
-                    s3 = f64(0.0)
-                    for u in range(wp.static(quads)):
-                        e0 = q[a, 4 * u] - x[b, 4 * u]
-                        e1 = q[a, 4 * u + 1] - x[b, 4 * u + 1]
-                        e2 = q[a, 4 * u + 2] - x[b, 4 * u + 2]
-                        e3 = q[a, 4 * u + 3] - x[b, 4 * u + 3]
-                        s0 = s0 + e0 * e0
-                        s1 = s1 + e1 * e1
-                        s2 = s2 + e2 * e2
-                        s3 = s3 + e3 * e3
-                    acc = (s0 + s1) + (s2 + s3)
+                    # any order of summation will do: the finish recomputes the kept ones exactly
+                    acc = f64(0.0)
+                    if wp.static(sums == 1):
+                        for j in range(wp.static(dp)):
+                            e = q[a, j] - x[b, j]
+                            acc = acc + e * e
+                    else:
+                        s0 = f64(0.0)
+                        s1 = f64(0.0)
+                        s2 = f64(0.0)
+                        s3 = f64(0.0)
+                        for u in range(wp.static(quads)):
+                            e0 = q[a, 4 * u] - x[b, 4 * u]
+                            e1 = q[a, 4 * u + 1] - x[b, 4 * u + 1]
+                            e2 = q[a, 4 * u + 2] - x[b, 4 * u + 2]
+                            e3 = q[a, 4 * u + 3] - x[b, 4 * u + 3]
+                            s0 = s0 + e0 * e0
+                            s1 = s1 + e1 * e1
+                            s2 = s2 + e2 * e2
+                            s3 = s3 + e3 * e3
+                        acc = (s0 + s1) + (s2 + s3)
                     # strict <: of equal distances the lower index (seen first) stays ahead
                     if acc < best[a, kp - 1] and r != me[a] and r < n_ref:
                         carry_d = acc
@@ -352,11 +359,12 @@ def _finish_kernel(dp: int, k: int):
 
 
 def _shape(dp: int):
-    """(queries per thread, points per step) of the search kernel for ``dp`` columns."""
+    """(queries per thread, points per step, partial sums) of the search kernel for ``dp`` columns."""
     if SHAPE is not None:
-        return SHAPE
-    # two queries share each loaded point (halves the loads) while their state fits in registers
-    return (2, 1) if dp <= 16 else (1, 1)
+        return tuple(SHAPE) + (1,) * (3 - len(SHAPE))
+    # Two queries share each loaded point (halves the loads) while their state fits in registers:
+    # on an H100, 2x1 was the fastest of 1x1, 2x1 and 4x1 (4x1 spills; bench/RESULTS_gpu.md).
+    return (2, 1, 1) if dp <= 16 else (1, 1, 1)
 
 
 def _warp_search(Z, k, target, workers):
@@ -372,10 +380,10 @@ def _warp_search(Z, k, target, workers):
     d2_out = np.empty((n, k))
     todo = np.arange(n, dtype=np.int64)
     kp = 4 * math.ceil((k + 1) / 4)
-    qpt, rpt = _shape(dp)
+    qpt, rpt, sums = _shape(dp)
     rel = _bound_rel(d)
     while len(todo):
-        kernel = _kernel(dp, kp, qpt, rpt)
+        kernel = _kernel(dp, kp, qpt, rpt, sums)
         left = []
         for lo in range(0, len(todo), _QUERY_BATCH):
             batch = todo[lo:lo + _QUERY_BATCH]
@@ -398,7 +406,7 @@ def _warp_search(Z, k, target, workers):
         if kp == _MAX_KP:
             break
         # the rows left have ties at their boundary: search them again keeping more candidates
-        kp, qpt, rpt = min(2 * kp, _MAX_KP), 1, 1
+        kp, qpt, rpt, sums = min(2 * kp, _MAX_KP), 1, 1, 1
     if len(todo):  # more than _MAX_KP points tie at these rows' boundary: the tree finds them all
         nb, d2 = _tree_search(Z, k, workers, rows=todo)
         nb_out[todo], d2_out[todo] = nb[todo], d2[todo]

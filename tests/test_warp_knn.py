@@ -89,7 +89,7 @@ def test_exact_reference_on_rounded_data(device):
         np.testing.assert_array_equal(dist, ref_dist)
 
 
-@pytest.mark.parametrize("shape", [(1, 1), (4, 1), (1, 3), (2, 2)])
+@pytest.mark.parametrize("shape", [(1, 1, 1), (4, 1, 1), (1, 3, 4), (2, 2, 4), (2, 1, 4)])
 def test_every_kernel_shape_gives_the_same_answer(shape, monkeypatch):
     # queries per thread and points per step that do not divide n: the short last thread and step
     from classmap.core import knn
