@@ -469,6 +469,8 @@ class PCD:
         st["n_buffered"] += len(X)
         if st["n_buffered"] >= STREAM_CHUNK:
             self._stream_compress()
+        else:  # held past this call: a copy (the caller may reuse its array)
+            st["buffer"][-1] = (X.copy(), w.copy())
         # Lazy: the decomposition is brought up to date when a fitted attribute
         # (labels_, predict, ...) is next read, as one update for every batch
         # since the last read (the same schedule, so a reader after every batch
@@ -486,8 +488,11 @@ class PCD:
         st = self._stream
         if not st["buffer"]:
             return
-        X = np.concatenate([x for x, _ in st["buffer"]])
-        w = np.concatenate([v for _, v in st["buffer"]])
+        if len(st["buffer"]) == 1:
+            X, w = st["buffer"][0]
+        else:
+            X = np.concatenate([x for x, _ in st["buffer"]])
+            w = np.concatenate([v for _, v in st["buffer"]])
         if st["store"] is None:
             d = X.shape[1]
             self.epsilon_ = self._resolve_epsilon(X)

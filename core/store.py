@@ -297,7 +297,10 @@ class PointStore:
             S = None if S is None else S[keep]
         if self._origin is None and len(X):
             self._origin = X.mean(axis=0)
-        with _single_threaded_blas():
+        # OpenBLAS runs a GEMM of at most 2^18 multiply-adds on one thread anyway,
+        # and entering the limit costs ~40 us a call: only large stores need it
+        small = min(self.chunk_size, len(X)) * (self.max_points + self.chunk_size) * (self.dim + 2) <= 1 << 18
+        with nullcontext() if small else _single_threaded_blas():
             for start in range(0, len(X), self.chunk_size):
                 stop = start + self.chunk_size
                 self._add_chunk(X[start:stop], w[start:stop], None if S is None else S[start:stop])
@@ -485,11 +488,14 @@ class PointStore:
             outer_product(wy, y, out=outer)
             if S is not None:
                 outer += S[P]
-            if self.scatter == "diagonal":  # (n, d) rows: a segment sum is cheap
+            if self.scatter == "diagonal" or self.dim <= 16:
+                # (n, d) rows or small d x d blocks: a segment sum is cheap (d = 2:
+                # 2 us against 230 us for building the sparse matrix below)
                 delta = np.add.reduceat(outer, starts, axis=0)
             else:
                 # group sums of (n, d, d) outer products as one sparse (groups x points)
-                # product: ~3x faster than np.add.reduceat over them
+                # product: faster than np.add.reduceat over them at large d (d = 34,
+                # 256 points: 0.7 ms against 1.3-5 ms)
                 group = np.cumsum(new_group) - 1
                 member = _sparse.csr_matrix((np.ones(n_p), (group, np.arange(n_p))), shape=(n_k, n_p))
                 delta = (member @ outer.reshape(n_p, -1)).reshape((n_k,) + outer.shape[1:])

@@ -131,6 +131,19 @@ def test_one_point_at_a_time_is_compressed_like_batches_of_64():
     assert m.total_weight_ == pytest.approx(644)
 
 
+def test_buffered_points_are_copies():
+    # one point at a time through one reused array (a common loop): the points
+    # waiting in the buffer must keep their values
+    X = np.random.default_rng(9).normal(size=(100, 2))
+    m = PCD(max_points=50)
+    row = np.empty((1, 2))
+    for x in X:
+        row[0] = x
+        m.partial_fit(row)
+    assert m.total_weight_ == pytest.approx(100)
+    np.testing.assert_allclose(m.piece_weights_ @ m.piece_means_ / 100, X.mean(axis=0), atol=1e-12)
+
+
 def test_partial_fit_bad_input_raises_and_keeps_state():
     m = PCD(max_points=100)
     m.partial_fit(np.random.default_rng(4).normal(size=(150, 2)))
