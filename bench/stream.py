@@ -106,8 +106,10 @@ def main(argv=None) -> int:
     rate = {}
     rate_all = {}
     print(f"{'data set':20s} " + " ".join(f"{c:>16s}" for c in columns), flush=True)
+    dims = {}
     for name, group, pre in catalogue:
         X, y = load(data, name, pre)
+        dims[name] = X.shape[1]
         keep = y > 0
         k_true = len(np.unique(y[keep]))
         order = np.random.default_rng(0).permutation(len(X))
@@ -139,6 +141,12 @@ def main(argv=None) -> int:
         r_all = "" if c == "batch" else f"{np.median([rate_all[(n, c)] for n, _, _ in catalogue]):,.0f}"
         lines.append(f"| {c} | " + " | ".join(f"{v:.3f}" for v in means) + f" | {r} | {r_all} |")
     lines.append("")
+    low = [n for n, _, _ in catalogue if dims[n] <= 16]
+    if low:
+        lines.append(f"Ingest at d ≤ 16 ({len(low)} data sets), points/s, min / median: " + "; ".join(
+            f"{c} {min(rate[(n, c)] for n in low):,.0f} / {np.median([rate[(n, c)] for n in low]):,.0f}"
+            for c in columns if c != "batch"))
+        lines.append("")
     lines.append("Targets (issue 4): streaming within 0.05 of batch PCD on each group's mean; "
                  "non-convex ≥ river's best + 0.2; a higher rate than every river clusterer.")
     lines.append("")
