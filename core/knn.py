@@ -5,9 +5,9 @@ nearest other points (int64 indices) and their Euclidean distances (float64),
 nearest first.
 
 The answer is defined exactly, so every device gives the same arrays bit for bit:
-the squared distance of a pair is the *canonical* float64 sum
-``((0 + t_0²) + t_1²) + ...`` of ``t_j = Z[j'] - Z[i]`` (numpy, one rounding per
-operation, see ``_squared_distances``); a row's neighbours are the ``k`` other
+the squared distance of points i and m is the *canonical* float64 sum
+``((0 + t_0²) + t_1²) + ...`` of ``t_c = Z[m, c] - Z[i, c]`` over the columns c, one
+rounding per operation (``_squared_distances``); a row's neighbours are the ``k`` other
 points smallest in (canonical squared distance, index), in that order. So ties
 go to the lower index, and a point's duplicates are its neighbours, never
 itself. (scipy's cKDTree on its own returns tied points in an unspecified order
@@ -21,16 +21,19 @@ Two ways to find the candidates, both made exact by the same finish:
   warp kernel (every query against every point, float64, top ``KP`` per query
   kept in registers, ``KP > k``). ``"warp-cpu"`` runs the same kernel on warp's
   CPU device, so CI tests it. ``k`` above ``MAX_WARP_K`` (32) runs the cKDTree
-  path instead (``knn_path`` says which path a call takes).
+  path instead (``knn_path`` says which path a call takes). The brute force costs
+  n² d: on warp's CPU device (one thread) it is for tests and small sets only, and
+  at d <= 4 the 16-core cKDTree beat it on an H100 at 1M points (bench/RESULTS_gpu.md).
 
-The finish recomputes the candidates' squared distances canonically on the
-host and sorts them by (distance, index). A row is exact when its ``k``-th
-canonical distance is below the search's bound (the squared distance of the
-first point the search left out) by more than the rounding gap between the
-search's own arithmetic and the canonical sum (relative ``BOUND_REL``); every
-point not returned is then strictly farther. Rows that fail this (exact ties at
-the boundary: duplicates, grids) are searched again with more candidates, until
-the bound clears or every point is a candidate.
+The finish (numpy after the tree, a warp kernel after the brute force) recomputes
+the candidates' squared distances canonically and sorts them by (distance, index).
+A row is exact when its ``k``-th canonical distance is below the search's bound
+(the squared distance, in the search's own arithmetic, that every point it left
+out reaches) by more than the rounding gap between the two arithmetics
+(``_bound_rel``); every point not returned is then strictly farther. Rows that
+fail this (exact ties at the boundary: duplicates, grids) are searched again
+keeping more candidates (the kernel up to 64, then the tree), until the bound
+clears or every point is a candidate.
 """
 
 import math
@@ -94,6 +97,8 @@ def knn_graph(Z: np.ndarray, k: int, *, device: str = "cpu", workers: int = 1):
     if k < 1:
         return np.empty((n, 0), dtype=np.int64), np.empty((n, 0))
     Z = np.ascontiguousarray(Z)
+    if path != "ckdtree" and n >= 2 ** 31:
+        raise ValueError(f"the warp k-NN kernels index points with int32: at most 2**31 - 1 points, got {n}")
     if path == "ckdtree":
         nb, d2 = _tree_search(Z, k, workers)
     else:
