@@ -448,8 +448,9 @@ class PCD:
         reassignment, repair on its own stored points) only once the weight it
         gained since its last decomposition reaches ``rechop_fraction`` of its
         weight then, and links are re-evaluated among neighbouring pieces.
-        ``labels_`` are those of the stored points; ``n_stored_points_`` is
-        current after every call.
+        ``labels_`` are those of the stored points; ``n_stored_points_``
+        (current after every call) counts the store's points, not those
+        waiting in the buffer.
         """
         self._check_params()
         X, w, _ = validate_points(X, sample_weight)
@@ -462,7 +463,8 @@ class PCD:
                 raise ValueError(f"partial_fit needs max_points >= 2 (the memory cap); got {self.max_points!r}")
             self.n_features_in_ = d
             self.n_stored_points_ = 0
-            self._stream = {"store": None, "buffer": [], "n_buffered": 0,
+            # "published": fitted attributes may be set (by an earlier fit) and go stale now
+            self._stream = {"store": None, "buffer": [], "n_buffered": 0, "published": True,
                             "piece_of_id": {}, "pieces": [], "base": [], "history": []}
         st = self._stream
         st["buffer"].append((X, w))
@@ -475,8 +477,10 @@ class PCD:
         # (labels_, predict, ...) is next read, as one update for every batch
         # since the last read (the same schedule, so a reader after every batch
         # sees what an eager update would give).
-        for name in _STREAM_PUBLISHED:
-            self.__dict__.pop(name, None)
+        if st.get("published"):
+            for name in _STREAM_PUBLISHED:
+                self.__dict__.pop(name, None)
+            st["published"] = False
         st["pending"] = True
         return self
 
@@ -533,6 +537,7 @@ class PCD:
             # (a 30 x 30 eigh: 15 ms on two threads of the shared 2-core box, 0.2 ms on one).
             with _single_threaded_blas():
                 self._stream_update()
+            st["published"] = True
         except BaseException:
             st["pending"] = True
             raise
