@@ -133,7 +133,16 @@ def scatter_in_axes(S, V) -> np.ndarray:
     """(n, k): diag(V^T S_i V), each point's own scatter along the columns of V."""
     if S.ndim == 2:
         return S @ (V * V)
-    return ((S @ V) * V).sum(axis=-2)  # matmul, not a three-operand einsum (no BLAS)
+    n, d, _ = S.shape
+    if d > 16:  # a stack of matmuls, not a three-operand einsum (no BLAS)
+        return ((S @ V) * V).sum(axis=-2)
+    # diag(V^T S_i V)_k = sum_ab S_i[a, b] V[a, k] V[b, k]: one GEMM of the flattened
+    # scatters with the columns' outer products (the stack of n small d x d matmuls
+    # above was the largest single cost of decomposing a stream's store at d = 2-3;
+    # one thread, n = 200, d = 2: 35 -> 5 us). Above d = 16 the GEMM is large enough
+    # for OpenBLAS to thread it, which loses on a loaded machine: kept as it was.
+    VV = (V[:, None, :] * V[None, :, :]).reshape(d * d, V.shape[1])
+    return S.reshape(n, d * d) @ VV
 
 
 def scatter_scaled(S, eps) -> np.ndarray:
