@@ -33,11 +33,16 @@ def add_arguments(p) -> None:
     p.add_argument("--policy", choices=["counts", "class"], default="class",
                    help="class: classmap.core.agent.ClassPolicy (learns UMaze in `classmap up`); "
                         "counts: R-max planning over the map's signatures")
+    p.add_argument("--class-param", action="append", default=[], metavar="NAME=VALUE",
+                   help="ClassAgent keyword for --policy class (repeatable, VALUE is JSON), "
+                        "e.g. --class-param 'state_dims=[0,1,2,3]'")
     p.add_argument("--gamma", type=float, default=0.97)
     p.add_argument("--known-after", type=int, default=3, help="trials after which a pair is known")
     p.add_argument("--buffer", type=int, default=50000, help="transitions kept to relabel on new versions")
     p.add_argument("--observe-max-rate", type=float, default=50000.0,
                    help="transitions/s the policy learns from at most (the rest is skipped)")
+    p.add_argument("--act-max-wait", type=float, default=0.5,
+                   help="seconds an act query waits for the batch the policy is learning from (0: never)")
     p.add_argument("--checkpoint", default=None, help="folder for the policy's checkpoint (restored at start)")
     p.add_argument("--checkpoint-every", type=float, default=30.0)
     p.add_argument("--seed", type=int, default=0)
@@ -259,7 +264,7 @@ def replica_from_reply(data: bytes):
 class PolicyService:
     def __init__(self, session, map_name: str = "default", *, name: str | None = None,
                  policy_factory=None, observe_max_rate: float = 50000.0, seed: int = 0,
-                 checkpoint_dir: str | None = None, checkpoint_every: float = 30.0):
+                 checkpoint_dir: str | None = None, checkpoint_every: float = 30.0, act_max_wait: float = 0.5):
         import zenoh
 
         from classmap.schemas import MapKeys
@@ -282,6 +287,17 @@ class PolicyService:
         self.failure: str | None = None  # why the service stopped by itself
         self.policy_factory = policy_factory or (lambda n_actions: CountPolicy(n_actions, seed=seed))
         self.observe_max_rate = observe_max_rate
+        if not act_max_wait >= 0:
+            raise ValueError(f"act_max_wait must be >= 0 seconds, got {act_max_wait!r}")
+        # An act query that arrives while the policy learns from a batch waits (at most this long) for
+        # that batch: acting on a plan that lags far behind the workers wastes their steps (a learner
+        # that answers from a stale plan keeps steering into what it has since tried).
+        self.act_max_wait = float(act_max_wait)
+        self._learning = threading.Condition()
+        self._learning_busy = False
+        self._learned_batches = 0
+        self.waiting_acts = 0  # act queries waiting for a batch now
+        self.act_waits = 0  # act queries that waited, in all
         self.policy = None
         self.space = None
         # Policies that do not say they are thread-safe get their calls serialised: act,
@@ -412,11 +428,18 @@ class PolicyService:
                 self.skipped += batch.n
                 continue
             budget -= batch.n
+            with self._learning:
+                self._learning_busy = True
             try:
                 with self._guard(policy):
                     policy.observe(batch.states, batch.actions, batch.next_states, batch.rewards, batch.done)
             except ValueError:
                 self.rejected += 1
+            finally:
+                with self._learning:
+                    self._learning_busy = False
+                    self._learned_batches += 1
+                    self._learning.notify_all()
 
     def _plan_loop(self) -> None:
         last_ckpt = time.monotonic()
@@ -450,6 +473,17 @@ class PolicyService:
         if req.states.shape[1] != len(self.space.dims):
             raise ValueError(f"states have {req.states.shape[1]} dimensions, the map declares "
                              f"{len(self.space.dims)}")
+        if self.act_max_wait > 0:
+            with self._learning:
+                if self._learning_busy:
+                    seen = self._learned_batches
+                    self.waiting_acts += 1
+                    self.act_waits += 1
+                    try:
+                        self._learning.wait_for(lambda: self._learned_batches > seen or self.stop.is_set(),
+                                                timeout=self.act_max_wait)
+                    finally:
+                        self.waiting_acts -= 1
         with self._guard(policy):
             actions = policy.act(req.states, req.mode)
         self.acts += 1
@@ -463,7 +497,7 @@ class PolicyService:
         return Health(service=self.name, ready=policy is not None, pid=os.getpid(),
                       uptime_s=time.monotonic() - self.started,
                       detail="serving" if policy is not None else "waiting for the map",
-                      info={"acts": self.acts, "map_version": self.map_version,
+                      info={"acts": self.acts, "act_waits": self.act_waits, "map_version": self.map_version,
                             "observed": getattr(policy, "observed", 0), "skipped": self.skipped,
                             "rejected": self.rejected})
 
@@ -474,20 +508,31 @@ def run(args) -> int:
     from .common import install_stop_signals
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s policy %(levelname)s %(message)s")
-    session = open_session(args.connect)
     if args.policy == "class":
-        from classmap.core.agent import ClassPolicy
+        from classmap.core.agent import ClassPolicy, params_from_strings
+
+        try:
+            agent_params = params_from_strings(args.class_param)
+            ClassPolicy(2, seed=args.seed, **agent_params)  # bad settings fail now, not at the first batch
+        except (TypeError, ValueError) as exc:
+            log.error("--class-param: %s", exc)
+            return 2
 
         def factory(n):
-            return ClassPolicy(n, seed=args.seed)
+            return ClassPolicy(n, seed=args.seed, **agent_params)
+    elif args.class_param:
+        log.error("--class-param is for --policy class")
+        return 2
     else:
         def factory(n):
             return CountPolicy(n, gamma=args.gamma, known_after=args.known_after, buffer_size=args.buffer,
                                seed=args.seed)
+    session = open_session(args.connect)
     try:
         service = PolicyService(
             session, args.map, name=args.name, observe_max_rate=args.observe_max_rate, seed=args.seed,
-            checkpoint_dir=args.checkpoint, checkpoint_every=args.checkpoint_every, policy_factory=factory)
+            checkpoint_dir=args.checkpoint, checkpoint_every=args.checkpoint_every, policy_factory=factory,
+            act_max_wait=args.act_max_wait)
     except ValueError as exc:  # a checkpoint it must not start over
         log.error("%s", exc)
         session.close()

@@ -1,0 +1,101 @@
+"""The policy service answers an act query that arrives while it learns only once that batch is
+learned (bounded by act_max_wait), so workers do not run ahead of the plan (real router and map
+processes on 127.0.0.1; the policy service in this process, with a policy whose learning the test
+holds on a gate). No assertion is about time: only about what happened before what."""
+import threading
+
+import numpy as np
+import pytest
+
+from classmap.schemas import MapKeys
+from classmap.services.policy_service import PolicyService
+from classmap.services.up import free_endpoint
+from classmap.sim_worker.client import MapClient, open_session
+from test_services import healthy, start, stop, worker_space
+from waiting import wait_until
+
+
+class GatedPolicy:
+    """Learns (observe) only when the test opens the gate; acts at once."""
+
+    thread_safe = True
+    n_actions = 8
+    map_version = 1
+
+    def __init__(self):
+        self.entered, self.gate, self.observed = threading.Event(), threading.Event(), 0
+
+    def set_map(self, context_map):
+        pass
+
+    def observe(self, states, actions, next_states, rewards, done):
+        self.entered.set()
+        assert self.gate.wait(60)
+        self.observed += len(actions)
+
+    def act(self, states, mode="explore"):
+        return np.zeros(len(states), np.int64)
+
+    def replan(self):
+        pass
+
+
+@pytest.fixture(scope="module")
+def map_service(tmp_path_factory):
+    logs = str(tmp_path_factory.mktemp("logs"))
+    endpoint = free_endpoint()
+    keys = MapKeys("pace")
+    procs = [start("router", "--listen", endpoint, "--map", "pace", log_dir=logs)]
+    session = open_session(endpoint)
+    wait_until(lambda: healthy(session, keys, "router"), 30, "router")
+    procs.append(start("map", "--connect", endpoint, "--map", "pace", log_dir=logs))
+    wait_until(lambda: healthy(session, keys, "map"), 60, "map service")
+    declarer = MapClient(session, "pace", "declarer", liveliness=False)
+    declarer.declare_space(worker_space("pace", "declarer"), timeout=30)
+    declarer.close()
+    yield session
+    session.close()
+    for proc in reversed(procs):
+        stop(proc)
+
+
+@pytest.mark.parametrize("max_wait", [60.0, 0.0])
+def test_act_waits_for_the_batch_being_learned(map_service, max_wait):
+    session = map_service
+    policy = GatedPolicy()
+    service = PolicyService(session, "pace", name=f"pace-{int(max_wait)}", policy_factory=lambda n: policy,
+                            act_max_wait=max_wait)
+    worker = MapClient(session, "pace", f"w{int(max_wait)}", act_timeout_s=90.0, liveliness=False)
+    try:
+        wait_until(lambda: service.policy is not None, 60, "the policy service's policy")
+        rng = np.random.default_rng(0)
+        s = rng.uniform(-1, 1, (64, 4))
+        worker.send(s, rng.integers(0, 8, 64), s, np.zeros(64), np.zeros(64, bool))
+        assert policy.entered.wait(60), "the policy never started learning from the batch"
+        answered = {}
+
+        def ask():
+            actions = worker.act(s[:4])
+            answered["gate_open"] = policy.gate.is_set()
+            answered["actions"] = actions
+
+        asker = threading.Thread(target=ask)
+        asker.start()
+        if max_wait == 0:
+            asker.join(60)  # answers while the batch is still being learned
+            policy.gate.set()
+        else:
+            wait_until(lambda: service.waiting_acts == 1, 60, "the act query waiting for the batch")
+            policy.gate.set()
+            asker.join(60)
+        assert not asker.is_alive()
+        assert answered["actions"] is not None and answered["actions"].shape == (4,)
+        assert answered["gate_open"] is (max_wait > 0)
+        assert service.act_waits == (1 if max_wait > 0 else 0)
+        wait_until(lambda: policy.observed == 64, 30, "the batch learned")
+    finally:
+        policy.gate.set()
+        service.stop.set()
+        worker.close()
+    with pytest.raises(ValueError, match="act_max_wait"):
+        PolicyService(session, "pace", name="bad", act_max_wait=-1.0)
