@@ -3,8 +3,10 @@
 Protocol (docs: ../shared/design/learning.md): PointMaze_UMaze-v3 (3,1)->(1,1) and
 PointMaze_Medium-v3 (1,1)->(6,6) through classmap.sim_worker's adapter (8 compass actions, each
 held 5 simulator steps, sparse reward 1 within 0.45 m of the goal, the episode ends there; horizon
-300 / 600 simulator steps), and the coloured maze (classmap/ColorMaze_UMaze-v0, 4 macro-actions of
-50 simulator steps). "Env steps" are simulator steps (sim_steps_per_action per action).
+300 / 600 simulator steps), and the coloured mazes (classmap/ColorMazeMacro_UMaze-v0 and _Medium-v0,
+same cells: a wheeled robot with 4 macro-actions of 2 s = 200 simulator steps, horizon 150 / 300
+actions; CLASS models the pose, see ENV_CLASS_PARAMS). "Env steps" are simulator steps
+(sim_steps_per_action per action).
 
 Per (env, agent, seed): train episode after episode until the success rate of the last 20 training
 episodes first reaches 80% (a full window of 20 episodes is required) or the env-step budget runs
@@ -34,16 +36,22 @@ from datetime import datetime, timezone
 
 import numpy as np
 
+from classmap.core.agent import ROBOT_POSE_SETTINGS
+
 ENV_ALIASES = {
     "umaze": "PointMaze_UMaze-v3",
     "medium": "PointMaze_Medium-v3",
-    "color-umaze": "classmap/ColorMaze_UMaze-v0",
-    "color-medium": "classmap/ColorMaze_Medium-v0",
+    "color-umaze": "classmap/ColorMazeMacro_UMaze-v0",
+    "color-medium": "classmap/ColorMazeMacro_Medium-v0",
     "large": "PointMaze_Large-v3",
 }
 # Reset options of aliases whose adapter has no protocol cells (PointMaze_Large: classmap's benchmark cells).
 ENV_OPTIONS = {"large": {"reset_cell": (1, 1), "goal_cell": (7, 10)}}
-DEFAULT_BUDGET = {"umaze": 60_000, "medium": 200_000, "color-umaze": 200_000, "color-medium": 500_000}
+# Env steps are simulator steps: 200 per macro-action on the coloured mazes (5 on PointMaze).
+DEFAULT_BUDGET = {"umaze": 60_000, "medium": 200_000, "color-umaze": 3_000_000, "color-medium": 8_000_000}
+# CLASS's settings for the coloured robot (classmap.core.agent.ROBOT_POSE_SETTINGS: it models the pose;
+# user --class-param values override them). At most 64 contexts: the 1 m grid with 8 heading bins has 72.
+ENV_CLASS_PARAMS = {env: ROBOT_POSE_SETTINGS for env in ("color-umaze", "color-medium")}
 ALL_AGENTS = ("class", "random", "q1", "q05", "rmax1", "rmax05", "dqn")
 WINDOW = 20
 TARGET = 0.8
@@ -108,7 +116,7 @@ def run_one(env_name: str, agent_name: str, seed: int, budget: int, eval_episode
         return run_dqn(env_name, seed, budget, eval_episodes, log)
     env = make_env(env_name)
     per_action = int(env.get_wrapper_attr("sim_steps_per_action"))
-    agent = make_agent(agent_name, env, seed, class_params)
+    agent = make_agent(agent_name, env, seed, {**ENV_CLASS_PARAMS.get(env_name, {}), **(class_params or {})})
     t0 = time.perf_counter()
     window: deque = deque(maxlen=WINDOW)
     curve = []  # (env steps at episode end, success)
@@ -209,7 +217,8 @@ def run_coverage(env_name: str, agent_name: str, seed: int, budget: int = 20_000
         from classmap.core.agent import ClassAgent
 
         agent = _ClassHarness(ClassAgent(env.observation_space, env.action_space, seed=seed,
-                                         **{**(class_params or {}), "mode": "explore"}))
+                                         **{**ENV_CLASS_PARAMS.get(env_name, {}), **(class_params or {}),
+                                            "mode": "explore"}))
     elif agent_name == "random":
         agent = RandomAgent(int(env.action_space.n), seed)
     else:
@@ -375,15 +384,12 @@ def main(argv=None) -> int:
     p.add_argument("--class-param", action="append", default=[], metavar="NAME=VALUE",
                    help="ClassAgent keyword (repeatable), e.g. --class-param known_after=2 (VALUE is JSON)")
     args = p.parse_args(argv)
-    class_params = {}
-    for item in args.class_param:
-        key, sep, value = item.partition("=")
-        if not sep:
-            p.error(f"--class-param wants NAME=VALUE, got {item!r}")
-        try:
-            class_params[key] = json.loads(value)
-        except json.JSONDecodeError:
-            class_params[key] = value
+    from classmap.core.agent import params_from_strings
+
+    try:
+        class_params = params_from_strings(args.class_param)
+    except ValueError as exc:
+        p.error(f"--class-param: {exc}")
     for a in args.agents:
         if a not in ALL_AGENTS:
             p.error(f"unknown agent {a!r}; choose from {ALL_AGENTS}")

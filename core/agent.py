@@ -53,6 +53,28 @@ import threading
 import numpy as np
 
 SNAPSHOT_FORMAT = "classmap-class-agent/1"
+
+#: ClassAgent settings for a wheeled robot whose observation starts with its pose x, y, cos, sin of the
+#: heading (classmap's ColorMaze envs): model the pose only (not the ray readings, not the echo of the
+#: last command), cut along all of it (a turn moves no x, y, so the heading must be in the contexts),
+#: measure the planner's distances in each dim's typical move (a 45 degree turn and a step forward count
+#: alike), and keep at most 64 contexts.
+ROBOT_POSE_SETTINGS = {"state_dims": [0, 1, 2, 3], "cut_dims": "all", "planner_metric": "step", "max_contexts": 64}
+
+
+def params_from_strings(items) -> dict:
+    """Keyword arguments from command-line "NAME=VALUE" strings (VALUE read as JSON, else kept as text),
+    e.g. ["known_after=2", 'cut_dims="all"', "state_dims=[0,1,2,3]"]; ValueError for an item without "="."""
+    params = {}
+    for item in items:
+        key, sep, value = str(item).partition("=")
+        if not sep or not key.isidentifier():
+            raise ValueError(f"expected NAME=VALUE, got {item!r}")
+        try:
+            params[key] = json.loads(value)
+        except json.JSONDecodeError:
+            params[key] = value
+    return params
 _LOG2_2PIE = math.log2(2 * math.pi * math.e)
 _MAX_LINEAR_Q = 12  # above this many state dims (+1), leaves are constant (prefix sums of q x q blocks)
 
@@ -332,7 +354,7 @@ class ClassAgent:
                  refit_growth: float = 0.1, refit_min: int = 40, replan_every: int = 25, max_states: int = 8000,
                  max_transitions: int = 200_000, cut_dims="slow", slow_factor: float = 2.0,
                  fast_weight: float = 0.5, optimism: float = 1.0, local_neighbours: int = 8, novelty: float = 1.0,
-                 state_dims=None, seed: int = 0):
+                 state_dims=None, planner_metric: str = "spread", seed: int = 0):
         lo, hi, d_obs = _finite_box(observation_space)
         if state_dims is None:
             keep = np.arange(d_obs)
@@ -405,6 +427,9 @@ class ClassAgent:
         if not novelty > 0:
             raise ValueError(f"novelty must be > 0, got {novelty!r}")
         self.novelty = float(novelty)
+        if planner_metric not in ("spread", "step"):
+            raise ValueError(f'planner_metric must be "spread" or "step", got {planner_metric!r}')
+        self.planner_metric = planner_metric
         self.seed = int(seed)
         self.rng = np.random.default_rng(seed)
         cap = 1024
@@ -556,6 +581,17 @@ class ClassAgent:
         metric = 1.0 / np.where(spread > 1e-12, spread, 1.0)
         slow = self._slow if self._slow is not None else np.arange(self.dim)
         fast = np.setdiff1d(np.arange(self.dim), slow)
+        if self.planner_metric == "step":
+            # Slow dims in units of their own typical move (the mean |s' - s| of the transitions that
+            # moved them by more than their resolution), so that a 45 degree turn of a heading and a
+            # step forward both count one; fast dims keep their weight relative to the slow ones.
+            dS = np.abs(self._S2[:n][:, slow] - self._S[:n][:, slow])
+            moved = dS > self.epsilon[slow]
+            count = moved.sum(0)
+            typical = np.where(count > 0, (dS * moved).sum(0) / np.maximum(count, 1), spread[slow])
+            typical = np.where(typical > 1e-12, typical, 1.0)
+            rescale = float(np.mean(typical * metric[slow]))  # keeps the slow dims' mean weight
+            metric[slow] = rescale / typical
         metric[fast] *= self.fast_weight  # how fast it goes matters less than where it is
         step = np.linalg.norm(((self._S2[:n] - self._S[:n]) * metric)[:, slow], axis=1)
         reach = max(float(step.mean()), 1e-9)  # a typical step (the mean: pushes against a wall move ~nothing)
@@ -812,7 +848,7 @@ class ClassAgent:
     # -- snapshot / restore --------------------------------------------------------------------
     _PARAMS = ("mode", "gamma", "known_after", "reward_epsilon", "max_contexts", "min_context_size", "min_gain",
                "refit_growth", "refit_min", "replan_every", "max_states", "max_transitions", "cut_dims", "slow_factor",
-               "fast_weight", "optimism", "local_neighbours", "novelty", "state_dims", "seed")
+               "fast_weight", "optimism", "local_neighbours", "novelty", "state_dims", "planner_metric", "seed")
 
     def snapshot(self) -> bytes:
         """Bytes (msgpack, format tag + sha256) holding the parameters, the kept transitions, the
@@ -917,6 +953,15 @@ class ClassPolicy:
         self.n_actions = int(n_actions)
         self.seed = seed
         self.agent_kwargs = agent_kwargs
+        # The agent is built at the first batch; settings are checked now, on a stand-in of as many
+        # observation dims as state_dims needs, so that a bad one fails at start.
+        dims = agent_kwargs.get("state_dims")
+        need = 1 + max(dims) if isinstance(dims, (list, tuple)) and dims and all(
+            isinstance(j, (int, np.integer)) and j >= 0 for j in dims) else 1
+        from gymnasium import spaces
+
+        ClassAgent(spaces.Box(-np.inf, np.inf, (need,), np.float64), spaces.Discrete(self.n_actions), seed=seed,
+                   **agent_kwargs)
         self.agent: ClassAgent | None = None
         self._acting: ClassAgent | None = None
         self._lock = threading.Lock()

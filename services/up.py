@@ -45,12 +45,31 @@ def add_arguments(p) -> None:
     p.add_argument("--policy", choices=["counts", "class"], default="class",
                    help="policy service's policy: class (the CLASS agent) or counts (counts over the map's signatures)")
     p.add_argument("--quiet", action="store_true", help="no live progress lines")
+    p.add_argument("--class-param", action="append", default=[], metavar="NAME=VALUE",
+                   help="ClassAgent keyword for the class policy (repeatable, VALUE is JSON); on classmap's "
+                        "ColorMaze envs the robot's pose settings (core.agent.ROBOT_POSE_SETTINGS) come first")
 
 
 def free_endpoint() -> str:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
         return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+def policy_params(args) -> list[str]:
+    """--class-param options of the policy service: the robot's pose settings on a ColorMaze env, then
+    the user's (which override them)."""
+    if args.policy != "class":
+        return []
+    import classmap.sim_worker  # noqa: F401 - registers the ColorMaze ids
+    from classmap.core.agent import ROBOT_POSE_SETTINGS
+    from classmap.sim_worker.registration import is_color_maze
+
+    items = [f"{k}={json.dumps(v)}" for k, v in ROBOT_POSE_SETTINGS.items()] if is_color_maze(args.env) else []
+    out = []
+    for item in [*items, *args.class_param]:
+        out += ["--class-param", item]
+    return out
 
 
 def service_command(kind: str, *args: str) -> list[str]:
@@ -210,6 +229,17 @@ def run(args) -> int:
     if args.workers < 0:
         print("error: --workers must be >= 0", file=sys.stderr)
         return 2
+    if args.class_param:
+        if args.policy != "class":
+            print("error: --class-param is for --policy class", file=sys.stderr)
+            return 2
+        from classmap.core.agent import ClassPolicy, params_from_strings
+
+        try:
+            ClassPolicy(2, **params_from_strings(args.class_param))
+        except (TypeError, ValueError) as exc:
+            print(f"error: --class-param: {exc}", file=sys.stderr)
+            return 2
     report_dir = os.path.abspath(args.report or f"classmap-report-{time.strftime('%Y%m%d-%H%M%S')}")
     os.makedirs(report_dir, exist_ok=True)
     ckpt = args.checkpoint or os.path.join(report_dir, "checkpoint")
@@ -243,7 +273,7 @@ def run(args) -> int:
         fleet.start("policy", service_command("policy", "--connect", endpoint, "--map", args.map,
                                               "--name", "policy", "--seed", str(args.seed),
                                               "--policy", args.policy,
-                                              "--checkpoint", ckpt))
+                                              "--checkpoint", ckpt, *policy_params(args)))
         if not wait_for_health(session, keys, "map", 60.0, [fleet.procs["map"]]):
             print(f"error: the map service did not come up (see {fleet.log_dir}/map.log)", file=sys.stderr)
             return 1
