@@ -62,6 +62,15 @@ SNAPSHOT_FORMAT = "classmap-class-agent/1"
 ROBOT_POSE_SETTINGS = {"state_dims": [0, 1, 2, 3], "cut_dims": "all", "planner_metric": "step", "max_contexts": 64}
 
 
+POSE_DIM_NAMES = ("x", "y", "cos_theta", "sin_theta")
+
+
+def settings_for_dims(names) -> dict:
+    """ClassAgent settings a declared state space calls for: ROBOT_POSE_SETTINGS where the dims start
+    with the robot's pose (POSE_DIM_NAMES, as classmap's ColorMaze envs declare them), else none."""
+    return dict(ROBOT_POSE_SETTINGS) if tuple(names)[:len(POSE_DIM_NAMES)] == POSE_DIM_NAMES else {}
+
+
 def params_from_strings(items) -> dict:
     """Keyword arguments from command-line "NAME=VALUE" strings (VALUE read as JSON, else kept as text),
     e.g. ["known_after=2", 'cut_dims="all"', "state_dims=[0,1,2,3]"]; ValueError for an item without "="."""

@@ -34,8 +34,9 @@ def add_arguments(p) -> None:
                    help="class: classmap.core.agent.ClassPolicy (learns UMaze in `classmap up`); "
                         "counts: R-max planning over the map's signatures")
     p.add_argument("--class-param", action="append", default=[], metavar="NAME=VALUE",
-                   help="ClassAgent keyword for --policy class (repeatable, VALUE is JSON), "
-                        "e.g. --class-param 'state_dims=[0,1,2,3]'")
+                   help="ClassAgent keyword for --policy class (repeatable, VALUE is JSON), e.g. "
+                        "--class-param 'state_dims=[0,1,2,3]'; without any, a space declaring x, y, "
+                        "cos_theta, sin_theta first gets core.agent.ROBOT_POSE_SETTINGS")
     p.add_argument("--gamma", type=float, default=0.97)
     p.add_argument("--known-after", type=int, default=3, help="trials after which a pair is known")
     p.add_argument("--buffer", type=int, default=50000, help="transitions kept to relabel on new versions")
@@ -329,6 +330,18 @@ class PolicyService:
         # what decoding and acting freed, besides the replicas released where they are dropped
         self._threads.append(release_free_memory_every(5.0, self.stop))
 
+    def _make_policy(self, space):
+        """The policy for a declared space: policy_factory(n_actions), or (n_actions, space=...)
+        for a factory that takes the space (its settings may follow the declared dims)."""
+        import inspect
+
+        try:
+            takes_space = "space" in inspect.signature(self.policy_factory).parameters
+        except (TypeError, ValueError):  # builtins and the like
+            takes_space = False
+        n_actions = len(space.actions)
+        return self.policy_factory(n_actions, space=space) if takes_space else self.policy_factory(n_actions)
+
     def _guard(self, policy):
         import contextlib
 
@@ -376,7 +389,7 @@ class PolicyService:
                 continue
             if self.policy is None:
                 self.space = snap.space
-                policy = self.policy_factory(len(snap.space.actions))
+                policy = self._make_policy(snap.space)
                 if self._restored_state is not None and hasattr(policy, "load_state"):
                     try:
                         policy.load_state(self._restored_state)
@@ -509,7 +522,7 @@ def run(args) -> int:
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s policy %(levelname)s %(message)s")
     if args.policy == "class":
-        from classmap.core.agent import ClassPolicy, params_from_strings
+        from classmap.core.agent import ClassPolicy, params_from_strings, settings_for_dims
 
         try:
             agent_params = params_from_strings(args.class_param)
@@ -518,8 +531,14 @@ def run(args) -> int:
             log.error("--class-param: %s", exc)
             return 2
 
-        def factory(n):
-            return ClassPolicy(n, seed=args.seed, **agent_params)
+        def factory(n, space=None):
+            # Without --class-param, the declared space picks the settings (a robot's pose: see
+            # core.agent.settings_for_dims), so `docker compose` and `classmap up` need none.
+            params = agent_params if args.class_param or space is None else \
+                settings_for_dims([d.name for d in space.dims])
+            if params:
+                log.info("class agent settings: %s", params)
+            return ClassPolicy(n, seed=args.seed, **params)
     elif args.class_param:
         log.error("--class-param is for --policy class")
         return 2

@@ -46,8 +46,8 @@ def add_arguments(p) -> None:
                    help="policy service's policy: class (the CLASS agent) or counts (counts over the map's signatures)")
     p.add_argument("--quiet", action="store_true", help="no live progress lines")
     p.add_argument("--class-param", action="append", default=[], metavar="NAME=VALUE",
-                   help="ClassAgent keyword for the class policy (repeatable, VALUE is JSON); on classmap's "
-                        "ColorMaze envs the robot's pose settings (core.agent.ROBOT_POSE_SETTINGS) come first")
+                   help="ClassAgent keyword for the class policy (repeatable, VALUE is JSON); without any, the "
+                        "policy takes a robot's pose settings where the env declares x, y, cos_theta, sin_theta")
 
 
 def free_endpoint() -> str:
@@ -57,17 +57,10 @@ def free_endpoint() -> str:
 
 
 def policy_params(args) -> list[str]:
-    """--class-param options of the policy service: the robot's pose settings on a ColorMaze env, then
-    the user's (which override them)."""
-    if args.policy != "class":
-        return []
-    import classmap.sim_worker  # noqa: F401 - registers the ColorMaze ids
-    from classmap.core.agent import ROBOT_POSE_SETTINGS
-    from classmap.sim_worker.registration import is_color_maze
-
-    items = [f"{k}={json.dumps(v)}" for k, v in ROBOT_POSE_SETTINGS.items()] if is_color_maze(args.env) else []
+    """The user's --class-param options, for the policy service (which picks a robot's pose settings
+    from the declared space by itself: core.agent.settings_for_dims)."""
     out = []
-    for item in [*items, *args.class_param]:
+    for item in args.class_param:
         out += ["--class-param", item]
     return out
 

@@ -236,3 +236,16 @@ def test_state_dims_model_only_the_named_observation_dims():
     for bad in ([], [0, 0], [6], [1.5]):
         with pytest.raises(ValueError, match="state_dims"):
             ClassAgent(wide, env.action_space, state_dims=bad)
+
+
+def test_a_declared_robot_pose_picks_the_pose_settings():
+    """The policy service gives the class agent ROBOT_POSE_SETTINGS where the declared dims start with
+    the robot's pose: the names classmap's ColorMaze envs declare, not PointMaze's."""
+    from classmap.core.agent import ROBOT_POSE_SETTINGS, settings_for_dims
+
+    color = sw.make_env("classmap/ColorMazeMacro_UMaze-v0")
+    names = [d["name"] for d in color.unwrapped.space_description()["dims"]]
+    assert settings_for_dims(names) == ROBOT_POSE_SETTINGS
+    assert ROBOT_POSE_SETTINGS["state_dims"] == [names.index(n) for n in ("x", "y", "cos_theta", "sin_theta")]
+    assert settings_for_dims(["x", "y", "vx", "vy"]) == {}
+    ClassPolicy(4, **settings_for_dims(names))  # valid settings
