@@ -66,6 +66,8 @@ BRIDGE_WEIGHT = 3.0  # weight that must cross between two pieces for their bound
 LEAF_LEVEL = 0.95  # link strength of a lone piece's own inside in the excess-of-mass selection
 DEPTH_FACTOR = 6.0  # CHOP grows at most DEPTH_FACTOR * log2(N / min_piece_size) + 4 levels
 SLIVER_RATIO = 16  # a cut's smaller side is a sliver when it has 1/SLIVER_RATIO of the points or fewer
+# Nodes below this many points code their soft split on one BLAS thread (small GEMMs).
+SMALL_GEMM_ROWS = 32768
 
 
 # --------------------------------------------------------------------------- input checks
@@ -832,7 +834,15 @@ class PCD:
         Q = nd.W * variances_along(nd.cov, V)
         one = float(nd.W * self._code_offset(nd.W, lam, N) + 0.5 * LOG2E * (Q / lam).sum()
                     + model_dl(nd.W, N, d, nd.family))
-        return one - self._mixture_dl(Zs, ws, Ss, [self._as_piece(x) for x in leaves], N)
+        parts = [self._as_piece(x) for x in leaves]
+        if len(idx) >= SMALL_GEMM_ROWS:
+            return one - self._mixture_dl(Zs, ws, Ss, parts, N)
+        # Most nodes are small: their (rows x d) @ (d x pieces) products are over before a
+        # multi-threaded BLAS has woken its threads (50k x 16 on the 2-core box: 5.0 -> 1.2 s).
+        from .store import _single_threaded_blas
+
+        with _single_threaded_blas():
+            return one - self._mixture_dl(Zs, ws, Ss, parts, N)
 
     def _mixture_dl(self, Zs, ws, Ss, parts, N):
         """DL of points coded by a mixture of pieces (soft membership), plus the pieces' models."""
