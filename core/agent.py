@@ -60,8 +60,6 @@ SNAPSHOT_FORMAT = "classmap-class-agent/1"
 #: measure the planner's distances in each dim's typical move (a 45 degree turn and a step forward count
 #: alike), and keep at most 64 contexts.
 ROBOT_POSE_SETTINGS = {"state_dims": [0, 1, 2, 3], "cut_dims": "all", "planner_metric": "step", "max_contexts": 64}
-
-
 POSE_DIM_NAMES = ("x", "y", "cos_theta", "sin_theta")
 
 
@@ -84,6 +82,8 @@ def params_from_strings(items) -> dict:
         except json.JSONDecodeError:
             params[key] = value
     return params
+
+
 _LOG2_2PIE = math.log2(2 * math.pi * math.e)
 _MAX_LINEAR_Q = 12  # above this many state dims (+1), leaves are constant (prefix sums of q x q blocks)
 
@@ -353,6 +353,9 @@ class ClassAgent:
     state_dims: the observation dims the agent models (default all; e.g. a robot's pose, leaving out
     range sensors and the echo of the last command); every other parameter that names or sizes dims
     (epsilon, cut_dims, expected_change) then speaks of these dims, in this order.
+    planner_metric: how the planner measures distances between states: "spread" (each dim over its
+    spread, the default) or "step" (the slow dims in units of their own typical move: for a robot whose
+    heading turns by a fixed angle while it moves a fixed distance).
     """
 
     MODES = ("reward", "explore")
@@ -996,8 +999,9 @@ class ClassPolicy:
         return self.agent
 
     def _publish(self, agent: ClassAgent) -> None:
-        # Shallow: the copy shares the arrays the learner only appends to, and holds on to the
-        # tree, tries and plan of this moment, which the learner replaces (never edits) when it refits.
+        # Shallow: the copy shares the arrays the learner only appends to, and holds on to the tree
+        # and plan of this moment, which the learner replaces (never edits) when it refits or replans.
+        # Between refits both share the tries table, which observe() only counts up.
         self._acting = copy.copy(agent)
 
     def observe(self, states, actions, next_states, rewards, done) -> None:
