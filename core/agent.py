@@ -958,6 +958,7 @@ class ClassPolicy:
 
     name = "class-agent"
     thread_safe = True  # act reads the published copy; observe, load_state and state_bytes take the lock
+    plans_on_observe = True  # each observed batch rebuilds the plan: the service lets act wait for it
 
     def __init__(self, n_actions: int, seed: int = 0, **agent_kwargs):
         if int(n_actions) < 1:

@@ -43,7 +43,7 @@ def add_arguments(p) -> None:
     p.add_argument("--observe-max-rate", type=float, default=50000.0,
                    help="transitions/s the policy learns from at most (the rest is skipped)")
     p.add_argument("--act-max-wait", type=float, default=0.5,
-                   help="seconds an act query waits for the batch the policy is learning from (0: never)")
+                   help="seconds an act query waits for the batch a class policy is learning from (0: never)")
     p.add_argument("--checkpoint", default=None, help="folder for the policy's checkpoint (restored at start)")
     p.add_argument("--checkpoint-every", type=float, default=30.0)
     p.add_argument("--seed", type=int, default=0)
@@ -290,9 +290,10 @@ class PolicyService:
         self.observe_max_rate = observe_max_rate
         if not act_max_wait >= 0:
             raise ValueError(f"act_max_wait must be >= 0 seconds, got {act_max_wait!r}")
-        # An act query that arrives while the policy learns from a batch waits (at most this long) for
-        # that batch: acting on a plan that lags far behind the workers wastes their steps (a learner
-        # that answers from a stale plan keeps steering into what it has since tried).
+        # For a policy that plans as it observes (plans_on_observe, e.g. the class agent), an act query
+        # that arrives while it learns from a batch waits (at most this long) for that batch: acting on
+        # a plan that lags far behind the workers wastes their steps (a learner answering from a stale
+        # plan keeps steering into what it has since tried). The count policy plans on its own timer.
         self.act_max_wait = float(act_max_wait)
         self._learning = threading.Condition()
         self._learning_busy = False
@@ -486,7 +487,7 @@ class PolicyService:
         if req.states.shape[1] != len(self.space.dims):
             raise ValueError(f"states have {req.states.shape[1]} dimensions, the map declares "
                              f"{len(self.space.dims)}")
-        if self.act_max_wait > 0:
+        if self.act_max_wait > 0 and getattr(policy, "plans_on_observe", False):
             with self._learning:
                 if self._learning_busy:
                     seen = self._learned_batches

@@ -19,6 +19,7 @@ class GatedPolicy:
     """Learns (observe) only when the test opens the gate; acts at once."""
 
     thread_safe = True
+    plans_on_observe = True
     n_actions = 8
     map_version = 1
 
