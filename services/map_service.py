@@ -528,7 +528,10 @@ class MapService:
                 try:
                     self.refit_now()
                 except Exception:  # noqa: BLE001 - a failed refit keeps the old map
-                    log.exception("refit failed; keeping the current map")
+                    if self.stop.is_set():  # the stop ended the refit process: expected, not a failure
+                        log.info("refit interrupted by the stop; keeping the current map")
+                    else:
+                        log.exception("refit failed; keeping the current map")
                 last_refit = time.monotonic()
             if self.checkpoint_path and now - last_ckpt >= self.checkpoint_every:
                 self.write_checkpoint()
