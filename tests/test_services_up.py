@@ -71,3 +71,19 @@ def test_up_stops_cleanly_on_ctrl_c(tmp_path):
     assert data["transitions_sent"] == data["transitions_applied"] > 0
     # every service process wrote its log and is gone
     assert {"router.log", "map.log", "policy.log", "worker-0.log"} <= set(os.listdir(report / "logs"))
+
+
+def test_bad_class_settings_are_refused_at_start(tmp_path):
+    """A bad --class-param stops `classmap up` and `classmap policy` before anything starts, with the
+    reason; a count policy refuses class settings."""
+    for argv, reason in ((["up", "--class-param", "no_such_setting=1"], "no_such_setting"),
+                         (["up", "--class-param", "state_dims=[-1]"], "state_dims"),
+                         (["up", "--class-param", "novelty"], "NAME=VALUE"),
+                         (["up", "--policy", "counts", "--class-param", "novelty=0.5"], "--policy class"),
+                         (["policy", "--connect", "tcp/127.0.0.1:9", "--class-param", "planner_metric=\"far\""],
+                          "planner_metric")):
+        proc = subprocess.run(CLI + argv + (["--report", str(tmp_path / "r")] if argv[0] == "up" else []),
+                              capture_output=True, text=True, timeout=60)
+        assert proc.returncode == 2, (argv, proc.stdout, proc.stderr)
+        assert reason in proc.stdout + proc.stderr, (argv, proc.stderr)
+    assert not (tmp_path / "r").exists()  # nothing was started, no report folder
