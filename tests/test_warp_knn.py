@@ -27,6 +27,15 @@ def exact_reference(Z, k):
     return order, np.sqrt(np.take_along_axis(d2, order, axis=1))
 
 
+def assert_exact(Z, k, device="warp-cpu"):
+    """knn_graph on `device` returns exactly the reference's neighbours and distances; returns them."""
+    nb, dist = knn_graph(Z, k, device=device)
+    ref_nb, ref_dist = exact_reference(Z, k)
+    np.testing.assert_array_equal(nb, ref_nb)
+    np.testing.assert_array_equal(dist, ref_dist)
+    return nb, dist
+
+
 def assert_matches_tree(Z, k, nb, dist):
     """Against a plain cKDTree query: distances to 1e-9; the same neighbours wherever the
     distance does not tie the k-th (tied ones may be any of the tied points)."""
@@ -70,10 +79,7 @@ def test_ties_and_duplicates_follow_the_lower_index(device):
     few = np.repeat(rng.normal(size=(5, 2)) * 30, 4, axis=0)  # 4 copies each (fewer than k)
     many = np.repeat(rng.normal(size=(1, 2)) * 30 + 100, 70, axis=0)  # 70 copies: more than any kernel pass keeps
     Z = np.concatenate([grid, few, many])[rng.permutation(144 + 20 + 70)]
-    nb, dist = knn_graph(Z, 10, device=device)
-    ref_nb, ref_dist = exact_reference(Z, 10)
-    np.testing.assert_array_equal(nb, ref_nb)
-    np.testing.assert_array_equal(dist, ref_dist)
+    nb, dist = assert_exact(Z, 10, device=device)
     assert_matches_tree(Z, 10, nb, dist)
 
 
@@ -83,10 +89,7 @@ def test_exact_reference_on_rounded_data(device):
     rng = np.random.default_rng(5)
     Z = np.round(rng.normal(size=(400, 3)) * 2) / 2
     for k in (1, 7, MAX_WARP_K):
-        nb, dist = knn_graph(Z, k, device=device)
-        ref_nb, ref_dist = exact_reference(Z, k)
-        np.testing.assert_array_equal(nb, ref_nb)
-        np.testing.assert_array_equal(dist, ref_dist)
+        assert_exact(Z, k, device=device)
 
 
 @pytest.mark.parametrize("shape", [(1, 1, 1), (4, 1, 1), (1, 3, 4), (2, 2, 4), (2, 1, 4)])
@@ -96,10 +99,7 @@ def test_every_kernel_shape_gives_the_same_answer(shape, monkeypatch):
     monkeypatch.setattr(knn, "SHAPE", shape)
     Z = np.random.default_rng(9).normal(size=(203, 5))
     Z[7] = Z[200]
-    nb, dist = knn_graph(Z, 6, device="warp-cpu")
-    ref_nb, ref_dist = exact_reference(Z, 6)
-    np.testing.assert_array_equal(nb, ref_nb)
-    np.testing.assert_array_equal(dist, ref_dist)
+    assert_exact(Z, 6)
 
 
 @pytest.mark.parametrize("device", ["cpu", "warp-cpu"])
@@ -120,18 +120,12 @@ def test_k_above_the_kernel_limit_runs_the_tree():
     assert knn_path(MAX_WARP_K + 1, "warp-cpu") == "ckdtree"
     assert knn_path(10, "cpu") == "ckdtree"
     Z = np.random.default_rng(1).normal(size=(120, 3))
-    nb, dist = knn_graph(Z, 40, device="warp-cpu")
-    ref_nb, ref_dist = exact_reference(Z, 40)
-    np.testing.assert_array_equal(nb, ref_nb)
-    np.testing.assert_array_equal(dist, ref_dist)
+    assert_exact(Z, 40)
 
 
 def test_more_columns_than_the_largest_padding():
     Z = np.random.default_rng(2).normal(size=(150, 70))
-    nb, dist = knn_graph(Z, 5, device="warp-cpu")
-    ref_nb, ref_dist = exact_reference(Z, 5)
-    np.testing.assert_array_equal(nb, ref_nb)
-    np.testing.assert_array_equal(dist, ref_dist)
+    assert_exact(Z, 5)
 
 
 @pytest.mark.parametrize("device", ["cpu", "warp-cpu"])
