@@ -2,11 +2,21 @@
 
 warp is optional at import time: ``classmap.core`` imports without it (and
 without a GPU). Everything here imports warp lazily, once, and remembers a
-failure instead of raising it again and again.
+failure instead of raising it again and again. ``single_threaded_blas`` keeps
+OpenBLAS to one thread around small products, where waking threads costs more
+than the work.
 """
 from __future__ import annotations
 
+from contextlib import nullcontext
+
+try:  # optional: keep OpenBLAS from spawning threads for small products
+    from threadpoolctl import ThreadpoolController as _ThreadpoolController
+except ImportError:  # pragma: no cover - threadpoolctl is a dependency
+    _ThreadpoolController = None
+
 DEVICES = ("auto", "cpu", "cuda")
+_BLAS_CONTROLLER = None
 
 _warp_module = None
 _warp_error: Exception | None = None
@@ -76,3 +86,19 @@ def warp_device(device: str = "auto"):
     wp = import_warp()
     resolved = resolve_device(device)
     return wp.get_device("cuda:0" if resolved == "cuda" else "cpu")
+
+
+def single_threaded_blas():
+    """Context limiting BLAS to one thread (a no-op without threadpoolctl).
+
+    For the many small GEMMs and decompositions of a point store, a stream's
+    decomposition and small prune nodes: a multi-threaded OpenBLAS spends far
+    longer waking threads than computing (measured 20x-600x slower on a loaded
+    2-core machine; a 30 x 30 eigh 15 ms on two threads, 0.2 ms on one).
+    """
+    global _BLAS_CONTROLLER
+    if _ThreadpoolController is None:
+        return nullcontext()
+    if _BLAS_CONTROLLER is None:
+        _BLAS_CONTROLLER = _ThreadpoolController()
+    return _BLAS_CONTROLLER.limit(limits=1, user_api="blas")

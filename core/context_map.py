@@ -38,7 +38,8 @@ import numpy as np
 
 from .pcd import scatter_sum
 from .spaces import StateSpace
-from .store import PointStore, _single_threaded_blas
+from .backend import single_threaded_blas
+from .store import PointStore
 
 __all__ = ["ContextMap", "LookupResult", "SNAPSHOT_FORMAT_VERSION"]
 
@@ -475,7 +476,7 @@ class ContextMap:
             try:
                 # one BLAS thread: PCD's matrices are small, and a multi-threaded BLAS
                 # beside ingest threads on a busy machine made a refit 10x slower
-                with _single_threaded_blas():
+                with single_threaded_blas():
                     est.fit(Z, sample_weight=w, point_scatter=S)
             except Exception as exc:  # name the action; the map itself stays as it was
                 raise RuntimeError(f"decomposing action {self.space.actions[a]!r} ({m} stored points) failed: "
@@ -629,7 +630,7 @@ class ContextMap:
                 step = max(1, _LOOKUP_CHUNK_ELEMENTS // max(1, K * F))  # bounds the (K, chunk, F) temporaries
             # one BLAS thread: the GEMMs are small, and a multi-threaded OpenBLAS on a busy 2-core
             # machine made a 64-state lookup 3-6x slower than one thread
-            with _single_threaded_blas():
+            with single_threaded_blas():
                 for lo in range(0, n, step):
                     hi = min(n, lo + step)
                     coll = self._collection_log_densities(self._log_densities(phi[lo:hi]))  # (b, C)

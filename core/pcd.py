@@ -40,6 +40,7 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from .backend import single_threaded_blas
 from .cutscan import cut_scan
 from .knn import knn_graph
 from .dl import (
@@ -534,8 +535,6 @@ class PCD:
 
     def _stream_flush(self):
         """Bring the stream's decomposition up to date with its store."""
-        from .store import _single_threaded_blas
-
         st = self._stream
         self._stream_compress()
         st["pending"] = False
@@ -546,7 +545,7 @@ class PCD:
             # A store holds at most max_points points: its matrices are small, and a
             # multi-threaded OpenBLAS spends far longer waking threads than computing
             # (a 30 x 30 eigh: 15 ms on two threads of the shared 2-core box, 0.2 ms on one).
-            with _single_threaded_blas():
+            with single_threaded_blas():
                 self._stream_update()
             st["published"] = True
         except BaseException:
@@ -838,10 +837,9 @@ class PCD:
         if len(idx) >= SMALL_GEMM_ROWS:
             return one - self._mixture_dl(Zs, ws, Ss, parts, N)
         # Most nodes are small: their (rows x d) @ (d x pieces) products are over before a
-        # multi-threaded BLAS has woken its threads (50k x 16 on the 2-core box: 5.0 -> 1.2 s).
-        from .store import _single_threaded_blas
-
-        with _single_threaded_blas():
+        # multi-threaded BLAS has woken its threads (the soft splits of a 50k x 16 fit on the
+        # loaded 2-core box: 4.39 -> 3.89 s).
+        with single_threaded_blas():
             return one - self._mixture_dl(Zs, ws, Ss, parts, N)
 
     def _mixture_dl(self, Zs, ws, Ss, parts, N):

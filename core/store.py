@@ -60,29 +60,9 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as _sparse
 
-try:  # optional: keep OpenBLAS from spawning threads for the small GEMMs below
-    from threadpoolctl import ThreadpoolController as _ThreadpoolController
-except ImportError:  # pragma: no cover - threadpoolctl comes with scikit-learn
-    _ThreadpoolController = None
+from .backend import single_threaded_blas
 
 __all__ = ["PointStore", "StoreChanges"]
-
-_BLAS_CONTROLLER = None
-
-
-def _single_threaded_blas():
-    """Context limiting BLAS to one thread.
-
-    The cost rows are (<=256) x max_points x d GEMMs: a multi-threaded OpenBLAS
-    spends far longer waking threads than computing (measured 20x-600x slower on
-    a loaded 2-core machine). No-op without threadpoolctl.
-    """
-    global _BLAS_CONTROLLER
-    if _ThreadpoolController is None:
-        return nullcontext()
-    if _BLAS_CONTROLLER is None:
-        _BLAS_CONTROLLER = _ThreadpoolController()
-    return _BLAS_CONTROLLER.limit(limits=1, user_api="blas")
 
 # State keys of to_state()/from_state(), in order.
 _STATE_ARRAYS = ("weights", "means", "scatters", "ids", "nn", "nn_cost", "lb", "stale", "last_ids")
@@ -300,7 +280,7 @@ class PointStore:
         # OpenBLAS runs a GEMM of at most 2^18 multiply-adds on one thread anyway,
         # and entering the limit costs ~40 us a call: only large stores need it
         small = min(self.chunk_size, len(X)) * (self.max_points + self.chunk_size) * (self.dim + 2) <= 1 << 18
-        with nullcontext() if small else _single_threaded_blas():
+        with nullcontext() if small else single_threaded_blas():
             for start in range(0, len(X), self.chunk_size):
                 stop = start + self.chunk_size
                 self._add_chunk(X[start:stop], w[start:stop], None if S is None else S[start:stop])
