@@ -5,7 +5,7 @@ PointMaze_Medium-v3 (1,1)->(6,6) through classmap.sim_worker's adapter (8 compas
 held 5 simulator steps, sparse reward 1 within 0.45 m of the goal, the episode ends there; horizon
 300 / 600 simulator steps), and the coloured mazes (classmap/ColorMazeMacro_UMaze-v0 and _Medium-v0,
 same cells: a wheeled robot with 4 macro-actions of 2 s = 200 simulator steps, horizon 150 / 300
-actions; CLASS models the pose, see ENV_CLASS_PARAMS). "Env steps" are simulator steps
+actions; CLASS models the pose, see class_settings). "Env steps" are simulator steps
 (sim_steps_per_action per action).
 
 Per (env, agent, seed): train episode after episode until the success rate of the last 20 training
@@ -36,8 +36,6 @@ from datetime import datetime, timezone
 
 import numpy as np
 
-from classmap.core.agent import ROBOT_POSE_SETTINGS
-
 ENV_ALIASES = {
     "umaze": "PointMaze_UMaze-v3",
     "medium": "PointMaze_Medium-v3",
@@ -49,13 +47,21 @@ ENV_ALIASES = {
 ENV_OPTIONS = {"large": {"reset_cell": (1, 1), "goal_cell": (7, 10)}}
 # Env steps are simulator steps: 200 per macro-action on the coloured mazes (5 on PointMaze).
 DEFAULT_BUDGET = {"umaze": 60_000, "medium": 200_000, "color-umaze": 3_000_000, "color-medium": 8_000_000}
-# CLASS's settings for the coloured robot (classmap.core.agent.ROBOT_POSE_SETTINGS: it models the pose;
-# user --class-param values override them). At most 64 contexts: the 1 m grid with 8 heading bins has 72.
-ENV_CLASS_PARAMS = {env: ROBOT_POSE_SETTINGS for env in ("color-umaze", "color-medium")}
 ALL_AGENTS = ("class", "random", "q1", "q05", "rmax1", "rmax05", "dqn")
 WINDOW = 20
 TARGET = 0.8
 RESULTS_MD = os.path.join(os.path.dirname(os.path.abspath(__file__)), "RESULTS_learning.md")
+
+
+def class_settings(env, class_params: dict | None = None) -> dict:
+    """CLASS's settings for an env: what its declared dims call for, as in the policy service
+    (core.agent.settings_for_dims: a robot's pose on the coloured mazes, none on PointMaze),
+    then the user's --class-param values."""
+    from classmap.core.agent import settings_for_dims
+    from classmap.sim_worker.adapters import describe_space
+
+    names = [d["name"] for d in describe_space(env)["dims"]]
+    return {**settings_for_dims(names), **(class_params or {})}
 
 
 def make_env(env: str):
@@ -116,7 +122,7 @@ def run_one(env_name: str, agent_name: str, seed: int, budget: int, eval_episode
         return run_dqn(env_name, seed, budget, eval_episodes, log)
     env = make_env(env_name)
     per_action = int(env.get_wrapper_attr("sim_steps_per_action"))
-    agent = make_agent(agent_name, env, seed, {**ENV_CLASS_PARAMS.get(env_name, {}), **(class_params or {})})
+    agent = make_agent(agent_name, env, seed, class_settings(env, class_params))
     t0 = time.perf_counter()
     window: deque = deque(maxlen=WINDOW)
     curve = []  # (env steps at episode end, success)
@@ -217,8 +223,7 @@ def run_coverage(env_name: str, agent_name: str, seed: int, budget: int = 20_000
         from classmap.core.agent import ClassAgent
 
         agent = _ClassHarness(ClassAgent(env.observation_space, env.action_space, seed=seed,
-                                         **{**ENV_CLASS_PARAMS.get(env_name, {}), **(class_params or {}),
-                                            "mode": "explore"}))
+                                         **{**class_settings(env, class_params), "mode": "explore"}))
     elif agent_name == "random":
         agent = RandomAgent(int(env.action_space.n), seed)
     else:
