@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import hashlib
 import struct
+from contextlib import nullcontext
 from dataclasses import dataclass
 
 import msgpack
@@ -54,6 +55,31 @@ _NDARRAY_EXT = 1
 _LN2 = np.log(2.0)
 _LOOKUP_CHUNK_ELEMENTS = 1 << 18  # pieces x states x features per lookup pass
 _QUADRATIC_MAX_FEATURES = 64  # lookups by one GEMM of quadratic features up to here (see _build_lookup_tables)
+_EXP_FLOOR = -700.0  # shifted log densities below this add nothing to a log-sum-exp (see _collection_log_densities)
+
+
+class _OneBlasThread:
+    """``single_threaded_blas()`` unless BLAS already runs one thread (a serving process that set it
+    once at start): that check is one C call, the limiter itself ~40 us, a fifth of a one-state lookup."""
+
+    def __init__(self):
+        self._getters = None
+
+    def __call__(self):
+        if self._getters is None:
+            try:
+                from threadpoolctl import ThreadpoolController
+
+                libs = ThreadpoolController().select(user_api="blas").lib_controllers
+                self._getters = [lib.get_num_threads for lib in libs]
+            except Exception:  # noqa: BLE001 - no threadpoolctl or an unknown BLAS: always limit
+                self._getters = [lambda: None]
+        if all(get() == 1 for get in self._getters):
+            return nullcontext()
+        return single_threaded_blas()
+
+
+_one_blas_thread = _OneBlasThread()
 
 
 @dataclass(frozen=True)
@@ -604,12 +630,30 @@ class ContextMap:
             self._lk_centre = self._lk_mean.mean(axis=0)
             mu = self._lk_mean - self._lk_centre
             Pmu = np.einsum("kij,kj->ki", P, mu)
-            self._lk_quad = np.ascontiguousarray(np.concatenate([
+            quad = np.concatenate([
                 (P[:, iu[0], iu[1]] * np.where(iu[0] == iu[1], 1.0, 2.0)).T,  # x_i x_j terms, i <= j
                 -2.0 * Pmu.T,
                 np.einsum("ki,ki->k", mu, Pmu)[None, :],
-            ]))
+            ])
+            # log density = const - q/2: the -1/2 and the constant (the feature 1's row) go into the
+            # table, so the GEMM's output is the log densities, (K, b), pieces along rows
+            quad *= -0.5
+            quad[-1] += self._lk_const
+            self._lk_quad = np.ascontiguousarray(quad.T)
             self._lk_iu = iu
+        # Every action's collections in one (A, C_max) grid (-inf where an action has fewer), so the
+        # best and runner-up context of all actions are a handful of array calls, not a loop per action.
+        c_max = max([c1 - c0 for _, c0, c1 in coll_action], default=1)
+        self._lk_grid = (A, c_max)
+        self._lk_grid_pos = np.concatenate([a * c_max + np.arange(c1 - c0) for a, c0, c1 in coll_action]) \
+            if coll_action else np.zeros(0, dtype=np.int64)
+        # -inf, but 0 in the first cell of an unfitted action: its context is 0 with an infinite margin
+        # (best 0 against -inf), as a fitted action's single context gets
+        self._lk_grid_fill = np.full(A * c_max, -np.inf)
+        self._lk_grid_fill[[a * c_max for a in range(A) if self._models[a] is None]] = 0.0
+        self._lk_grid_rows = (np.arange(A) * c_max)[:, None]  # first grid row of each action
+        # phi(s) = s when every dimension is continuous: no per-dimension feature loop per lookup
+        self._lk_phi_is_state = all(d.kind == "continuous" for d in self.space.dims)
 
     def lookup(self, states) -> LookupResult:
         """Context, margin (bits) and signature of each state (n, n_dims)."""
@@ -619,61 +663,84 @@ class ContextMap:
     def _lookup_validated(self, states: np.ndarray) -> LookupResult:
         n = states.shape[0]
         A = self.space.n_actions
-        contexts = np.zeros((n, A), dtype=np.int64)
-        margins = np.full((n, A), np.inf)
-        if len(self._lk_const) and n:
-            phi = self.space.features(states)
+        if not (len(self._lk_const) and n):
+            contexts = np.zeros((n, A), dtype=np.int64)
+            margins = np.full((n, A), np.inf)
+        else:
+            phi = states if self._lk_phi_is_state else self.space.features(states)
             K, F = self._lk_mean.shape
             if self._lk_quad is not None:
-                step = max(1, _LOOKUP_CHUNK_ELEMENTS // max(1, self._lk_quad.shape[0], K))
+                step = max(1, _LOOKUP_CHUNK_ELEMENTS // max(self._lk_quad.shape))  # (K, Q) table
             else:
                 step = max(1, _LOOKUP_CHUNK_ELEMENTS // max(1, K * F))  # bounds the (K, chunk, F) temporaries
-            # one BLAS thread: the GEMMs are small, and a multi-threaded OpenBLAS on a busy 2-core
-            # machine made a 64-state lookup 3-6x slower than one thread
-            with single_threaded_blas():
+            if step >= n:
+                contexts, margins = self._best_contexts(phi)
+            else:
+                contexts = np.empty((n, A), dtype=np.int64)
+                margins = np.empty((n, A))
                 for lo in range(0, n, step):
                     hi = min(n, lo + step)
-                    coll = self._collection_log_densities(self._log_densities(phi[lo:hi]))  # (b, C)
-                    rows = np.arange(hi - lo)
-                    for a, c0, c1 in self._lk_actions:
-                        if c1 - c0 == 1:
-                            continue
-                        block = coll[:, c0:c1]
-                        best = np.argmax(block, axis=1)
-                        top = block[rows, best]
-                        block[rows, best] = -np.inf  # coll is a fresh array: reuse it for the runner-up
-                        contexts[lo:hi, a] = best
-                        margins[lo:hi, a] = (top - block.max(axis=1)) / _LN2
+                    contexts[lo:hi], margins[lo:hi] = self._best_contexts(phi[lo:hi])
         sigs, tuples = self._signature_ids(contexts)
         return LookupResult(contexts=contexts, margins=margins, signatures=sigs, signature_tuples=tuples)
 
+    def _best_contexts(self, phi: np.ndarray):
+        """(b, A) best context and (b, A) margin in bits (best against runner-up) of phi rows."""
+        # one BLAS thread: the GEMMs are small, and a multi-threaded OpenBLAS on a busy 2-core
+        # machine made a 64-state lookup 3-6x slower than one thread
+        with _one_blas_thread():
+            coll = self._collection_log_densities(self._log_densities(phi))  # (C, b)
+        b = len(phi)
+        A, c_max = self._lk_grid
+        # (A, c_max, b): states along the contiguous axis, so every reduction below is vectorised
+        grid = np.empty((A * c_max, b))
+        grid[:] = self._lk_grid_fill[:, None]
+        grid[self._lk_grid_pos] = coll
+        grid = grid.reshape(A, c_max, b)
+        best = np.argmax(grid, axis=1)                                    # (A, b)
+        top = grid.max(axis=1)
+        # the best cell of every (action, state) to -inf: grid is a fresh array, reused for the runner-up
+        grid.reshape(-1)[(self._lk_grid_rows + best) * b + np.arange(b)] = -np.inf
+        margins = (top - grid.max(axis=1)) / _LN2
+        return best.T, margins.T
+
     def _log_densities(self, phi: np.ndarray) -> np.ndarray:
-        """(b, K) log of each piece's weighted s-marginal density at each phi row."""
+        """(K, b) log of each piece's weighted s-marginal density at each phi row."""
         if self._lk_quad is not None:
             F = phi.shape[1]
             iu = self._lk_iu
             nq = len(iu[0])
-            phi = phi - self._lk_centre
-            feat = np.empty((len(phi), nq + F + 1))
-            np.multiply(phi[:, iu[0]], phi[:, iu[1]], out=feat[:, :nq])
-            feat[:, nq:nq + F] = phi
-            feat[:, nq + F] = 1.0
-            return self._lk_const - 0.5 * (feat @ self._lk_quad)
+            x = (phi - self._lk_centre).T                                  # (F, b)
+            feat = np.empty((nq + F + 1, len(phi)))
+            np.multiply(x[iu[0]], x[iu[1]], out=feat[:nq])
+            feat[nq:nq + F] = x
+            feat[nq + F] = 1.0
+            return self._lk_quad @ feat
         diff = phi[None, :, :] - self._lk_mean[:, None, :]                   # (K, b, F)
         y = np.matmul(diff, self._lk_chol.transpose(0, 2, 1))                 # (K, b, F)
-        return (self._lk_const[:, None] - 0.5 * np.einsum("kbf,kbf->kb", y, y)).T
+        return self._lk_const[:, None] - 0.5 * np.einsum("kbf,kbf->kb", y, y)
 
     def _collection_log_densities(self, log_p: np.ndarray) -> np.ndarray:
-        """(b, C) log-sum-exp of each collection's pieces: shifted by the collection's max, then
-        one exp, one segment sum and one log (np.logaddexp.reduceat is ~10x slower)."""
+        """(C, b) log-sum-exp of each collection's pieces from (K, b): shifted by the collection's
+        max, then one exp, one segment sum and one log (np.logaddexp.reduceat is ~10x slower)."""
         seg = self._lk_seg
-        top = np.maximum.reduceat(log_p, seg, axis=1)
-        return top + np.log(np.add.reduceat(np.exp(log_p - top[:, self._lk_piece_coll]), seg, axis=1))
+        top = np.maximum.reduceat(log_p, seg, axis=0)
+        shifted = np.subtract(log_p, top[self._lk_piece_coll], out=log_p)
+        # Floored at -700 (exp 1e-304, nothing next to the collection's own exp(0) = 1: the same sums):
+        # exp of far-below-range values takes numpy's slow path, 10x the time of the whole exp.
+        np.maximum(shifted, _EXP_FLOOR, out=shifted)
+        return top + np.log(np.add.reduceat(np.exp(shifted, out=shifted), seg, axis=0))
 
     def _signature_ids(self, contexts: np.ndarray):
         n, A = contexts.shape
         if n == 0:
             return np.zeros(0, dtype=np.int64), {}
+        if n == 1:  # one state (an act query): no sort
+            t = tuple(contexts[0].tolist())
+            sid = self._signatures.get(t)
+            if sid is None:
+                sid = self._signatures[t] = len(self._signatures)
+            return np.array([sid], dtype=np.int64), {sid: t}
         radix = np.diff(self._ctx_offset)
         if float(np.prod(radix.astype(np.float64))) < 2 ** 62:
             mult = np.concatenate([[1], np.cumprod(radix[:-1])]).astype(np.int64)
