@@ -978,16 +978,23 @@ class ClassPolicy:
         self.agent: ClassAgent | None = None
         self._acting: ClassAgent | None = None
         self._lock = threading.Lock()
-        self._map = None
+        self._map_version = 0
         self.observed = 0
         self.busy = False  # observe() is learning (tests and status read it)
 
+    # The agent decomposes its own transitions: of the shared map it keeps the version alone, and
+    # tells the service so (no replica of the map's contexts held or fetched for it).
+    uses_map_contexts = False
+
     @property
     def map_version(self) -> int:
-        return int(getattr(self._map, "version", 0)) if self._map is not None else 0
+        return self._map_version
 
     def set_map(self, context_map) -> None:
-        self._map = context_map
+        self._map_version = int(getattr(context_map, "version", 0))
+
+    def set_map_version(self, version: int) -> None:
+        self._map_version = int(version)
 
     def _ensure(self, d: int) -> ClassAgent:
         if self.agent is None:

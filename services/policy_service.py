@@ -5,7 +5,8 @@ snapshot whenever a new version is published), so an act query costs one local
 lookup and an argmax, not a second network hop. The policy object is pluggable:
 anything with `act(states, mode) -> actions`, `observe(states, actions,
 next_states, rewards, done)` and `set_map(context_map)` (the learning agent
-drops in here). The built-in `CountPolicy` is model-based over signatures:
+drops in here; one that sets `uses_map_contexts = False` gets the map's first
+replica only, then `set_map_version(version)` for each new version). The built-in `CountPolicy` is model-based over signatures:
 counts of (signature, action) -> next signature and reward, value iteration on
 them, and R-max optimism for pairs tried fewer than `known_after` times in
 explore mode (so exploring is itself planned; ties go to the least-tried action).
@@ -375,6 +376,15 @@ class PolicyService:
                 if self.policy is not None:
                     continue
             self._refresh.clear()
+            if self.policy is not None and not getattr(self.policy, "uses_map_contexts", True):
+                # A policy that learns from the transitions alone needs the version, not a replica:
+                # fetching one per version cost tens of MB that grew with the map's contexts.
+                version = self._want_version
+                if version != self.map_version:
+                    with self._guard(self.policy):
+                        self.policy.set_map_version(version)
+                    self.map_version = version
+                continue
             try:
                 # the contexts alone: lookups need no stored points (about half a snapshot)
                 snap = query(self.session, self.keys.snapshot + "?part=contexts", None, SnapshotReply,
