@@ -122,6 +122,22 @@ def validate_points(X, sample_weight=None, point_scatter=None, min_points: int =
     return X, w, S
 
 
+def _unit_weight_rows(X, d: int):
+    """``X`` as float64 rows if it is a non-empty, finite (n, d) array, else None.
+
+    The lean check of a stream's later batches: anything it does not pass goes
+    through :func:`validate_points`, which says what is wrong.
+    """
+    if not isinstance(X, np.ndarray) or X.dtype != np.float64:
+        try:
+            X = np.asarray(X, dtype=np.float64)
+        except (TypeError, ValueError):
+            return None
+    if X.ndim != 2 or X.shape[1] != d or X.shape[0] == 0 or not np.isfinite(X).all():
+        return None
+    return X
+
+
 # Own scatters of weighted points are (n, d, d) matrices or, from a diagonal
 # PointStore, their (n, d) diagonals; these three helpers are the only places
 # that tell the two layouts apart.
@@ -178,9 +194,14 @@ _STREAM_PUBLISHED = frozenset((
 _STREAM_RESOLUTION = frozenset(("epsilon_", "center_", "min_piece_size_"))
 # partial_fit holds up to this many raw points before compressing them into its
 # store: one store.add costs ~100 numpy calls whatever its size (one point at a
-# time: ~300 us a point; 64 at a time: ~13 us), and the first chunk gives the
-# resolution (a one-point batch has no gaps to measure it from).
+# time: ~300 us a point; 64 at a time: ~13 us). 256 at a time ran the store ~1.6x
+# faster but changed the stream's ARIs (3 orders, M = n/4: blobs 0.829 -> 0.779,
+# sipu/s4 collapsing to 4-5 collections; with the resolution from 256 points
+# high-dim 0.687 -> 0.589), so the store keeps 64-point chunks.
 STREAM_CHUNK = 64
+# The stream's resolution (and centre) come from its first this many points,
+# however they are batched (a one-point batch has no gaps to measure it from).
+STREAM_RESOLUTION_POINTS = 64
 
 
 # --------------------------------------------------------------------------- statistics
@@ -448,9 +469,10 @@ class PCD:
         ``max_points`` weighted points (the two Ward-closest points merge into
         one carrying the sum of their statistics) in chunks of at least
         ``STREAM_CHUNK`` (64) points: smaller batches wait in a buffer of fewer
-        than 64 raw points, which any read empties first. The first chunk fixes
-        the resolution (``epsilon``, or the default derived from that chunk) and
-        the centre. The decomposition is
+        than 64 raw points, which any read empties first. The stream's first
+        ``STREAM_RESOLUTION_POINTS`` (64) points fix the resolution (``epsilon``,
+        or the default derived from them) and the centre, however the stream is
+        batched. The decomposition is
         lazy: it is brought up to date when a fitted attribute (``labels_``,
         ``n_clusters_``, ...) or :meth:`predict` is next read, as one update for
         all batches since the last read. The first update, and every one after
@@ -464,27 +486,34 @@ class PCD:
         (current after every call) counts the store's points, not those
         waiting in the buffer.
         """
-        self._check_params()
-        X, w, _ = validate_points(X, sample_weight)
-        d = X.shape[1]
-        first = not hasattr(self, "_stream")
-        if not first and d != self.n_features_in_:
-            raise ValueError(f"X has {d} features; this PCD was fed {self.n_features_in_} so far")
-        if first:
-            if self.max_points is None or int(self.max_points) < 2:
-                raise ValueError(f"partial_fit needs max_points >= 2 (the memory cap); got {self.max_points!r}")
-            self.n_features_in_ = d
-            self.n_stored_points_ = 0
-            # "published": fitted attributes may be set (by an earlier fit) and go stale now
-            self._stream = {"store": None, "buffer": [], "n_buffered": 0, "published": True,
-                            "piece_of_id": {}, "pieces": [], "base": [], "history": []}
-        st = self._stream
+        # One-point batches are common: the per-call checks are kept lean after
+        # the first call (unweighted, finite, same width) and the parameters that
+        # only the decomposition uses are checked when it runs.
+        st = self.__dict__.get("_stream")
+        Xc = _unit_weight_rows(X, st["d"]) if (sample_weight is None and st is not None) else None
+        if Xc is None:
+            if st is None:
+                self._check_params()
+            X, w, _ = validate_points(X, sample_weight)
+            d = X.shape[1]
+            if st is not None and d != st["d"]:
+                raise ValueError(f"X has {d} features; this PCD was fed {st['d']} so far")
+            if st is None:
+                if self.max_points is None or int(self.max_points) < 2:
+                    raise ValueError(f"partial_fit needs max_points >= 2 (the memory cap); got {self.max_points!r}")
+                self.n_features_in_ = d
+                self.n_stored_points_ = 0
+                # "published": fitted attributes may be set (by an earlier fit) and go stale now
+                self._stream = st = {"store": None, "buffer": [], "n_buffered": 0, "published": True, "d": d,
+                                     "piece_of_id": {}, "pieces": [], "base": []}
+        else:
+            X, w = Xc, None  # unit weights, made when the buffer is compressed
         st["buffer"].append((X, w))
         st["n_buffered"] += len(X)
         if st["n_buffered"] >= STREAM_CHUNK:
             self._stream_compress()
         else:  # held past this call: a copy (the caller may reuse its array)
-            st["buffer"][-1] = (X.copy(), w.copy())
+            st["buffer"][-1] = (X.copy(), None if w is None else w.copy())
         # Lazy: the decomposition is brought up to date when a fitted attribute
         # (labels_, predict, ...) is next read, as one update for every batch
         # since the last read (the same schedule, so a reader after every batch
@@ -498,7 +527,7 @@ class PCD:
 
     def _stream_compress(self):
         """Move the buffered raw points into the store (created on the first call:
-        the resolution and centre come from these points)."""
+        the resolution and centre come from the first of these points)."""
         from .store import PointStore
 
         st = self._stream
@@ -508,11 +537,15 @@ class PCD:
             X, w = st["buffer"][0]
         else:
             X = np.concatenate([x for x, _ in st["buffer"]])
-            w = np.concatenate([v for _, v in st["buffer"]])
+        if any(v is not None for _, v in st["buffer"]):
+            w = np.concatenate([np.ones(len(x)) if v is None else v for x, v in st["buffer"]])
+        else:
+            w = np.ones(len(X))
         if st["store"] is None:
             d = X.shape[1]
-            self.epsilon_ = self._resolve_epsilon(X)
-            self.center_ = (w @ X) / w.sum() if w.sum() > 0 else X.mean(axis=0)
+            first, wf = X[:STREAM_RESOLUTION_POINTS], w[:STREAM_RESOLUTION_POINTS]
+            self.epsilon_ = self._resolve_epsilon(first)
+            self.center_ = (wf @ first) / wf.sum() if wf.sum() > 0 else first.mean(axis=0)
             self.min_piece_size_ = (float(self.min_piece_size) if self.min_piece_size is not None
                                     else float(max(d + 2, 8)))
             st["store"] = PointStore(d, int(self.max_points), resolution=self.epsilon_)
@@ -536,6 +569,7 @@ class PCD:
     def _stream_flush(self):
         """Bring the stream's decomposition up to date with its store."""
         st = self._stream
+        self._check_params()  # partial_fit checks them on a stream's first call only
         self._stream_compress()
         st["pending"] = False
         if st["store"] is None:
@@ -571,7 +605,9 @@ class PCD:
         self.n_refits_ = st.get("n_refits", 0)
         if len(ids) < 2:
             return
-        history = st["history"]
+        # Steps of this update only (the published history_ comes from the last
+        # relink): a stream's steps kept across updates grew without bound.
+        history: list[Step] = []
         if not st["pieces"] or N >= (1.0 + self.rechop_fraction) * st.get("full_weight", np.inf):
             # The whole store is re-decomposed each time the total weight has grown
             # by rechop_fraction (a geometric schedule: O(log n) times in a stream

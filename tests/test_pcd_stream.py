@@ -89,10 +89,10 @@ def test_fit_after_partial_fit_starts_over():
 
 def test_partial_fit_then_bad_fit_keeps_the_stream():
     m = PCD(max_points=100)
-    m.partial_fit(np.random.default_rng(7).normal(size=(200, 2)))
+    m.partial_fit(np.random.default_rng(7).normal(size=(300, 2)))
     with pytest.raises(ValueError, match="NaN"):
         m.fit(np.array([[np.nan, 1.0], [0.0, 0.0]]))
-    assert m.n_stored_points_ == 100 and m.total_weight_ == pytest.approx(200)
+    assert m.n_stored_points_ == 100 and m.total_weight_ == pytest.approx(300)
 
 
 def test_dip_sees_lumps_with_their_scatter_as_one_band():
@@ -146,7 +146,7 @@ def test_buffered_points_are_copies():
 
 def test_partial_fit_bad_input_raises_and_keeps_state():
     m = PCD(max_points=100)
-    m.partial_fit(np.random.default_rng(4).normal(size=(150, 2)))
+    m.partial_fit(np.random.default_rng(4).normal(size=(300, 2)))
     before = m.n_stored_points_
     assert before == 100
     with pytest.raises(ValueError, match="features"):
@@ -154,11 +154,54 @@ def test_partial_fit_bad_input_raises_and_keeps_state():
     with pytest.raises(ValueError, match="NaN"):
         m.partial_fit(np.array([[np.nan, 1.0]]))
     assert m.n_stored_points_ == before
-    assert m.total_weight_ == pytest.approx(150)
+    assert m.total_weight_ == pytest.approx(300)
     # the same while points wait in the buffer
     m.partial_fit(np.zeros((5, 2)))
     with pytest.raises(ValueError, match="features"):
         m.partial_fit(np.ones((3, 3)))
-    assert m.total_weight_ == pytest.approx(155)
+    with pytest.raises(ValueError, match="NaN"):
+        m.partial_fit(np.array([[1.0, np.inf]]))
+    with pytest.raises(ValueError, match="empty"):
+        m.partial_fit(np.zeros((0, 2)))
+    assert m.total_weight_ == pytest.approx(305)
     with pytest.raises(ValueError, match="max_points"):
         PCD().partial_fit(np.ones((3, 2)))
+
+
+def test_resolution_comes_from_the_first_64_points_however_batched():
+    X = np.random.default_rng(10).normal(size=(700, 2)) * [2.0, 0.3]
+    ones = stream(PCD(max_points=100), X, 1)
+    big_first = PCD(max_points=100)
+    big_first.partial_fit(X[:300])
+    stream(big_first, X[300:], 64)
+    np.testing.assert_array_equal(ones.epsilon_, big_first.epsilon_)
+    np.testing.assert_array_equal(ones.center_, big_first.center_)
+    np.testing.assert_array_equal(ones.epsilon_, PCD()._resolve_epsilon(X[:64]))
+
+
+def test_stream_state_stays_bounded_with_a_reader_after_every_batch():
+    # what a stream keeps besides its store must not grow with the stream's length
+    rng = np.random.default_rng(11)
+    m = PCD(max_points=150)
+    sizes = []
+    for part in range(3):
+        X = rng.normal(size=(1200, 2)) + [3.0 * (part % 2), 0.0]
+        stream(m, X, 64, read_every_batch=True)
+        sizes.append({k: len(v) for k, v in m._stream.items() if isinstance(v, (list, dict))})
+    for s in sizes:
+        assert all(n <= 150 + 64 for n in s.values()), s
+    # nothing accumulates from one stretch to the next (a kept history of every
+    # update's steps grew 10 -> 37 -> 51 entries here)
+    assert all(sizes[-1][k] - sizes[0][k] <= 10 for k in sizes[-1]), sizes
+    assert m.total_weight_ == pytest.approx(3600)
+
+
+def test_bad_parameter_set_mid_stream_raises_at_the_read_and_keeps_the_stream():
+    m = PCD(max_points=100)
+    m.partial_fit(np.random.default_rng(12).normal(size=(300, 2)))
+    m.set_params(n_neighbors=0)
+    m.partial_fit(np.zeros((3, 2)))  # buffered: the decomposition's parameters are checked when it runs
+    with pytest.raises(ValueError, match="n_neighbors"):
+        m.labels_
+    m.set_params(n_neighbors=10)
+    assert m.total_weight_ == pytest.approx(303)
