@@ -184,6 +184,30 @@ def rawsub_main(args) -> int:
     return 0
 
 
+def rawreply_main(args) -> int:
+    """The zenoh floor of an act query: a queryable whose callback answers every get with the
+    same encoded one-action ActReply (no decode, no policy, no thread hand-off)."""
+    from classmap.schemas import ActReply, encode
+    from classmap.sim_worker.client import open_session
+
+    session = open_session(args.connect)
+    reply = encode(ActReply(actions=np.zeros(args.n_actions, np.int64), map_version=1, policy="raw"))
+    key = args.key
+
+    def answer(query):
+        query.reply(key, reply)
+
+    queryable = session.declare_queryable(key, answer, complete=True)
+    open(args.ready, "w").close()
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *a: stop.set())
+    while not stop.wait(0.2):
+        pass
+    queryable.undeclare()
+    session.close()
+    return 0
+
+
 # ------------------------------------------------------------------ orchestration
 
 def _module_cmd(*a):
@@ -250,7 +274,7 @@ def run_bench(args) -> dict:
             return query(session, keys.stats, None, Stats, timeout=20.0)
 
         ingest = []
-        for p in args.publishers:
+        for p in ([] if args.act_only else args.publishers):
             # -- through the services
             before = stats()
             cpu_before = _cpu_seconds(procs["map"].pid)
@@ -308,6 +332,18 @@ def run_bench(args) -> dict:
             ingest.append(row)
             print(json.dumps(row), flush=True)
         results["ingest"] = ingest
+        if args.act_only:
+            # a fitted map for the act runs: one publisher, then the first refit with contexts
+            warm = _spawn(_module_cmd("publish", "--connect", endpoint, "--mode", "service", "--id", "warm",
+                                      "--seconds", str(args.seconds)), log)
+            warm_out = json.loads(warm.communicate(timeout=args.seconds + 120)[0].strip().splitlines()[-1])
+            deadline = time.monotonic() + 180
+            while time.monotonic() < deadline:
+                st = stats()
+                if st.refits >= 1 and st.n_contexts > len(st.contexts_per_action):
+                    break
+                time.sleep(1.0)
+            results["warm_publisher_per_s"] = warm_out["sent_transitions"] / (warm_out["t_end"] - warm_out["t_start"])
         if args.ingest_only:
             results["map_final"] = _map_final(stats())
             setup.close()
@@ -329,20 +365,34 @@ def run_bench(args) -> dict:
         import zenoh
 
         act_q = session.declare_querier(keys.act, consolidation=zenoh.ConsolidationMode.NONE, timeout=2.0)
+        # the same gets to a bare callback queryable (the zenoh floor), interleaved with the policy's
+        raw_key = "bench/rawact"
+        ready = os.path.join(tmp, "ready-rawact")
+        procs["rawreply"] = subprocess.Popen(_module_cmd("rawreply", "--connect", endpoint, "--key", raw_key,
+                                                         "--ready", ready, "--n-actions", "1"),
+                                             stdout=log, stderr=log, start_new_session=True)
+        deadline = time.monotonic() + 60
+        while not os.path.exists(ready) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        raw_q = session.declare_querier(raw_key, consolidation=zenoh.ConsolidationMode.NONE, timeout=2.0)
 
-        def act_latencies(n_states: int, seconds: float, rate: float = 1000.0):
+        def act_latencies(n_states: int, seconds: float, rate: float = 1000.0, querier=None):
+            querier = querier or act_q
             payload = encode(ActRequest(states=querier_states[:n_states], mode="explore"))
             lat = []
             failures = 0
+            cpu0 = _cpu_seconds(procs["policy"].pid)[0]
             t0 = time.perf_counter()
             k = 0
             while time.perf_counter() - t0 < seconds:
                 target = t0 + k / rate
-                while time.perf_counter() < target:
-                    pass
+                # sleep, not spin, to just before the next send: a spinning querier takes a core
+                # from the services on a 2-core machine
+                while (wait := target - time.perf_counter()) > 0:
+                    time.sleep(wait - 2e-4) if wait > 4e-4 else None
                 ts = time.perf_counter()
                 got = False
-                for reply in act_q.get(payload=payload):
+                for reply in querier.get(payload=payload):
                     got = reply.ok is not None
                     break
                 if got:
@@ -351,16 +401,20 @@ def run_bench(args) -> dict:
                     failures += 1
                 k += 1
             elapsed = time.perf_counter() - t0
+            cpu = _cpu_seconds(procs["policy"].pid)[0] - cpu0
             return {"p50_ms": _pct(lat, 50) * 1e3, "p99_ms": _pct(lat, 99) * 1e3, "n": len(lat),
-                    "failures": failures, "achieved_qps": len(lat) / elapsed}
+                    "failures": failures, "achieved_qps": len(lat) / elapsed,
+                    "policy_cpu_us_per_query": 1e6 * cpu / max(1, len(lat))}
 
         time.sleep(3.0)  # let the policy fetch its replica and plan before timing it
-        act = {"idle_single": act_latencies(1, 2.0), "idle_batch64": act_latencies(64, 2.0)}
+        act = {"raw_idle_single": act_latencies(1, 2.0, querier=raw_q), "idle_single": act_latencies(1, 2.0),
+               "idle_batch64": act_latencies(64, 2.0)}
         load_seconds = 4 * args.act_seconds + 10
         loader = _spawn(_module_cmd("publish", "--connect", endpoint, "--mode", "service", "--id", "load",
                                     "--seconds", str(load_seconds)), log)
         time.sleep(3.0)  # let the loader start publishing
         before = stats()
+        act["raw_ingest_single"] = act_latencies(1, args.act_seconds / 2, querier=raw_q)
         act["ingest_single"] = act_latencies(1, args.act_seconds)
         act["ingest_batch64"] = act_latencies(64, args.act_seconds)
         mid = stats()
@@ -380,7 +434,8 @@ def run_bench(args) -> dict:
             time.sleep(1.0)
 
         # -- visibility: put -> lookup says applied, with ingest paced at half of what 1 publisher got
-        paced_rate = max(1.0, 0.5 * results["ingest"][0]["applied_per_s"] / BATCH)
+        one_publisher = results["ingest"][0]["applied_per_s"] if results["ingest"] else results["warm_publisher_per_s"]
+        paced_rate = max(1.0, 0.5 * one_publisher / BATCH)
         pacer = _spawn(_module_cmd("publish", "--connect", endpoint, "--mode", "service", "--id", "paced",
                                    "--seconds", str(args.act_seconds * 3 + 10), "--rate", f"{paced_rate:.3f}"), log)
         time.sleep(3.0)
@@ -411,7 +466,7 @@ def run_bench(args) -> dict:
         setup.close()
         session.close()
     finally:
-        for name in ("policy", "map", "router"):  # in this order, each given 30 s
+        for name in ("rawreply", "policy", "map", "router"):  # in this order, each given 30 s
             stop_processes(procs, [name], signal.SIGTERM, timeout=30.0)
         log.close()
     return results
@@ -438,11 +493,23 @@ def table(results: dict) -> str:
     a = results.get("act")
     if a is None:  # --ingest-only
         return "\n".join(lines + _map_lines(results))
-    lines += ["", "| act query | p50 ms | p99 ms | achieved q/s | failures |", "|---|---|---|---|---|"]
-    for k in ("idle_single", "idle_batch64", "ingest_single", "ingest_batch64"):
-        v = a[k]
-        lines.append(f"| {k.replace('_', ', ')} | {v['p50_ms']:.3f} | {v['p99_ms']:.3f} | "
-                     f"{v['achieved_qps']:,.0f} | {v['failures']} |")
+    lines += ["", "| act query | p50 ms | p99 ms | achieved q/s | failures | policy CPU us / query |",
+              "|---|---|---|---|---|---|"]
+    for k in ("raw_idle_single", "idle_single", "idle_batch64", "raw_ingest_single", "ingest_single",
+              "ingest_batch64"):
+        v = a.get(k)
+        if v is None:
+            continue
+        name = k.replace("raw_", "raw zenoh queryable, ").replace("_", ", ")
+        cpu = "" if k.startswith("raw") else f"{v.get('policy_cpu_us_per_query', float('nan')):,.0f}"
+        lines.append(f"| {name} | {v['p50_ms']:.3f} | {v['p99_ms']:.3f} | "
+                     f"{v['achieved_qps']:,.0f} | {v['failures']} | {cpu} |")
+    for k in ("single", "batch64"):
+        for phase in ("idle", "ingest"):
+            if f"raw_{phase}_single" in a:
+                raw = a[f"raw_{phase}_single"]
+                lines.append(f"{phase}, {k}: p50 / p99 = {a[f'{phase}_{k}']['p50_ms'] / raw['p50_ms']:.1f}x / "
+                             f"{a[f'{phase}_{k}']['p99_ms'] / raw['p99_ms']:.1f}x the raw zenoh queryable's")
     lines.append(f"\ningest during the loaded act runs: {a['ingest_rate_during']:,.0f} transitions/s")
     v = results["visibility"]
     lines.append(f"visibility (put -> lookup reports it applied): p50 {v['p50_ms']:.1f} ms, "
@@ -475,6 +542,11 @@ def main(argv=None) -> int:
     pub.add_argument("--id", required=True)
     pub.add_argument("--seconds", type=float, default=5.0)
     pub.add_argument("--rate", type=float, default=0.0, help="batches/s (0: as fast as acks allow)")
+    rr = sub.add_parser("rawreply")
+    rr.add_argument("--connect", required=True)
+    rr.add_argument("--key", required=True)
+    rr.add_argument("--ready", required=True)
+    rr.add_argument("--n-actions", type=int, default=1)
     rs = sub.add_parser("rawsub")
     rs.add_argument("--connect", required=True)
     rs.add_argument("--ready", required=True)
@@ -486,6 +558,8 @@ def main(argv=None) -> int:
     parser.add_argument("--refit-every", type=float, default=2.0)
     parser.add_argument("--max-points", type=int, default=2048)
     parser.add_argument("--ingest-only", action="store_true", help="only the ingest runs (no act, no visibility)")
+    parser.add_argument("--act-only", action="store_true",
+                        help="no ingest runs: one publisher for --seconds, the first refit, then act and visibility")
     parser.add_argument("--out", default=None, help="also write the results as JSON here")
     comp = sub.add_parser("components", help="in-process costs: decode, ContextMap.add and lookup")
     comp.add_argument("--seconds", type=float, default=5.0)
@@ -500,6 +574,8 @@ def main(argv=None) -> int:
         return publish_main(args)
     if args.cmd == "rawsub":
         return rawsub_main(args)
+    if args.cmd == "rawreply":
+        return rawreply_main(args)
     results = run_bench(args)
     results["load_average_end"] = os.getloadavg()
     if args.out:
