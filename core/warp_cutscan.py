@@ -43,7 +43,15 @@ from .dl import LOG2_2PIE, VAR_FLOOR
 wp = import_warp()
 wp.set_module_options({"enable_backward": False})  # no gradients needed; backward codegen fails for vec writes
 
-GROUP = 8  # eigen-axes per thread in the moment kernels (registers: 4 vectors of 8 float64)
+GROUP = 8  # most eigen-axes per thread in the moment kernels (registers: 4 vectors of GROUP float64)
+GROUPS = (4, 8)  # compiled group sizes; group_size(d) picks one
+GROUP_OVERRIDE: int | None = None  # force one of GROUPS (benchmarks)
+REGISTER_CAPS = (128,)  # compiled register caps for the moment kernels (more threads per SM, some spills)
+CUDA_MAX_REGISTERS: int | None = None  # one of REGISTER_CAPS, or None: the compiler's choice
+KEYS = "f32"  # "f32": float32 radix sort + exact float64 fix-up of tied runs; "f64": float64 radix sort
+MAX_TIE_RUN = 64  # longer runs of equal float32 keys that need reordering: the scan redoes itself with "f64"
+F64_RESCANS = 0  # scans redone with "f64" keys (TIE_LONG), counted for tests and benchmarks
+COMBINE_BLOCK = 128  # threads per chunk in the combine kernel
 MAX_ABS = 1.0e150  # larger projections overflow w·y² in float64
 ROWS_PER_BATCH = 1 << 24  # (axis, point) rows sorted together; bounds the scratch memory
 STAGE_TIMES: dict | None = None  # set to a dict to get seconds per stage (synchronises: benchmarks only)
@@ -56,9 +64,10 @@ _VAR_FLOOR = wp.constant(wp.float64(VAR_FLOOR))
 _TINY = wp.constant(wp.float64(1.0e-300))
 _HUGE = wp.constant(wp.float64(MAX_ABS))
 _INF = wp.constant(wp.float64(math.inf))
-_vec8 = wp.types.vector(length=GROUP, dtype=wp.float64)
 
 BAD_Y, BAD_W, BAD_S = 1, 2, 4
+TIE_LONG = 8  # a run of equal float32 keys too long to reorder in one thread
+NO_ROW = 2**31 - 1
 
 
 @wp.func
@@ -82,17 +91,6 @@ def _side_base(W: wp.float64, d: int, n_total: wp.float64):
     lN = wp.log2(n_total)
     return (W * (wp.float64(0.5) * wp.float64(d) * _LOG2_2PIE) - W * (lw - lN)
             + wp.float64(d) * wp.max(lw, wp.float64(0.0)) + wp.float64(0.5) * lN)
-
-
-@wp.func
-def _row8(A: wp.array2d(dtype=wp.float64), i: int, g: int, d: int):
-    # One group's 8 columns of row i (zeros past column d).
-    v = _vec8()
-    for q in range(GROUP):
-        j = g * GROUP + q
-        if j < d:
-            v[q] = A[i, j]
-    return v
 
 
 @wp.func
@@ -150,55 +148,352 @@ def _gather_kernel(vals: wp.array(dtype=wp.int32), n: int, Y: wp.array2d(dtype=w
 
 
 @wp.kernel
-def _chunk_sums_kernel(Y: wp.array2d(dtype=wp.float64), S: wp.array2d(dtype=wp.float64), has_s: int,
-                       idx: wp.array(dtype=wp.int32), sw: wp.array(dtype=wp.float64),
-                       ch_start: wp.array(dtype=wp.int32), ch_end: wp.array(dtype=wp.int32), d: int,
-                       sums: wp.array2d(dtype=wp.float64), flags: wp.array(dtype=wp.int32)):
-    c, g = wp.tid()
-    s1 = _vec8()
-    s2 = _vec8()
-    sW = wp.float64(0.0)
-    bad = int(0)
-    r0 = ch_start[c]
+def _keys32_kernel(Y: wp.array2d(dtype=wp.float64), k0: int, n: int,
+                   keys: wp.array(dtype=wp.float32), vals: wp.array(dtype=wp.int32)):
+    # float32 keys: rounding is monotone (y1 < y2 gives k1 <= k2), so a stable float32 sort orders
+    # the rows up to runs of equal keys, which _tie_* then order by the float64 value
+    t = wp.tid()
+    a = t // n
+    i = t - a * n
+    k = wp.float32(Y[i, k0 + a])
+    if k == wp.float32(0.0):
+        k = wp.float32(0.0)  # -0.0 and +0.0 (and values that round to either) are one key
+    keys[t] = k
+    vals[t] = t
+
+
+@wp.kernel
+def _pregather_kernel(vals: wp.array(dtype=wp.int32), n: int, Y: wp.array2d(dtype=wp.float64), k0: int,
+                      w: wp.array(dtype=wp.float64), with_w: int,
+                      sy: wp.array(dtype=wp.float64), sw: wp.array(dtype=wp.float64),
+                      flags: wp.array(dtype=wp.int32)):
+    r = wp.tid()
+    v = vals[r]
+    a = v // n
+    i = v - a * n
+    sy[r] = Y[i, k0 + a]
+    if with_w != 0:
+        wi = w[i]
+        if not (wi >= wp.float64(0.0) and wi < _INF):
+            wp.atomic_or(flags, 0, BAD_W)
+        sw[r] = wi
+
+
+@wp.kernel
+def _tie_mark_kernel(keys: wp.array(dtype=wp.float32), sy: wp.array(dtype=wp.float64), m: int, max_run: int,
+                     work: wp.array(dtype=wp.int32), count: wp.array(dtype=wp.int32),
+                     flags: wp.array(dtype=wp.int32)):
+    # Read-only: the first out-of-order pair of each run of equal float32 keys lists the run's start.
+    r = wp.tid()
+    if r + 1 >= m:
+        return
+    k = keys[r]
+    if not (keys[r + 1] == k and sy[r] > sy[r + 1]):
+        return
+    s = r
+    while s > 0 and keys[s - 1] == k:
+        if sy[s - 1] > sy[s]:
+            return  # an earlier pair of this run lists it
+        s = s - 1
+        if r - s >= max_run:
+            wp.atomic_or(flags, 0, TIE_LONG)
+            return
+    slot = wp.atomic_add(count, 0, 1)
+    work[slot] = s
+
+
+@wp.kernel
+def _tie_fix_kernel(keys: wp.array(dtype=wp.float32), sy: wp.array(dtype=wp.float64),
+                    sw: wp.array(dtype=wp.float64), with_w: int, vals: wp.array(dtype=wp.int32), m: int,
+                    work: wp.array(dtype=wp.int32), count: wp.array(dtype=wp.int32), max_run: int,
+                    n_threads: int, flags: wp.array(dtype=wp.int32)):
+    # One thread per listed run: a stable insertion sort by the float64 value. The float32 sort kept
+    # each run in input order, so the run ends up ordered by (value, input position), lexsort's order.
+    t = wp.tid()
+    total = count[0]
+    while t < total:
+        s = work[t]
+        k = keys[s]
+        e = s + 1
+        long_run = int(0)
+        while e < m and keys[e] == k:
+            e = e + 1
+            if e - s > max_run:
+                long_run = 1
+                break
+        if long_run != 0:
+            wp.atomic_or(flags, 0, TIE_LONG)
+        else:
+            for j in range(s + 1, e):
+                y = sy[j]
+                v = vals[j]
+                wj = wp.float64(0.0)
+                if with_w != 0:
+                    wj = sw[j]
+                q = j - 1
+                while q >= s and sy[q] > y:
+                    sy[q + 1] = sy[q]
+                    vals[q + 1] = vals[q]
+                    if with_w != 0:
+                        sw[q + 1] = sw[q]
+                    q = q - 1
+                sy[q + 1] = y
+                vals[q + 1] = v
+                if with_w != 0:
+                    sw[q + 1] = wj
+        t = t + n_threads
+
+
+_MOMENT_KERNELS: dict = {}
+
+
+def _moment_kernels(G: int, has_s: bool, max_registers: int | None = None):
+    """The chunk-sum and cost kernels for ``G`` eigen-axes per thread, with or without per-point scatter.
+
+    Both are compile-time choices: the running moments are vectors of G float64, and without scatter
+    there are no scatter loads or registers. Registers decide how many threads (and so how many rows
+    in flight) an SM holds: the cost kernel with G = 8 and scatter registers had 255 plus spills.
+    """
+    key = (int(G), bool(has_s), max_registers)
+    if key in _MOMENT_KERNELS:
+        return _MOMENT_KERNELS[key]
+    vec = wp.types.vector(length=G, dtype=wp.float64)
+
+    @wp.func
+    def row_of(A: wp.array2d(dtype=wp.float64), i: int, g: int, n_groups: int, d: int):
+        # group g's columns of row i: g, g + n_groups, ... (zeros past column d). Interleaved, so the
+        # group threads of one row (adjacent lanes) read adjacent columns: one cache line per load
+        v = vec()
+        for q in range(wp.static(G)):
+            j = q * n_groups + g
+            if j < d:
+                v[q] = A[i, j]
+        return v
+
+    cap = f"_r{max_registers}" if max_registers else ""
+
+    @wp.kernel(enable_backward=False, name=f"chunk_sums_g{G}_s{int(has_s)}{cap}", cuda_max_registers=max_registers)
+    def chunk_sums(Y: wp.array2d(dtype=wp.float64), S: wp.array2d(dtype=wp.float64),
+                   idx: wp.array(dtype=wp.int32), sw: wp.array(dtype=wp.float64),
+                   ch_start: wp.array(dtype=wp.int32), ch_end: wp.array(dtype=wp.int32), d: int,
+                   n_groups: int, sums: wp.array2d(dtype=wp.float64), flags: wp.array(dtype=wp.int32)):
+        c, g = wp.tid()
+        s1 = vec()
+        s2 = vec()
+        sW = wp.float64(0.0)
+        bad = int(0)
+        r0 = ch_start[c]
+        r1 = ch_end[c]
+        ynext = vec()
+        snext = vec()
+        if r0 < r1:
+            ynext = row_of(Y, idx[r0], g, n_groups, d)
+            if wp.static(has_s):
+                snext = row_of(S, idx[r0], g, n_groups, d)
+        for r in range(r0, r1):
+            ycur = ynext
+            scur = snext
+            # the next row's loads in flight before this row's arithmetic (the last row loads itself
+            # again: no branch, so no select of whole vectors)
+            inext = idx[wp.min(r + 1, r1 - 1)]
+            ynext = row_of(Y, inext, g, n_groups, d)
+            if wp.static(has_s):
+                snext = row_of(S, inext, g, n_groups, d)
+            wr = sw[r]
+            sW += wr
+            for q in range(wp.static(G)):
+                y = ycur[q]
+                if not (wp.abs(y) <= _HUGE):
+                    bad = bad | BAD_Y
+                wy = wr * y
+                m2 = wy * y
+                if wp.static(has_s):
+                    sv = scur[q]
+                    if not (wp.abs(sv) <= _HUGE):
+                        bad = bad | BAD_S
+                    m2 = m2 + sv
+                s1[q] = s1[q] + wy
+                s2[q] = s2[q] + m2
+        if bad != 0:
+            wp.atomic_or(flags, 0, bad)
+        if g == 0:
+            sums[c, 0] = sW
+        for q in range(wp.static(G)):
+            j = q * n_groups + g
+            if j < d:
+                sums[c, 1 + j] = s1[q]
+                sums[c, 1 + d + j] = s2[q]
+
+    @wp.kernel(enable_backward=False, name=f"cost_g{G}_s{int(has_s)}{cap}", cuda_max_registers=max_registers)
+    def cost(Y: wp.array2d(dtype=wp.float64), S: wp.array2d(dtype=wp.float64),
+             idx: wp.array(dtype=wp.int32), sw: wp.array(dtype=wp.float64), sy: wp.array(dtype=wp.float64),
+             ch_start: wp.array(dtype=wp.int32), ch_end: wp.array(dtype=wp.int32),
+             ch_first: wp.array(dtype=wp.int32), ch_last: wp.array(dtype=wp.int32),
+             ch_vend: wp.array(dtype=wp.int32),
+             sums: wp.array2d(dtype=wp.float64), excl: wp.array2d(dtype=wp.float64),
+             bx: wp.array2d(dtype=wp.float64), B: int, d: int, n_groups: int,
+             n_total: wp.float64, min_weight: wp.float64,
+             partial: wp.array2d(dtype=wp.float64),
+             ch_cost: wp.array(dtype=wp.float64), ch_row: wp.array(dtype=wp.int32),
+             ch_lw: wp.array(dtype=wp.float64)):
+        c, g = wp.tid()
+        f = ch_first[c]
+        last = ch_last[c]
+        vend = ch_vend[c]
+        pf = _prefix(excl, bx, f, 0, B)
+        LW = _prefix(excl, bx, c, 0, B) - pf
+        TW = _prefix(excl, bx, last, 0, B) + sums[last, 0] - pf
+        L1 = vec()
+        L2 = vec()
+        T1 = vec()
+        T2 = vec()
+        for q in range(wp.static(G)):
+            j = q * n_groups + g
+            if j < d:
+                p1 = _prefix(excl, bx, f, 1 + j, B)
+                L1[q] = _prefix(excl, bx, c, 1 + j, B) - p1
+                T1[q] = _prefix(excl, bx, last, 1 + j, B) + sums[last, 1 + j] - p1
+                p2 = _prefix(excl, bx, f, 1 + d + j, B)
+                L2[q] = _prefix(excl, bx, c, 1 + d + j, B) - p2
+                T2[q] = _prefix(excl, bx, last, 1 + d + j, B) + sums[last, 1 + d + j] - p2
+        best = _INF
+        best_row = int(-1)
+        best_lw = wp.float64(0.0)
+        one = wp.float64(1.0)
+        half = wp.float64(0.5)
+        r0 = ch_start[c]
+        r1 = ch_end[c]
+        ynext = vec()
+        snext = vec()
+        if r0 < r1:
+            ynext = row_of(Y, idx[r0], g, n_groups, d)
+            if wp.static(has_s):
+                snext = row_of(S, idx[r0], g, n_groups, d)
+        for r in range(r0, r1):
+            ycur = ynext
+            scur = snext
+            inext = idx[wp.min(r + 1, r1 - 1)]  # next row's loads in flight while this row is evaluated
+            ynext = row_of(Y, inext, g, n_groups, d)
+            if wp.static(has_s):
+                snext = row_of(S, inext, g, n_groups, d)
+            wr = sw[r]
+            LW = LW + wr
+            RW = TW - LW
+            invL = one / wp.max(LW, _TINY)  # two divisions per row, not four per axis: fp64 division is slow
+            invR = one / wp.max(RW, _TINY)
+            pl = one
+            pr = one
+            sl = wp.float64(0.0)
+            sr = wp.float64(0.0)
+            for q in range(wp.static(G)):
+                j = q * n_groups + g
+                if j < d:
+                    y = ycur[q]
+                    wy = wr * y
+                    m2 = wy * y
+                    if wp.static(has_s):
+                        m2 = m2 + scur[q]
+                    L1[q] = L1[q] + wy
+                    L2[q] = L2[q] + m2
+                    ml = L1[q] * invL
+                    mr = (T1[q] - L1[q]) * invR
+                    pl, sl = _log2_step(wp.max(L2[q] * invL - ml * ml, _VAR_FLOOR), pl, sl)
+                    pr, sr = _log2_step(wp.max((T2[q] - L2[q]) * invR - mr * mr, _VAR_FLOOR), pr, sr)
+            sl = sl + wp.log2(pl)
+            sr = sr + wp.log2(pr)
+            part = half * (LW * sl) + half * (RW * sr)
+            if n_groups > 1:
+                partial[r, g] = part
+                if g == 0:
+                    partial[r, n_groups] = LW  # the combine kernel then needs no running sum
+            else:
+                ok = r + 1 < vend
+                if ok:
+                    ok = sy[r + 1] > sy[r] and LW >= min_weight and RW >= min_weight
+                if ok:
+                    cval = part + _side_base(LW, d, n_total) + _side_base(RW, d, n_total)
+                    if cval < best:
+                        best = cval
+                        best_row = r
+                        best_lw = LW
+        if n_groups == 1:
+            ch_cost[c] = best
+            ch_row[c] = best_row
+            ch_lw[c] = best_lw
+
+    _MOMENT_KERNELS[key] = (chunk_sums, cost)
+    return chunk_sums, cost
+
+
+for _g in GROUPS:  # every variant at import: one module build, not a rebuild at a variant's first use
+    for _has_s in (False, True):
+        _moment_kernels(_g, _has_s)
+        for _cap in REGISTER_CAPS:
+            _moment_kernels(_g, _has_s, _cap)
+
+
+def group_size(d: int) -> int:
+    """Eigen-axes per thread: 4 where d <= 4 (no padded registers), else 8."""
+    if GROUP_OVERRIDE is not None:
+        if GROUP_OVERRIDE not in GROUPS:
+            raise ValueError(f"GROUP_OVERRIDE must be one of {GROUPS}, got {GROUP_OVERRIDE!r}")
+        return GROUP_OVERRIDE
+    return 4 if d <= 4 else 8
+
+
+@wp.kernel
+def _combine_kernel(sy: wp.array(dtype=wp.float64),
+                    ch_start: wp.array(dtype=wp.int32), ch_end: wp.array(dtype=wp.int32),
+                    ch_first: wp.array(dtype=wp.int32), ch_last: wp.array(dtype=wp.int32),
+                    ch_vend: wp.array(dtype=wp.int32),
+                    sums: wp.array2d(dtype=wp.float64), excl: wp.array2d(dtype=wp.float64),
+                    bx: wp.array2d(dtype=wp.float64), B: int, d: int, n_groups: int,
+                    n_total: wp.float64, min_weight: wp.float64, partial: wp.array2d(dtype=wp.float64),
+                    ch_cost: wp.array(dtype=wp.float64), ch_row: wp.array(dtype=wp.int32),
+                    ch_lw: wp.array(dtype=wp.float64)):
+    # One block per chunk, its threads on consecutive rows (coalesced reads of the partial costs and
+    # of LW, which the cost kernel stored); the first minimum by two block reductions (cost, then row).
+    c, lane = wp.tid()
+    step = wp.block_dim()  # 1 on warp's CPU device: one thread walks the chunk
+    f = ch_first[c]
+    last = ch_last[c]
+    vend = ch_vend[c]
+    pf = _prefix(excl, bx, f, 0, B)
+    TW = _prefix(excl, bx, last, 0, B) + sums[last, 0] - pf
+    best = _INF
+    best_row = int(NO_ROW)
+    r = ch_start[c] + lane
     r1 = ch_end[c]
-    ynext = _vec8()
-    snext = _vec8()
-    if r0 < r1:
-        ynext = _row8(Y, idx[r0], g, d)
-        if has_s != 0:
-            snext = _row8(S, idx[r0], g, d)
-    for r in range(r0, r1):
-        ycur = ynext
-        scur = snext
-        if r + 1 < r1:  # issue the next row's loads before this row's arithmetic: two rows in flight
-            inext = idx[r + 1]
-            ynext = _row8(Y, inext, g, d)
-            if has_s != 0:
-                snext = _row8(S, inext, g, d)
-        wr = sw[r]
-        sW += wr
-        for q in range(GROUP):
-            y = ycur[q]
-            if not (wp.abs(y) <= _HUGE):
-                bad = bad | BAD_Y
-            wy = wr * y
-            m2 = wy * y
-            if has_s != 0:
-                sv = scur[q]
-                if not (wp.abs(sv) <= _HUGE):
-                    bad = bad | BAD_S
-                m2 = m2 + sv
-            s1[q] = s1[q] + wy
-            s2[q] = s2[q] + m2
-    if bad != 0:
-        wp.atomic_or(flags, 0, bad)
-    if g == 0:
-        sums[c, 0] = sW
-    for q in range(GROUP):
-        j = g * GROUP + q
-        if j < d:
-            sums[c, 1 + j] = s1[q]
-            sums[c, 1 + d + j] = s2[q]
+    while r < r1:
+        LW = partial[r, n_groups]
+        RW = TW - LW
+        ok = r + 1 < vend
+        if ok:
+            ok = sy[r + 1] > sy[r] and LW >= min_weight and RW >= min_weight
+        if ok:
+            cval = _side_base(LW, d, n_total) + _side_base(RW, d, n_total)
+            for g in range(n_groups):
+                cval = cval + partial[r, g]
+            if cval < best:  # rows in increasing order: the thread keeps its first minimum
+                best = cval
+                best_row = r
+        r = r + step
+    low = wp.tile_min(wp.tile(best))
+    lowest = low[0]
+    cand = int(NO_ROW)
+    if best == lowest and best < _INF:
+        cand = best_row
+    first = wp.tile_min(wp.tile(cand))
+    if lane == 0:
+        row = first[0]
+        if lowest < _INF and row != NO_ROW:
+            ch_cost[c] = lowest
+            ch_row[c] = row
+            ch_lw[c] = partial[row, n_groups]
+        else:
+            ch_cost[c] = _INF
+            ch_row[c] = -1
+            ch_lw[c] = wp.float64(0.0)
 
 
 @wp.kernel
@@ -252,140 +547,6 @@ def _block_carry_kernel(btot: wp.array2d(dtype=wp.float64), n_blocks: int, bx: w
         bx[b, col] = run
         run = run + btot[b, col]
         b = b + 1
-
-
-@wp.kernel
-def _cost_kernel(Y: wp.array2d(dtype=wp.float64), S: wp.array2d(dtype=wp.float64), has_s: int,
-                 idx: wp.array(dtype=wp.int32), sw: wp.array(dtype=wp.float64), sy: wp.array(dtype=wp.float64),
-                 ch_start: wp.array(dtype=wp.int32), ch_end: wp.array(dtype=wp.int32),
-                 ch_first: wp.array(dtype=wp.int32), ch_last: wp.array(dtype=wp.int32),
-                 ch_vend: wp.array(dtype=wp.int32),
-                 sums: wp.array2d(dtype=wp.float64), excl: wp.array2d(dtype=wp.float64),
-                 bx: wp.array2d(dtype=wp.float64), B: int, d: int, n_groups: int,
-                 n_total: wp.float64, min_weight: wp.float64,
-                 partial: wp.array2d(dtype=wp.float64),
-                 ch_cost: wp.array(dtype=wp.float64), ch_row: wp.array(dtype=wp.int32),
-                 ch_lw: wp.array(dtype=wp.float64)):
-    c, g = wp.tid()
-    f = ch_first[c]
-    last = ch_last[c]
-    vend = ch_vend[c]
-    pf = _prefix(excl, bx, f, 0, B)
-    LW = _prefix(excl, bx, c, 0, B) - pf
-    TW = _prefix(excl, bx, last, 0, B) + sums[last, 0] - pf
-    L1 = _vec8()
-    L2 = _vec8()
-    T1 = _vec8()
-    T2 = _vec8()
-    for q in range(GROUP):
-        j = g * GROUP + q
-        if j < d:
-            p1 = _prefix(excl, bx, f, 1 + j, B)
-            L1[q] = _prefix(excl, bx, c, 1 + j, B) - p1
-            T1[q] = _prefix(excl, bx, last, 1 + j, B) + sums[last, 1 + j] - p1
-            p2 = _prefix(excl, bx, f, 1 + d + j, B)
-            L2[q] = _prefix(excl, bx, c, 1 + d + j, B) - p2
-            T2[q] = _prefix(excl, bx, last, 1 + d + j, B) + sums[last, 1 + d + j] - p2
-    best = _INF
-    best_row = int(-1)
-    best_lw = wp.float64(0.0)
-    one = wp.float64(1.0)
-    half = wp.float64(0.5)
-    r0 = ch_start[c]
-    r1 = ch_end[c]
-    ynext = _vec8()
-    snext = _vec8()
-    if r0 < r1:
-        ynext = _row8(Y, idx[r0], g, d)
-        if has_s != 0:
-            snext = _row8(S, idx[r0], g, d)
-    for r in range(r0, r1):
-        ycur = ynext
-        scur = snext
-        if r + 1 < r1:  # next row's loads in flight while this row is evaluated
-            inext = idx[r + 1]
-            ynext = _row8(Y, inext, g, d)
-            if has_s != 0:
-                snext = _row8(S, inext, g, d)
-        wr = sw[r]
-        LW = LW + wr
-        RW = TW - LW
-        invL = one / wp.max(LW, _TINY)  # two divisions per row, not four per axis: fp64 division is slow
-        invR = one / wp.max(RW, _TINY)
-        pl = one
-        pr = one
-        sl = wp.float64(0.0)
-        sr = wp.float64(0.0)
-        for q in range(GROUP):
-            j = g * GROUP + q
-            if j < d:
-                y = ycur[q]
-                wy = wr * y
-                m2 = wy * y + scur[q]
-                L1[q] = L1[q] + wy
-                L2[q] = L2[q] + m2
-                ml = L1[q] * invL
-                mr = (T1[q] - L1[q]) * invR
-                pl, sl = _log2_step(wp.max(L2[q] * invL - ml * ml, _VAR_FLOOR), pl, sl)
-                pr, sr = _log2_step(wp.max((T2[q] - L2[q]) * invR - mr * mr, _VAR_FLOOR), pr, sr)
-        sl = sl + wp.log2(pl)
-        sr = sr + wp.log2(pr)
-        part = half * (LW * sl) + half * (RW * sr)
-        if n_groups > 1:
-            partial[r, g] = part
-        else:
-            ok = r + 1 < vend
-            if ok:
-                ok = sy[r + 1] > sy[r] and LW >= min_weight and RW >= min_weight
-            if ok:
-                cost = part + _side_base(LW, d, n_total) + _side_base(RW, d, n_total)
-                if cost < best:
-                    best = cost
-                    best_row = r
-                    best_lw = LW
-    if n_groups == 1:
-        ch_cost[c] = best
-        ch_row[c] = best_row
-        ch_lw[c] = best_lw
-
-
-@wp.kernel
-def _combine_kernel(sw: wp.array(dtype=wp.float64), sy: wp.array(dtype=wp.float64),
-                    ch_start: wp.array(dtype=wp.int32), ch_end: wp.array(dtype=wp.int32),
-                    ch_first: wp.array(dtype=wp.int32), ch_last: wp.array(dtype=wp.int32),
-                    ch_vend: wp.array(dtype=wp.int32),
-                    sums: wp.array2d(dtype=wp.float64), excl: wp.array2d(dtype=wp.float64),
-                    bx: wp.array2d(dtype=wp.float64), B: int, d: int, n_groups: int,
-                    n_total: wp.float64, min_weight: wp.float64, partial: wp.array2d(dtype=wp.float64),
-                    ch_cost: wp.array(dtype=wp.float64), ch_row: wp.array(dtype=wp.int32),
-                    ch_lw: wp.array(dtype=wp.float64)):
-    c = wp.tid()
-    f = ch_first[c]
-    last = ch_last[c]
-    vend = ch_vend[c]
-    pf = _prefix(excl, bx, f, 0, B)
-    LW = _prefix(excl, bx, c, 0, B) - pf
-    TW = _prefix(excl, bx, last, 0, B) + sums[last, 0] - pf
-    best = _INF
-    best_row = int(-1)
-    best_lw = wp.float64(0.0)
-    for r in range(ch_start[c], ch_end[c]):
-        LW = LW + sw[r]  # same order of additions as the cost kernel: the same LW bit for bit
-        RW = TW - LW
-        ok = r + 1 < vend
-        if ok:
-            ok = sy[r + 1] > sy[r] and LW >= min_weight and RW >= min_weight
-        if ok:
-            cost = _side_base(LW, d, n_total) + _side_base(RW, d, n_total)
-            for g in range(n_groups):
-                cost = cost + partial[r, g]
-            if cost < best:
-                best = cost
-                best_row = r
-                best_lw = LW
-    ch_cost[c] = best
-    ch_row[c] = best_row
-    ch_lw[c] = best_lw
 
 
 @wp.kernel
@@ -634,11 +795,14 @@ def _device(device):
     return wp.get_device("cuda:0" if resolved == "cuda" else "cpu")
 
 
-def _scan(Yd, wd, Sd, offsets, n_total, min_weight, dev) -> CutScanResult:
+def _scan(Yd, wd, Sd, offsets, n_total, min_weight, dev, keys_mode=None) -> CutScanResult:
     n, d = int(Yd.shape[0]), int(Yd.shape[1])
     off = _check_offsets(offsets, n)
     n_total = _check_scalar(n_total, "n_total", positive=True)
     min_weight = _check_scalar(min_weight, "min_weight")
+    keys_mode = KEYS if keys_mode is None else keys_mode
+    if keys_mode not in ("f32", "f64"):
+        raise ValueError(f"KEYS must be 'f32' or 'f64', got {keys_mode!r}")
     n_seg = len(off) - 1
     cost = np.full((n_seg, d), np.inf)
     threshold = np.zeros((n_seg, d))
@@ -648,25 +812,35 @@ def _scan(Yd, wd, Sd, offsets, n_total, min_weight, dev) -> CutScanResult:
     if n >= 2**31 // 2:
         raise ValueError(f"at most {2**30 - 1} points per scan, got {n}")
     is_cuda = dev.is_cuda
-    n_groups = -(-d // GROUP)
+    G = group_size(d)
+    n_groups = -(-d // G)
+    if CUDA_MAX_REGISTERS is not None and CUDA_MAX_REGISTERS not in REGISTER_CAPS:
+        raise ValueError(f"CUDA_MAX_REGISTERS must be None or one of {REGISTER_CAPS}, got {CUDA_MAX_REGISTERS!r}")
+    chunk_sums_k, cost_k = _moment_kernels(G, Sd is not None, CUDA_MAX_REGISTERS)
     axes_per_batch = max(1, min(d, ROWS_PER_BATCH // n))
     out_cost = wp.full((n_seg, d), math.inf, dtype=wp.float64, device=dev)
     out_thr = wp.zeros((n_seg, d), dtype=wp.float64, device=dev)
     out_lw = wp.zeros((n_seg, d), dtype=wp.float64, device=dev)
     flags = wp.zeros(1, dtype=wp.int32, device=dev)
     off32 = wp.array(off.astype(np.int32), dtype=wp.int32, device=dev)
-    has_s = 0 if Sd is None else 1
     S_arg = Sd if Sd is not None else wp.zeros((1, 1), dtype=wp.float64, device=dev)
     ncol = 1 + 2 * d
     m_max = axes_per_batch * n
-    keys = wp.empty(2 * m_max, dtype=wp.float64, device=dev)
+    multi = n_seg > 1 or axes_per_batch > 1  # more than one (axis, collection) segment per sort
+    if keys_mode == "f32":
+        keys = wp.empty(2 * m_max, dtype=wp.float32, device=dev)
+        work = wp.empty(m_max, dtype=wp.int32, device=dev)
+        count = wp.zeros(1, dtype=wp.int32, device=dev)
+    else:
+        keys = wp.empty(2 * m_max, dtype=wp.float64, device=dev)
     vals = wp.empty(2 * m_max, dtype=wp.int32, device=dev)
-    segkeys = wp.empty(2 * m_max, dtype=wp.int32, device=dev) if (n_seg > 1 or axes_per_batch > 1) else None
-    idx = wp.empty(m_max, dtype=wp.int32, device=dev)
+    segkeys = wp.empty(2 * m_max, dtype=wp.int32, device=dev) if multi else None
+    idx = wp.empty(m_max, dtype=wp.int32, device=dev) if multi else None
     sw = wp.empty(m_max, dtype=wp.float64, device=dev)
     sy = wp.empty(m_max, dtype=wp.float64, device=dev)
-    partial = (wp.empty((m_max, n_groups), dtype=wp.float64, device=dev) if n_groups > 1
+    partial = (wp.empty((m_max, n_groups + 1), dtype=wp.float64, device=dev) if n_groups > 1
                else wp.empty((1, 1), dtype=wp.float64, device=dev))
+    fix_threads = 4096 if is_cuda else 1
     tables = {}
     clock = _StageClock(dev, STAGE_TIMES)
     for k0 in range(0, d, axes_per_batch):
@@ -689,27 +863,48 @@ def _scan(Yd, wd, Sd, offsets, n_total, min_weight, dev) -> CutScanResult:
                        "seg_row": wp.empty(A * n_seg, dtype=wp.int32, device=dev)}
             tables[A] = (n_chunks, B, n_blocks, dt, scratch)
         n_chunks, B, n_blocks, dt, sc = tables[A]
-        # 1. sort by (segment, projection): projection first, then a stable sort by segment id
-        wp.launch(_keys_kernel, dim=m, inputs=[Yd, k0, n, keys, vals], device=dev)
-        clock.mark("keys")
-        wp.utils.radix_sort_pairs(keys, vals, m)
-        clock.mark("sort")
         n_vseg = A * n_seg
+        # 1. sort by (segment, projection): projection first, then a stable sort by segment id
+        if keys_mode == "f32":
+            wp.launch(_keys32_kernel, dim=m, inputs=[Yd, k0, n, keys, vals], device=dev)
+            clock.mark("keys")
+            wp.utils.radix_sort_pairs(keys, vals, m)
+            clock.mark("sort")
+            # float64 projections (and, for one segment, weights) in float32 order; runs of equal
+            # float32 keys reordered by the float64 value
+            wp.launch(_pregather_kernel, dim=m, inputs=[vals, n, Yd, k0, wd, int(n_vseg == 1), sy, sw, flags],
+                      device=dev)
+            count.zero_()
+            wp.launch(_tie_mark_kernel, dim=m, inputs=[keys, sy, m, MAX_TIE_RUN, work, count, flags], device=dev)
+            wp.launch(_tie_fix_kernel, dim=fix_threads,
+                      inputs=[keys, sy, sw, int(n_vseg == 1), vals, m, work, count, MAX_TIE_RUN, fix_threads,
+                              flags], device=dev)
+            clock.mark("ties")
+        else:
+            wp.launch(_keys_kernel, dim=m, inputs=[Yd, k0, n, keys, vals], device=dev)
+            clock.mark("keys")
+            wp.utils.radix_sort_pairs(keys, vals, m)
+            clock.mark("sort")
         if n_vseg > 1:
             wp.launch(_segkey_kernel, dim=m, inputs=[vals, off32, n_seg, n, segkeys], device=dev)
             wp.utils.radix_sort_pairs(segkeys, vals, m, 0, int(n_vseg - 1).bit_length())
             clock.mark("segment sort")
-        # 2. dense sorted weights and projections
-        # one segment: the sorted keys are the sorted projections (-0.0 read as +0.0, equal for every use)
-        sy_b = keys if n_vseg == 1 else sy
-        wp.launch(_gather_kernel, dim=m, inputs=[vals, n, Yd, k0, wd, idx, sw, sy_b, int(n_vseg > 1), flags],
-                  device=dev)
-        clock.mark("gather")
+            # 2. dense sorted weights and projections
+            wp.launch(_gather_kernel, dim=m, inputs=[vals, n, Yd, k0, wd, idx, sw, sy, 1, flags], device=dev)
+            clock.mark("gather")
+            idx_b, sy_b = idx, sy
+        elif keys_mode == "f32":
+            idx_b, sy_b = vals, sy  # one axis, one collection: the sorted values are the row indices
+        else:
+            # one segment: the sorted keys are the sorted projections (-0.0 read as +0.0, equal for every use)
+            wp.launch(_gather_kernel, dim=m, inputs=[vals, n, Yd, k0, wd, vals, sw, sy, 0, flags], device=dev)
+            clock.mark("gather")
+            idx_b, sy_b = vals, keys
         if n_chunks == 0:
             continue
         # 3-4. chunk moments and their prefix
-        wp.launch(_chunk_sums_kernel, dim=(n_chunks, n_groups),
-                  inputs=[Yd, S_arg, has_s, idx, sw, dt["start"], dt["end"], d, sc["sums"], flags], device=dev)
+        wp.launch(chunk_sums_k, dim=(n_chunks, n_groups),
+                  inputs=[Yd, S_arg, idx_b, sw, dt["start"], dt["end"], d, n_groups, sc["sums"], flags], device=dev)
         clock.mark("chunk sums")
         wp.launch(_block_scan_kernel, dim=(n_blocks, ncol), inputs=[sc["sums"], n_chunks, B, sc["excl"], sc["btot"]],
                   device=dev)
@@ -719,14 +914,14 @@ def _scan(Yd, wd, Sd, offsets, n_total, min_weight, dev) -> CutScanResult:
         common = [dt["start"], dt["end"], dt["first"], dt["last"], dt["vend"], sc["sums"], sc["excl"], sc["bx"],
                   B, d, n_groups, wp.float64(n_total), wp.float64(min_weight), partial,
                   sc["ch_cost"], sc["ch_row"], sc["ch_lw"]]
-        wp.launch(_cost_kernel, dim=(n_chunks, n_groups), inputs=[Yd, S_arg, has_s, idx, sw, sy_b] + common,
-                  device=dev)
+        wp.launch(cost_k, dim=(n_chunks, n_groups), inputs=[Yd, S_arg, idx_b, sw, sy_b] + common, device=dev)
         if n_groups > 1:
-            wp.launch(_combine_kernel, dim=n_chunks, inputs=[sw, sy_b] + common, device=dev)
+            wp.launch_tiled(_combine_kernel, dim=[n_chunks], inputs=[sy_b] + common, block_dim=COMBINE_BLOCK,
+                            device=dev)
         clock.mark("cost")
         # 6. segmented argmin (first minimum), then the outputs
         sc["seg_cost"].fill_(math.inf)
-        sc["seg_row"].fill_(2**31 - 1)
+        sc["seg_row"].fill_(NO_ROW)
         wp.launch(_seg_min_kernel, dim=n_chunks, inputs=[sc["ch_cost"], dt["vseg"], sc["seg_cost"]], device=dev)
         wp.launch(_seg_row_kernel, dim=n_chunks,
                   inputs=[sc["ch_cost"], sc["ch_row"], dt["vseg"], sc["seg_cost"], sc["seg_row"]], device=dev)
@@ -735,12 +930,19 @@ def _scan(Yd, wd, Sd, offsets, n_total, min_weight, dev) -> CutScanResult:
                           out_cost, out_thr, out_lw], device=dev)
         clock.mark("argmin")
     bad = int(flags.numpy()[0])
-    if bad:
+    if bad & (BAD_Y | BAD_W | BAD_S):
         what = [name for bit, name in ((BAD_Y, "Y, the projected points (NaN, infinity or |y| > 1e150)"),
                                        (BAD_W, "weights (negative, NaN or infinity)"),
                                        (BAD_S, "scatter_diag (NaN, infinity or |s| > 1e150)")) if bad & bit]
         raise ValueError("invalid values in " + " and ".join(what))
+    if bad & TIE_LONG:
+        # long runs of projections equal in float32 but not in float64 (huge or tightly clustered values):
+        # the float32 order cannot be repaired in one thread per run, so sort by the float64 key instead
+        global F64_RESCANS
+        F64_RESCANS += 1
+        return _scan(Yd, wd, Sd, off, n_total, min_weight, dev, keys_mode="f64")
     return CutScanResult(out_cost.numpy(), out_thr.numpy(), out_lw.numpy())
+
 
 
 class _StageClock:

@@ -266,3 +266,50 @@ def test_cuda_single_large_collection_and_project():
     assert_same_cuts(ref, warp_cut_scan(Y, w, off, float(w.sum()), 20.0, device="cuda"))
     got = wp_cutscan.warp_project_and_scan(X, w, off, mean, V, float(w.sum()), 20.0, device="cuda")
     np.testing.assert_allclose(got.cost, ref.cost, rtol=1e-9)
+
+
+@pytest.mark.parametrize("keys", ["f32", "f64"])
+@pytest.mark.parametrize("G", [4, 8])
+def test_key_modes_and_group_sizes_agree_with_numpy(monkeypatch, keys, G):
+    # Both sort paths (float32 keys with the float64 fix-up, float64 keys) and both compiled group sizes.
+    monkeypatch.setattr(wp_cutscan, "KEYS", keys)
+    monkeypatch.setattr(wp_cutscan, "GROUP_OVERRIDE", G)
+    rng = np.random.default_rng(20 + G)
+    for d, scatter in ((3, False), (13, True)):
+        Y, w, off, S = random_level(rng, d, [0, 4, 300, 1, 77, 500], scatter=scatter)
+        ref = cut_scan(Y, w, off, float(w.sum()), 2.0, S)
+        assert_same_cuts(ref, warp_cut_scan(Y, w, off, float(w.sum()), 2.0, S, device="cpu"))
+        one = cut_scan(Y[:500], w[:500], [0, 500], 500.0, 2.0)  # one collection: the single-segment path
+        assert_same_cuts(one, warp_cut_scan(Y[:500], w[:500], [0, 500], 500.0, 2.0, device="cpu"))
+
+
+@pytest.mark.parametrize("collections", [[3000], [1000, 1200, 800]])
+def test_float32_ties_are_ordered_by_the_float64_value(monkeypatch, collections):
+    # Projections that differ only below float32 resolution: the float32 sort ties them in runs
+    # (of 1-40 rows, shuffled), which the fix-up must order exactly as numpy's lexsort does.
+    monkeypatch.setattr(wp_cutscan, "ROWS_PER_BATCH", 3000)
+    rng = np.random.default_rng(31)
+    n = sum(collections)
+    base = np.repeat(rng.normal(size=n // 20) * 5.0, 20)[:n]
+    base = np.concatenate([base, rng.normal(size=n - len(base))])
+    Y = np.stack([base + rng.integers(-40, 40, size=n) * 1e-12 * np.abs(base),
+                  base[::-1] * (1 + rng.integers(0, 3, size=n) * 1e-13), rng.normal(size=n)], axis=1)
+    Y = Y[rng.permutation(n)]
+    assert np.mean(np.float32(Y[:, 0])[:, None] == np.float32(Y[:, 0])[None, :200]) > 0  # real float32 ties
+    w = rng.uniform(0.5, 2.0, size=n)
+    off = np.concatenate(([0], np.cumsum(collections)))
+    before = wp_cutscan.F64_RESCANS
+    ref = cut_scan(Y, w, off, float(w.sum()), 3.0)
+    assert_same_cuts(ref, warp_cut_scan(Y, w, off, float(w.sum()), 3.0, device="cpu"))
+    assert wp_cutscan.F64_RESCANS == before  # runs this short are fixed in place
+
+
+def test_long_float32_tie_runs_fall_back_to_float64_keys(monkeypatch):
+    # 1e60-scale projections are all +-inf in float32: one long shuffled run, beyond the fix-up.
+    rng = np.random.default_rng(32)
+    Y, w, off, _ = random_level(rng, 4, [400], ties=False, scatter=False)
+    Y *= 1e60
+    before = wp_cutscan.F64_RESCANS
+    ref = cut_scan(Y, w, off, 400.0, 10.0)
+    assert_same_cuts(ref, warp_cut_scan(Y, w, off, 400.0, 10.0, device="cpu"))
+    assert wp_cutscan.F64_RESCANS == before + 1
