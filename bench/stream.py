@@ -1,23 +1,35 @@
 """Streaming PCD against batch PCD and river's streaming clusterers, in one run.
 
-Every data set of the clustering benchmark is streamed in one shuffled order
-(seed 0), in batches of 1 and of 64, into ``PCD(max_points=M).partial_fit`` with
-M = n/4 and M = n/10. Scored: ARI of ``predict`` on all points against labels0
-(noise left out), next to batch PCD on the same data, and river's CluStream
-(given the true k), DenStream and DBSTREAM (defaults) fed the same stream one
+Every data set of the clustering benchmark is streamed in ``--orders`` shuffled
+orders (seeds 0, 1, ...; default 3, so a verdict is not one order's luck), in
+batches of 1 and of 64, into ``PCD(max_points=M).partial_fit`` with M = n/4 and
+M = n/10. Scored: ARI of ``predict`` on all points against labels0 (noise left
+out), averaged over the orders, next to batch PCD on the same data, and river's
+CluStream (given the true k), DenStream and DBSTREAM fed the same streams one
 point at a time. river's defaults assume unit-scale data, so river is fed
-z-scored coordinates (an advantage PCD does not get). Points/s are ingest
-rates (partial_fit / learn_one), the final prediction excluded; a second rate
-includes it (PCD's partial_fit defers its decomposition to the next read of
-labels, so ingest alone is the store's rate; ``--eager`` reads labels after every
-batch instead).
+z-scored coordinates (an advantage PCD does not get).
 
-    python -m classmap.bench.stream [--data DIR] [--only sipu/jain,...] [--groups nonconvex,...]
-        [--no-batch1] [--eager] [--no-river] [--results FILE]
+DenStream's defaults (``n_samples_init=1000``, ``epsilon=0.02``) leave it in its
+initial buffer on every set under 1,000 points (``learn_one`` only appends,
+``predict_one`` answers 0: ARI 0 at a rate of ~1M points/s); the ``denstream`` rows
+use ``DENSTREAM_SETTINGS``, the best of a small grid on six sets (same settings for
+every set; ``--denstream-grid`` reruns that grid), and ``denstream defaults``
+keeps the defaults for reference.
+
+points/s are ingest rates (partial_fit / learn_one), the final labels excluded;
+"with labels" includes them (PCD's partial_fit defers its decomposition to the
+next read of labels, so ingest alone is the store's rate; ``--eager`` reads labels
+after every batch instead). Lookup: µs per state of ``predict`` in batches of
+1,024 once the decomposition is current. Memory: resident set (VmRSS) sampled
+while one PCD stream runs far past its cap with a reader every 64 batches.
+
+    python -m classmap.bench.stream [--data DIR] [--sets sipu/jain,...] [--groups nonconvex,...]
+        [--orders 3] [--no-batch1] [--eager] [--no-river] [--no-memory] [--results FILE]
 """
 from __future__ import annotations
 
 import argparse
+import itertools
 import sys
 import time
 from pathlib import Path
@@ -25,6 +37,32 @@ from pathlib import Path
 import numpy as np
 
 from .pcd_quality import find_data_dir, load, machine, read_catalogue
+
+# Best mean ARI of the grid in ``denstream_grid`` (z-scored data; decaying_factor,
+# epsilon, mu, beta, n_samples_init), the same for every set.
+DENSTREAM_SETTINGS = dict(decaying_factor=0.25, epsilon=0.1, mu=5, beta=0.75, n_samples_init=100)
+DENSTREAM_GRID_SETS = ("sipu/jain", "sipu/aggregation", "fcps/lsun", "sipu/r15", "uci/wine", "fcps/chainlink")
+LOOKUP_BATCH = 1024
+
+
+def _rss_bytes() -> int:
+    with open("/proc/self/status") as fh:
+        for line in fh:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) * 1024
+    return 0
+
+
+def lookup_us(model, X, batch=LOOKUP_BATCH, repeats=3) -> float:
+    """Best µs per state of ``predict`` in batches (the decomposition already current)."""
+    model.predict(X[:batch])  # brings the decomposition up to date, untimed
+    best = np.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for s in range(0, len(X), batch):
+            model.predict(X[s:s + batch])
+        best = min(best, (time.perf_counter() - t0) / len(X))
+    return best * 1e6
 
 
 def run_pcd_stream(X, order, M, batch, eager=False):
@@ -42,25 +80,34 @@ def run_pcd_stream(X, order, M, batch, eager=False):
         m.partial_fit(X[order[s:s + batch]])
         if eager and m.n_stored_points_ >= 2:
             getattr(m, "labels_", None)  # absent while too little has been seen
+    # ingest ends when every point is in the store: partial_fit buffers up to 255
+    # raw points, which would otherwise be compressed inside the first read
+    m._stream_compress()
     t1 = time.perf_counter()
     labels = m.predict(X)
     t2 = time.perf_counter()
     return labels, len(order) / (t1 - t0), len(order) / (t2 - t0), m
 
 
-def run_river(name, X, order, k_true):
+def river_model(name, k_true):
     from river import cluster
 
+    if name == "clustream":
+        return cluster.CluStream(n_macro_clusters=k_true, seed=0)
+    if name == "denstream":
+        return cluster.DenStream(**DENSTREAM_SETTINGS)
+    if name == "denstream defaults":
+        return cluster.DenStream()
+    return cluster.DBSTREAM()
+
+
+def zscored_rows(X):
     mu, sd = X.mean(0), X.std(0)
     sd[sd == 0] = 1
-    Xz = (X - mu) / sd
-    if name == "clustream":
-        model = cluster.CluStream(n_macro_clusters=k_true, seed=0)
-    elif name == "denstream":
-        model = cluster.DenStream()
-    else:
-        model = cluster.DBSTREAM()
-    rows = [dict(enumerate(x)) for x in Xz]
+    return [dict(enumerate(x)) for x in (X - mu) / sd]
+
+
+def run_river(model, rows, order):
     t0 = time.perf_counter()
     for i in order:
         model.learn_one(rows[i])
@@ -68,30 +115,103 @@ def run_river(name, X, order, k_true):
     try:
         labels = np.array([model.predict_one(r) for r in rows])
     except Exception:  # a model with no cluster yet
-        labels = np.zeros(len(X), dtype=int)
+        labels = np.zeros(len(rows), dtype=int)
     t2 = time.perf_counter()
     return labels, len(order) / (t1 - t0), len(order) / (t2 - t0)
+
+
+def denstream_grid(data, catalogue) -> list[str]:
+    """Mean ARI of DenStream settings on a few sets (seed-0 order, z-scored)."""
+    from river import cluster
+    from sklearn.metrics import adjusted_rand_score
+
+    by_name = {c[0]: c for c in catalogue}
+    sets = [s for s in DENSTREAM_GRID_SETS if s in by_name]
+    loaded = []
+    for n in sets:
+        X, y = load(data, n, by_name[n][2])
+        loaded.append((zscored_rows(X), y, np.random.default_rng(0).permutation(len(X))))
+    grid = [None] + [dict(decaying_factor=lam, epsilon=eps, mu=mu, beta=0.75, n_samples_init=ni)
+                     for lam, eps, mu, ni in itertools.product((0.01, 0.25), (0.05, 0.1, 0.25, 0.5), (2, 5, 10),
+                                                               (100, 250))]
+    lines = [f"DenStream grid (seed-0 order, z-scored; sets: {', '.join(sets)}): mean ARI", "",
+             "| settings | " + " | ".join(sets) + " | mean |", "|---|" + "---|" * (len(sets) + 1)]
+    for cfg in grid:
+        scores = []
+        for rows, y, order in loaded:
+            labels, _, _ = run_river(cluster.DenStream() if cfg is None else cluster.DenStream(**cfg), rows, order)
+            keep = y > 0
+            scores.append(adjusted_rand_score(y[keep], labels[keep]))
+        label = "defaults" if cfg is None else ", ".join(f"{k}={v}" for k, v in cfg.items())
+        lines.append(f"| {label} | " + " | ".join(f"{v:.3f}" for v in scores) + f" | {np.mean(scores):.3f} |")
+        print(lines[-1], flush=True)
+    return lines
+
+
+def memory_run(X, M, n_points=300_000, batch=64, read_every=64, samples=20, seed=0) -> dict:
+    """VmRSS while one PCD stream ingests ``n_points`` jittered copies of ``X`` past its cap
+    of ``M``, with a reader of labels every ``read_every`` batches."""
+    from classmap.core import PCD
+
+    rng = np.random.default_rng(seed)
+    jitter = 0.01 * X.std(axis=0)
+    m = PCD(max_points=M)
+    rss, state_sizes = [], []
+    n_batches = n_points // batch
+    sample_every = max(1, n_batches // (samples + 2))
+    full_at = None
+    t0 = time.perf_counter()
+    for b in range(n_batches):
+        idx = rng.integers(0, len(X), size=batch)
+        m.partial_fit(X[idx] + jitter * rng.standard_normal((batch, X.shape[1])))
+        if b % read_every == read_every - 1:
+            m.labels_
+        if full_at is None and m.n_stored_points_ >= M:
+            full_at = b
+        if full_at is not None and b > full_at and (b - full_at) % sample_every == 0:
+            rss.append(_rss_bytes())
+            state_sizes.append(sum(len(v) for v in m._stream.values() if isinstance(v, (list, dict))))
+    elapsed = time.perf_counter() - t0
+    return {"points": n_batches * batch, "cap": M, "d": X.shape[1], "rss": rss, "state_sizes": state_sizes,
+            "store_bytes": m._stream["store"].nbytes, "full_at": (full_at + 1) * batch, "seconds": elapsed,
+            "refits": m.n_refits_}
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data")
-    ap.add_argument("--only", help="comma-separated data set names")
+    ap.add_argument("--sets", "--only", dest="sets", help="comma-separated data set names")
     ap.add_argument("--groups", help="comma-separated groups (nonconvex, blobs, highdim)")
+    ap.add_argument("--orders", type=int, default=3, help="shuffled orders per data set (seeds 0..N-1)")
     ap.add_argument("--no-batch1", action="store_true", help="skip the one-point-at-a-time PCD streams")
     ap.add_argument("--eager", action="store_true",
                     help="also stream with labels_ read after every batch (decomposition inside the ingest time)")
     ap.add_argument("--no-river", action="store_true", help="skip river's clusterers")
-    ap.add_argument("--results", default=str(Path(__file__).with_name("RESULTS.md")))
+    ap.add_argument("--no-memory", action="store_true", help="skip the resident-memory run")
+    ap.add_argument("--memory-points", type=int, default=300_000)
+    ap.add_argument("--denstream-grid", action="store_true", help="only run DenStream's settings grid")
+    ap.add_argument("--results", default=str(Path(__file__).with_name("RESULTS_stream.md")))
     args = ap.parse_args(argv)
+    if args.orders < 1:
+        raise SystemExit("--orders must be >= 1")
     from sklearn.metrics import adjusted_rand_score
 
     from classmap.core import PCD
 
     data = find_data_dir(args.data)
     catalogue = read_catalogue(data)
-    if args.only:
-        keep = set(args.only.split(","))
+    command = " ".join(["python -m classmap.bench.stream"] + list(sys.argv[1:] if argv is None else argv))
+    if args.denstream_grid:
+        lines = denstream_grid(data, catalogue)
+        with open(args.results, "a") as fh:
+            fh.write(f"\n### DenStream settings, {time.strftime('%Y-%m-%d %H:%M')}, {machine()}\n\n"
+                     f"Command: `{command}`.\n\n" + "\n".join(lines) + "\n")
+        return 0
+    if args.sets:
+        keep = set(args.sets.split(","))
+        unknown = keep - {c[0] for c in catalogue}
+        if unknown:
+            raise SystemExit(f"unknown data sets: {sorted(unknown)}")
         catalogue = [c for c in catalogue if c[0] in keep]
     if args.groups:
         keep = set(args.groups.split(","))
@@ -99,12 +219,11 @@ def main(argv=None) -> int:
     configs = [(4, 64, False), (10, 64, False)] + ([] if args.no_batch1 else [(4, 1, False), (10, 1, False)])
     if args.eager:
         configs += [(4, 64, True), (10, 64, True)]
-    rivers = [] if args.no_river else ["clustream", "denstream", "dbstream"]
+    rivers = [] if args.no_river else ["clustream", "denstream", "denstream defaults", "dbstream"]
     pcd_cols = {f"pcd M=n/{f} b={b}" + (" eager" if e else ""): (f, b, e) for f, b, e in configs}
     columns = ["batch"] + list(pcd_cols) + rivers
-    ari = {}
-    rate = {}
-    rate_all = {}
+    ari, rate, rate_all, lookup = {}, {}, {}, {}
+    orders = range(args.orders)
     print(f"{'data set':20s} " + " ".join(f"{c:>16s}" for c in columns), flush=True)
     dims = {}
     for name, group, pre in catalogue:
@@ -112,43 +231,88 @@ def main(argv=None) -> int:
         dims[name] = X.shape[1]
         keep = y > 0
         k_true = len(np.unique(y[keep]))
-        order = np.random.default_rng(0).permutation(len(X))
-        ari[(name, "batch")] = adjusted_rand_score(y[keep], PCD().fit(X).labels_[keep])
+        perms = [np.random.default_rng(seed).permutation(len(X)) for seed in orders]
+        ari[(name, "batch")] = [adjusted_rand_score(y[keep], PCD().fit(X).labels_[keep])]
         for col, (f, b, e) in pcd_cols.items():
-            lab, r, r_all, _ = run_pcd_stream(X, order, max(len(X) // f, 2), b, eager=e)
-            ari[(name, col)] = adjusted_rand_score(y[keep], lab[keep])
-            rate[(name, col)], rate_all[(name, col)] = r, r_all
+            for order in perms:
+                lab, r, r_all, model = run_pcd_stream(X, order, max(len(X) // f, 2), b, eager=e)
+                ari.setdefault((name, col), []).append(adjusted_rand_score(y[keep], lab[keep]))
+                rate.setdefault((name, col), []).append(r)
+                rate_all.setdefault((name, col), []).append(r_all)
+            lookup[(name, col)] = lookup_us(model, X)  # the last order's model
+        rows = zscored_rows(X) if rivers else None
         for rv in rivers:
-            lab, r, r_all = run_river(rv, X, order, k_true)
-            ari[(name, rv)] = adjusted_rand_score(y[keep], lab[keep])
-            rate[(name, rv)], rate_all[(name, rv)] = r, r_all
-        print(f"{name:20s} " + " ".join(f"{ari[(name, c)]:16.3f}" for c in columns), flush=True)
+            for order in perms:
+                lab, r, r_all = run_river(river_model(rv, k_true), rows, order)
+                ari.setdefault((name, rv), []).append(adjusted_rand_score(y[keep], lab[keep]))
+                rate.setdefault((name, rv), []).append(r)
+                rate_all.setdefault((name, rv), []).append(r_all)
+        print(f"{name:20s} " + " ".join(f"{np.mean(ari[(name, c)]):16.3f}" for c in columns), flush=True)
 
     groups = ["nonconvex", "blobs", "highdim"]
     names_in = {g: [n for n, gg, _ in catalogue if gg == g] for g in groups}
     groups = [g for g in groups if names_in[g]]
-    command = " ".join(["python -m classmap.bench.stream"] + list(sys.argv[1:] if argv is None else argv))
+    names = [n for n, _, _ in catalogue]
+
+    def med_rate(table, c, among=names):
+        return float(np.median([np.median(table[(n, c)]) for n in among]))
+
     lines = [f"### Streaming PCD, {time.strftime('%Y-%m-%d %H:%M')}, {machine()}", "",
-             f"Command: `{command}`. Mean ARI per group (labels0, noise left out); "
-             "one shuffled order (seed 0); river fed z-scored data, CluStream given the true k. "
-             "points/s: ingest (partial_fit / learn_one), median over data sets; with labels: ingest "
-             "plus the labels of every point at the end (predict / predict_one), median over data sets.", "",
-             "| method | " + " | ".join(groups) + " | points/s | points/s with labels |",
-             "|---|" + "---|" * (len(groups) + 2)]
+             f"Command: `{command}`. Mean ARI per group (labels0, noise left out) over {args.orders} shuffled "
+             f"order(s) (seeds 0-{args.orders - 1}); river fed z-scored data, CluStream given the true k, DenStream "
+             f"with {DENSTREAM_SETTINGS} (`denstream defaults`: river's). points/s: ingest (partial_fit / learn_one), "
+             "median over data sets of each set's median over orders; with labels: ingest plus the labels of every "
+             f"point at the end (predict / predict_one). Lookup: µs per state of PCD's predict in batches of "
+             f"{LOOKUP_BATCH:,}, median / max over data sets.", "",
+             "| method | " + " | ".join(groups) + " | points/s | points/s with labels | lookup µs/state |",
+             "|---|" + "---|" * (len(groups) + 3)]
     for c in columns:
-        means = [float(np.mean([ari[(n, c)] for n in names_in[g]])) for g in groups]
-        r = "" if c == "batch" else f"{np.median([rate[(n, c)] for n, _, _ in catalogue]):,.0f}"
-        r_all = "" if c == "batch" else f"{np.median([rate_all[(n, c)] for n, _, _ in catalogue]):,.0f}"
-        lines.append(f"| {c} | " + " | ".join(f"{v:.3f}" for v in means) + f" | {r} | {r_all} |")
+        means = [float(np.mean([np.mean(ari[(n, c)]) for n in names_in[g]])) for g in groups]
+        r = "" if c == "batch" else f"{med_rate(rate, c):,.0f}"
+        r_all = "" if c == "batch" else f"{med_rate(rate_all, c):,.0f}"
+        look = (f"{np.median([lookup[(n, c)] for n in names]):.2f} / {max(lookup[(n, c)] for n in names):.2f}"
+                if c in pcd_cols else "")
+        lines.append(f"| {c} | " + " | ".join(f"{v:.3f}" for v in means) + f" | {r} | {r_all} | {look} |")
     lines.append("")
-    low = [n for n, _, _ in catalogue if dims[n] <= 16]
+    if args.orders > 1:
+        lines.append("Per-order group means (non-convex first), each order's mean over the group's sets:")
+        for c in columns[1:]:
+            per = [[float(np.mean([ari[(n, c)][o] for n in names_in[g]])) for o in orders] for g in groups]
+            lines.append(f"- {c}: " + "; ".join(f"{g} " + " / ".join(f"{v:.3f}" for v in p)
+                                                   for g, p in zip(groups, per)))
+        lines.append("")
+    low = [n for n in names if dims[n] <= 16]
     if low:
         lines.append(f"Ingest at d ≤ 16 ({len(low)} data sets), points/s, min / median: " + "; ".join(
-            f"{c} {min(rate[(n, c)] for n in low):,.0f} / {np.median([rate[(n, c)] for n in low]):,.0f}"
+            f"{c} {min(np.median(rate[(n, c)]) for n in low):,.0f} / {med_rate(rate, c, low):,.0f}"
             for c in columns if c != "batch"))
         lines.append("")
+    if "dbstream" in rivers:
+        ratios = "; ".join(f"{c} {med_rate(rate, c) / med_rate(rate, 'dbstream'):.2f}x ingest, "
+                           f"{med_rate(rate_all, c) / med_rate(rate_all, 'dbstream'):.2f}x with labels"
+                           for c in pcd_cols)
+        lines.append(f"Against DBSTREAM (medians above): {ratios}.")
+        lines.append("")
+    if not args.no_memory:
+        by_name = {c[0]: c for c in read_catalogue(data)}
+        for mem_set, f in (("sipu/s1", 4), ("g2mg/g2mg_16_30", 4)):
+            X, _ = load(data, mem_set, by_name[mem_set][2])
+            mem = memory_run(X, len(X) // f, n_points=args.memory_points)
+            rss = np.array(mem["rss"]) / 2 ** 20
+            lines.append(
+                f"Resident memory: {mem['points']:,} jittered {mem_set} points (d = {mem['d']}) into PCD(max_points="
+                f"{mem['cap']:,}) in batches of 64, labels read every 64 batches ({mem['refits']} relinks, "
+                f"{mem['seconds']:.1f} s); cap reached after {mem['full_at']:,} points; {len(rss)} VmRSS samples after "
+                f"it: first {rss[0]:.1f} MiB, min {rss.min():.1f}, max {rss.max():.1f}, last {rss[-1]:.1f} "
+                f"(max - min {(rss.max() - rss.min()) * 1024:.0f} KiB); the stream's lists and dicts hold "
+                f"{min(mem['state_sizes']):,}-{max(mem['state_sizes']):,} entries; the store's arrays "
+                f"{mem['store_bytes'] / 2 ** 20:.2f} MiB.")
+            print(lines[-1], flush=True)
+        lines.append("")
     lines.append("Targets (issue 4): streaming within 0.05 of batch PCD on each group's mean; "
-                 "non-convex ≥ river's best + 0.2; a higher rate than every river clusterer.")
+                 "non-convex ≥ river's best + 0.2; a higher rate than every river clusterer; ingest ≥ 50k points/s "
+                 "(batches of 64, d ≤ 16); lookup ≤ 20 µs per state in batches; resident memory flat once the cap "
+                 "is reached.")
     lines.append("")
     text = "\n".join(lines)
     print(text)

@@ -34,6 +34,8 @@ from __future__ import annotations
 
 import heapq
 import inspect
+import itertools
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -122,18 +124,27 @@ def validate_points(X, sample_weight=None, point_scatter=None, min_points: int =
     return X, w, S
 
 
+_FLOAT64 = np.dtype(np.float64)
+
+
 def _unit_weight_rows(X, d: int):
     """``X`` as float64 rows if it is a non-empty, finite (n, d) array, else None.
 
     The lean check of a stream's later batches: anything it does not pass goes
     through :func:`validate_points`, which says what is wrong.
     """
-    if not isinstance(X, np.ndarray) or X.dtype != np.float64:
+    if not isinstance(X, np.ndarray) or X.dtype is not _FLOAT64:
         try:
             X = np.asarray(X, dtype=np.float64)
         except (TypeError, ValueError):
             return None
-    if X.ndim != 2 or X.shape[1] != d or X.shape[0] == 0 or not np.isfinite(X).all():
+    if X.ndim != 2 or X.shape[1] != d or X.shape[0] == 0:
+        return None
+    # NaN and inf survive a sum (an overflowing sum of finite values only sends the
+    # batch to the full check); a few values are checked faster in Python than by
+    # two numpy calls (1.3 against 8.5 us for one 2-d point on the loaded box)
+    if not (all(map(math.isfinite, itertools.chain.from_iterable(X.tolist()))) if X.size <= 64
+            else math.isfinite(X.sum())):
         return None
     return X
 
@@ -192,13 +203,15 @@ _STREAM_PUBLISHED = frozenset((
     "collection_description_lengths_", "description_length_", "null_description_length_",
     "total_weight_", "history_", "n_refits_", "_pieces", "_log2_total"))
 _STREAM_RESOLUTION = frozenset(("epsilon_", "center_", "min_piece_size_"))
-# partial_fit holds up to this many raw points before compressing them into its
-# store: one store.add costs ~100 numpy calls whatever its size (one point at a
-# time: ~300 us a point; 64 at a time: ~13 us). 256 at a time ran the store ~1.6x
-# faster but changed the stream's ARIs (3 orders, M = n/4: blobs 0.829 -> 0.779,
-# sipu/s4 collapsing to 4-5 collections; with the resolution from 256 points
-# high-dim 0.687 -> 0.589), so the store keeps 64-point chunks.
+# A stream's store compresses raw points this many at a time: one chunk costs
+# ~100 numpy calls whatever its size (one point at a time: ~300 us a point; 64 at
+# a time: ~13 us). Chunks of 256 ran the store ~1.6x faster but changed the
+# stream's ARIs (3 orders, M = n/4: blobs 0.829 -> 0.779, sipu/s4 collapsing to
+# 4-5 collections; with the resolution from 256 points high-dim 0.687 -> 0.589).
 STREAM_CHUNK = 64
+# partial_fit buffers up to this many raw points and hands them to the store in
+# one call (as STREAM_CHUNK-point chunks): the per-call costs are paid once.
+STREAM_BUFFER = 256
 # The stream's resolution (and centre) come from its first this many points,
 # however they are batched (a one-point batch has no gaps to measure it from).
 STREAM_RESOLUTION_POINTS = 64
@@ -454,8 +467,11 @@ class PCD:
         neighbors, distances = self._knn(Z, w)
         self._report("knn graph", 1, 1)
         if self.link and len(pieces) > 1:
-            piece_of, pieces = self._dissolve_light(Z, w, S, N, piece_of, pieces, neighbors, history)
-            piece_of, pieces = self._connect(Z, w, S, N, piece_of, pieces, neighbors, history)
+            # The stages return new piece lists; each replaces the old one in place, so the
+            # caller's reference does not keep the earlier pieces' d x d statistics alive
+            # through the rest of the fit (at d = 206 they were a third of its peak memory).
+            piece_of, pieces[:] = self._dissolve_light(Z, w, S, N, piece_of, pieces, neighbors, history)
+            piece_of, pieces[:] = self._connect(Z, w, S, N, piece_of, pieces, neighbors, history)
             collection_of_piece = self._link(Z, w, N, piece_of, pieces, neighbors, distances, m_min, history, S)
         else:
             collection_of_piece = np.arange(len(pieces))
@@ -467,9 +483,10 @@ class PCD:
 
         Points are compressed into a :class:`PointStore` of at most
         ``max_points`` weighted points (the two Ward-closest points merge into
-        one carrying the sum of their statistics) in chunks of at least
-        ``STREAM_CHUNK`` (64) points: smaller batches wait in a buffer of fewer
-        than 64 raw points, which any read empties first. The stream's first
+        one carrying the sum of their statistics) in chunks of ``STREAM_CHUNK``
+        (64) points; raw points wait in a buffer of fewer than ``STREAM_BUFFER``
+        (256) points (the store takes whole chunks of it at once), which any read
+        empties first. The stream's first
         ``STREAM_RESOLUTION_POINTS`` (64) points fix the resolution (``epsilon``,
         or the default derived from them) and the centre, however the stream is
         batched. The decomposition is
@@ -510,8 +527,8 @@ class PCD:
             X, w = Xc, None  # unit weights, made when the buffer is compressed
         st["buffer"].append((X, w))
         st["n_buffered"] += len(X)
-        if st["n_buffered"] >= STREAM_CHUNK:
-            self._stream_compress()
+        if st["n_buffered"] >= STREAM_BUFFER:
+            self._stream_compress(everything=False)
         else:  # held past this call: a copy (the caller may reuse its array)
             st["buffer"][-1] = (X.copy(), None if w is None else w.copy())
         # Lazy: the decomposition is brought up to date when a fitted attribute
@@ -525,9 +542,14 @@ class PCD:
         st["pending"] = True
         return self
 
-    def _stream_compress(self):
+    def _stream_compress(self, everything=True):
         """Move the buffered raw points into the store (created on the first call:
-        the resolution and centre come from the first of these points)."""
+        the resolution and centre come from the first of these points).
+
+        The store compresses them ``STREAM_CHUNK`` at a time; ``everything=False``
+        (a full buffer) leaves the points past the last whole chunk buffered, so
+        the store sees the same chunks however the stream is batched.
+        """
         from .store import PointStore
 
         st = self._stream
@@ -537,20 +559,28 @@ class PCD:
             X, w = st["buffer"][0]
         else:
             X = np.concatenate([x for x, _ in st["buffer"]])
-        if any(v is not None for _, v in st["buffer"]):
-            w = np.concatenate([np.ones(len(x)) if v is None else v for x, v in st["buffer"]])
-        else:
-            w = np.ones(len(X))
+            w = (np.concatenate([np.ones(len(x)) if v is None else v for x, v in st["buffer"]])
+                 if any(v is not None for _, v in st["buffer"]) else None)
+        take = len(X) if everything else len(X) - len(X) % STREAM_CHUNK
+        rest = [] if take == len(X) else [(X[take:].copy(), None if w is None else w[take:].copy())]
+        X, w = X[:take], None if w is None else w[:take]
         if st["store"] is None:
             d = X.shape[1]
-            first, wf = X[:STREAM_RESOLUTION_POINTS], w[:STREAM_RESOLUTION_POINTS]
+            first = X[:STREAM_RESOLUTION_POINTS]
+            wf = np.ones(len(first)) if w is None else w[:STREAM_RESOLUTION_POINTS]
             self.epsilon_ = self._resolve_epsilon(first)
             self.center_ = (wf @ first) / wf.sum() if wf.sum() > 0 else first.mean(axis=0)
             self.min_piece_size_ = (float(self.min_piece_size) if self.min_piece_size is not None
                                     else float(max(d + 2, 8)))
-            st["store"] = PointStore(d, int(self.max_points), resolution=self.epsilon_)
-        st["store"].add(X, w)
-        st["buffer"], st["n_buffered"] = [], 0
+            st["store"] = PointStore(d, int(self.max_points), resolution=self.epsilon_, chunk_size=STREAM_CHUNK)
+            # the store's float32 origin is the mean of its first add: the first chunk
+            st["store"].add(X[:STREAM_CHUNK], None if w is None else w[:STREAM_CHUNK])
+            X, w = X[STREAM_CHUNK:], None if w is None else w[STREAM_CHUNK:]
+        if len(X):
+            # one add for the whole buffer: the store's fixed costs per call (checks,
+            # the one-thread BLAS limit, ~0.26 ms) are paid once per buffer, not per chunk
+            st["store"].add(X, w)
+        st["buffer"], st["n_buffered"] = rest, sum(len(x) for x, _ in rest)
         self.n_stored_points_ = st["store"].n_points
 
     def __getattr__(self, name):
@@ -1306,7 +1336,10 @@ class PCD:
         self.n_pieces_ = K
         self.piece_weights_ = np.array([p.weight for p in pieces])
         self.piece_means_ = np.array([p.mean * eps + self.center_ for p in pieces])
-        self.piece_covariances_ = np.array([p.cov * np.outer(eps, eps) for p in pieces])
+        scale = np.outer(eps, eps)
+        self.piece_covariances_ = np.empty((K, d, d))  # filled in place: no list of K temporaries
+        for k, p in enumerate(pieces):
+            np.multiply(p.cov, scale, out=self.piece_covariances_[k])
         self.piece_families_ = [p.family for p in pieces]
         self._pieces = pieces
         self._log2_total = float(np.log2(N))
