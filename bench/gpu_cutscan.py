@@ -50,6 +50,23 @@ def fmt_n(n: int) -> str:
     return f"{n / (1 << 20):g}M" if n >= 1 << 20 else f"{n / 1000:g}k"
 
 
+def parse_configs(spec: str):
+    """'G4,G8 x r0,r128 x t16k,t64k x f32' -> [(group or None, cap or None, threads, keys), ...]."""
+    parts = [p.strip().split(",") for p in spec.split("x")]
+    if len(parts) != 4:
+        raise ValueError(f"--configs needs 4 'x'-separated lists (G, r, t, keys), got {spec!r}")
+    gs, rs, ts, ks = parts
+    out = []
+    for g in gs:
+        for r in rs:
+            for t in ts:
+                for k in ks:
+                    g_, r_, t_ = int(g.strip()[1:]), int(r.strip()[1:]), t.strip()[1:]
+                    threads = int(t_[:-1]) * 1024 if t_.endswith("k") else int(t_)
+                    out.append((g_ or None, r_ or None, threads, k.strip()))
+    return out
+
+
 def timed(fn, sync, repeats: int):
     fn()  # warm-up: kernel compilation, allocator pools
     times = []
@@ -74,7 +91,11 @@ def main(argv=None):
     ap.add_argument("--pcd-timeout", type=float, default=120.0, help="seconds allowed per PCD fit")
     ap.add_argument("--device", default="cuda", choices=("cuda", "cpu"),
                     help="cpu: warp's CPU device, only to smoke-test this script with small sizes")
-    ap.add_argument("--sweep", action="store_true", help="try a few thread targets first and keep the best")
+    ap.add_argument("--sweep", action="store_true",
+                    help="per (n, d), also try every config of --configs and report the fastest")
+    ap.add_argument("--configs", default="G4,G8 x r0,r128 x t16k,t64k,t256k x f32",
+                    help="the sweep's grid: axes per thread (G0 = the module's rule), register cap (r0 = none), "
+                         "thread target, keys (f32, f64), as 'x'-separated comma lists")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "RESULTS_gpu.md"))
     args = ap.parse_args(argv)
 
@@ -128,37 +149,50 @@ def main(argv=None):
     sizes = [parse_size(s) for s in args.sizes.split(",") if s]
     dims = [int(s) for s in args.dims.split(",") if s]
 
+    configs = parse_configs(args.configs) if args.sweep else [None]
+    defaults = (wcs.GROUP_OVERRIDE, wcs.CUDA_MAX_REGISTERS, wcs.CUDA_THREADS, wcs.KEYS)
+
+    def use(cfg):
+        """Set the module's knobs to one config (None: the defaults it was imported with)."""
+        g, cap, threads, keys = defaults if cfg is None else cfg
+        wcs.GROUP_OVERRIDE, wcs.CUDA_MAX_REGISTERS, wcs.CUDA_THREADS, wcs.KEYS = g, cap, threads, keys
+
+    def cfg_name(cfg):
+        if cfg is None:
+            return "default"
+        g, cap, threads, keys = cfg
+        return f"G{g or 'auto'}/r{cap or '-'}/t{threads // 1024}k/{keys}"
+
     if args.sweep:
-        n, d = sizes[-1] if sizes[-1] <= 16 << 20 else 16 << 20, 16
-        Y = device_points(n, d)
-        w = wp.full(n, 1.0, dtype=wp.float64, device=dev)
-        best = None
-        for target in (16384, 65536, 262144):
-            wcs.CUDA_THREADS = target
-            t, _ = timed(lambda: wcs.warp_cut_scan(Y, w, [0, n], float(n), 16.0, device=device), sync, 1)
-            print(f"sweep n={fmt_n(n)} d={d} CUDA_THREADS={target}: {t * 1e3:.2f} ms", flush=True)
-            if best is None or t < best[0]:
-                best = (t, target)
-        wcs.CUDA_THREADS = best[1]
-        del Y, w
-        out(f"thread target after sweep: CUDA_THREADS = {best[1]}\n")
+        out("configs tried per shape (G: axes per thread, r: register cap, t: thread target, keys): "
+            + ", ".join(cfg_name(c) for c in configs) + "; the table gives the fastest and the module default\n")
+
+    # fixed cost: a scan with almost no work (host-side launches, allocations, transfers)
+    Ys = device_points(1024, 4)
+    ws = wp.full(1024, 1.0, dtype=wp.float64, device=dev)
+    use(None)
+    t_small, _ = timed(lambda: wcs.warp_cut_scan(Ys, ws, [0, 1024], 1024.0, 16.0, device=device), sync, 5)
+    out(f"fixed cost: one scan of 1k x 4 points (default config) takes {t_small * 1e3:.3f} ms\n")
+    del Ys, ws
 
     out("## One full cut scan of one collection (all d eigen-axes), points on the device\n")
-    out("| n | d | scan (ms) | per axis (ms) | sort f64 (ms) | sort f32 (ms) | copy n×d (ms, GB/s) "
-        "| floor d×(sort+2 passes) (ms) | scan/floor | literal floor: 1 sort + 2 passes (ms) | scan/literal |")
-    out("|---|---|---|---|---|---|---|---|---|---|---|")
+    out("| n | d | scan (ms) | config | default config (ms) | per axis (ms) | sort f64 (ms) | sort f32 (ms) "
+        "| copy n×d (ms, GB/s) | floor d×(sort+2 passes) (ms) | scan/floor | literal floor: 1 sort + 2 passes (ms) "
+        "| scan/literal |")
+    out("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     scan_ms = {}
     stage_rows = []
+    sweep_rows = []
     for n in sizes:
         t_sort64 = sort_time(n, wp.float64)
         t_sort32 = sort_time(n, wp.float32)
         for d in dims:
-            groups = -(-d // wcs.GROUP)
+            groups = -(-d // 4)
             rows = max(1, min(d, wcs.ROWS_PER_BATCH // n)) * n
-            need = 2 * n * d * 8 + rows * (16 + 8 + 4 + 4 + 8 + 8 + 8 * groups + 8) + (256 << 20)
+            need = 2 * n * d * 8 + rows * (16 + 8 + 4 + 4 + 8 + 8 + 8 * (groups + 1) + 8) + (256 << 20)
             if dev.is_cuda and need > 0.9 * dev.free_memory:
                 out(f"| {fmt_n(n)} | {d} | skipped: needs ~{need / 2**30:.1f} GiB, "
-                    f"{dev.free_memory / 2**30:.1f} GiB free | | | | | | | | |")
+                    f"{dev.free_memory / 2**30:.1f} GiB free | | | | | | | | | | |")
                 continue
             Y = device_points(n, d)
             w = wp.full(n, 1.0, dtype=wp.float64, device=dev)
@@ -166,27 +200,62 @@ def main(argv=None):
             t_copy, _ = timed(lambda: wp.copy(dst, Y), sync, args.repeats)
             del dst
             bw = 2 * n * d * 8 / t_copy
-            t_scan, _ = timed(lambda: wcs.warp_cut_scan(Y, w, [0, n], float(n), 16.0, device=device), sync,
-                              args.repeats)
+            scan = lambda: wcs.warp_cut_scan(Y, w, [0, n], float(n), 16.0, device=device)  # noqa: E731
+            use(None)
+            t_default, _ = timed(scan, sync, args.repeats)
+            reference = scan()
+            best_t, best_cfg = t_default, None
+            for cfg in configs:
+                if cfg is None:
+                    continue
+                use(cfg)
+                t, _ = timed(scan, sync, max(1, args.repeats - 1))
+                got = scan()
+                same = bool(np.array_equal(got.threshold, reference.threshold)
+                            and np.allclose(got.cost, reference.cost, rtol=1e-9, atol=0))
+                sweep_rows.append((n, d, cfg_name(cfg), t, same))
+                print(f"sweep n={fmt_n(n)} d={d} {cfg_name(cfg)}: {t * 1e3:.2f} ms, same cuts as default: {same}",
+                      flush=True)
+                if t < best_t:
+                    best_t, best_cfg = t, cfg
+            t_scan = best_t
             floor_axis = t_sort64 + t_copy  # two passes of n×d·8 bytes at bw = one copy
             floor = d * floor_axis
             scan_ms[(n, d)] = t_scan * 1e3
-            out(f"| {fmt_n(n)} | {d} | {t_scan * 1e3:.2f} | {t_scan / d * 1e3:.3f} | {t_sort64 * 1e3:.3f} | "
+            out(f"| {fmt_n(n)} | {d} | {t_scan * 1e3:.2f} | {cfg_name(best_cfg)} | {t_default * 1e3:.2f} | "
+                f"{t_scan / d * 1e3:.3f} | {t_sort64 * 1e3:.3f} | "
                 f"{t_sort32 * 1e3:.3f} | {t_copy * 1e3:.3f} ({bw / 1e9:.0f}) | {floor * 1e3:.2f} | "
                 f"{t_scan / floor:.2f} | {floor_axis * 1e3:.3f} | {t_scan / floor_axis:.1f} |")
-            if n == sizes[-1]:
-                wcs.STAGE_TIMES = {}
-                wcs.warp_cut_scan(Y, w, [0, n], float(n), 16.0, device=device)
-                st, wcs.STAGE_TIMES = wcs.STAGE_TIMES, None
-                stage_rows.append((n, d, st))
+            use(best_cfg)
+            wcs.STAGE_TIMES = {}
+            scan()
+            st, wcs.STAGE_TIMES = wcs.STAGE_TIMES, None
+            stage_rows.append((n, d, cfg_name(best_cfg), st))
+            use(None)
             del Y, w
     if stage_rows:
-        out("\nWhere the time goes (one scan, synchronised after every stage, so slightly slower in total):\n")
-        stages = list(stage_rows[0][2])
-        out("| n | d | " + " | ".join(stages) + " |")
-        out("|---|---|" + "---|" * len(stages))
-        for n, d, st in stage_rows:
-            out(f"| {fmt_n(n)} | {d} | " + " | ".join(f"{st.get(s, 0) * 1e3:.2f} ms" for s in stages) + " |")
+        out("\nWhere the time goes (one scan with the table's config, synchronised after every stage, "
+            "so slightly slower in total):\n")
+        stages = []
+        for *_, st in stage_rows:
+            stages += [k for k in st if k not in stages]
+        out("| n | d | config | " + " | ".join(stages) + " |")
+        out("|---|---|---|" + "---|" * len(stages))
+        for n, d, name, st in stage_rows:
+            out(f"| {fmt_n(n)} | {d} | {name} | " + " | ".join(f"{st.get(s, 0) * 1e3:.2f}" for s in stages) + " |")
+    if sweep_rows:
+        out("\nEvery config tried (ms; same cuts and costs to 1e-9 as the default config):\n")
+        names = list(dict.fromkeys(r[2] for r in sweep_rows))
+        out("| n | d | " + " | ".join(names) + " |")
+        out("|---|---|" + "---|" * len(names))
+        for n in sizes:
+            for d in dims:
+                cells = {r[2]: r for r in sweep_rows if r[0] == n and r[1] == d}
+                if cells:
+                    out(f"| {fmt_n(n)} | {d} | " + " | ".join(
+                        f"{cells[k][3] * 1e3:.2f}{'' if cells[k][4] else ' (differs!)'}" if k in cells else ""
+                        for k in names) + " |")
+    use(None)
 
     # ---- numpy reference on the same data, same machine
     n_np = parse_size(args.numpy_n)

@@ -181,9 +181,9 @@ def _pregather_kernel(vals: wp.array(dtype=wp.int32), n: int, Y: wp.array2d(dtyp
 
 @wp.kernel
 def _tie_mark_kernel(keys: wp.array(dtype=wp.float32), sy: wp.array(dtype=wp.float64), m: int, max_run: int,
-                     work: wp.array(dtype=wp.int32), count: wp.array(dtype=wp.int32),
-                     flags: wp.array(dtype=wp.int32)):
-    # Read-only: the first out-of-order pair of each run of equal float32 keys lists the run's start.
+                     run_start: wp.array(dtype=wp.int32), flags: wp.array(dtype=wp.int32)):
+    # Reads keys and values only: the first out-of-order pair of each run of equal float32 keys marks
+    # the run's start (one writer per run; a plain store, no shared counter to contend for).
     r = wp.tid()
     if r + 1 >= m:
         return
@@ -198,21 +198,17 @@ def _tie_mark_kernel(keys: wp.array(dtype=wp.float32), sy: wp.array(dtype=wp.flo
         if r - s >= max_run:
             wp.atomic_or(flags, 0, TIE_LONG)
             return
-    slot = wp.atomic_add(count, 0, 1)
-    work[slot] = s
+    run_start[s] = 1
 
 
 @wp.kernel
 def _tie_fix_kernel(keys: wp.array(dtype=wp.float32), sy: wp.array(dtype=wp.float64),
                     sw: wp.array(dtype=wp.float64), with_w: int, vals: wp.array(dtype=wp.int32), m: int,
-                    work: wp.array(dtype=wp.int32), count: wp.array(dtype=wp.int32), max_run: int,
-                    n_threads: int, flags: wp.array(dtype=wp.int32)):
-    # One thread per listed run: a stable insertion sort by the float64 value. The float32 sort kept
+                    run_start: wp.array(dtype=wp.int32), max_run: int, flags: wp.array(dtype=wp.int32)):
+    # One thread per marked run: a stable insertion sort by the float64 value. The float32 sort kept
     # each run in input order, so the run ends up ordered by (value, input position), lexsort's order.
-    t = wp.tid()
-    total = count[0]
-    while t < total:
-        s = work[t]
+    s = wp.tid()
+    if run_start[s] != 0:
         k = keys[s]
         e = s + 1
         long_run = int(0)
@@ -241,7 +237,6 @@ def _tie_fix_kernel(keys: wp.array(dtype=wp.float32), sy: wp.array(dtype=wp.floa
                 vals[q + 1] = v
                 if with_w != 0:
                     sw[q + 1] = wj
-        t = t + n_threads
 
 
 _MOMENT_KERNELS: dict = {}
@@ -829,8 +824,7 @@ def _scan(Yd, wd, Sd, offsets, n_total, min_weight, dev, keys_mode=None) -> CutS
     multi = n_seg > 1 or axes_per_batch > 1  # more than one (axis, collection) segment per sort
     if keys_mode == "f32":
         keys = wp.empty(2 * m_max, dtype=wp.float32, device=dev)
-        work = wp.empty(m_max, dtype=wp.int32, device=dev)
-        count = wp.zeros(1, dtype=wp.int32, device=dev)
+        run_start = wp.empty(m_max, dtype=wp.int32, device=dev)
     else:
         keys = wp.empty(2 * m_max, dtype=wp.float64, device=dev)
     vals = wp.empty(2 * m_max, dtype=wp.int32, device=dev)
@@ -840,7 +834,6 @@ def _scan(Yd, wd, Sd, offsets, n_total, min_weight, dev, keys_mode=None) -> CutS
     sy = wp.empty(m_max, dtype=wp.float64, device=dev)
     partial = (wp.empty((m_max, n_groups + 1), dtype=wp.float64, device=dev) if n_groups > 1
                else wp.empty((1, 1), dtype=wp.float64, device=dev))
-    fix_threads = 4096 if is_cuda else 1
     tables = {}
     clock = _StageClock(dev, STAGE_TIMES)
     for k0 in range(0, d, axes_per_batch):
@@ -874,11 +867,10 @@ def _scan(Yd, wd, Sd, offsets, n_total, min_weight, dev, keys_mode=None) -> CutS
             # float32 keys reordered by the float64 value
             wp.launch(_pregather_kernel, dim=m, inputs=[vals, n, Yd, k0, wd, int(n_vseg == 1), sy, sw, flags],
                       device=dev)
-            count.zero_()
-            wp.launch(_tie_mark_kernel, dim=m, inputs=[keys, sy, m, MAX_TIE_RUN, work, count, flags], device=dev)
-            wp.launch(_tie_fix_kernel, dim=fix_threads,
-                      inputs=[keys, sy, sw, int(n_vseg == 1), vals, m, work, count, MAX_TIE_RUN, fix_threads,
-                              flags], device=dev)
+            run_start.zero_()
+            wp.launch(_tie_mark_kernel, dim=m, inputs=[keys, sy, m, MAX_TIE_RUN, run_start, flags], device=dev)
+            wp.launch(_tie_fix_kernel, dim=m,
+                      inputs=[keys, sy, sw, int(n_vseg == 1), vals, m, run_start, MAX_TIE_RUN, flags], device=dev)
             clock.mark("ties")
         else:
             wp.launch(_keys_kernel, dim=m, inputs=[Yd, k0, n, keys, vals], device=dev)

@@ -313,3 +313,24 @@ def test_long_float32_tie_runs_fall_back_to_float64_keys(monkeypatch):
     ref = cut_scan(Y, w, off, 400.0, 10.0)
     assert_same_cuts(ref, warp_cut_scan(Y, w, off, 400.0, 10.0, device="cpu"))
     assert wp_cutscan.F64_RESCANS == before + 1
+
+
+@pytest.mark.gpu
+@needs_cuda
+@pytest.mark.parametrize("keys, G, cap", [("f32", None, None), ("f64", None, None), ("f32", 4, 128),
+                                          ("f32", 8, 128)])
+def test_cuda_key_modes_group_sizes_and_register_caps(monkeypatch, keys, G, cap):
+    # Many groups (d = 40), a block-wide combine over chunks of many rows, and float32 ties on CUDA.
+    monkeypatch.setattr(wp_cutscan, "KEYS", keys)
+    monkeypatch.setattr(wp_cutscan, "GROUP_OVERRIDE", G)
+    monkeypatch.setattr(wp_cutscan, "CUDA_MAX_REGISTERS", cap)
+    rng = np.random.default_rng(40)
+    n = 30_000
+    base = np.repeat(rng.normal(size=n // 8) * 5.0, 8)
+    Y = rng.normal(size=(n, 40)) * np.linspace(1, 20, 40)
+    Y[:, 1] = base + rng.integers(-40, 40, size=n) * 1e-12 * np.abs(base)  # float32 ties, shuffled
+    Y = Y[rng.permutation(n)]
+    w = rng.integers(1, 3, size=n).astype(np.float64)
+    for off in (np.array([0, n]), np.array([0, 100, 12_000, 12_007, n])):
+        ref = cut_scan(Y, w, off, float(w.sum()), 5.0)
+        assert_same_cuts(ref, warp_cut_scan(Y, w, off, float(w.sum()), 5.0, device="cuda"))
