@@ -568,17 +568,16 @@ def _seg_row_kernel(ch_cost: wp.array(dtype=wp.float64), ch_row: wp.array(dtype=
 def _write_kernel(ch_cost: wp.array(dtype=wp.float64), ch_row: wp.array(dtype=wp.int32),
                   ch_lw: wp.array(dtype=wp.float64), ch_vseg: wp.array(dtype=wp.int32),
                   seg_row: wp.array(dtype=wp.int32), sy: wp.array(dtype=wp.float64), n_seg: int, k0: int,
-                  out_cost: wp.array2d(dtype=wp.float64), out_thr: wp.array2d(dtype=wp.float64),
-                  out_lw: wp.array2d(dtype=wp.float64)):
+                  out: wp.array3d(dtype=wp.float64)):
     c = wp.tid()
     v = ch_vseg[c]
     row = ch_row[c]
     if ch_cost[c] < _INF and row == seg_row[v]:
         a = v // n_seg
         s = v - a * n_seg
-        out_cost[s, k0 + a] = ch_cost[c]
-        out_thr[s, k0 + a] = sy[row]  # the low side's largest projection (as cut_scan)
-        out_lw[s, k0 + a] = ch_lw[c]
+        out[0, s, k0 + a] = ch_cost[c]
+        out[1, s, k0 + a] = sy[row]  # the low side's largest projection (as cut_scan)
+        out[2, s, k0 + a] = ch_lw[c]
 
 
 @wp.kernel
@@ -813,9 +812,8 @@ def _scan(Yd, wd, Sd, offsets, n_total, min_weight, dev, keys_mode=None) -> CutS
         raise ValueError(f"CUDA_MAX_REGISTERS must be None or one of {REGISTER_CAPS}, got {CUDA_MAX_REGISTERS!r}")
     chunk_sums_k, cost_k = _moment_kernels(G, Sd is not None, CUDA_MAX_REGISTERS)
     axes_per_batch = max(1, min(d, ROWS_PER_BATCH // n))
-    out_cost = wp.full((n_seg, d), math.inf, dtype=wp.float64, device=dev)
-    out_thr = wp.zeros((n_seg, d), dtype=wp.float64, device=dev)
-    out_lw = wp.zeros((n_seg, d), dtype=wp.float64, device=dev)
+    out = wp.zeros((3, n_seg, d), dtype=wp.float64, device=dev)  # cost, threshold, left weight: one download
+    out[0].fill_(math.inf)
     flags = wp.zeros(1, dtype=wp.int32, device=dev)
     off32 = wp.array(off.astype(np.int32), dtype=wp.int32, device=dev)
     S_arg = Sd if Sd is not None else wp.zeros((1, 1), dtype=wp.float64, device=dev)
@@ -844,7 +842,8 @@ def _scan(Yd, wd, Sd, offsets, n_total, min_weight, dev, keys_mode=None) -> CutS
             n_chunks, tab = _chunk_table(off, n, A, chunk)
             B = max(8, int(math.isqrt(max(n_chunks, 1))))
             n_blocks = -(-n_chunks // B)
-            dt = {k: wp.array(v, dtype=wp.int32, device=dev) for k, v in tab.items()}
+            packed = wp.array(np.stack(list(tab.values())), dtype=wp.int32, device=dev)  # one upload
+            dt = {k: packed[i] for i, k in enumerate(tab)}
             scratch = {"sums": wp.empty((n_chunks, ncol), dtype=wp.float64, device=dev),
                        "excl": wp.empty((n_chunks, ncol), dtype=wp.float64, device=dev),
                        "btot": wp.empty((n_blocks, ncol), dtype=wp.float64, device=dev),
@@ -919,7 +918,7 @@ def _scan(Yd, wd, Sd, offsets, n_total, min_weight, dev, keys_mode=None) -> CutS
                   inputs=[sc["ch_cost"], sc["ch_row"], dt["vseg"], sc["seg_cost"], sc["seg_row"]], device=dev)
         wp.launch(_write_kernel, dim=n_chunks,
                   inputs=[sc["ch_cost"], sc["ch_row"], sc["ch_lw"], dt["vseg"], sc["seg_row"], sy_b, n_seg, k0,
-                          out_cost, out_thr, out_lw], device=dev)
+                          out], device=dev)
         clock.mark("argmin")
     bad = int(flags.numpy()[0])
     if bad & (BAD_Y | BAD_W | BAD_S):
@@ -933,7 +932,8 @@ def _scan(Yd, wd, Sd, offsets, n_total, min_weight, dev, keys_mode=None) -> CutS
         global F64_RESCANS
         F64_RESCANS += 1
         return _scan(Yd, wd, Sd, off, n_total, min_weight, dev, keys_mode="f64")
-    return CutScanResult(out_cost.numpy(), out_thr.numpy(), out_lw.numpy())
+    res = out.numpy()
+    return CutScanResult(res[0], res[1], res[2])
 
 
 
