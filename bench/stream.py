@@ -21,7 +21,8 @@ points/s are ingest rates (partial_fit / learn_one), the final labels excluded;
 next read of labels, so ingest alone is the store's rate; ``--eager`` reads labels
 after every batch instead). Lookup: µs per state of ``predict`` in batches of
 1,024 once the decomposition is current. Memory: resident set (VmRSS) sampled
-while one PCD stream runs far past its cap with a reader every 64 batches.
+while one PCD stream of fresh draws (yin-yang; two 16-d Gaussians) runs far
+past its cap with a reader every 64 batches.
 
     python -m classmap.bench.stream [--data DIR] [--sets sipu/jain,...] [--groups nonconvex,...]
         [--orders 3] [--no-batch1] [--eager] [--no-river] [--no-memory] [--results FILE]
@@ -43,6 +44,7 @@ from .pcd_quality import find_data_dir, load, machine, read_catalogue
 DENSTREAM_SETTINGS = dict(decaying_factor=0.25, epsilon=0.1, mu=5, beta=0.75, n_samples_init=100)
 DENSTREAM_GRID_SETS = ("sipu/jain", "sipu/aggregation", "fcps/lsun", "sipu/r15", "uci/wine", "fcps/chainlink")
 LOOKUP_BATCH = 1024
+MEMORY_CAP = 1024
 
 
 def _rss_bytes() -> int:
@@ -148,31 +150,42 @@ def denstream_grid(data, catalogue) -> list[str]:
     return lines
 
 
-def memory_run(X, M, n_points=300_000, batch=64, read_every=64, samples=20, seed=0) -> dict:
-    """VmRSS while one PCD stream ingests ``n_points`` jittered copies of ``X`` past its cap
-    of ``M``, with a reader of labels every ``read_every`` batches."""
+def yinyang_sampler(n, rng):
+    from classmap.core.datasets import make_yinyang
+
+    return make_yinyang(n, random_state=int(rng.integers(2 ** 31)))[0]
+
+
+def gauss16_sampler(n, rng):
+    """Two unit Gaussians in 16-d, 6 apart along the first axis."""
+    X = rng.standard_normal((n, 16))
+    X[:, 0] += 6.0 * rng.integers(0, 2, size=n)
+    return X
+
+
+def memory_run(sampler, M, n_points=100_000, batch=64, read_every=64, samples=20, seed=0) -> dict:
+    """VmRSS while one PCD stream of fresh draws of ``sampler`` ingests ``n_points``
+    past its cap of ``M``, with a reader of labels every ``read_every`` batches."""
     from classmap.core import PCD
 
     rng = np.random.default_rng(seed)
-    jitter = 0.01 * X.std(axis=0)
     m = PCD(max_points=M)
-    rss, state_sizes = [], []
+    rss, pieces = [], []
     n_batches = n_points // batch
-    sample_every = max(1, n_batches // (samples + 2))
     full_at = None
     t0 = time.perf_counter()
     for b in range(n_batches):
-        idx = rng.integers(0, len(X), size=batch)
-        m.partial_fit(X[idx] + jitter * rng.standard_normal((batch, X.shape[1])))
+        m.partial_fit(sampler(batch, rng))
         if b % read_every == read_every - 1:
             m.labels_
         if full_at is None and m.n_stored_points_ >= M:
             full_at = b
+            sample_every = max(1, (n_batches - b) // samples)
         if full_at is not None and b > full_at and (b - full_at) % sample_every == 0:
             rss.append(_rss_bytes())
-            state_sizes.append(sum(len(v) for v in m._stream.values() if isinstance(v, (list, dict))))
+            pieces.append(m.n_pieces_)
     elapsed = time.perf_counter() - t0
-    return {"points": n_batches * batch, "cap": M, "d": X.shape[1], "rss": rss, "state_sizes": state_sizes,
+    return {"points": n_batches * batch, "cap": M, "rss": rss, "pieces": pieces,
             "store_bytes": m._stream["store"].nbytes, "full_at": (full_at + 1) * batch, "seconds": elapsed,
             "refits": m.n_refits_}
 
@@ -188,7 +201,7 @@ def main(argv=None) -> int:
                     help="also stream with labels_ read after every batch (decomposition inside the ingest time)")
     ap.add_argument("--no-river", action="store_true", help="skip river's clusterers")
     ap.add_argument("--no-memory", action="store_true", help="skip the resident-memory run")
-    ap.add_argument("--memory-points", type=int, default=300_000)
+    ap.add_argument("--memory-points", type=int, default=100_000)
     ap.add_argument("--denstream-grid", action="store_true", help="only run DenStream's settings grid")
     ap.add_argument("--results", default=str(Path(__file__).with_name("RESULTS_stream.md")))
     args = ap.parse_args(argv)
@@ -294,19 +307,19 @@ def main(argv=None) -> int:
         lines.append(f"Against DBSTREAM (medians above): {ratios}.")
         lines.append("")
     if not args.no_memory:
-        by_name = {c[0]: c for c in read_catalogue(data)}
-        for mem_set, f in (("sipu/s1", 4), ("g2mg/g2mg_16_30", 4)):
-            X, _ = load(data, mem_set, by_name[mem_set][2])
-            mem = memory_run(X, len(X) // f, n_points=args.memory_points)
+        for label, sampler, d in (("yin-yang (d = 2)", yinyang_sampler, 2),
+                                  ("two 16-d Gaussians", gauss16_sampler, 16)):
+            mem = memory_run(sampler, MEMORY_CAP, n_points=args.memory_points)
             rss = np.array(mem["rss"]) / 2 ** 20
+            half = len(rss) // 2
             lines.append(
-                f"Resident memory: {mem['points']:,} jittered {mem_set} points (d = {mem['d']}) into PCD(max_points="
-                f"{mem['cap']:,}) in batches of 64, labels read every 64 batches ({mem['refits']} relinks, "
-                f"{mem['seconds']:.1f} s); cap reached after {mem['full_at']:,} points; {len(rss)} VmRSS samples after "
-                f"it: first {rss[0]:.1f} MiB, min {rss.min():.1f}, max {rss.max():.1f}, last {rss[-1]:.1f} "
-                f"(max - min {(rss.max() - rss.min()) * 1024:.0f} KiB); the stream's lists and dicts hold "
-                f"{min(mem['state_sizes']):,}-{max(mem['state_sizes']):,} entries; the store's arrays "
-                f"{mem['store_bytes'] / 2 ** 20:.2f} MiB.")
+                f"Resident memory, {label}: {mem['points']:,} fresh points into PCD(max_points={mem['cap']:,}) in "
+                f"batches of 64, labels read every 64 batches ({mem['refits']} full decompositions, "
+                f"{mem['seconds']:.0f} s); cap reached after {mem['full_at']:,} points; {len(rss)} VmRSS samples "
+                f"after it: first {rss[0]:.1f} MiB, min {rss.min():.1f}, max {rss.max():.1f}, last {rss[-1]:.1f} "
+                f"(max - min {(rss.max() - rss.min()) * 1024:,.0f} KiB; second half {(rss[half:].max() - rss[half:].min()) * 1024:,.0f} KiB); "
+                f"pieces {min(mem['pieces'])}-{max(mem['pieces'])} (at most the {mem['cap']:,} stored points); "
+                f"the store's arrays {mem['store_bytes'] / 2 ** 20:.2f} MiB.")
             print(lines[-1], flush=True)
         lines.append("")
     lines.append("Targets (issue 4): streaming within 0.05 of batch PCD on each group's mean; "
