@@ -51,6 +51,8 @@ def add_arguments(p) -> None:
 
 
 POLICY_CHECKPOINT_FORMAT = "classmap-count-policy/1"
+# CountPolicy.observe counts in chunks of this many transitions, letting act queries in between
+OBSERVE_CHUNK = 64
 # The file around any policy's state: format tag + sha256 (services.common.seal_checkpoint).
 POLICY_FILE_FORMAT = "classmap-policy-service/1"
 
@@ -101,8 +103,10 @@ class _Model:
         return np.asarray(self.cmap.lookup(np.asarray(states, np.float64)).signatures, np.int64)
 
     def count(self, states, actions, next_states, rewards, done) -> None:
-        s = self.rows(self.signatures(states), grow=True)
-        s2 = self.rows(self.signatures(next_states), grow=True)
+        n = len(states)
+        # one lookup of both ends (one pass of the map's tables, one signature id pass)
+        both = self.rows(self.signatures(np.concatenate([states, next_states])), grow=True)
+        s, s2 = both[:n], both[n:]
         a = np.asarray(actions, np.int64)
         s2 = np.where(np.asarray(done, bool), -1, s2)
         np.add.at(self.n_sa, (s, a), 1.0)
@@ -184,6 +188,7 @@ class CountPolicy:
             buffer = list(self._buffer)
         for cols in buffer:
             model.count(*cols)
+            time.sleep(0)  # let a waiting act query's thread take the GIL between batches
         model.plan(self.gamma, self.known_after)
         with self._lock:
             self._model = model
@@ -192,8 +197,17 @@ class CountPolicy:
     def observe(self, states, actions, next_states, rewards, done) -> None:
         cols = (np.asarray(states, float), np.asarray(actions, np.int64), np.asarray(next_states, float),
                 np.asarray(rewards, float), np.asarray(done, bool))
+        cmap = self._model.cmap
+        if cmap is not None:  # all or nothing: a state the map refuses stops the batch before any count
+            cmap.space.validate_states(cols[0], "states")
+            cmap.space.validate_states(cols[2], "next_states")
+        n = len(cols[1])
         with self._lock:
-            self._model.count(*cols)
+            # in chunks, between which a waiting act query's thread takes the GIL (act goes first)
+            for lo in range(0, n, OBSERVE_CHUNK):
+                if lo:
+                    time.sleep(0)
+                self._model.count(*(c[lo:lo + OBSERVE_CHUNK] for c in cols))
             self._buffer.append(cols)
             self._buffered += len(cols[1])
             while self._buffered - len(self._buffer[0][1]) >= self.buffer_size:
@@ -239,16 +253,22 @@ class CountPolicy:
         model = self._model
         states = np.asarray(states, np.float64)
         n = len(states)
-        rows = model.rows(model.signatures(states), grow=False)
+        signatures = model.signatures(states)
         q_table = model.q_explore if mode == "explore" else model.q_exploit
-        known = (rows >= 0) & (rows < len(q_table))
-        q = np.zeros((n, self.n_actions))
-        tries = np.zeros((n, self.n_actions))
-        if known.any():
-            q[known] = q_table[rows[known]]
-            tries[known] = model.n_sa[rows[known]]
+        n_sa = model.n_sa  # observe may swap in a longer one meanwhile: rows are checked against this one
+        if n <= 256:  # an act's few states: dict look-ups, no sort
+            index = model.index
+            rows = np.fromiter((index.get(sig, -1) for sig in signatures.tolist()), np.int64, n)
+        else:
+            rows = model.rows(signatures, grow=False)
+        known = (rows >= 0) & (rows < min(len(q_table), len(n_sa)))
         # Ties (all-unknown rows included) go to the least-tried action, then at random.
-        score = q - 1e-6 * tries + 1e-9 * self.rng.random((n, self.n_actions))
+        score = 1e-9 * self.rng.random((n, self.n_actions))
+        if known.all():
+            score += q_table[rows] - 1e-6 * n_sa[rows]
+        elif known.any():
+            k = rows[known]
+            score[known] += q_table[k] - 1e-6 * n_sa[k]
         return score.argmax(1).astype(np.int64)
 
 
@@ -326,7 +346,7 @@ class PolicyService:
         ]
         for t in self._threads:
             t.start()
-        self._threads.append(serve_queryable(session, self.keys.act, self._on_act, self.stop, complete=True))
+        self._threads.append(self._serve_act())
         self._threads.append(serve_queryable(session, self.keys.health(self.name), self._on_health,
                                              self.stop))
         # what decoding and acting freed, besides the replicas released where they are dropped
@@ -514,6 +534,57 @@ class PolicyService:
         return ActReply(actions=np.asarray(actions, np.int64), map_version=self.map_version,
                         policy=getattr(policy, "name", type(policy).__name__))
 
+    def _answers_inline(self, policy) -> bool:
+        """Whether act queries are answered inside zenoh's callback: for a thread-safe policy that
+        never waits for a batch (the count policy), a thread hand-off costs more than its act."""
+        return getattr(policy, "thread_safe", False) and not getattr(policy, "plans_on_observe", False)
+
+    def _serve_act(self) -> threading.Thread:
+        """The act queryable. A thread-safe policy that never waits is answered in zenoh's callback
+        (no hand-off: the raw zenoh round trip plus the act itself); any other policy's queries, and
+        those before a policy exists, go to the act thread, so nothing waits inside a callback."""
+        import queue
+
+        pending: queue.SimpleQueue = queue.SimpleQueue()
+
+        def on_query(query):
+            policy = self.policy
+            if policy is not None and self._answers_inline(policy):
+                self._answer_act(query)
+            else:
+                pending.put(query)
+
+        def loop():
+            while not self.stop.is_set():
+                try:
+                    query = pending.get(timeout=0.5)
+                except queue.Empty:
+                    continue
+                self._answer_act(query)
+
+        t = threading.Thread(target=loop, name="act", daemon=True)
+        t._queryable = self.session.declare_queryable(self.keys.act, on_query, complete=True)  # kept declared
+        t.start()
+        return t
+
+    def _answer_act(self, query) -> None:
+        """Reply to one act query: the actions, or an error reply with the reason (as
+        services.common.serve_queryable answers); never raises."""
+        from classmap.schemas import MessageError, encode
+
+        from .common import reply_error
+
+        with query:  # the final reply is sent when the query is dropped
+            try:
+                query.reply(self.keys.act, encode(self._on_act(query)))
+            except MessageError as exc:
+                reply_error(query, exc.reason)
+            except ValueError as exc:
+                reply_error(query, str(exc))
+            except Exception as exc:  # noqa: BLE001 - keep serving
+                log.exception("act query failed")
+                reply_error(query, f"internal error: {type(exc).__name__}: {exc}")
+
     def _on_health(self, query):
         from classmap.schemas import Health
 
@@ -524,6 +595,30 @@ class PolicyService:
                       info={"acts": self.acts, "act_waits": self.act_waits, "map_version": self.map_version,
                             "observed": getattr(policy, "observed", 0), "skipped": self.skipped,
                             "rejected": self.rejected})
+
+
+# GIL switch interval of a serving process (Python's default: 5 ms). An act query's thread waits
+# for the GIL up to this long each time it takes it back (after every BLAS call or large ufunc,
+# which release it) while the observe or plan thread holds it.
+SERVING_SWITCH_INTERVAL_S = 0.0005
+
+
+def tune_for_serving() -> None:
+    """This process serves latency-bound queries on few cores: one BLAS thread (an act's products
+    are small; waking BLAS threads on a loaded 2-core machine cost more than the product, and
+    threadpoolctl lets only one Python thread change OpenBLAS's count, so a per-call limit in the
+    act thread was often a no-op) and a short GIL switch interval."""
+    import sys
+
+    import classmap.core.context_map  # noqa: F401 - loads numpy's and scipy's BLAS, so the limit covers both
+
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover - threadpoolctl is a dependency
+        pass
+    else:
+        threadpool_limits(1, user_api="blas")
+    sys.setswitchinterval(SERVING_SWITCH_INTERVAL_S)
 
 
 def run(args) -> int:
@@ -557,6 +652,7 @@ def run(args) -> int:
         def factory(n):
             return CountPolicy(n, gamma=args.gamma, known_after=args.known_after, buffer_size=args.buffer,
                                seed=args.seed)
+    tune_for_serving()
     session = open_session(args.connect)
     try:
         service = PolicyService(
