@@ -4,23 +4,42 @@ Level-synchronous: every collection of one CHOP level, and several eigen-axes
 at once, go through one set of launches; nothing loops over collections.
 Per batch of axes the pipeline is
 
-1. keys: each (axis, point) pair gets its float64 projection (``-0.0`` made
-   ``+0.0``, as numpy's comparisons see them); one stable radix sort by that
-   key, then, where there is more than one (axis, collection) segment, a
-   second stable radix sort by the segment id over only the bits it needs.
-   Two stable sorts give exactly ``np.lexsort((y, seg))``'s order, ties kept
-   in input order.
+1. keys and sort. With ``KEYS = "f32"`` (the default) each (axis, point) pair
+   gets its projection rounded to float32 (``-0.0`` and ``+0.0`` one key, as
+   numpy's comparisons see them) and one stable radix sort by that key orders
+   the rows up to runs of equal float32 keys (rounding is monotone). The
+   float64 projections are gathered in that order; the first out-of-order pair
+   of each run marks the run's start and one thread per marked run
+   insertion-sorts it by the float64 value, stably, which gives the order of a
+   stable float64 sort. A run longer than ``MAX_TIE_RUN`` that needs reordering
+   (projections beyond float32's range, or clustered below its resolution)
+   makes the scan redo itself with ``KEYS = "f64"``: a float64-key radix sort.
+   Where there is more than one (axis, collection) segment, a second stable
+   radix sort by the segment id over only the bits it needs follows. The two
+   stable sorts give exactly ``np.lexsort((y, seg))``'s order, ties kept in
+   input order.
 2. gather: the weight and the projection of each sorted row, stored densely.
 3. chunk sums: the sorted rows are cut into chunks that never straddle a
-   segment; one thread per (chunk, group of 8 axes) sums ``w``, ``w·y`` and
-   ``w·y² + s`` (first pass over the points).
+   segment; one thread per (chunk, group of G axes; G = 4 for d <= 4, else 8)
+   sums ``w``, ``w·y`` and ``w·y² + s`` (first pass over the points). A group
+   takes the interleaved columns g, g + n_groups, ..., so the group threads of
+   one row (adjacent lanes) read adjacent columns.
 4. chunk prefix: a two-level exclusive scan of the chunk sums (float64).
 5. cost: one thread per (chunk, group) walks its rows again, carrying the
    prefix moments (second pass), and evaluates the diagonal-Gaussian DL of both
-   sides at every row; with more than 8 axes each group writes its part of the
-   log-determinant term and a combine kernel adds them.
+   sides at every row (sums of log2 variances as exact exponent sums plus one
+   log2 of a mantissa product). With one group it keeps the chunk's first
+   minimum; with several, each group writes its part of the log-determinant
+   term, group 0 also the row's left weight, and a combine kernel (one block per
+   chunk, threads on consecutive rows) adds them and reduces to the chunk's
+   first minimum.
 6. segmented argmin: the first minimum per segment, by two rounds of atomic
    minima (cost, then row index), which is deterministic.
+
+The moment kernels are compiled for each group size, with and without
+per-point scatter (no scatter registers where there is none) and with the
+register caps in ``REGISTER_CAPS``; ``GROUP_OVERRIDE``, ``CUDA_MAX_REGISTERS``,
+``CUDA_THREADS`` and ``KEYS`` select among them (bench/gpu_cutscan.py sweeps them).
 
 Prefix sums restart per segment by subtracting the prefix at the segment's
 first chunk, as the numpy reference does; the float64 error this adds is
@@ -66,21 +85,21 @@ _HUGE = wp.constant(wp.float64(MAX_ABS))
 _INF = wp.constant(wp.float64(math.inf))
 
 BAD_Y, BAD_W, BAD_S = 1, 2, 4
+BAD_M = 16  # moment sums beyond float64's range (weights × projections² too large)
 TIE_LONG = 8  # a run of equal float32 keys too long to reorder in one thread
 NO_ROW = 2**31 - 1
 
 
 @wp.func
-def _log2_step(v: wp.float64, prod: wp.float64, acc: wp.float64):
-    # Σ log2 v as log2 of running products (one log per many axes instead of one per axis);
-    # products are flushed into ``acc`` before they could overflow. Returns (prod, acc).
-    big = wp.float64(1.0e150)
-    if v > big:
-        return prod, acc + wp.log2(v)
-    p = prod * v
-    if p > big:
-        return wp.float64(1.0), acc + wp.log2(p)
-    return p, acc
+def _exp_mant(v: wp.float64):
+    # v = m * 2^e with m in [1, 2), from the bits (v >= VAR_FLOOR > 0, so normal and positive).
+    # Sums of log2 v as an exact integer sum of e plus one log2 of the product of the m's: no
+    # overflow guard and no branch per axis (a product of G <= 8 mantissas stays below 2^8).
+    # e = 1024 marks infinity, which the caller turns into an infinite side.
+    b = wp.cast(v, wp.int64)
+    e = int(b >> wp.int64(52)) - 1023
+    m = wp.cast((b & wp.int64(0xFFFFFFFFFFFFF)) | wp.int64(0x3FF0000000000000), wp.float64)
+    return e, m
 
 
 @wp.func
@@ -309,6 +328,11 @@ def _moment_kernels(G: int, has_s: bool, max_registers: int | None = None):
                     m2 = m2 + sv
                 s1[q] = s1[q] + wy
                 s2[q] = s2[q] + m2
+        if not (wp.abs(sW) < _INF):
+            bad = bad | BAD_M
+        for q in range(wp.static(G)):
+            if not (wp.abs(s1[q]) < _INF and wp.abs(s2[q]) < _INF):
+                bad = bad | BAD_M
         if bad != 0:
             wp.atomic_or(flags, 0, bad)
         if g == 0:
@@ -330,7 +354,7 @@ def _moment_kernels(G: int, has_s: bool, max_registers: int | None = None):
              n_total: wp.float64, min_weight: wp.float64,
              partial: wp.array2d(dtype=wp.float64),
              ch_cost: wp.array(dtype=wp.float64), ch_row: wp.array(dtype=wp.int32),
-             ch_lw: wp.array(dtype=wp.float64)):
+             ch_lw: wp.array(dtype=wp.float64), flags: wp.array(dtype=wp.int32)):
         c, g = wp.tid()
         f = ch_first[c]
         last = ch_last[c]
@@ -351,6 +375,8 @@ def _moment_kernels(G: int, has_s: bool, max_registers: int | None = None):
                 p2 = _prefix(excl, bx, f, 1 + d + j, B)
                 L2[q] = _prefix(excl, bx, c, 1 + d + j, B) - p2
                 T2[q] = _prefix(excl, bx, last, 1 + d + j, B) + sums[last, 1 + d + j] - p2
+                if not (wp.abs(T1[q]) < _INF and wp.abs(T2[q]) < _INF):
+                    wp.atomic_or(flags, 0, BAD_M)  # finite chunk sums whose total overflows
         best = _INF
         best_row = int(-1)
         best_lw = wp.float64(0.0)
@@ -378,8 +404,10 @@ def _moment_kernels(G: int, has_s: bool, max_registers: int | None = None):
             invR = one / wp.max(RW, _TINY)
             pl = one
             pr = one
-            sl = wp.float64(0.0)
-            sr = wp.float64(0.0)
+            el = int(0)
+            er = int(0)
+            inf_l = int(0)
+            inf_r = int(0)
             for q in range(wp.static(G)):
                 j = q * n_groups + g
                 if j < d:
@@ -392,10 +420,20 @@ def _moment_kernels(G: int, has_s: bool, max_registers: int | None = None):
                     L2[q] = L2[q] + m2
                     ml = L1[q] * invL
                     mr = (T1[q] - L1[q]) * invR
-                    pl, sl = _log2_step(wp.max(L2[q] * invL - ml * ml, _VAR_FLOOR), pl, sl)
-                    pr, sr = _log2_step(wp.max((T2[q] - L2[q]) * invR - mr * mr, _VAR_FLOOR), pr, sr)
-            sl = sl + wp.log2(pl)
-            sr = sr + wp.log2(pr)
+                    e, mt = _exp_mant(wp.max(L2[q] * invL - ml * ml, _VAR_FLOOR))
+                    el += e
+                    inf_l = inf_l | int(e == 1024)
+                    pl = pl * mt
+                    e, mt = _exp_mant(wp.max((T2[q] - L2[q]) * invR - mr * mr, _VAR_FLOOR))
+                    er += e
+                    inf_r = inf_r | int(e == 1024)
+                    pr = pr * mt
+            sl = wp.float64(el) + wp.log2(pl)
+            sr = wp.float64(er) + wp.log2(pr)
+            if inf_l != 0:
+                sl = _INF
+            if inf_r != 0:
+                sr = _INF
             part = half * (LW * sl) + half * (RW * sr)
             if n_groups > 1:
                 partial[r, g] = part
@@ -905,7 +943,8 @@ def _scan(Yd, wd, Sd, offsets, n_total, min_weight, dev, keys_mode=None) -> CutS
         common = [dt["start"], dt["end"], dt["first"], dt["last"], dt["vend"], sc["sums"], sc["excl"], sc["bx"],
                   B, d, n_groups, wp.float64(n_total), wp.float64(min_weight), partial,
                   sc["ch_cost"], sc["ch_row"], sc["ch_lw"]]
-        wp.launch(cost_k, dim=(n_chunks, n_groups), inputs=[Yd, S_arg, idx_b, sw, sy_b] + common, device=dev)
+        wp.launch(cost_k, dim=(n_chunks, n_groups), inputs=[Yd, S_arg, idx_b, sw, sy_b] + common + [flags],
+                  device=dev)
         if n_groups > 1:
             wp.launch_tiled(_combine_kernel, dim=[n_chunks], inputs=[sy_b] + common, block_dim=COMBINE_BLOCK,
                             device=dev)
@@ -921,10 +960,12 @@ def _scan(Yd, wd, Sd, offsets, n_total, min_weight, dev, keys_mode=None) -> CutS
                           out], device=dev)
         clock.mark("argmin")
     bad = int(flags.numpy()[0])
-    if bad & (BAD_Y | BAD_W | BAD_S):
+    if bad & (BAD_Y | BAD_W | BAD_S | BAD_M):
         what = [name for bit, name in ((BAD_Y, "Y, the projected points (NaN, infinity or |y| > 1e150)"),
                                        (BAD_W, "weights (negative, NaN or infinity)"),
-                                       (BAD_S, "scatter_diag (NaN, infinity or |s| > 1e150)")) if bad & bit]
+                                       (BAD_S, "scatter_diag (NaN, infinity or |s| > 1e150)"),
+                                       (BAD_M, "weights and Y together (the sums of w·y² overflow float64)"))
+                if bad & bit]
         raise ValueError("invalid values in " + " and ".join(what))
     if bad & TIE_LONG:
         # long runs of projections equal in float32 but not in float64 (huge or tightly clustered values):

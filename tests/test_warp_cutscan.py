@@ -334,3 +334,13 @@ def test_cuda_key_modes_group_sizes_and_register_caps(monkeypatch, keys, G, cap)
     for off in (np.array([0, n]), np.array([0, 100, 12_000, 12_007, n])):
         ref = cut_scan(Y, w, off, float(w.sum()), 5.0)
         assert_same_cuts(ref, warp_cut_scan(Y, w, off, float(w.sum()), 5.0, device="cuda"))
+
+
+def test_moment_overflow_raises_value_error():
+    # |y| <= 1e150 passes the per-value check, but weights of 1e13 make w·y² overflow float64.
+    rng = np.random.default_rng(5)
+    Y, w, off, _ = random_level(rng, 6, [300, 200], ties=False, scatter=False)
+    Y[:, 2] *= 1e148
+    w[::7] = 1e13
+    with pytest.raises(ValueError, match="overflow"):
+        warp_cut_scan(Y, w, off, float(w.sum()), 2.0, device="cpu")
