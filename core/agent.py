@@ -174,7 +174,7 @@ class ContextTree:
         szz = np.einsum("na,nk->ak", onehot, Z * Z)[None]
         return n, sxx, sxz, szz
 
-    def _best_cut(self, Xn, P, Z, act, linear):
+    def _best_cut(self, Xn, P, Z, act, linear, min_gain=None):
         n, d = Xn.shape
         dims = self.cut_dims_ if self.cut_dims_ is not None else range(d)
         stats = self._block_stats(P, Z, act)
@@ -213,12 +213,38 @@ class ContextTree:
             # A boundary is where the outcome changes, not where a smooth model fits a little better:
             # the cut must save min_gain bits per point of its smaller side.
             smaller = np.minimum(cand, n - cand)
-            gain = np.where(gain >= self.min_gain * smaller, gain, -np.inf)
+            mg = self.min_gain if min_gain is None else min_gain
+            gain = np.where(gain >= mg * smaller, gain, -np.inf)
             k = int(np.argmax(gain))
             if gain[k] > best[0]:
                 i = cand[k]
                 best = (float(gain[k]), j, 0.5 * (xs[i - 1] + xs[i]))
         return parent_dl, best
+
+    def _prune(self, feature, left, right, node_dl, node_idx, cut_bits) -> None:
+        """Bottom-up: a cut stays where the subtree below it saves at least min_gain bits per point of
+        its smaller side (the rule _best_cut applies to one cut, applied to what the cut leads to);
+        else its node becomes a leaf. Edits the node lists in place; sets self._reachable."""
+        subtree_dl = list(node_dl)
+        for node in range(len(feature) - 1, -1, -1):  # children have higher ids than their parent
+            if feature[node] < 0:
+                continue
+            lc, rc = left[node], right[node]
+            below = subtree_dl[lc] + subtree_dl[rc] + cut_bits[node]
+            gain = node_dl[node] - below
+            if gain > 0 and gain >= self.min_gain * min(len(node_idx[lc]), len(node_idx[rc])):
+                subtree_dl[node] = below
+            else:
+                feature[node], left[node], right[node] = -1, -1, -1
+        reachable = np.zeros(len(feature), bool)
+        stack = [0]
+        while stack:
+            node = stack.pop()
+            reachable[node] = True
+            if feature[node] >= 0:
+                stack += [left[node], right[node]]
+        self._reachable = reachable
+        self._subtree_dl = subtree_dl[0]
 
     @staticmethod
     def _design(Xn, linear):
@@ -241,11 +267,18 @@ class ContextTree:
         self.cut_gap_ = None if resolution is None else np.asarray(resolution, np.float64) / self.scale
         linear = d + 1 <= _MAX_LINEAR_Q
         P = self._design(Xn, linear)
+        # Grow best-first on any positive gain, then prune bottom-up by min_gain: a wall's contexts
+        # need several cuts, and the first of them alone may save almost nothing (measured on
+        # PointMaze Medium, 7.8k transitions: the best root cut saved 0.04 bits per point of its
+        # smaller side, the tree below it 0.8 bits per point), so judging each cut by itself stopped
+        # the growth at the root and left one context.
         feature, threshold, left, right = [-1], [0.0], [-1], [-1]
+        node_dl, node_idx, cut_bits = [0.0], [np.arange(n)], [0.0]
         frontier = []  # (node, point indices, dl, best cut): best-first growth up to max_leaves
         if n:
-            dl, cut = self._best_cut(Xn, P, Z, act, linear)
+            dl, cut = self._best_cut(Xn, P, Z, act, linear, min_gain=0.0)
             frontier.append((0, np.arange(n), dl, cut))
+            node_dl[0] = dl
         else:
             frontier.append((0, np.arange(0), 0.0, (0.0, -1, 0.0)))
         while len(frontier) < self.max_leaves:
@@ -259,6 +292,7 @@ class ContextTree:
                 continue
             frontier.pop(k)
             feature[node], threshold[node] = j, t
+            children_dl = 0.0
             for side, sel in ((left, idx[go_left]), (right, idx[~go_left])):
                 feature.append(-1)
                 threshold.append(0.0)
@@ -266,8 +300,16 @@ class ContextTree:
                 right.append(-1)
                 child = len(feature) - 1
                 side[node] = child
-                cdl, ccut = self._best_cut(Xn[sel], P[sel], Z[sel], act[sel], linear)
+                cdl, ccut = self._best_cut(Xn[sel], P[sel], Z[sel], act[sel], linear, min_gain=0.0)
+                node_dl.append(cdl)
+                node_idx.append(sel)
+                cut_bits.append(0.0)
+                children_dl += cdl
                 frontier.append((child, sel, cdl, ccut))
+            cut_bits[node] = dl - children_dl - gain  # the bits naming this cut
+        self._prune(feature, left, right, node_dl, node_idx, cut_bits)
+        frontier = [(node, node_idx[node], node_dl[node], None) for node in range(len(feature))
+                    if feature[node] < 0 and self._reachable[node]]
         frontier.sort(key=lambda f: f[0])
         L, A, q, dz = len(frontier), self.n_actions, P.shape[1], Z.shape[1]
         leaf = np.full(len(feature), -1, np.int64)
@@ -365,7 +407,7 @@ class ClassAgent:
                  max_contexts: int = 128, min_context_size: int | None = None, min_gain: float = 0.25,
                  refit_growth: float = 0.1, refit_min: int = 40, replan_every: int = 25, max_states: int = 8000,
                  max_transitions: int = 200_000, cut_dims="slow", slow_factor: float = 2.0,
-                 fast_weight: float = 0.5, optimism: float = 1.0, local_neighbours: int = 8, novelty: float = 1.0,
+                 fast_weight: float = 0.5, optimism: float = 1.0, local_neighbours: int = 8, novelty: float = 2.0,
                  state_dims=None, planner_metric: str = "spread", seed: int = 0):
         lo, hi, d_obs = _finite_box(observation_space)
         if state_dims is None:
@@ -682,14 +724,17 @@ class ClassAgent:
         shape = (len(X), self.n_actions)
         novel = (gap > self.novelty * pl["reach"]).reshape(shape)
         unsure = ~local_known & ((self._tries[leaves] < self.known_after) | novel)
-        return j.reshape(shape), unsure, rew, done
+        # How far each action is predicted to move the state (slow dims, in typical steps): ~0 where
+        # it pushes against a wall.
+        move = np.linalg.norm(((nxt - X[:, None, :]) * pl["metric"])[..., pl["slow"]], axis=2) / pl["reach"]
+        return j.reshape(shape), unsure, rew, done, move
 
     def _plan(self, previous=None, sweeps: int = 400, tol: float = 1e-4) -> None:
         """Value iteration; warm-started from the previous plan's values (at the nearest old state)."""
         pl = self._planner
         reps = pl["reps"]
         leaves = self.tree.apply(reps)
-        j, unsure, rew, done = self._successors(reps, leaves)
+        j, unsure, rew, done, _ = self._successors(reps, leaves)
         tries = self._tries[leaves]
         reward = self.mode == "reward"
         if reward:
@@ -736,11 +781,10 @@ class ClassAgent:
     def _step(self, X):
         """One step of the local models from states X (validated): what both q-values need."""
         leaves = self.tree.apply(X)
-        j, unsure, rew, done = self._successors(X, leaves)
-        return leaves, j, unsure, rew, done
+        return (leaves,) + self._successors(X, leaves)
 
     def _q_from(self, step, greedy: bool) -> np.ndarray:
-        leaves, j, unsure, rew, done = step
+        leaves, j, unsure, rew, done, _ = step
         pl = self._planner
         tries = self._tries[leaves]
         if self.mode == "reward":
@@ -755,16 +799,21 @@ class ClassAgent:
 
     # -- acting and learning ------------------------------------------------------------------
     def act(self, observation, greedy: bool = False):
-        """Action for one state (int), or for a batch of states ((n,) int64). Ties keep the previous
-        action (single stream), else go to the least-tried action, then at random."""
+        """Action for one state (int), or for a batch of states ((n,) int64). Among equally valued
+        actions, those predicted to move the state come first (pushing against a wall ties with the
+        way along it where one press from rest barely moves; keeping the push kept greedy episodes
+        stuck at walls for their whole horizon); then ties keep the previous action (single stream),
+        else go to the least-tried action, then at random."""
         X = self._check_states(observation)
         if self._planner is None:
             q = np.zeros((len(X), self.n_actions))
             leaves = self.tree.apply(X)
+            moving = np.ones(q.shape, bool)
         else:
             # one step of the models (tree, neighbour queries) serves both values below
             step = self._step(X)
             leaves = step[0]
+            moving = step[-1] >= 0.25
             q = self._q_from(step, greedy)
             if not greedy and self.mode == "reward" and self._seen_reward:
                 # Exploit where the model already knows a way to the reward from here; explore (the
@@ -774,12 +823,14 @@ class ClassAgent:
                 use = q_exploit.max(1) > 0
                 q = np.where(use[:, None], q_exploit, q)
         tries = self._tries[leaves]
+        best = q >= q.max(1, keepdims=True) - 1e-9
+        preferred = best & moving
+        best = np.where(preferred.any(1, keepdims=True), preferred, best)
         if np.ndim(observation) == 2:
             noise = 0.0 if greedy else 1e-9 * self.rng.random(q.shape)
-            return (q - 1e-6 * tries + noise).argmax(1).astype(np.int64)
-        q, tries = q[0], tries[0]
+            return np.where(best, -1e-6 * tries + noise, -np.inf).argmax(1).astype(np.int64)
+        best, tries = np.flatnonzero(best[0]), tries[0]
         last = self._last_greedy if greedy else self._last_action
-        best = np.flatnonzero(q >= q.max() - 1e-9)
         if last in best:
             return int(last)
         least = best[tries[best] == tries[best].min()]

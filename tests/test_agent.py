@@ -9,7 +9,7 @@ import pytest
 from gymnasium import spaces
 
 import classmap.sim_worker as sw
-from classmap.core.agent import ClassAgent, ClassPolicy
+from classmap.core.agent import ClassAgent, ClassPolicy, ContextTree
 from classmap.sim_worker.adapters import COMPASS_NAMES
 
 pytest.importorskip("gymnasium_robotics")
@@ -249,3 +249,28 @@ def test_a_declared_robot_pose_picks_the_pose_settings():
     assert ROBOT_POSE_SETTINGS["state_dims"] == [names.index(n) for n in ("x", "y", "cos_theta", "sin_theta")]
     assert settings_for_dims(["x", "y", "vx", "vy"]) == {}
     ClassPolicy(4, **settings_for_dims(names))  # valid settings
+
+
+def test_a_cut_that_pays_only_with_the_cuts_below_it_is_kept():
+    """Outcomes +-A by quadrant of (x, y), off-centre: one cut alone barely helps a constant model
+    (each side stays mixed), the cuts below it separate the quadrants exactly. Judged cut by cut, the
+    tree stopped at the root (one context, as on PointMaze Medium); grown then pruned, it finds them."""
+    rng = np.random.default_rng(0)
+    n, d = 2000, 12  # 12 state dims: leaves are constant models (no linear fit can absorb the pattern)
+    X = rng.uniform(-1, 1, (n, d))
+    quadrant_sign = np.where((X[:, 0] > 0) == (X[:, 1] > 0.2), 1.0, -1.0)
+    Z = (10.0 * quadrant_sign + rng.normal(0, 1, n))[:, None]
+    actions = np.zeros(n, np.int64)
+    tree = ContextTree(n_actions=1, min_leaf=10, max_leaves=16, min_gain=0.25)
+    Xn = (X - X.mean(0)) / X.std(0)
+    P = tree._design(Xn, False)
+    _, (root_gain, _, _) = tree._best_cut(Xn, P, Z, actions, False)
+    assert root_gain == 0.0  # no single cut saves min_gain bits per point of its smaller side
+    tree.fit(X, actions, Z)
+    leaves = tree.apply(X)
+    assert 4 <= tree.n_leaves <= 16
+    # The contexts hold one quadrant's outcome each, but for slivers at the boundaries (the cuts are
+    # placed among at most max_cuts candidate thresholds): 95% of the points lie in pure contexts.
+    pure = [np.mean(quadrant_sign[leaves == leaf] == np.sign(quadrant_sign[leaves == leaf].sum()))
+            >= 0.95 for leaf in range(tree.n_leaves)]
+    assert np.isin(leaves, np.flatnonzero(pure)).mean() >= 0.95
