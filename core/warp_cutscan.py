@@ -70,7 +70,7 @@ CUDA_MAX_REGISTERS: int | None = None  # one of REGISTER_CAPS, or None: the comp
 KEYS = "f32"  # "f32": float32 radix sort + exact float64 fix-up of tied runs; "f64": float64 radix sort
 MAX_TIE_RUN = 64  # longer runs of equal float32 keys that need reordering: the scan redoes itself with "f64"
 F64_RESCANS = 0  # scans redone with "f64" keys (TIE_LONG), counted for tests and benchmarks
-COMBINE_BLOCK = 128  # threads per chunk in the combine kernel
+COMBINE_BLOCK = 256  # threads per chunk in the combine kernel: the module's block_dim (another one builds the module again)
 MAX_ABS = 1.0e150  # larger projections overflow w·y² in float64
 ROWS_PER_BATCH = 1 << 24  # (axis, point) rows sorted together; bounds the scratch memory
 STAGE_TIMES: dict | None = None  # set to a dict to get seconds per stage (synchronises: benchmarks only)
@@ -259,6 +259,14 @@ def _tie_fix_kernel(keys: wp.array(dtype=wp.float32), sy: wp.array(dtype=wp.floa
 
 
 _MOMENT_KERNELS: dict = {}
+# The moment kernels live in a module of their own, launched with MOMENT_BLOCK threads per block:
+# registers are granted per block, so at 256 threads a kernel of 129-255 registers runs one block
+# (8 warps) per SM whatever its count; at 128 threads 160 registers give 12 warps, 128 give 16.
+# (A module is built once per block size it is launched with: the main module stays at 256.)
+MOMENTS_MODULE = __name__ + "_moments"
+MOMENT_BLOCK = 128
+wp.set_module_options({"enable_backward": False, "block_dim": MOMENT_BLOCK, "default_grid_stride": False},
+                      module=MOMENTS_MODULE)
 
 
 def _moment_kernels(G: int, has_s: bool, max_registers: int | None = None):
@@ -286,7 +294,8 @@ def _moment_kernels(G: int, has_s: bool, max_registers: int | None = None):
 
     cap = f"_r{max_registers}" if max_registers else ""
 
-    @wp.kernel(enable_backward=False, name=f"chunk_sums_g{G}_s{int(has_s)}{cap}", cuda_max_registers=max_registers)
+    @wp.kernel(enable_backward=False, name=f"chunk_sums_g{G}_s{int(has_s)}{cap}", cuda_max_registers=max_registers,
+               module=MOMENTS_MODULE)
     def chunk_sums(Y: wp.array2d(dtype=wp.float64), S: wp.array2d(dtype=wp.float64),
                    idx: wp.array(dtype=wp.int32), sw: wp.array(dtype=wp.float64),
                    ch_start: wp.array(dtype=wp.int32), ch_end: wp.array(dtype=wp.int32), d: int,
@@ -343,7 +352,8 @@ def _moment_kernels(G: int, has_s: bool, max_registers: int | None = None):
                 sums[c, 1 + j] = s1[q]
                 sums[c, 1 + d + j] = s2[q]
 
-    @wp.kernel(enable_backward=False, name=f"cost_g{G}_s{int(has_s)}{cap}", cuda_max_registers=max_registers)
+    @wp.kernel(enable_backward=False, name=f"cost_g{G}_s{int(has_s)}{cap}", cuda_max_registers=max_registers,
+               module=MOMENTS_MODULE)
     def cost(Y: wp.array2d(dtype=wp.float64), S: wp.array2d(dtype=wp.float64),
              idx: wp.array(dtype=wp.int32), sw: wp.array(dtype=wp.float64), sy: wp.array(dtype=wp.float64),
              ch_start: wp.array(dtype=wp.int32), ch_end: wp.array(dtype=wp.int32),
