@@ -1,7 +1,10 @@
 """Benchmark: the warp cut scan on a GPU against its memory floor, the numpy path and HDBSCAN.
 
-    python -m classmap.bench.gpu_cutscan                       # full table, writes bench/RESULTS_gpu.md
-    python -m classmap.bench.gpu_cutscan --sizes 1M --dims 4   # a quick look
+    python -m classmap.bench.gpu_cutscan --sweep --pcd-n 0 --out /tmp/cutscan.md   # the table, config sweep
+    python -m classmap.bench.gpu_cutscan --sizes 1M --dims 4                         # a quick look
+
+The table is printed as it is measured and, with ``--out``, written there after
+every line (bench/RESULTS_gpu.md is kept by hand: copy the rows in).
 
 For n ∈ {1M, 4M, 16M} and d ∈ {4, 16, 64} (one collection, points already on
 the device, all d eigen-axes scanned):
@@ -13,7 +16,12 @@ the device, all d eigen-axes scanned):
   device-to-device copy bandwidth measured in the same run (= one copy of the
   n×d array, which reads and writes it once each). Every axis needs its own
   order, so the floor of a full scan is d times that; the table also shows the
-  literal "one sort + two passes" for comparison.
+  literal "one sort + two passes" for comparison. The floor keeps the float64
+  sort of the issue's definition although the scan now sorts float32 keys and
+  repairs the tied runs exactly (``warp_cutscan.KEYS``);
+* with ``--sweep``, every config of ``--configs`` (axes per thread, register
+  cap, thread target, keys) is timed per shape, checked against the default
+  config's cuts, and the fastest is reported next to the default.
 
 Then, on the same machine and in the same run: the numpy reference on 1M points
 (same data, and a check that both pick the same cuts), scikit-learn HDBSCAN on
@@ -96,7 +104,7 @@ def main(argv=None):
     ap.add_argument("--configs", default="G4,G8 x r0,r128 x t16k,t64k,t256k x f32",
                     help="the sweep's grid: axes per thread (G0 = the module's rule), register cap (r0 = none), "
                          "thread target, keys (f32, f64), as 'x'-separated comma lists")
-    ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "RESULTS_gpu.md"))
+    ap.add_argument("--out", default=None, help="also write the table to this file (rewritten after every line)")
     args = ap.parse_args(argv)
 
     from classmap.core import warp_cutscan as wcs
@@ -122,6 +130,8 @@ def main(argv=None):
     def out(s=""):
         print(s, flush=True)
         lines.append(s)
+        if args.out is None:
+            return
         try:  # rewritten after every line: a run cut off by a time limit keeps what it measured
             with open(args.out, "w") as fh:
                 fh.write("\n".join(lines) + "\n")
@@ -357,13 +367,13 @@ def main(argv=None):
                 out(f"| {fmt_n(n_pcd)} | did not finish within {args.pcd_timeout:.0f} s |")
                 break
 
-    text = "\n".join(lines) + "\n"
-    try:
-        with open(args.out, "w") as fh:
-            fh.write(text)
-        print(f"\nwrote {args.out}")
-    except OSError as exc:
-        print(f"could not write {args.out}: {exc}", file=sys.stderr)
+    if args.out is not None:
+        try:
+            with open(args.out, "w") as fh:
+                fh.write("\n".join(lines) + "\n")
+            print(f"\nwrote {args.out}")
+        except OSError as exc:
+            print(f"could not write {args.out}: {exc}", file=sys.stderr)
     return 0
 
 
