@@ -40,8 +40,15 @@ def add_arguments(p) -> None:
     p.add_argument("--seed", type=int, default=0)
 
 
+# Niceness of the refit process: a refit (seconds to a minute of one core) yields the CPU to the
+# map's own ingest thread, which then keeps up with the workers (the two share the map's
+# scheduling group: the service's session).
+REFIT_NICE = 10
+
+
 def _refit_worker_init() -> None:
-    """In the refit process: die with the service (Linux), even if it is killed with SIGKILL."""
+    """In the refit process: a lower CPU priority, and die with the service (Linux), even if it
+    is killed with SIGKILL."""
     import ctypes
     import signal
 
@@ -55,6 +62,10 @@ def _refit_worker_init() -> None:
     import threading
     import time
 
+    try:
+        os.nice(REFIT_NICE)
+    except OSError:  # not permitted here: refit at the service's priority
+        pass
     parent = os.getppid()
 
     def watch():
