@@ -215,6 +215,7 @@ class ContextMap:
     """
 
     FULL_SCATTER_MAX_FEATURES = 32
+    PIECE_POINTS = 8  # nodes lighter than this many stored points (mean weight) are not split (_make_decomposer)
 
     def __init__(self, space: StateSpace, max_points_per_action: int = 2048, refit_every: int | None = 20000,
                  reward_resolution: float = 0.1, seed: int = 0, decomposer=None, flush_size: int | None = None,
@@ -375,7 +376,13 @@ class ContextMap:
         if self.decomposer is not None:
             return self.decomposer(self.z_resolution.copy())
         from .pcd import PCD
-        return PCD(epsilon=self.z_resolution.copy())
+        # CHOP's tree keeps a (dz, dz) covariance (and eigenvectors) per node, so a refit's memory
+        # grows with the pieces. Nodes lighter than PIECE_POINTS stored points' mean weight are not
+        # split: the pieces (about 2 x max_pieces at most) and the memory are bounded by the store's
+        # cap, not by the map's structure (coloured maze, dz = 206, 1,024 points per action: refit
+        # peak 677 -> 454 MB, 307 -> 161 pieces and 18 -> 29 contexts on the busiest action).
+        return PCD(epsilon=self.z_resolution.copy(),
+                   max_pieces=max(1, self.max_points_per_action // self.PIECE_POINTS))
 
     def refit(self) -> bool:
         """Flush buffers and re-decompose every action whose points changed.
@@ -829,6 +836,7 @@ class ContextMap:
             "points_pending": self._n_pending.tolist(),
             "weights": [s.total_weight() + float(self._n_pending[a]) for a, s in enumerate(self._stores)],
             "contexts": [self.n_contexts(a) for a in range(A)],
+            "pieces": [0 if m is None else len(m.piece_collection) for m in self._models],
             "signatures": len(self._signatures),
             "memory_bytes": int(mem),
         }
