@@ -55,16 +55,17 @@ def _rss_bytes() -> int:
     return 0
 
 
-def lookup_us(model, X, batch=LOOKUP_BATCH, repeats=3) -> float:
-    """Best µs per state of ``predict`` in batches (the decomposition already current)."""
-    model.predict(X[:batch])  # brings the decomposition up to date, untimed
+def lookup_us(model, X, batch=LOOKUP_BATCH, repeats=5, seed=0) -> float:
+    """Best µs per state of ``predict`` on ``batch`` states drawn from ``X`` (with
+    replacement, so small sets fill a batch too), the decomposition already current."""
+    states = X[np.random.default_rng(seed).integers(0, len(X), size=batch)]
+    model.predict(states)  # brings the decomposition up to date, untimed
     best = np.inf
     for _ in range(repeats):
         t0 = time.perf_counter()
-        for s in range(0, len(X), batch):
-            model.predict(X[s:s + batch])
-        best = min(best, (time.perf_counter() - t0) / len(X))
-    return best * 1e6
+        model.predict(states)
+        best = min(best, time.perf_counter() - t0)
+    return best / batch * 1e6
 
 
 def run_pcd_stream(X, order, M, batch, eager=False):
@@ -235,6 +236,25 @@ def main(argv=None) -> int:
     rivers = [] if args.no_river else ["clustream", "denstream", "denstream defaults", "dbstream"]
     pcd_cols = {f"pcd M=n/{f} b={b}" + (" eager" if e else ""): (f, b, e) for f, b, e in configs}
     columns = ["batch"] + list(pcd_cols) + rivers
+    # the memory runs first, in a fresh process: VmRSS then reflects the stream, not the
+    # allocator's high-water mark after the data sets
+    memory_lines = []
+    if not args.no_memory:
+        for label, sampler, d in (("yin-yang (d = 2)", yinyang_sampler, 2),
+                                  ("two 16-d Gaussians", gauss16_sampler, 16)):
+            mem = memory_run(sampler, MEMORY_CAP, n_points=args.memory_points)
+            rss = np.array(mem["rss"]) / 2 ** 20
+            half = len(rss) // 2
+            memory_lines.append(
+                f"Resident memory, {label}: {mem['points']:,} fresh points into PCD(max_points={mem['cap']:,}) in "
+                f"batches of 64, labels read every 64 batches ({mem['refits']} relinks, "
+                f"{mem['seconds']:.0f} s); cap reached after {mem['full_at']:,} points; {len(rss)} VmRSS samples "
+                f"after it: first {rss[0]:.1f} MiB, min {rss.min():.1f}, max {rss.max():.1f}, last {rss[-1]:.1f} "
+                f"(max - min {(rss.max() - rss.min()) * 1024:,.0f} KiB; second half {(rss[half:].max() - rss[half:].min()) * 1024:,.0f} KiB); "
+                f"pieces {min(mem['pieces'])}-{max(mem['pieces'])} (at most the {mem['cap']:,} stored points); "
+                f"the store's arrays {mem['store_bytes'] / 2 ** 20:.2f} MiB.")
+            print(memory_lines[-1], flush=True)
+        memory_lines.append("")
     ari, rate, rate_all, lookup = {}, {}, {}, {}
     orders = range(args.orders)
     print(f"{'data set':20s} " + " ".join(f"{c:>16s}" for c in columns), flush=True)
@@ -306,22 +326,7 @@ def main(argv=None) -> int:
                            for c in pcd_cols)
         lines.append(f"Against DBSTREAM (medians above): {ratios}.")
         lines.append("")
-    if not args.no_memory:
-        for label, sampler, d in (("yin-yang (d = 2)", yinyang_sampler, 2),
-                                  ("two 16-d Gaussians", gauss16_sampler, 16)):
-            mem = memory_run(sampler, MEMORY_CAP, n_points=args.memory_points)
-            rss = np.array(mem["rss"]) / 2 ** 20
-            half = len(rss) // 2
-            lines.append(
-                f"Resident memory, {label}: {mem['points']:,} fresh points into PCD(max_points={mem['cap']:,}) in "
-                f"batches of 64, labels read every 64 batches ({mem['refits']} full decompositions, "
-                f"{mem['seconds']:.0f} s); cap reached after {mem['full_at']:,} points; {len(rss)} VmRSS samples "
-                f"after it: first {rss[0]:.1f} MiB, min {rss.min():.1f}, max {rss.max():.1f}, last {rss[-1]:.1f} "
-                f"(max - min {(rss.max() - rss.min()) * 1024:,.0f} KiB; second half {(rss[half:].max() - rss[half:].min()) * 1024:,.0f} KiB); "
-                f"pieces {min(mem['pieces'])}-{max(mem['pieces'])} (at most the {mem['cap']:,} stored points); "
-                f"the store's arrays {mem['store_bytes'] / 2 ** 20:.2f} MiB.")
-            print(lines[-1], flush=True)
-        lines.append("")
+    lines += memory_lines
     lines.append("Targets (issue 4): streaming within 0.05 of batch PCD on each group's mean; "
                  "non-convex ≥ river's best + 0.2; a higher rate than every river clusterer; ingest ≥ 50k points/s "
                  "(batches of 64, d ≤ 16); lookup ≤ 20 µs per state in batches; resident memory flat once the cap "

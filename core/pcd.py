@@ -975,9 +975,10 @@ class PCD:
         return -np.log2(weight / N) + 0.5 * (len(lam) * LOG2_2PI + np.log2(lam).sum())
 
     @staticmethod
-    def _codes(Zs, ws, Ss, piece, N):
-        """Bits to code each point with ``piece`` (closed form, incl. membership)."""
-        V, lam = piece.code_params()
+    def _codes(Zs, ws, Ss, piece, N, params=None):
+        """Bits to code each point with ``piece`` (closed form, incl. membership);
+        ``params``: the piece's ``code_params()`` if already computed."""
+        V, lam = piece.code_params() if params is None else params
         Y = (Zs - piece.mean) @ V
         maha = (Y * Y / lam).sum(axis=1)
         if Ss is not None:
@@ -1376,10 +1377,24 @@ class PCD:
         if X.shape[1] != self.n_features_in_:
             raise ValueError(f"X has {X.shape[1]} features; this PCD was fitted with {self.n_features_in_}")
         Z = (X - self.center_) / self.epsilon_
-        out = np.empty((len(Z), len(self._pieces)))
-        for p, piece in enumerate(self._pieces):
-            out[:, p] = self._codes(Z, np.ones(len(Z)), None, piece, self.total_weight_)
+        pieces = self._pieces
+        out = np.empty((len(Z), len(pieces)))
+        ones = np.ones(len(Z))
+        for p, (piece, params) in enumerate(zip(pieces, self._piece_code_params())):
+            out[:, p] = self._codes(Z, ones, None, piece, self.total_weight_, params)
         return out
+
+    def _piece_code_params(self):
+        """Every piece's ``code_params()``, computed once per decomposition: each is
+        an eigendecomposition, which a lookup would otherwise redo on every call
+        (a 30 x 30 eigh took 29 ms on two threads of the loaded 2-core box)."""
+        pieces = self._pieces
+        cached = self.__dict__.get("_code_params_cache")
+        if cached is None or len(cached[0]) != len(pieces) or any(a is not b for a, b in zip(cached[0], pieces)):
+            with single_threaded_blas():
+                cached = (list(pieces), [p.code_params() for p in pieces])  # the list keeps the pieces alive
+            self._code_params_cache = cached
+        return cached[1]
 
     def predict(self, X):
         """Collection of the piece that codes each row of ``X`` in the fewest bits."""

@@ -38,6 +38,8 @@ def test_two_gaussians_arriving_one_after_the_other_become_two():
     m = PCD(max_points=400)
     stream(m, rng.normal(size=(2000, 2)), 64)
     assert m.n_clusters_ == 1
+    # a lookup now keeps the pieces' code parameters: later pieces must replace them
+    assert m.predict(np.array([[0.0, 0.0], [8.0, 0.0]])).tolist() == [0, 0]
     stream(m, rng.normal(size=(2000, 2)) + [8.0, 0.0], 64)
     assert m.n_clusters_ == 2
     assert m.predict(np.array([[0.0, 0.0], [8.0, 0.0]])).tolist() in ([0, 1], [1, 0])
