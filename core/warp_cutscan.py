@@ -307,21 +307,29 @@ def _moment_kernels(G: int, has_s: bool, max_registers: int | None = None):
         bad = int(0)
         r0 = ch_start[c]
         r1 = ch_end[c]
-        ynext = vec()
-        snext = vec()
+        y1 = vec()
+        s1n = vec()
+        y2 = vec()
+        s2n = vec()
         if r0 < r1:
-            ynext = row_of(Y, idx[r0], g, n_groups, d)
+            i1 = idx[r0]
+            i2 = idx[wp.min(r0 + 1, r1 - 1)]
+            y1 = row_of(Y, i1, g, n_groups, d)
+            y2 = row_of(Y, i2, g, n_groups, d)
             if wp.static(has_s):
-                snext = row_of(S, idx[r0], g, n_groups, d)
+                s1n = row_of(S, i1, g, n_groups, d)
+                s2n = row_of(S, i2, g, n_groups, d)
         for r in range(r0, r1):
-            ycur = ynext
-            scur = snext
-            # the next row's loads in flight before this row's arithmetic (the last row loads itself
-            # again: no branch, so no select of whole vectors)
-            inext = idx[wp.min(r + 1, r1 - 1)]
-            ynext = row_of(Y, inext, g, n_groups, d)
+            ycur = y1
+            scur = s1n
+            y1 = y2
+            s1n = s2n
+            # two rows' loads in flight before this row's arithmetic (the chunk's last row loads
+            # itself again: no branch, so no select of whole vectors)
+            inext = idx[wp.min(r + 2, r1 - 1)]
+            y2 = row_of(Y, inext, g, n_groups, d)
             if wp.static(has_s):
-                snext = row_of(S, inext, g, n_groups, d)
+                s2n = row_of(S, inext, g, n_groups, d)
             wr = sw[r]
             sW += wr
             for q in range(wp.static(G)):
