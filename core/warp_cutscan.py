@@ -62,15 +62,14 @@ from .dl import LOG2_2PIE, VAR_FLOOR
 wp = import_warp()
 wp.set_module_options({"enable_backward": False})  # no gradients needed; backward codegen fails for vec writes
 
-GROUP = 8  # most eigen-axes per thread in the moment kernels (registers: 4 vectors of GROUP float64)
-GROUPS = (4, 8)  # compiled group sizes; group_size(d) picks one
+GROUPS = (4, 8)  # compiled eigen-axes per thread (registers: 4 moment vectors of G float64); group_size(d) picks
 GROUP_OVERRIDE: int | None = None  # force one of GROUPS (benchmarks)
 REGISTER_CAPS = (128,)  # compiled register caps for the moment kernels (more threads per SM, some spills)
 CUDA_MAX_REGISTERS: int | None = None  # one of REGISTER_CAPS, or None: the compiler's choice
 KEYS = "f32"  # "f32": float32 radix sort + exact float64 fix-up of tied runs; "f64": float64 radix sort
 MAX_TIE_RUN = 64  # longer runs of equal float32 keys that need reordering: the scan redoes itself with "f64"
 F64_RESCANS = 0  # scans redone with "f64" keys (TIE_LONG), counted for tests and benchmarks
-COMBINE_BLOCK = 256  # threads per chunk in the combine kernel: the module's block_dim (another one builds the module again)
+COMBINE_BLOCK = 256  # threads per chunk in the combine kernel: the module's block_dim (another size rebuilds it)
 MAX_ABS = 1.0e150  # larger projections overflow w·y² in float64
 ROWS_PER_BATCH = 1 << 24  # (axis, point) rows sorted together; bounds the scratch memory
 STAGE_TIMES: dict | None = None  # set to a dict to get seconds per stage (synchronises: benchmarks only)
