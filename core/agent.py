@@ -21,11 +21,12 @@ What it learns (../shared/design/learning.md), with no cell size or layout given
   typical step): each (state, action) leads to the representative nearest its predicted next
   state. The prediction is the mean of the action's real outcomes within a typical step of the
   state where there are at least ``known_after`` of them, else the context's local linear model
-  (one try of "east" in a context says what "east" does everywhere in it). Optimism: a pair is
+  (one try of "east" in a context says what "east" does near its tries in it). Optimism: a pair is
   worth ``optimism`` x r_max when its prediction is unsure (no real outcomes near, and the action
-  untried in the context or the prediction leaving the states seen so far), so exploring is
-  itself planned. In reward mode, once a reward was seen, the agent follows the greedy plan
-  wherever it knows a way to the reward, and the optimistic one elsewhere. ``mode="explore"``
+  untried in the context, or the prediction leaving the states seen so far by more than ``novelty``
+  typical steps, or no try of the action within ``support`` typical steps), so exploring is itself
+  planned; the greedy plan gives unsure pairs no value. In reward mode, once a reward was seen, the
+  agent follows the greedy plan wherever it knows a way to the reward, and the optimistic one elsewhere. ``mode="explore"``
   (goal-less) ignores rewards: only the unsure pairs have value. Ties keep the previous action
   (with momentum one press from rest barely moves). ``act(obs, greedy=True)``: no optimism.
 
@@ -58,8 +59,11 @@ SNAPSHOT_FORMAT = "classmap-class-agent/1"
 #: heading (classmap's ColorMaze envs): model the pose only (not the ray readings, not the echo of the
 #: last command), cut along all of it (a turn moves no x, y, so the heading must be in the contexts),
 #: measure the planner's distances in each dim's typical move (a 45 degree turn and a step forward count
-#: alike), and keep at most 64 contexts.
-ROBOT_POSE_SETTINGS = {"state_dims": [0, 1, 2, 3], "cut_dims": "all", "planner_metric": "step", "max_contexts": 64}
+#: alike), and keep at most 64 contexts. Novelty 1 and no support radius: the frontier and trust rules
+#: measured on this robot (novelty 2, tuned on PointMaze, left seed 0 of the coloured U-maze without
+#: a reward in 3M env steps).
+ROBOT_POSE_SETTINGS = {"state_dims": [0, 1, 2, 3], "cut_dims": "all", "planner_metric": "step", "max_contexts": 64,
+                       "novelty": 1.0, "support": 0.0}
 POSE_DIM_NAMES = ("x", "y", "cos_theta", "sin_theta")
 
 
@@ -395,6 +399,9 @@ class ClassAgent:
     state_dims: the observation dims the agent models (default all; e.g. a robot's pose, leaving out
     range sensors and the echo of the last command); every other parameter that names or sizes dims
     (epsilon, cut_dims, expected_change) then speaks of these dims, in this order.
+    novelty: how far (typical steps) a prediction must leave the states seen to be unsure; support: how
+    far (typical steps, fast dims included) from a try of the action its context's model is trusted
+    (0: everywhere in the context).
     planner_metric: how the planner measures distances between states: "spread" (each dim over its
     spread, the default) or "step" (the slow dims in units of their own typical move: for a robot whose
     heading turns by a fixed angle while it moves a fixed distance).
@@ -408,6 +415,7 @@ class ClassAgent:
                  refit_growth: float = 0.1, refit_min: int = 40, replan_every: int = 25, max_states: int = 8000,
                  max_transitions: int = 200_000, cut_dims="slow", slow_factor: float = 2.0,
                  fast_weight: float = 0.5, optimism: float = 1.0, local_neighbours: int = 8, novelty: float = 2.0,
+                 support: float = 2.0,
                  state_dims=None, planner_metric: str = "spread", seed: int = 0):
         lo, hi, d_obs = _finite_box(observation_space)
         if state_dims is None:
@@ -481,6 +489,9 @@ class ClassAgent:
         if not novelty > 0:
             raise ValueError(f"novelty must be > 0, got {novelty!r}")
         self.novelty = float(novelty)
+        if not support >= 0:
+            raise ValueError(f"support must be >= 0 (0: off), got {support!r}")
+        self.support = float(support)
         if planner_metric not in ("spread", "step"):
             raise ValueError(f'planner_metric must be "spread" or "step", got {planner_metric!r}')
         self.planner_metric = planner_metric
@@ -724,6 +735,18 @@ class ClassAgent:
         shape = (len(X), self.n_actions)
         novel = (gap > self.novelty * pl["reach"]).reshape(shape)
         unsure = ~local_known & ((self._tries[leaves] < self.known_after) | novel)
+        if self.support > 0:
+            # A context's model is trusted only near where the action was tried (within `support`
+            # typical steps, fast dims included): one try at speed says little about the same action
+            # at rest (a constant model of s' - s from pushes at 5 m/s predicted that a push from rest
+            # against a wall would reach 5 m/s, and greedy episodes followed that to the end).
+            Xm = X * pl["metric"]
+            for a, loc in enumerate(pl["local"]):
+                if loc is None:
+                    unsure[:, a] = True
+                    continue
+                dist, _ = loc[0].query(Xm, k=1, distance_upper_bound=self.support * pl["reach"])
+                unsure[:, a] |= ~np.isfinite(dist)
         # How far each action is predicted to move the state (slow dims, in typical steps): ~0 where
         # it pushes against a wall.
         move = np.linalg.norm(((nxt - X[:, None, :]) * pl["metric"])[..., pl["slow"]], axis=2) / pl["reach"]
@@ -751,14 +774,15 @@ class ClassAgent:
             if not optimistic and not reward:
                 values[False] = np.zeros(len(reps))
                 break
-            boost = unsure if optimistic else np.zeros_like(unsure)
             v = np.zeros(len(reps))
             if previous is not None and "v_explore" in previous:
                 _, near = previous["kd"].query(reps * previous["metric"])
                 v = np.where(pl["terminal"], 0.0, previous["v_explore" if optimistic else "v_exploit"][near])
             for _ in range(sweeps):
                 q = rew + self.gamma * (1.0 - done) * v[j]
-                q = np.where(boost, v_max, q)
+                # unsure pairs: worth v_max to the optimistic plan, nothing to the greedy one (a way to
+                # the reward is known only where every step of it is)
+                q = np.where(unsure, v_max if optimistic else 0.0, q)
                 if not optimistic:
                     q = np.where(tries == 0, -1.0, q)  # never tried there: the greedy policy avoids it
                 v_new = np.where(live, q.max(1), 0.0)
@@ -794,7 +818,7 @@ class ClassAgent:
         v = pl["v_exploit" if greedy else "v_explore"]
         q = rew + self.gamma * (1.0 - done) * v[j]
         if greedy:
-            return np.where(tries == 0, -1.0, q)
+            return np.where(tries == 0, -1.0, np.where(unsure, 0.0, q))
         return np.where(unsure, pl["v_max"], q)
 
     # -- acting and learning ------------------------------------------------------------------
@@ -911,7 +935,7 @@ class ClassAgent:
     # -- snapshot / restore --------------------------------------------------------------------
     _PARAMS = ("mode", "gamma", "known_after", "reward_epsilon", "max_contexts", "min_context_size", "min_gain",
                "refit_growth", "refit_min", "replan_every", "max_states", "max_transitions", "cut_dims", "slow_factor",
-               "fast_weight", "optimism", "local_neighbours", "novelty", "state_dims", "planner_metric", "seed")
+               "fast_weight", "optimism", "local_neighbours", "novelty", "support", "state_dims", "planner_metric", "seed")
 
     def snapshot(self) -> bytes:
         """Bytes (msgpack, format tag + sha256) holding the parameters, the kept transitions, the

@@ -274,3 +274,29 @@ def test_a_cut_that_pays_only_with_the_cuts_below_it_is_kept():
     pure = [np.mean(quadrant_sign[leaves == leaf] == np.sign(quadrant_sign[leaves == leaf].sum()))
             >= 0.95 for leaf in range(tree.n_leaves)]
     assert np.isin(leaves, np.flatnonzero(pure)).mean() >= 0.95
+
+
+@pytest.mark.parametrize("support", [2.0, 0.0])
+def test_an_action_tried_only_at_speed_is_unsure_at_rest(support):
+    """Position x and velocity v; "push" was tried only at 5 m/s (where it stops the body), "wait" only
+    at rest. Within `support` typical steps of no push, the push's model is not trusted at rest: its
+    optimistic value is the maximum (explore it). support=0 trusts the context's model everywhere in
+    the context (the behaviour before)."""
+    rng = np.random.default_rng(0)
+    n = 200
+    x = rng.uniform(-1, 1, 2 * n)
+    v = np.r_[np.zeros(n), rng.normal(5.0, 0.1, n)]
+    actions = np.r_[np.ones(n, np.int64), np.zeros(n, np.int64)]  # 1 = wait (at rest), 0 = push (at speed)
+    states = np.c_[x, v]
+    change = np.c_[np.where(actions == 0, 0.05, 0.0), -v]  # push: a little forward, then stopped
+    agent = ClassAgent(spaces.Box(-10, 10, (2,), np.float64), spaces.Discrete(2), mode="explore",
+                       support=support, seed=0)
+    agent.observe_batch(states, actions, states + change, np.zeros(2 * n), np.zeros(2 * n, bool))
+    at_rest = np.array([0.0, 0.0])
+    optimistic = agent.q_values(at_rest)[0]
+    if support > 0:
+        assert optimistic[0] == pytest.approx(agent.optimism)  # unsure: worth exploring
+    else:
+        assert optimistic[0] < agent.optimism  # trusted: the context's model says what it does
+    with pytest.raises(ValueError, match="support"):
+        ClassAgent(spaces.Box(-10, 10, (2,), np.float64), spaces.Discrete(2), support=-1.0)
