@@ -122,6 +122,17 @@ def _unpack_ext(code, data):
     return np.frombuffer(body, dtype=dtype).reshape(shape).copy()
 
 
+def _copied_arrays(value):
+    """``value`` (dicts, lists, tuples, arrays, scalars) with every array copied."""
+    if isinstance(value, np.ndarray):
+        return value.copy()
+    if isinstance(value, dict):
+        return {k: _copied_arrays(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return type(value)(_copied_arrays(v) for v in value)
+    return value
+
+
 def _seal(magic: bytes, payload: dict) -> bytes:
     """magic, format version, msgpack payload, sha256 of the payload."""
     body = msgpack.packb(payload, default=_pack_default, use_bin_type=True)
@@ -663,7 +674,11 @@ class ContextMap:
         self._lk_phi_is_state = all(d.kind == "continuous" for d in self.space.dims)
 
     def lookup(self, states) -> LookupResult:
-        """Context, margin (bits) and signature of each state (n, n_dims)."""
+        """Context, margin (bits) and signature of each state (n, n_dims).
+
+        It reads only the fitted tables (and records new signatures), which ``add`` never changes:
+        one thread may look up while another adds; not while ``refit``, ``adopt_contexts`` or
+        another lookup runs."""
         states = self.space.validate_states(states, "states")
         return self._lookup_validated(states)
 
@@ -845,6 +860,18 @@ class ContextMap:
     def snapshot(self) -> bytes:
         """Bytes that ``ContextMap.restore`` turns back into an identical map
         (magic, format version, msgpack payload, sha256 checksum)."""
+        return _seal(SNAPSHOT_MAGIC, self._snapshot_payload())
+
+    def snapshot_later(self):
+        """``snapshot()`` as of now, packed later: the map's state is copied now (a few ms) and the
+        returned function packs and checksums that copy (the slow part: ~10x longer) when called,
+        so a caller that locks the map around this call need not hold the lock while packing.
+        Costs one copy of the state until the function is called and dropped."""
+        payload = _copied_arrays(self._snapshot_payload())
+        return lambda: _seal(SNAPSHOT_MAGIC, payload)
+
+    def _snapshot_payload(self) -> dict:
+        """What a snapshot holds; its arrays are the map's own (views), not copies."""
         self._refuse_if_serving("be snapshot")
         if self.decomposer is not None:
             decomposer = "custom"
@@ -862,7 +889,7 @@ class ContextMap:
             "models": [None if m is None else m.to_state() for m in self._models],
             "signatures": self.signature_table(),
         }
-        return _seal(SNAPSHOT_MAGIC, payload)
+        return payload
 
     @classmethod
     def restore(cls, data: bytes, decomposer=None) -> "ContextMap":

@@ -231,6 +231,10 @@ class MapService:
         # counters: held briefly), so stats, health and acks never wait for a long add().
         self.map_lock = threading.RLock()
         self.lock = threading.RLock()
+        # Lookups take this one instead of map_lock (a lookup reads only the fitted tables, which
+        # add() never changes: see ContextMap.lookup), so they never wait for an add() group or a
+        # checkpoint; adopting new contexts takes it inside map_lock.
+        self.lookup_lock = threading.Lock()
         self._map_info = {"version": 0, "n_contexts": 0, "per_action": [], "map_stats": {}}
         self.space = None
         self.cmap = None
@@ -561,10 +565,18 @@ class MapService:
         with self.map_lock:
             if self.cmap is None:
                 return False
-            snap = self.cmap.snapshot()
+            # the state is copied under the lock, packed outside it: ingest and lookups do not wait
+            # for the packing and checksum (~100 ms for the services benchmark's 4 x 2,048 points)
+            if hasattr(self.cmap, "snapshot_later"):
+                pack = self.cmap.snapshot_later()
+            else:  # a map from a custom map_factory
+                packed = self.cmap.snapshot()
+                pack = lambda: packed  # noqa: E731
             self.added_since_refit = 0
             self._refit_running = True
         try:
+            snap = pack()
+            del pack  # the copy
             if self.refit_in == "process":
                 if self._pool is None:
                     # spawn, not fork: this process runs zenoh threads. One refit per process:
@@ -588,7 +600,7 @@ class MapService:
                 fitted = self.map_restore(snap)
                 del snap
                 fitted.refit()
-            with self.map_lock:
+            with self.map_lock, self.lookup_lock:
                 changed = self.cmap.adopt_contexts(fitted)
         finally:
             self._refit_running = False
@@ -789,14 +801,15 @@ class MapService:
         from .common import query_payload
 
         req = decode(query_payload(query), LookupRequest)
-        with self.map_lock:
-            if self.cmap is None:
-                raise ValueError("no space declared on this map yet")
-            dims = len(self.space.dims)
-            if req.states.shape[1] != dims:
-                raise ValueError(f"states have {req.states.shape[1]} dimensions, the map declares {dims}")
-            res = self.cmap.lookup(np.asarray(req.states, np.float64))
-            version = int(self.cmap.version)
+        cmap = self.cmap  # replaced whole (a restore), never changed under a lookup but by adopt_contexts
+        if cmap is None:
+            raise ValueError("no space declared on this map yet")
+        dims = len(self.space.dims)
+        if req.states.shape[1] != dims:
+            raise ValueError(f"states have {req.states.shape[1]} dimensions, the map declares {dims}")
+        with self.lookup_lock:
+            res = cmap.lookup(np.asarray(req.states, np.float64))
+            version = int(cmap.version)
         with self.lock:
             applied = None
             if req.worker is not None:

@@ -165,3 +165,18 @@ def test_lookup_refuses_bad_states_with_a_reason(wide_map):
         wide_map.lookup(np.full((1, 16), np.nan))
     with pytest.raises(ValueError, match="numeric"):
         wide_map.lookup([["a"] * 16])
+
+
+def test_snapshot_later_packs_the_map_as_it_was_when_called(mixed_map):
+    """The map service copies the state under its lock and packs it outside: the bytes must be
+    the snapshot of the moment of the call, whatever the map takes in afterwards."""
+    cm = ContextMap.restore(mixed_map.snapshot())
+    pack = cm.snapshot_later()
+    expected = cm.snapshot()
+    rng = np.random.default_rng(12)
+    n = 2000  # past the pending buffers' flush (they are reused from their first row)
+    s = np.c_[rng.uniform(0, 10, n), rng.uniform(-np.pi, np.pi, n), rng.integers(0, 2, n)]
+    cm.add(s, rng.integers(0, 3, n), s, np.ones(n), np.zeros(n, bool))
+    assert cm.snapshot() != expected
+    assert pack() == expected
+    assert ContextMap.restore(pack()).n_transitions == mixed_map.n_transitions
