@@ -11,7 +11,9 @@
    next to P raw zenoh publishers putting the very same encoded bytes to a bare
    Python subscriber (FifoChannel, no decode) in the same run.
 2. act latency: single-state and 64-state act queries paced at 1k queries/s
-   while one publisher ingests; p50/p99 (and idle, for reference).
+   while one publisher ingests; p50/p99 (and idle, for reference), next to the same
+   gets answered by a bare callback queryable (the raw zenoh round trip), and the
+   policy process's CPU time per query.
 3. visibility: a probe batch's delay from put until a lookup on the map reports
    it applied (`applied_through`), p50/p99, while one publisher ingests.
 """
