@@ -222,6 +222,19 @@ def open_checkpoint(path: str, fmt: str) -> bytes:
     return body
 
 
+def open_cli_session(endpoint: str, timeout: float):
+    """A client session for a command-line tool, or None after printing why (no router there)."""
+    import sys
+
+    from classmap.sim_worker.client import open_session
+
+    try:
+        return open_session(endpoint, connect_timeout_s=timeout)
+    except Exception as exc:  # zenoh.ZError: no router there
+        print(f"error: cannot reach a router at {endpoint} within {timeout} s ({exc})", file=sys.stderr)
+        return None
+
+
 def install_stop_signals(stop: threading.Event) -> None:
     """SIGINT/SIGTERM set `stop`; so does the death of a launcher that set CLASSMAP_PARENT_PID."""
     def _handler(signum, frame):

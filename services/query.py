@@ -47,7 +47,9 @@ def fetch(session, keys, what: str, timeout: float, states=None, service="map"):
 
 def run(args) -> int:
     from classmap.schemas import MapKeys
-    from classmap.sim_worker.client import RemoteError, open_session
+    from classmap.sim_worker.client import RemoteError
+
+    from .common import open_cli_session
 
     states = None
     if args.what == "lookup":
@@ -57,10 +59,8 @@ def run(args) -> int:
         except (ValueError, TypeError) as exc:
             print(f"error: --states must be a JSON list of lists of numbers ({exc})", file=sys.stderr)
             return 2
-    try:
-        session = open_session(args.connect, connect_timeout_s=args.timeout)
-    except Exception as exc:  # zenoh.ZError: no router there
-        print(f"error: cannot reach a router at {args.connect} within {args.timeout} s ({exc})", file=sys.stderr)
+    session = open_cli_session(args.connect, args.timeout)
+    if session is None:
         return 1
     try:
         msg = fetch(session, MapKeys(args.map), args.what, args.timeout, states, args.service)

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import json
-import sys
 
 
 def add_arguments(p) -> None:
@@ -46,13 +45,13 @@ def format_stats(stats, live: list[str] | None) -> str:
 
 def run(args) -> int:
     from classmap.schemas import MapKeys, Stats
-    from classmap.sim_worker.client import RemoteError, open_session, query
+    from classmap.sim_worker.client import RemoteError, query
+
+    from .common import open_cli_session
 
     keys = MapKeys(args.map)
-    try:
-        session = open_session(args.connect, connect_timeout_s=args.timeout)
-    except Exception as exc:  # zenoh.ZError: no router there
-        print(f"error: cannot reach a router at {args.connect} within {args.timeout} s ({exc})", file=sys.stderr)
+    session = open_cli_session(args.connect, args.timeout)
+    if session is None:
         return 1
     try:
         live = live_workers(session, keys, timeout=min(2.0, args.timeout))
