@@ -11,6 +11,31 @@ import traceback
 from typing import Callable
 
 
+MALLOC_ARENAS = 2  # glibc malloc arenas per process (its default is 8 per core)
+_M_ARENA_MAX = -8  # mallopt's parameter number (malloc.h)
+
+
+def limit_malloc_arenas(n: int = MALLOC_ARENAS) -> bool:
+    """Cap glibc's malloc arenas at ``n`` for this process (the same as MALLOC_ARENA_MAX=n),
+    unless MALLOC_ARENA_MAX is set already. Returns whether the cap was set.
+
+    A service's threads (zenoh's, ingest, refit hand-over, replies) each get an arena of
+    their own by default; the tens of MB a thread builds and drops then stay behind in
+    its arena, fragmented between live blocks, where malloc_trim cannot return them. In
+    the soak the map stepped up 95 MB and kept it when its contexts went from 5 to 53;
+    with two arenas the same step was 25 MB, the model's own growth (bench/RESULTS_soak.md,
+    runs 10 and 11). Call it before the process starts threads; a no-op off glibc.
+    """
+    if "MALLOC_ARENA_MAX" in os.environ:
+        return False
+    try:
+        import ctypes
+
+        return bool(ctypes.CDLL("libc.so.6").mallopt(_M_ARENA_MAX, int(n)))
+    except (OSError, AttributeError):
+        return False
+
+
 def run_then_exit(entry: Callable[[], int | None]) -> None:
     """Run ``entry() -> int`` and leave the process without interpreter finalisation.
 
@@ -20,7 +45,9 @@ def run_then_exit(entry: Callable[[], int | None]) -> None:
     exception not rethrown") after having shut down cleanly. A command that has
     closed its session and written what it must by the time ``entry`` returns
     loses nothing by flushing stdio and calling `os._exit`, and keeps its status.
+    The process's malloc arenas are capped first (`limit_malloc_arenas`).
     """
+    limit_malloc_arenas()
     try:
         code = entry()
     except SystemExit as exc:  # argparse errors, --help, explicit exits

@@ -1,0 +1,47 @@
+"""Commands run through run_then_exit get at most MALLOC_ARENAS glibc malloc arenas, however many
+threads allocate (counted from glibc's own malloc_info report in a real child process)."""
+import os
+import subprocess
+import sys
+
+import pytest
+
+from classmap.schemas.process import MALLOC_ARENAS
+
+CHILD = r"""
+import ctypes, sys, threading
+from classmap.schemas.process import run_then_exit
+
+def entry():
+    def work():
+        blocks = [bytearray(200_000) for _ in range(20)]
+        del blocks
+    threads = [threading.Thread(target=work) for _ in range(6)]
+    for t in threads: t.start()
+    for t in threads: t.join()
+    libc = ctypes.CDLL("libc.so.6")
+    libc.fopen.restype = ctypes.c_void_p
+    libc.fopen.argtypes = [ctypes.c_char_p, ctypes.c_char_p]
+    libc.malloc_info.argtypes = [ctypes.c_int, ctypes.c_void_p]
+    libc.fclose.argtypes = [ctypes.c_void_p]
+    f = libc.fopen(sys.argv[1].encode(), b"w")
+    libc.malloc_info(0, f)
+    libc.fclose(f)
+    return 0
+
+run_then_exit(entry)
+"""
+
+
+def arenas(tmp_path, env_extra):
+    report = tmp_path / "malloc_info.xml"
+    env = {k: v for k, v in os.environ.items() if k != "MALLOC_ARENA_MAX"} | env_extra
+    subprocess.run([sys.executable, "-c", CHILD, str(report)], check=True, timeout=120, env=env)
+    return report.read_text().count("<heap nr=")
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc malloc arenas (Linux)")
+def test_threads_share_the_capped_arenas(tmp_path):
+    assert arenas(tmp_path, {}) <= MALLOC_ARENAS
+    # the probe itself: with the limit raised by the user, the same threads get arenas of their own
+    assert arenas(tmp_path, {"MALLOC_ARENA_MAX": "8"}) > MALLOC_ARENAS
