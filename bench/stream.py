@@ -78,7 +78,7 @@ def run_pcd_stream(X, order, M, batch, eager=False):
     from classmap.core import PCD
 
     m = PCD(max_points=M)
-    t0 = time.perf_counter()
+    c0, t0 = time.process_time(), time.perf_counter()
     for s in range(0, len(order), batch):
         m.partial_fit(X[order[s:s + batch]])
         if eager and m.n_stored_points_ >= 2:
@@ -86,10 +86,11 @@ def run_pcd_stream(X, order, M, batch, eager=False):
     # ingest ends when every point is in the store: partial_fit buffers up to 255
     # raw points, which would otherwise be compressed inside the first read
     m._stream_compress()
-    t1 = time.perf_counter()
+    c1, t1 = time.process_time(), time.perf_counter()
     labels = m.predict(X)
-    t2 = time.perf_counter()
-    return labels, len(order) / (t1 - t0), len(order) / (t2 - t0), m
+    c2, t2 = time.process_time(), time.perf_counter()
+    n = len(order)
+    return labels, (n / (t1 - t0), n / max(c1 - c0, 1e-9)), (n / (t2 - t0), n / max(c2 - c0, 1e-9)), m
 
 
 def river_model(name, k_true):
@@ -111,16 +112,17 @@ def zscored_rows(X):
 
 
 def run_river(model, rows, order):
-    t0 = time.perf_counter()
+    c0, t0 = time.process_time(), time.perf_counter()
     for i in order:
         model.learn_one(rows[i])
-    t1 = time.perf_counter()
+    c1, t1 = time.process_time(), time.perf_counter()
     try:
         labels = np.array([model.predict_one(r) for r in rows])
     except Exception:  # a model with no cluster yet
         labels = np.zeros(len(rows), dtype=int)
-    t2 = time.perf_counter()
-    return labels, len(order) / (t1 - t0), len(order) / (t2 - t0)
+    c2, t2 = time.process_time(), time.perf_counter()
+    n = len(order)
+    return labels, (n / (t1 - t0), n / max(c1 - c0, 1e-9)), (n / (t2 - t0), n / max(c2 - c0, 1e-9))
 
 
 def denstream_grid(data, catalogue) -> list[str]:
@@ -287,22 +289,27 @@ def main(argv=None) -> int:
     groups = [g for g in groups if names_in[g]]
     names = [n for n, _, _ in catalogue]
 
-    def med_rate(table, c, among=names):
-        return float(np.median([np.median(table[(n, c)]) for n in among]))
+    def med_rate(table, c, among=names, cpu=False):
+        # each entry is (wall, CPU) points/s of one order
+        return float(np.median([np.median([r[1 if cpu else 0] for r in table[(n, c)]]) for n in among]))
 
     lines = [f"### Streaming PCD, {time.strftime('%Y-%m-%d %H:%M')}, {machine()}", "",
              f"Command: `{command}`. Mean ARI per group (labels0, noise left out) over {args.orders} shuffled "
              f"order(s) (seeds 0-{args.orders - 1}); river fed z-scored data, CluStream given the true k, DenStream "
              f"with {DENSTREAM_SETTINGS} (`denstream defaults`: river's). points/s: ingest (partial_fit / learn_one), "
-             "median over data sets of each set's median over orders; with labels: ingest plus the labels of every "
+             "median over data sets of each set's median over orders, over wall-clock and over this process's CPU "
+             "time (the machine is shared); with labels: ingest plus the labels of every "
              f"point at the end (predict / predict_one). Lookup: µs per state of PCD's predict in batches of "
              f"{LOOKUP_BATCH:,}, median / max over data sets.", "",
-             "| method | " + " | ".join(groups) + " | points/s | points/s with labels | lookup µs/state |",
-             "|---|" + "---|" * (len(groups) + 3)]
+             "| method | " + " | ".join(groups) + " | points/s | points/s CPU | with labels | with labels CPU "
+             "| lookup µs/state |",
+             "|---|" + "---|" * (len(groups) + 5)]
     for c in columns:
         means = [float(np.mean([np.mean(ari[(n, c)]) for n in names_in[g]])) for g in groups]
-        r = "" if c == "batch" else f"{med_rate(rate, c):,.0f}"
-        r_all = "" if c == "batch" else f"{med_rate(rate_all, c):,.0f}"
+        r = "" if c == "batch" else f"{med_rate(rate, c):,.0f} | {med_rate(rate, c, cpu=True):,.0f}"
+        r_all = "" if c == "batch" else f"{med_rate(rate_all, c):,.0f} | {med_rate(rate_all, c, cpu=True):,.0f}"
+        if c == "batch":
+            r, r_all = " | ", " | "
         look = (f"{np.median([lookup[(n, c)] for n in names]):.2f} / {max(lookup[(n, c)] for n in names):.2f}"
                 if c in pcd_cols else "")
         lines.append(f"| {c} | " + " | ".join(f"{v:.3f}" for v in means) + f" | {r} | {r_all} | {look} |")
@@ -316,13 +323,16 @@ def main(argv=None) -> int:
         lines.append("")
     low = [n for n in names if dims[n] <= 16]
     if low:
-        lines.append(f"Ingest at d ≤ 16 ({len(low)} data sets), points/s, min / median: " + "; ".join(
-            f"{c} {min(np.median(rate[(n, c)]) for n in low):,.0f} / {med_rate(rate, c, low):,.0f}"
+        lines.append(f"Ingest at d ≤ 16 ({len(low)} data sets), points/s (wall; CPU), min / median: " + "; ".join(
+            f"{c} {min(np.median([r[0] for r in rate[(n, c)]]) for n in low):,.0f} / {med_rate(rate, c, low):,.0f}; "
+            f"{min(np.median([r[1] for r in rate[(n, c)]]) for n in low):,.0f} / {med_rate(rate, c, low, cpu=True):,.0f}"
             for c in columns if c != "batch"))
         lines.append("")
     if "dbstream" in rivers:
-        ratios = "; ".join(f"{c} {med_rate(rate, c) / med_rate(rate, 'dbstream'):.2f}x ingest, "
-                           f"{med_rate(rate_all, c) / med_rate(rate_all, 'dbstream'):.2f}x with labels"
+        ratios = "; ".join(f"{c} {med_rate(rate, c) / med_rate(rate, 'dbstream'):.2f}x ingest "
+                           f"({med_rate(rate, c, cpu=True) / med_rate(rate, 'dbstream', cpu=True):.2f}x CPU), "
+                           f"{med_rate(rate_all, c) / med_rate(rate_all, 'dbstream'):.2f}x with labels "
+                           f"({med_rate(rate_all, c, cpu=True) / med_rate(rate_all, 'dbstream', cpu=True):.2f}x CPU)"
                            for c in pcd_cols)
         lines.append(f"Against DBSTREAM (medians above): {ratios}.")
         lines.append("")
