@@ -436,8 +436,12 @@ def run_bench(args) -> dict:
             time.sleep(1.0)
 
         # -- visibility: put -> lookup says applied, with ingest paced at half of what 1 publisher got
-        one_publisher = results["ingest"][0]["applied_per_s"] if results["ingest"] else results["warm_publisher_per_s"]
-        paced_rate = max(1.0, 0.5 * one_publisher / BATCH)
+        if args.visibility_rate:
+            paced_rate = args.visibility_rate / BATCH  # the same load for every tree compared
+        else:
+            one_publisher = (results["ingest"][0]["applied_per_s"] if results["ingest"]
+                             else results["warm_publisher_per_s"])
+            paced_rate = max(1.0, 0.5 * one_publisher / BATCH)
         pacer = _spawn(_module_cmd("publish", "--connect", endpoint, "--mode", "service", "--id", "paced",
                                    "--seconds", str(args.act_seconds * 3 + 10), "--rate", f"{paced_rate:.3f}"), log)
         time.sleep(3.0)
@@ -516,7 +520,7 @@ def table(results: dict) -> str:
     v = results["visibility"]
     lines.append(f"visibility (put -> lookup reports it applied): p50 {v['p50_ms']:.1f} ms, "
                  f"p99 {v['p99_ms']:.1f} ms over {v['n']} probes, while another publisher sends "
-                 f"{v['paced_transitions_per_s']:,.0f} transitions/s (half the 1-publisher rate)")
+                 f"{v['paced_transitions_per_s']:,.0f} transitions/s")
     return "\n".join(lines + _map_lines(results))
 
 
@@ -560,6 +564,9 @@ def main(argv=None) -> int:
     parser.add_argument("--refit-every", type=float, default=2.0)
     parser.add_argument("--max-points", type=int, default=2048)
     parser.add_argument("--ingest-only", action="store_true", help="only the ingest runs (no act, no visibility)")
+    parser.add_argument("--visibility-rate", type=float, default=0.0,
+                        help="transitions/s of the paced publisher during the visibility probes "
+                             "(0: half the 1-publisher rate of this run)")
     parser.add_argument("--act-only", action="store_true",
                         help="no ingest runs: one publisher for --seconds, the first refit, then act and visibility")
     parser.add_argument("--out", default=None, help="also write the results as JSON here")
