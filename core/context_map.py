@@ -870,6 +870,20 @@ class ContextMap:
         payload = _copied_arrays(self._snapshot_payload())
         return lambda: _seal(SNAPSHOT_MAGIC, payload)
 
+    def refit_handover(self):
+        """What a refit elsewhere needs, as of now, packed later (like ``snapshot_later``):
+        ``restore`` of the bytes, ``refit()`` and ``export_contexts()`` there give the contexts
+        that ``adopt_contexts`` here takes, as with a full snapshot. The models of actions due
+        for a refit (about to be replaced) and the signature table are left out: for a map
+        whose every action has new points that is the stores alone, so neither this map's copy
+        nor the refit process holds the old contexts (tens of MB on wide spaces). Not a
+        snapshot: lookups on a map restored from it see those actions as unfitted."""
+        payload = self._snapshot_payload()
+        payload["models"] = [None if self._dirty[a] else m for a, m in enumerate(payload["models"])]
+        payload["signatures"] = np.zeros((0, self.space.n_actions), dtype=np.int64)
+        payload = _copied_arrays(payload)
+        return lambda: _seal(SNAPSHOT_MAGIC, payload)
+
     def _snapshot_payload(self) -> dict:
         """What a snapshot holds; its arrays are the map's own (views), not copies."""
         self._refuse_if_serving("be snapshot")

@@ -567,7 +567,9 @@ class MapService:
                 return False
             # the state is copied under the lock, packed outside it: ingest and lookups do not wait
             # for the packing and checksum (~100 ms for the services benchmark's 4 x 2,048 points)
-            if hasattr(self.cmap, "snapshot_later"):
+            if hasattr(self.cmap, "refit_handover"):
+                pack = self.cmap.refit_handover()  # no copy of the contexts about to be replaced
+            elif hasattr(self.cmap, "snapshot_later"):
                 pack = self.cmap.snapshot_later()
             else:  # a map from a custom map_factory
                 packed = self.cmap.snapshot()
