@@ -461,6 +461,8 @@ def run_bench(args) -> dict:
                 if r is not None and r.applied_through is not None and r.applied_through >= seq:
                     delays.append(time.perf_counter() - t0)
                     break
+                # one poll per ms, not back to back: the map would spend its CPU answering them
+                time.sleep(0.001)
             time.sleep(0.02)
         results["visibility"] = {"p50_ms": _pct(delays, 50) * 1e3, "p99_ms": _pct(delays, 99) * 1e3,
                                  "n": len(delays), "paced_transitions_per_s": paced_rate * BATCH}
