@@ -25,7 +25,9 @@ while one PCD stream of fresh draws (yin-yang; two 16-d Gaussians) runs far
 past its cap with a reader every 64 batches.
 
     python -m classmap.bench.stream [--data DIR] [--sets sipu/jain,...] [--groups nonconvex,...]
-        [--orders 3] [--no-batch1] [--eager] [--no-river] [--no-memory] [--results FILE]
+        [--orders 3] [--no-batch1] [--eager] [--no-river] [--no-memory] [--memory-points 100000]
+        [--results bench/RESULTS_stream.md]
+    python -m classmap.bench.stream --denstream-grid
 """
 from __future__ import annotations
 
