@@ -120,8 +120,13 @@ class ContextTree:
     constant, whichever codes shorter. Nodes are arrays (feature, threshold, left, right, leaf).
     """
 
+    CUT_RULES = ("subtree", "each")
+
     def __init__(self, n_actions: int, min_leaf: int = 10, max_leaves: int = 64, max_cuts: int = 48,
-                 ridge: float = 1e-3, min_gain: float = 1.0):
+                 ridge: float = 1e-3, min_gain: float = 1.0, cut_rule: str = "subtree"):
+        if cut_rule not in self.CUT_RULES:
+            raise ValueError(f"cut_rule must be one of {self.CUT_RULES}, got {cut_rule!r}")
+        self.cut_rule = cut_rule
         self.n_actions = int(n_actions)
         self.min_gain = float(min_gain)
         self.min_leaf = int(min_leaf)
@@ -276,11 +281,13 @@ class ContextTree:
         # PointMaze Medium, 7.8k transitions: the best root cut saved 0.04 bits per point of its
         # smaller side, the tree below it 0.8 bits per point), so judging each cut by itself stopped
         # the growth at the root and left one context.
+        # cut_rule "each": every cut must save min_gain bits per point of its smaller side by itself.
+        grow_gain = 0.0 if self.cut_rule == "subtree" else None
         feature, threshold, left, right = [-1], [0.0], [-1], [-1]
         node_dl, node_idx, cut_bits = [0.0], [np.arange(n)], [0.0]
         frontier = []  # (node, point indices, dl, best cut): best-first growth up to max_leaves
         if n:
-            dl, cut = self._best_cut(Xn, P, Z, act, linear, min_gain=0.0)
+            dl, cut = self._best_cut(Xn, P, Z, act, linear, min_gain=grow_gain)
             frontier.append((0, np.arange(n), dl, cut))
             node_dl[0] = dl
         else:
@@ -304,7 +311,7 @@ class ContextTree:
                 right.append(-1)
                 child = len(feature) - 1
                 side[node] = child
-                cdl, ccut = self._best_cut(Xn[sel], P[sel], Z[sel], act[sel], linear, min_gain=0.0)
+                cdl, ccut = self._best_cut(Xn[sel], P[sel], Z[sel], act[sel], linear, min_gain=grow_gain)
                 node_dl.append(cdl)
                 node_idx.append(sel)
                 cut_bits.append(0.0)
@@ -401,7 +408,9 @@ class ClassAgent:
     (epsilon, cut_dims, expected_change) then speaks of these dims, in this order.
     novelty: how far (typical steps) a prediction must leave the states seen to be unsure; support: how
     far (typical steps, fast dims included) from a try of the action its context's model is trusted
-    (0: everywhere in the context).
+    (0: everywhere in the context). cut_rule: "subtree" (default: the tree is grown on any gain, then a
+    cut stays where what it leads to saves min_gain bits per point of its smaller side) or "each" (every
+    cut must save that by itself; growth stops where no single cut does).
     planner_metric: how the planner measures distances between states: "spread" (each dim over its
     spread, the default) or "step" (the slow dims in units of their own typical move: for a robot whose
     heading turns by a fixed angle while it moves a fixed distance).
@@ -415,7 +424,7 @@ class ClassAgent:
                  refit_growth: float = 0.1, refit_min: int = 40, replan_every: int = 25, max_states: int = 8000,
                  max_transitions: int = 200_000, cut_dims="slow", slow_factor: float = 2.0,
                  fast_weight: float = 0.5, optimism: float = 1.0, local_neighbours: int = 8, novelty: float = 2.0,
-                 support: float = 2.0,
+                 support: float = 2.0, cut_rule: str = "subtree",
                  state_dims=None, planner_metric: str = "spread", seed: int = 0):
         lo, hi, d_obs = _finite_box(observation_space)
         if state_dims is None:
@@ -492,6 +501,9 @@ class ClassAgent:
         if not support >= 0:
             raise ValueError(f"support must be >= 0 (0: off), got {support!r}")
         self.support = float(support)
+        if cut_rule not in ContextTree.CUT_RULES:
+            raise ValueError(f"cut_rule must be one of {ContextTree.CUT_RULES}, got {cut_rule!r}")
+        self.cut_rule = cut_rule
         if planner_metric not in ("spread", "step"):
             raise ValueError(f'planner_metric must be "spread" or "step", got {planner_metric!r}')
         self.planner_metric = planner_metric
@@ -506,7 +518,8 @@ class ClassAgent:
         self._n = 0
         self._fitted_at = 0
         self._seen_reward = False
-        self.tree = ContextTree(self.n_actions, self.min_context_size, self.max_contexts, min_gain=self.min_gain)
+        self.tree = ContextTree(self.n_actions, self.min_context_size, self.max_contexts, min_gain=self.min_gain,
+                                cut_rule=self.cut_rule)
         self._tries = np.zeros((1, self.n_actions))  # (context, action) tries on the current contexts
         self._planner = None
         self._planned_at = 0
@@ -609,7 +622,8 @@ class ClassAgent:
             weight[slow] = 1.0
         # A new tree, not the old one refitted in place: a published copy of this agent (ClassPolicy)
         # may be acting on the old one in another thread.
-        self.tree = ContextTree(self.n_actions, self.min_context_size, self.max_contexts, min_gain=self.min_gain).fit(
+        self.tree = ContextTree(self.n_actions, self.min_context_size, self.max_contexts, min_gain=self.min_gain,
+                                cut_rule=self.cut_rule).fit(
             self._S[:n], self._A[:n], self._outcomes(n), cut_dims=slow, z_weight=weight, resolution=self.epsilon)
         self._fitted_at = n
         self._tries = np.zeros((self.tree.n_leaves, self.n_actions))
@@ -935,7 +949,7 @@ class ClassAgent:
     # -- snapshot / restore --------------------------------------------------------------------
     _PARAMS = ("mode", "gamma", "known_after", "reward_epsilon", "max_contexts", "min_context_size", "min_gain",
                "refit_growth", "refit_min", "replan_every", "max_states", "max_transitions", "cut_dims", "slow_factor",
-               "fast_weight", "optimism", "local_neighbours", "novelty", "support", "state_dims", "planner_metric", "seed")
+               "fast_weight", "optimism", "local_neighbours", "novelty", "support", "cut_rule", "state_dims", "planner_metric", "seed")
 
     def snapshot(self) -> bytes:
         """Bytes (msgpack, format tag + sha256) holding the parameters, the kept transitions, the
@@ -1001,7 +1015,8 @@ class ClassAgent:
         agent._seen_reward = bool(body["seen_reward"])
         agent.tree = ContextTree.from_arrays({k: arr(v) for k, v in body["tree"].items()},
                                              n_actions=agent.n_actions, min_leaf=agent.min_context_size,
-                                             max_leaves=agent.max_contexts, min_gain=agent.min_gain)
+                                             max_leaves=agent.max_contexts, min_gain=agent.min_gain,
+                                             cut_rule=agent.cut_rule)
         agent.tree.cut_dims_ = body["cut_dims_"]
         agent.tree.z_weight_ = None if body["z_weight_"] is None else arr(body["z_weight_"])
         agent._slow = None if body["slow"] is None else arr(body["slow"])

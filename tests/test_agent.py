@@ -274,6 +274,11 @@ def test_a_cut_that_pays_only_with_the_cuts_below_it_is_kept():
     pure = [np.mean(quadrant_sign[leaves == leaf] == np.sign(quadrant_sign[leaves == leaf].sum()))
             >= 0.95 for leaf in range(tree.n_leaves)]
     assert np.isin(leaves, np.flatnonzero(pure)).mean() >= 0.95
+    # cut_rule="each" judges every cut by itself: the growth stops at the root.
+    assert ContextTree(n_actions=1, min_leaf=10, max_leaves=16, min_gain=0.25, cut_rule="each").fit(
+        X, actions, Z).n_leaves == 1
+    with pytest.raises(ValueError, match="cut_rule"):
+        ContextTree(n_actions=1, cut_rule="greedy")
 
 
 @pytest.mark.parametrize("support", [2.0, 0.0])
