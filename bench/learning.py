@@ -283,7 +283,9 @@ def summarise(runs: list[dict]) -> list[dict]:
                   key=lambda k: (list(ENV_ALIASES).index(k[0]) if k[0] in ENV_ALIASES else 99,
                                  ALL_AGENTS.index(k[1]) if k[1] in ALL_AGENTS else 99))
     for env_name, agent in keys:
-        rs = [r for r in runs if r["env"] == env_name and r["agent"] == agent and "steps_to_80" in r]
+        # in seed order (runs arrive in the order they finish)
+        rs = sorted((r for r in runs if r["env"] == env_name and r["agent"] == agent and "steps_to_80" in r),
+                    key=lambda r: r["seed"])
         hit = [r["steps_to_80"] for r in rs if r["steps_to_80"] is not None]
         rows.append({
             "env": env_name, "agent": agent, "seeds": len(rs), "reached": len(hit),
@@ -326,7 +328,8 @@ def markdown(rows: list[dict], coverage: list[dict], command: str, wall_s: float
                 "| --- | --- | --- | --- | --- | --- |"]
         for env_name in sorted({c["env"] for c in coverage}):
             for agent in ("class", "random"):
-                cs = [c for c in coverage if c["env"] == env_name and c["agent"] == agent and "coverage_cells" in c]
+                cs = sorted((c for c in coverage if c["env"] == env_name and c["agent"] == agent
+                             and "coverage_cells" in c), key=lambda c: c["seed"])
                 if cs:
                     out.append(f"| {env_name} | {agent} | {np.mean([c['coverage_cells'] for c in cs]):.1f} | "
                                f"{', '.join(str(c['coverage_cells']) for c in cs)} | "
