@@ -25,8 +25,9 @@ What it learns (../shared/design/learning.md), with no cell size or layout given
   worth ``optimism`` x r_max when its prediction is unsure (no real outcomes near, and the action
   untried in the context, or the prediction leaving the states seen so far by more than ``novelty``
   typical steps, or no try of the action within ``support`` typical steps), so exploring is itself
-  planned; the greedy plan gives unsure pairs no value. In reward mode, once a reward was seen, the
-  agent follows the greedy plan wherever it knows a way to the reward, and the optimistic one elsewhere. ``mode="explore"``
+  planned; with a support radius the greedy plan gives unsure pairs no value. In reward mode, once a
+  reward was seen, the agent follows the greedy plan wherever it knows a way to the reward, and the
+  optimistic one elsewhere. ``mode="explore"``
   (goal-less) ignores rewards: only the unsure pairs have value. Ties keep the previous action
   (with momentum one press from rest barely moves). ``act(obs, greedy=True)``: no optimism.
 
@@ -408,9 +409,10 @@ class ClassAgent:
     (epsilon, cut_dims, expected_change) then speaks of these dims, in this order.
     novelty: how far (typical steps) a prediction must leave the states seen to be unsure; support: how
     far (typical steps, fast dims included) from a try of the action its context's model is trusted
-    (0: everywhere in the context). cut_rule: "subtree" (default: the tree is grown on any gain, then a
-    cut stays where what it leads to saves min_gain bits per point of its smaller side) or "each" (every
-    cut must save that by itself; growth stops where no single cut does).
+    (0: everywhere in the context); with support > 0 the greedy plan gives unsure pairs no value.
+    cut_rule: "subtree" (default: the tree is grown on any gain, then a cut stays where what it leads
+    to saves min_gain bits per point of its smaller side) or "each" (every cut must save that by
+    itself; growth stops where no single cut does).
     planner_metric: how the planner measures distances between states: "spread" (each dim over its
     spread, the default) or "step" (the slow dims in units of their own typical move: for a robot whose
     heading turns by a fixed angle while it moves a fixed distance).
@@ -794,9 +796,12 @@ class ClassAgent:
                 v = np.where(pl["terminal"], 0.0, previous["v_explore" if optimistic else "v_exploit"][near])
             for _ in range(sweeps):
                 q = rew + self.gamma * (1.0 - done) * v[j]
-                # unsure pairs: worth v_max to the optimistic plan, nothing to the greedy one (a way to
-                # the reward is known only where every step of it is)
-                q = np.where(unsure, v_max if optimistic else 0.0, q)
+                # unsure pairs: worth v_max to the optimistic plan; with a support radius, nothing to the
+                # greedy one (a way to the reward is known only where every step of it is). Without one
+                # (support 0: the robot), the greedy plan trusts the contexts' models as before: there the
+                # zero sent training back to optimism so often that the coloured U-maze took 2.7M env
+                # steps / never on seeds 0 / 3 instead of 1.6M / 0.96M.
+                q = np.where(unsure, v_max, q) if optimistic else (np.where(unsure, 0.0, q) if self.support > 0 else q)
                 if not optimistic:
                     q = np.where(tries == 0, -1.0, q)  # never tried there: the greedy policy avoids it
                 v_new = np.where(live, q.max(1), 0.0)
@@ -832,7 +837,7 @@ class ClassAgent:
         v = pl["v_exploit" if greedy else "v_explore"]
         q = rew + self.gamma * (1.0 - done) * v[j]
         if greedy:
-            return np.where(tries == 0, -1.0, np.where(unsure, 0.0, q))
+            return np.where(tries == 0, -1.0, np.where(unsure, 0.0, q) if self.support > 0 else q)
         return np.where(unsure, pl["v_max"], q)
 
     # -- acting and learning ------------------------------------------------------------------
@@ -949,7 +954,8 @@ class ClassAgent:
     # -- snapshot / restore --------------------------------------------------------------------
     _PARAMS = ("mode", "gamma", "known_after", "reward_epsilon", "max_contexts", "min_context_size", "min_gain",
                "refit_growth", "refit_min", "replan_every", "max_states", "max_transitions", "cut_dims", "slow_factor",
-               "fast_weight", "optimism", "local_neighbours", "novelty", "support", "cut_rule", "state_dims", "planner_metric", "seed")
+               "fast_weight", "optimism", "local_neighbours", "novelty", "support", "cut_rule", "state_dims",
+               "planner_metric", "seed")
 
     def snapshot(self) -> bytes:
         """Bytes (msgpack, format tag + sha256) holding the parameters, the kept transitions, the
