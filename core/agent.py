@@ -62,9 +62,10 @@ SNAPSHOT_FORMAT = "classmap-class-agent/1"
 #: measure the planner's distances in each dim's typical move (a 45 degree turn and a step forward count
 #: alike), and keep at most 64 contexts. Novelty 1 and no support radius: the frontier and trust rules
 #: measured on this robot (novelty 2, tuned on PointMaze, left seed 0 of the coloured U-maze without
-#: a reward in 3M env steps).
+#: a reward in 3M env steps). Ties keep the previous action without preferring moving ones (that
+#: preference took 1.62M / 1.79M env steps instead of 1.24M / 1.27M on seeds 0 / 4 of the coloured U-maze).
 ROBOT_POSE_SETTINGS = {"state_dims": [0, 1, 2, 3], "cut_dims": "all", "planner_metric": "step", "max_contexts": 64,
-                       "novelty": 1.0, "support": 0.0}
+                       "novelty": 1.0, "support": 0.0, "prefer_moving": False}
 POSE_DIM_NAMES = ("x", "y", "cos_theta", "sin_theta")
 
 
@@ -412,7 +413,8 @@ class ClassAgent:
     (0: everywhere in the context); with support > 0 the greedy plan gives unsure pairs no value.
     cut_rule: "subtree" (default: the tree is grown on any gain, then a cut stays where what it leads
     to saves min_gain bits per point of its smaller side) or "each" (every cut must save that by
-    itself; growth stops where no single cut does).
+    itself; growth stops where no single cut does). prefer_moving: among equally valued actions, those
+    predicted to move the state come first (default; off for the robot, where it slowed learning).
     planner_metric: how the planner measures distances between states: "spread" (each dim over its
     spread, the default) or "step" (the slow dims in units of their own typical move: for a robot whose
     heading turns by a fixed angle while it moves a fixed distance).
@@ -426,7 +428,7 @@ class ClassAgent:
                  refit_growth: float = 0.1, refit_min: int = 40, replan_every: int = 25, max_states: int = 8000,
                  max_transitions: int = 200_000, cut_dims="slow", slow_factor: float = 2.0,
                  fast_weight: float = 0.5, optimism: float = 1.0, local_neighbours: int = 8, novelty: float = 2.0,
-                 support: float = 2.0, cut_rule: str = "subtree",
+                 support: float = 2.0, cut_rule: str = "subtree", prefer_moving: bool = True,
                  state_dims=None, planner_metric: str = "spread", seed: int = 0):
         lo, hi, d_obs = _finite_box(observation_space)
         if state_dims is None:
@@ -506,6 +508,7 @@ class ClassAgent:
         if cut_rule not in ContextTree.CUT_RULES:
             raise ValueError(f"cut_rule must be one of {ContextTree.CUT_RULES}, got {cut_rule!r}")
         self.cut_rule = cut_rule
+        self.prefer_moving = bool(prefer_moving)
         if planner_metric not in ("spread", "step"):
             raise ValueError(f'planner_metric must be "spread" or "step", got {planner_metric!r}')
         self.planner_metric = planner_metric
@@ -867,7 +870,7 @@ class ClassAgent:
                 q = np.where(use[:, None], q_exploit, q)
         tries = self._tries[leaves]
         best = q >= q.max(1, keepdims=True) - 1e-9
-        preferred = best & moving
+        preferred = best & moving if self.prefer_moving else best
         best = np.where(preferred.any(1, keepdims=True), preferred, best)
         if np.ndim(observation) == 2:
             noise = 0.0 if greedy else 1e-9 * self.rng.random(q.shape)
@@ -954,8 +957,8 @@ class ClassAgent:
     # -- snapshot / restore --------------------------------------------------------------------
     _PARAMS = ("mode", "gamma", "known_after", "reward_epsilon", "max_contexts", "min_context_size", "min_gain",
                "refit_growth", "refit_min", "replan_every", "max_states", "max_transitions", "cut_dims", "slow_factor",
-               "fast_weight", "optimism", "local_neighbours", "novelty", "support", "cut_rule", "state_dims",
-               "planner_metric", "seed")
+               "fast_weight", "optimism", "local_neighbours", "novelty", "support", "cut_rule", "prefer_moving",
+               "state_dims", "planner_metric", "seed")
 
     def snapshot(self) -> bytes:
         """Bytes (msgpack, format tag + sha256) holding the parameters, the kept transitions, the
