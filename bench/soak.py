@@ -48,6 +48,11 @@ def rss_parts(pid: int) -> tuple[int, int]:
     return own, descendants
 
 
+def own_rss_bytes() -> int:
+    """Resident memory (bytes) of this process alone (Linux /proc)."""
+    return rss_parts(os.getpid())[0]
+
+
 def rss_bytes(pid: int) -> int:
     """Resident memory of a process and its descendants (Linux /proc)."""
     return sum(rss_parts(pid))

@@ -40,6 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from .pcd_quality import find_data_dir, load, machine, read_catalogue
+from .soak import own_rss_bytes
 
 # Best mean ARI of the grid in ``denstream_grid`` (z-scored data; decaying_factor,
 # epsilon, mu, beta, n_samples_init), the same for every set.
@@ -47,14 +48,6 @@ DENSTREAM_SETTINGS = dict(decaying_factor=0.25, epsilon=0.1, mu=5, beta=0.75, n_
 DENSTREAM_GRID_SETS = ("sipu/jain", "sipu/aggregation", "fcps/lsun", "sipu/r15", "uci/wine", "fcps/chainlink")
 LOOKUP_BATCH = 1024
 MEMORY_CAP = 1024
-
-
-def _rss_bytes() -> int:
-    with open("/proc/self/status") as fh:
-        for line in fh:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) * 1024
-    return 0
 
 
 def lookup_us(model, X, batch=LOOKUP_BATCH, repeats=5, seed=0) -> float:
@@ -187,7 +180,7 @@ def memory_run(sampler, M, n_points=100_000, batch=64, read_every=64, samples=20
             full_at = b
             sample_every = max(1, (n_batches - b) // samples)
         if full_at is not None and b > full_at and (b - full_at) % sample_every == 0:
-            rss.append(_rss_bytes())
+            rss.append(own_rss_bytes())
             pieces.append(m.n_pieces_)
     elapsed = time.perf_counter() - t0
     return {"points": n_batches * batch, "cap": M, "rss": rss, "pieces": pieces,

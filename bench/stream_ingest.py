@@ -25,6 +25,7 @@ import time
 
 import numpy as np
 
+from classmap.bench.soak import own_rss_bytes
 from classmap.core.context_map import ContextMap
 from classmap.core.spaces import Dimension, StateSpace
 from classmap.core.store import PointStore
@@ -72,14 +73,6 @@ def maze_points(n: int, d: int, seed: int = 0) -> np.ndarray:
     feats = np.c_[x, 10 - x, y, 10 - y, np.abs(x - 5), np.hypot(x - 9, y - 9)]
     Z = np.c_[s, ns - s, r, done, feats]
     return Z[:n, :d]
-
-
-def _rss_bytes() -> int:
-    with open("/proc/self/status") as fh:
-        for line in fh:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) * 1024
-    return 0
 
 
 def _cpu_name() -> str:
@@ -144,7 +137,7 @@ def memory_run(X: np.ndarray, M: int, batch: int = 64, samples: int = 20) -> dic
     for k, s0 in enumerate(range(start, len(X), batch)):
         store.add(X[s0:s0 + batch])
         if k % every == 0:
-            rss.append(_rss_bytes())
+            rss.append(own_rss_bytes())
     return {"points": len(X), "cap": M, "d": X.shape[1], "rss_first": rss[0], "rss_min": min(rss),
             "rss_max": max(rss), "rss_last": rss[-1], "store_bytes": store.nbytes, "samples": len(rss)}
 
