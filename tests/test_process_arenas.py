@@ -13,8 +13,14 @@ import ctypes, sys, threading
 from classmap.schemas.process import run_then_exit
 
 def entry():
+    # all six threads alive at once, each holding malloc'd blocks (1 kB: below the mmap threshold
+    # and above Python's small-object allocator), so none can take over an arena a finished
+    # thread left behind
+    together = threading.Barrier(6)
+
     def work():
-        blocks = [bytearray(200_000) for _ in range(20)]
+        blocks = [bytearray(1000) for _ in range(200)]
+        together.wait(30)
         del blocks
     threads = [threading.Thread(target=work) for _ in range(6)]
     for t in threads: t.start()
