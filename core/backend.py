@@ -17,6 +17,7 @@ except ImportError:  # pragma: no cover - threadpoolctl is a dependency
 
 DEVICES = ("auto", "cpu", "cuda")
 _BLAS_CONTROLLER = None
+_BLAS_THREAD_GETTERS: list = []
 
 _warp_module = None
 _warp_error: Exception | None = None
@@ -95,10 +96,17 @@ def single_threaded_blas():
     decomposition and small prune nodes: a multi-threaded OpenBLAS spends far
     longer waking threads than computing (measured 20x-600x slower on a loaded
     2-core machine; a 30 x 30 eigh 15 ms on two threads, 0.2 ms on one).
+    Where BLAS already runs one thread (a serving process that set it once at start), it is a
+    no-op: that check is one C call per library, the limiter ~40 us (a fifth of a one-state
+    context lookup).
     """
-    global _BLAS_CONTROLLER
+    global _BLAS_CONTROLLER, _BLAS_THREAD_GETTERS
     if _ThreadpoolController is None:
         return nullcontext()
     if _BLAS_CONTROLLER is None:
         _BLAS_CONTROLLER = _ThreadpoolController()
+        _BLAS_THREAD_GETTERS = [lib.get_num_threads
+                                for lib in _BLAS_CONTROLLER.select(user_api="blas").lib_controllers]
+    if all(get() == 1 for get in _BLAS_THREAD_GETTERS):
+        return nullcontext()
     return _BLAS_CONTROLLER.limit(limits=1, user_api="blas")

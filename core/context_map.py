@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import hashlib
 import struct
-from contextlib import nullcontext
 from dataclasses import dataclass
 
 import msgpack
@@ -56,30 +55,6 @@ _LN2 = np.log(2.0)
 _LOOKUP_CHUNK_ELEMENTS = 1 << 18  # pieces x states x features per lookup pass
 _QUADRATIC_MAX_FEATURES = 64  # lookups by one GEMM of quadratic features up to here (see _build_lookup_tables)
 _EXP_FLOOR = -700.0  # shifted log densities below this add nothing to a log-sum-exp (see _collection_log_densities)
-
-
-class _OneBlasThread:
-    """``single_threaded_blas()`` unless BLAS already runs one thread (a serving process that set it
-    once at start): that check is one C call, the limiter itself ~40 us, a fifth of a one-state lookup."""
-
-    def __init__(self):
-        self._getters = None
-
-    def __call__(self):
-        if self._getters is None:
-            try:
-                from threadpoolctl import ThreadpoolController
-
-                libs = ThreadpoolController().select(user_api="blas").lib_controllers
-                self._getters = [lib.get_num_threads for lib in libs]
-            except Exception:  # noqa: BLE001 - no threadpoolctl or an unknown BLAS: always limit
-                self._getters = [lambda: None]
-        if all(get() == 1 for get in self._getters):
-            return nullcontext()
-        return single_threaded_blas()
-
-
-_one_blas_thread = _OneBlasThread()
 
 
 @dataclass(frozen=True)
@@ -621,7 +596,6 @@ class ContextMap:
         self._lk_chol = np.concatenate(chols) if chols else np.zeros((0, F, F))
         self._lk_const = np.concatenate(consts) if consts else np.zeros(0)
         self._lk_seg = np.concatenate(segs) if segs else np.zeros(0, dtype=np.int64)
-        self._lk_actions = coll_action
         # The models' piece arrays become views of the stacked tables (the same values): one
         # copy of the (K, F, F) inverse Cholesky factors, not two (83 KB a piece at F = 102).
         k = 0
@@ -710,7 +684,7 @@ class ContextMap:
         """(b, A) best context and (b, A) margin in bits (best against runner-up) of phi rows."""
         # one BLAS thread: the GEMMs are small, and a multi-threaded OpenBLAS on a busy 2-core
         # machine made a 64-state lookup 3-6x slower than one thread
-        with _one_blas_thread():
+        with single_threaded_blas():
             coll = self._collection_log_densities(self._log_densities(phi))  # (C, b)
         b = len(phi)
         A, c_max = self._lk_grid
