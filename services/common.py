@@ -42,14 +42,28 @@ def reply_error(query: zenoh.Query, reason: str) -> None:
     query.reply_err(encode(ErrorReply(reason=reason)))
 
 
+def answer_query(query: zenoh.Query, key: str, handle: Callable[[zenoh.Query], Message]) -> None:
+    """Reply to one query with `handle(query)`'s message; a MessageError/ValueError becomes an
+    error reply with its reason, any other exception is logged and answered too. Never raises."""
+    with query:  # the final reply is sent when the query is dropped
+        try:
+            query.reply(key, encode(handle(query)))
+        except MessageError as exc:
+            reply_error(query, exc.reason)
+        except ValueError as exc:
+            reply_error(query, str(exc))
+        except Exception as exc:  # noqa: BLE001 - keep serving
+            log.exception("query on %s failed", key)
+            reply_error(query, f"internal error: {type(exc).__name__}: {exc}")
+
+
 def serve_queryable(session: zenoh.Session, key: str, handle: Callable[[zenoh.Query], Message],
                     stop: threading.Event, capacity: int = 256, complete: bool = False,
                     after_reply: Callable[[], None] | None = None) -> threading.Thread:
     """Declare a queryable; answer each query on a dedicated thread.
 
-    `handle(query)` returns the reply message; a MessageError/ValueError becomes an
-    error reply with its reason; any other exception is logged and answered too,
-    so one bad query never stops the service. `complete=True` tells zenoh one
+    `handle(query)` returns the reply message, answered as `answer_query` does, so one
+    bad query never stops the service. `complete=True` tells zenoh one
     replica answers fully, so a BEST_MATCHING get goes to one of several replicas.
     `after_reply()` runs once each reply is sent and dropped (e.g. `release_free_memory`
     after a large one).
@@ -62,16 +76,7 @@ def serve_queryable(session: zenoh.Session, key: str, handle: Callable[[zenoh.Qu
                 query = queryable.recv()
             except Exception:  # channel closed: session closing
                 return
-            with query:  # the final reply is sent when the query is dropped
-                try:
-                    query.reply(key, encode(handle(query)))
-                except MessageError as exc:
-                    reply_error(query, exc.reason)
-                except ValueError as exc:
-                    reply_error(query, str(exc))
-                except Exception as exc:  # noqa: BLE001 - keep serving
-                    log.exception("query on %s failed", key)
-                    reply_error(query, f"internal error: {type(exc).__name__}: {exc}")
+            answer_query(query, key, handle)
             if after_reply is not None:
                 after_reply()
 

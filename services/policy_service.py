@@ -568,22 +568,10 @@ class PolicyService:
         return t
 
     def _answer_act(self, query) -> None:
-        """Reply to one act query: the actions, or an error reply with the reason (as
-        services.common.serve_queryable answers); never raises."""
-        from classmap.schemas import MessageError, encode
+        """Reply to one act query: the actions, or an error reply with the reason; never raises."""
+        from .common import answer_query
 
-        from .common import reply_error
-
-        with query:  # the final reply is sent when the query is dropped
-            try:
-                query.reply(self.keys.act, encode(self._on_act(query)))
-            except MessageError as exc:
-                reply_error(query, exc.reason)
-            except ValueError as exc:
-                reply_error(query, str(exc))
-            except Exception as exc:  # noqa: BLE001 - keep serving
-                log.exception("act query failed")
-                reply_error(query, f"internal error: {type(exc).__name__}: {exc}")
+        answer_query(query, self.keys.act, self._on_act)
 
     def _on_health(self, query):
         from classmap.schemas import Health
