@@ -852,14 +852,12 @@ class ContextMap:
         whose every action has new points that is the stores alone, so neither this map's copy
         nor the refit process holds the old contexts (tens of MB on wide spaces). Not a
         snapshot: lookups on a map restored from it see those actions as unfitted."""
-        payload = self._snapshot_payload()
-        payload["models"] = [None if self._dirty[a] else m for a, m in enumerate(payload["models"])]
-        payload["signatures"] = np.zeros((0, self.space.n_actions), dtype=np.int64)
-        payload = _copied_arrays(payload)
+        payload = _copied_arrays(self._snapshot_payload(for_refit=True))
         return lambda: _seal(SNAPSHOT_MAGIC, payload)
 
-    def _snapshot_payload(self) -> dict:
-        """What a snapshot holds; its arrays are the map's own (views), not copies."""
+    def _snapshot_payload(self, for_refit: bool = False) -> dict:
+        """What a snapshot holds (``for_refit``: what ``refit_handover`` holds); its arrays are the
+        map's own (views), not copies."""
         self._refuse_if_serving("be snapshot")
         if self.decomposer is not None:
             decomposer = "custom"
@@ -874,8 +872,10 @@ class ContextMap:
             "stores": [s.to_state() for s in self._stores],
             "pending": [self._pending[a][: int(self._n_pending[a])] for a in range(self.space.n_actions)],
             "dirty": self._dirty,
-            "models": [None if m is None else m.to_state() for m in self._models],
-            "signatures": self.signature_table(),
+            "models": [None if m is None or (for_refit and self._dirty[a]) else m.to_state()
+                       for a, m in enumerate(self._models)],
+            "signatures": (np.zeros((0, self.space.n_actions), dtype=np.int64) if for_refit
+                           else self.signature_table()),
         }
         return payload
 
