@@ -469,7 +469,7 @@ class PCD:
         if self.link and len(pieces) > 1:
             # The stages return new piece lists; each replaces the old one in place, so the
             # caller's reference does not keep the earlier pieces' d x d statistics alive
-            # through the rest of the fit (at d = 206 they were a third of its peak memory).
+            # through the rest of the fit.
             piece_of, pieces[:] = self._dissolve_light(Z, w, S, N, piece_of, pieces, neighbors, history)
             piece_of, pieces[:] = self._connect(Z, w, S, N, piece_of, pieces, neighbors, history)
             collection_of_piece = self._link(Z, w, N, piece_of, pieces, neighbors, distances, m_min, history, S)
