@@ -523,8 +523,7 @@ class ClassAgent:
         self._n = 0
         self._fitted_at = 0
         self._seen_reward = False
-        self.tree = ContextTree(self.n_actions, self.min_context_size, self.max_contexts, min_gain=self.min_gain,
-                                cut_rule=self.cut_rule)
+        self.tree = self._new_tree()
         self._tries = np.zeros((1, self.n_actions))  # (context, action) tries on the current contexts
         self._planner = None
         self._planned_at = 0
@@ -571,6 +570,11 @@ class ClassAgent:
         return out[0] if np.ndim(observation) == 1 else out
 
     # -- validation ---------------------------------------------------------------------------
+    def _new_tree(self) -> "ContextTree":
+        """An unfitted ContextTree with this agent's settings."""
+        return ContextTree(self.n_actions, self.min_context_size, self.max_contexts, min_gain=self.min_gain,
+                           cut_rule=self.cut_rule)
+
     def _check_states(self, states) -> np.ndarray:
         """Validated observations as (n, observation dims), reduced to the modelled state_dims."""
         X = np.asarray(states, np.float64)
@@ -627,8 +631,7 @@ class ClassAgent:
             weight[slow] = 1.0
         # A new tree, not the old one refitted in place: a published copy of this agent (ClassPolicy)
         # may be acting on the old one in another thread.
-        self.tree = ContextTree(self.n_actions, self.min_context_size, self.max_contexts, min_gain=self.min_gain,
-                                cut_rule=self.cut_rule).fit(
+        self.tree = self._new_tree().fit(
             self._S[:n], self._A[:n], self._outcomes(n), cut_dims=slow, z_weight=weight, resolution=self.epsilon)
         self._fitted_at = n
         self._tries = np.zeros((self.tree.n_leaves, self.n_actions))
