@@ -1,0 +1,226 @@
+"""Soft-split codes as a warp kernel: what ``PCD._mixture_dl`` sums, on warp's CPU or CUDA device.
+
+A point coded by a mixture of L Gaussian pieces costs
+
+    soft = -log2 sum_l 2^(-code_l),
+    code_l = offset_l + 0.5 log2(e) (||(z - mean_l) V_l Λ_l^(-1/2)||² + tr(S Σ_l^(-1)) / w)
+
+bits (``offset_l``: the piece's membership and normalisation, the same for every
+point; the scatter term only with per-point scatter S). The kernel returns the
+weighted sum of ``soft`` over a node's points, in float64; the pieces' model
+bits stay on the host. Several nodes (segments of rows, each with its own
+range of pieces) go through one launch: a CHOP level's soft splits at once.
+
+One thread per row loops over the segment's pieces with a running minimum and
+a rescaled sum of 2^(lo - code) (one pass, no (n, L) array). Rows are cut into
+chunks that never straddle a segment; one block per chunk, its threads stride
+over the chunk's rows and add their weighted codes in a fixed order, and one
+block reduction gives the chunk's sum, so the result does not depend on
+scheduling (no float atomics). The host adds the chunk sums of each segment.
+
+The piece-side arithmetic (whitened axes A = V Λ^(-1/2), the precision matrix
+for the scatter term) is done on the host once per piece: L × d² numbers.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .backend import import_warp, resolve_device
+
+wp = import_warp()
+wp.set_module_options({"enable_backward": False})
+
+BLOCK = 128  # threads per chunk on a GPU (warp's CPU device runs a block as one thread)
+CUDA_CHUNK_ROWS = 1024  # rows per chunk (one block) on a GPU: 8 rows per thread
+CPU_CHUNK_ROWS = 4096  # rows per chunk on warp's CPU device, whose threads run one after another
+SCATTER_NONE, SCATTER_DIAG, SCATTER_FULL = 0, 1, 2
+
+_HALF_LOG2E = wp.constant(wp.float64(0.5 / math.log(2.0)))
+_LN2 = wp.constant(wp.float64(math.log(2.0)))
+_INV_LN2 = wp.constant(wp.float64(1.0 / math.log(2.0)))
+_TINY_W = wp.constant(wp.float64(1.0e-300))
+_INF = wp.constant(wp.float64(math.inf))
+
+
+@wp.kernel
+def _soft_code_kernel(Z: wp.array2d(dtype=wp.float64), w: wp.array(dtype=wp.float64),
+                      S2: wp.array2d(dtype=wp.float64), S3: wp.array3d(dtype=wp.float64), s_mode: int,
+                      means: wp.array2d(dtype=wp.float64), axes: wp.array3d(dtype=wp.float64),
+                      prec: wp.array3d(dtype=wp.float64), offsets: wp.array(dtype=wp.float64),
+                      table: wp.array2d(dtype=wp.int32), d: int, chunk_sum: wp.array(dtype=wp.float64)):
+    # table rows: chunk start row, chunk end row, first piece, end piece (of the chunk's segment).
+    # axes[l, k, :] is the k-th whitened axis of piece l (V[:, k] / sqrt(lam_k)): contiguous in j.
+    c, lane = wp.tid()
+    step = wp.block_dim()
+    r = table[0, c] + lane
+    r1 = table[1, c]
+    p0 = table[2, c]
+    p1 = table[3, c]
+    total = wp.float64(0.0)
+    while r < r1:
+        wr = w[r]
+        inv_w = wp.float64(1.0) / wp.max(wr, _TINY_W)
+        lo = _INF
+        acc = wp.float64(0.0)  # sum over the pieces so far of 2^(lo - code)
+        for l in range(p0, p1):
+            maha = wp.float64(0.0)
+            for k in range(d):
+                y = wp.float64(0.0)
+                for j in range(d):
+                    y += (Z[r, j] - means[l, j]) * axes[l, k, j]
+                maha += y * y
+            if s_mode == SCATTER_DIAG:
+                sc = wp.float64(0.0)
+                for a in range(d):
+                    sc += S2[r, a] * prec[l, 0, a]
+                maha += sc * inv_w
+            elif s_mode == SCATTER_FULL:
+                sc = wp.float64(0.0)
+                for a in range(d):
+                    for b in range(d):
+                        sc += S3[r, a, b] * prec[l, a, b]
+                maha += sc * inv_w
+            code = offsets[l] + _HALF_LOG2E * maha
+            if code < lo:
+                acc = acc * wp.exp((code - lo) * _LN2) + wp.float64(1.0)
+                lo = code
+            else:
+                acc += wp.exp((lo - code) * _LN2)
+        total += wr * (lo - wp.log(acc) * _INV_LN2)
+        r += step
+    s = wp.tile_sum(wp.tile(total))
+    if lane == 0:
+        chunk_sum[c] = s[0]
+
+
+def _device(device):
+    resolved = resolve_device(device)
+    return wp.get_device("cuda:0" if resolved == "cuda" else "cpu")
+
+
+def _float_array(x, name, shape=None):
+    try:
+        a = np.ascontiguousarray(x, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be an array of numbers: {exc}") from None
+    if shape is not None and a.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {a.shape}")
+    return a
+
+
+def _offsets(x, total, name):
+    try:
+        o = np.asarray(x)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be a 1-D array of integers: {exc}") from None
+    if o.ndim != 1 or len(o) < 2 or not np.issubdtype(o.dtype, np.integer):
+        raise ValueError(f"{name} must be a 1-D integer array of at least 2 entries, got {o.dtype} {o.shape}")
+    o = o.astype(np.int64)
+    if o[0] != 0 or o[-1] != total or np.any(np.diff(o) < 0):
+        raise ValueError(f"{name} must rise from 0 to {total} without decreasing; got {o[0]} ... {o[-1]}")
+    return o
+
+
+def piece_arrays(means, rotations, variances):
+    """Whitened axes (L, d, d) with ``axes[l, k] = V_l[:, k] / sqrt(lam_lk)`` and precision matrices (L, d, d)."""
+    inv_sqrt = 1.0 / np.sqrt(variances)
+    axes = np.ascontiguousarray(np.swapaxes(rotations * inv_sqrt[:, None, :], 1, 2))
+    prec = np.einsum("lak,lbk->lab", rotations * (1.0 / variances)[:, None, :], rotations)
+    return axes, prec
+
+
+def mixture_code_sums(Z, weights, means, rotations, variances, code_offsets, scatter=None, *,
+                      offsets=None, piece_offsets=None, device: str = "auto", check: bool = True) -> np.ndarray:
+    """Weighted sums of the points' soft (mixture) codes, one per segment of rows.
+
+    ``Z`` (n, d) points; ``weights`` (n,); ``scatter`` None, (n, d) (diagonals) or
+    (n, d, d) (each point's own scatter); ``offsets`` (n_seg + 1,) rows of each
+    segment (default: one segment). Pieces: ``means`` (L, d), ``rotations`` (L, d, d)
+    with the axes in columns, ``variances`` (L, d) positive, ``code_offsets`` (L,)
+    the point-independent bits of each piece's code (membership and normalisation);
+    ``piece_offsets`` (n_seg + 1,) the pieces of each segment (default: all for one
+    segment). Returns (n_seg,) float64: per segment, the sum over its rows of
+    ``w * -log2(sum_l 2^(-code_l))`` (``PCD._codes`` gives ``code_l``).
+    ``check=False`` skips the finiteness checks of the point arrays (callers whose
+    points were validated already); shapes are always checked.
+    """
+    dev = _device(device)
+    Z = _float_array(Z, "Z")
+    if Z.ndim != 2:
+        raise ValueError(f"Z must be 2-D (n points, d dimensions), got shape {Z.shape}")
+    n, d = Z.shape
+    w = _float_array(weights, "weights", (n,))
+    means = _float_array(means, "means")
+    if means.ndim != 2 or means.shape[1] != d:
+        raise ValueError(f"means must have shape (L, {d}), got {means.shape}")
+    L = means.shape[0]
+    rotations = _float_array(rotations, "rotations", (L, d, d))
+    variances = _float_array(variances, "variances", (L, d))
+    code_offsets = _float_array(code_offsets, "code_offsets", (L,))
+    seg = _offsets([0, n] if offsets is None else offsets, n, "offsets")
+    n_seg = len(seg) - 1
+    pseg = _offsets([0, L] if piece_offsets is None else piece_offsets, L, "piece_offsets")
+    if len(pseg) != n_seg + 1:
+        raise ValueError(f"piece_offsets must have {n_seg + 1} entries (one range per segment), got {len(pseg)}")
+    s_mode, S = SCATTER_NONE, None
+    if scatter is not None:
+        S = _float_array(scatter, "scatter")
+        if S.shape == (n, d):
+            s_mode = SCATTER_DIAG
+        elif S.shape == (n, d, d):
+            s_mode = SCATTER_FULL
+        else:
+            raise ValueError(f"scatter must have shape ({n}, {d}) or ({n}, {d}, {d}), got {S.shape}")
+    for name, arr in (("means", means), ("rotations", rotations), ("code_offsets", code_offsets)):
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"{name} contains NaN or infinity")
+    if not (np.all(np.isfinite(variances)) and np.all(variances > 0)):
+        raise ValueError("variances must be positive and finite")
+    if check:
+        if not np.all(np.isfinite(Z)):
+            raise ValueError("Z contains NaN or infinity")
+        if not (np.all(np.isfinite(w)) and np.all(w >= 0)):
+            raise ValueError("weights must be finite and >= 0")
+        if S is not None and not np.all(np.isfinite(S)):
+            raise ValueError("scatter contains NaN or infinity")
+    rows = np.diff(seg)
+    pieces = np.diff(pseg)
+    if np.any((rows > 0) & (pieces == 0)):
+        raise ValueError("a segment with rows has no pieces to code them")
+    out = np.zeros(n_seg)
+    if n == 0:
+        return out
+    if n >= 2**31 or L >= 2**31:
+        raise ValueError(f"at most {2**31 - 1} rows and pieces, got {n} and {L}")
+    axes, prec = piece_arrays(means, rotations, variances)
+    if s_mode == SCATTER_DIAG:
+        prec = np.ascontiguousarray(np.diagonal(prec, axis1=1, axis2=2)[:, None, :])
+    elif s_mode == SCATTER_NONE:
+        prec = np.zeros((1, 1, 1))
+    # chunks never straddle a segment
+    chunk = CUDA_CHUNK_ROWS if dev.is_cuda else CPU_CHUNK_ROWS
+    counts = -(-rows // chunk)
+    first = np.concatenate(([0], np.cumsum(counts)))
+    n_chunks = int(first[-1])
+    cseg = np.repeat(np.arange(n_seg), counts)
+    start = seg[cseg] + (np.arange(n_chunks) - first[cseg]) * chunk
+    end = np.minimum(start + chunk, seg[cseg + 1])
+    table = np.stack([start, end, pseg[cseg], pseg[cseg + 1]]).astype(np.int32)
+    zeros2 = wp.zeros((1, 1), dtype=wp.float64, device=dev)
+    zeros3 = wp.zeros((1, 1, 1), dtype=wp.float64, device=dev)
+    S2 = wp.array(S, dtype=wp.float64, device=dev) if s_mode == SCATTER_DIAG else zeros2
+    S3 = wp.array(S, dtype=wp.float64, device=dev) if s_mode == SCATTER_FULL else zeros3
+    sums = wp.empty(n_chunks, dtype=wp.float64, device=dev)
+    wp.launch_tiled(_soft_code_kernel, dim=[n_chunks],
+                    inputs=[wp.array(Z, dtype=wp.float64, device=dev), wp.array(w, dtype=wp.float64, device=dev),
+                            S2, S3, s_mode, wp.array(means, dtype=wp.float64, device=dev),
+                            wp.array(axes, dtype=wp.float64, device=dev), wp.array(prec, dtype=wp.float64, device=dev),
+                            wp.array(code_offsets, dtype=wp.float64, device=dev),
+                            wp.array(table, dtype=wp.int32, device=dev), d, sums],
+                    block_dim=BLOCK, device=dev)
+    per_chunk = sums.numpy()
+    nonempty = counts > 0
+    out[nonempty] = np.add.reduceat(per_chunk, first[:-1][nonempty])
+    return out

@@ -1,0 +1,185 @@
+"""The warp soft-split kernel against the numpy reference (warp's CPU device here; CUDA where marked gpu)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from classmap.core import backend
+from classmap.core.pcd import PCD, Piece, weighted_stats
+
+wm = pytest.importorskip("classmap.core.warp_mixture")
+
+HAS_CUDA = backend.cuda_available()
+needs_cuda = pytest.mark.skipif(not HAS_CUDA, reason="no CUDA device visible to warp")
+
+
+def numpy_soft_sum(Zs, ws, Ss, parts, N):
+    """The weighted soft code of the points, as PCD._mixture_dl computes it before the model bits."""
+    codes = PCD._codes_of_parts(Zs, ws, Ss, parts, N)
+    lo = codes.min(axis=1)
+    soft = lo - np.log2(np.exp2(lo[:, None] - codes).sum(axis=1))
+    return float((ws * soft).sum())
+
+
+def random_node(rng, n, d, L, scatter):
+    """Points of one node (far from the origin, as CHOP's deep nodes are) and L leaves fitted to parts of it."""
+    Z = rng.normal(size=(n, d)) * rng.uniform(1.0, 30.0, size=d) + rng.uniform(-1e3, 1e3, size=d)
+    Z[: n // 3] += rng.normal(size=d) * 40.0  # a second blob: codes far apart, the mixture's minimum matters
+    w = rng.uniform(0.2, 3.0, size=n)
+    if scatter == "diag":
+        S = rng.uniform(0.0, 2.0, size=(n, d))
+    elif scatter == "full":
+        B = rng.normal(size=(n, d, d)) * 0.5
+        S = np.einsum("nab,ncb->nac", B, B)
+    else:
+        S = None
+    basis = np.linalg.qr(rng.normal(size=(d, d)))[0]
+    parts = []
+    for j in range(L):
+        idx = rng.choice(n, max(d + 2, n // max(L, 1)), replace=False)
+        W, mean, cov = weighted_stats(Z[idx], w[idx], None if S is None else S[idx])
+        family = ("full", "diag", "spherical")[j % 3]
+        parts.append(Piece(W, mean, cov, family, basis if j % 2 else None))
+    return Z, w, S, parts
+
+
+def piece_inputs(parts, N):
+    params = [p.code_params() for p in parts]
+    means = np.array([p.mean for p in parts])
+    V = np.array([v for v, _ in params])
+    lam = np.array([lam for _, lam in params])
+    off = np.array([PCD._code_offset(p.weight, lam, N) for p, (_, lam) in zip(parts, params)])
+    return means, V, lam, off
+
+
+@pytest.mark.parametrize("d, L", [(1, 1), (2, 3), (3, 7), (5, 2), (8, 64), (16, 5)])
+@pytest.mark.parametrize("scatter", [None, "diag", "full"])
+def test_one_node_matches_numpy(d, L, scatter):
+    rng = np.random.default_rng(10 * d + L + {None: 0, "diag": 1, "full": 2}[scatter])
+    n = 700
+    Z, w, S, parts = random_node(rng, n, d, L, scatter)
+    N = 3.0 * float(w.sum())
+    got = wm.mixture_code_sums(Z, w, *piece_inputs(parts, N), S, device="cpu")
+    assert got.shape == (1,)
+    assert got[0] == pytest.approx(numpy_soft_sum(Z, w, S, parts, N), rel=1e-9, abs=0)
+
+
+def test_segments_match_one_call_per_node(monkeypatch):
+    """A level of nodes in one launch (empty nodes, nodes over several chunks, one piece and many)
+    gives each node's own sum."""
+    monkeypatch.setattr(wm, "CPU_CHUNK_ROWS", 64)  # nodes straddle many chunks
+    rng = np.random.default_rng(5)
+    d, N = 4, 1e5
+    sizes, n_parts = [0, 300, 1, 129, 0, 64, 500], [0, 3, 2, 1, 4, 64, 9]
+    Zs, ws, Ss, inputs = [], [], [], []
+    for n, L in zip(sizes, n_parts):
+        Z, w, S, parts = random_node(rng, max(n, 40), d, max(L, 1), "diag")
+        Zs.append(Z[:n]), ws.append(w[:n]), Ss.append(S[:n])
+        inputs.append((parts[:L], piece_inputs(parts, N) if L else None))
+    offsets = np.concatenate(([0], np.cumsum(sizes)))
+    piece_offsets = np.concatenate(([0], np.cumsum(n_parts)))
+    stacked = [np.concatenate([x[1][k] for x in inputs if x[1] is not None]) for k in range(4)]
+    got = wm.mixture_code_sums(np.concatenate(Zs), np.concatenate(ws), *stacked, np.concatenate(Ss),
+                               offsets=offsets, piece_offsets=piece_offsets, device="cpu")
+    assert got.shape == (len(sizes),)
+    for s, (Z, w, S, (parts, _)) in enumerate(zip(Zs, ws, Ss, inputs)):
+        if len(Z) == 0:
+            assert got[s] == 0.0
+        else:
+            assert got[s] == pytest.approx(numpy_soft_sum(Z, w, S, parts, N), rel=1e-9, abs=0)
+
+
+def test_deterministic_and_independent_of_chunking(monkeypatch):
+    rng = np.random.default_rng(6)
+    Z, w, S, parts = random_node(rng, 1000, 6, 11, "full")
+    args = (Z, w, *piece_inputs(parts, 5e4), S)
+    a = wm.mixture_code_sums(*args, device="cpu")
+    assert np.array_equal(a, wm.mixture_code_sums(*args, device="cpu"))
+    monkeypatch.setattr(wm, "CPU_CHUNK_ROWS", 7)
+    assert wm.mixture_code_sums(*args, device="cpu")[0] == pytest.approx(a[0], rel=1e-12)
+
+
+def test_far_codes_do_not_underflow():
+    """Points thousands of bits away from every piece still get a finite soft code (the
+    running minimum keeps the sum of 2^(lo - code) at >= 1)."""
+    rng = np.random.default_rng(7)
+    Z, w, _, parts = random_node(rng, 200, 3, 4, None)
+    Z = Z + 1e5
+    N = 1e4
+    got = wm.mixture_code_sums(Z, w, *piece_inputs(parts, N), device="cpu")[0]
+    ref = numpy_soft_sum(Z, w, None, parts, N)
+    assert np.isfinite(got) and ref > 1e6
+    assert got == pytest.approx(ref, rel=1e-9)
+
+
+def test_bad_inputs_raise_value_error():
+    rng = np.random.default_rng(8)
+    Z, w, S, parts = random_node(rng, 50, 3, 2, "diag")
+    means, V, lam, off = piece_inputs(parts, 100.0)
+
+    def call(**kw):
+        args = dict(Z=Z, weights=w, means=means, rotations=V, variances=lam, code_offsets=off, scatter=S,
+                    device="cpu")
+        args.update(kw)
+        return wm.mixture_code_sums(**args)
+
+    bad_z = Z.copy()
+    bad_z[3, 1] = np.nan
+    cases = [
+        (dict(Z=Z[:, 0]), "Z must be 2-D"),
+        (dict(Z=bad_z), "Z contains NaN"),
+        (dict(weights=w[:-1]), "weights must have shape"),
+        (dict(weights=-w), "weights must be finite and >= 0"),
+        (dict(means=means[:, :2]), "means must have shape"),
+        (dict(rotations=V[:1]), "rotations must have shape"),
+        (dict(variances=np.zeros_like(lam)), "variances must be positive"),
+        (dict(code_offsets=off * np.inf), "code_offsets contains NaN"),
+        (dict(scatter=S[:, :2]), "scatter must have shape"),
+        (dict(scatter=S * np.nan), "scatter contains NaN"),
+        (dict(offsets=[0, 60]), "offsets must rise from 0 to 50"),
+        (dict(offsets=[0, 30, 20, 50], piece_offsets=[0, 1, 1, 2]), "offsets must rise"),
+        (dict(offsets=[0.0, 50.0]), "integer"),
+        (dict(offsets=[0, 20, 50], piece_offsets=[0, 2]), "piece_offsets must have 3 entries"),
+        (dict(offsets=[0, 20, 50], piece_offsets=[0, 2, 2]), "has no pieces"),
+        (dict(Z="points"), "Z must be an array of numbers"),
+        (dict(device="tpu"), "device"),
+    ]
+    for kw, message in cases:
+        with pytest.raises(ValueError, match=message):
+            call(**kw)
+    # nothing was changed by the failed calls: the good call still gives the reference
+    assert call()[0] == pytest.approx(numpy_soft_sum(Z, w, S, parts, 100.0), rel=1e-9)
+
+
+@pytest.mark.gpu
+@needs_cuda
+@pytest.mark.parametrize("d, L, scatter", [(4, 64, None), (16, 9, "diag"), (7, 5, "full")])
+def test_cuda_matches_numpy(d, L, scatter):
+    rng = np.random.default_rng(300 + d)
+    Z, w, S, parts = random_node(rng, 60_000, d, L, scatter)
+    N = float(w.sum())
+    got = wm.mixture_code_sums(Z, w, *piece_inputs(parts, N), S, device="cuda")
+    assert got[0] == pytest.approx(numpy_soft_sum(Z, w, S, parts, N), rel=1e-9, abs=0)
+    cpu = wm.mixture_code_sums(Z, w, *piece_inputs(parts, N), S, device="cpu")
+    assert got[0] == pytest.approx(cpu[0], rel=1e-12)
+
+
+@pytest.mark.gpu
+@needs_cuda
+def test_cuda_segments_and_determinism():
+    rng = np.random.default_rng(301)
+    d, N = 16, 1e6
+    sizes, n_parts = [5000, 0, 1, 70_000, 333], [2, 0, 1, 64, 7]
+    Zs, ws, inputs = [], [], []
+    for n, L in zip(sizes, n_parts):
+        Z, w, _, parts = random_node(rng, max(n, 40), d, max(L, 1), None)
+        Zs.append(Z[:n]), ws.append(w[:n])
+        inputs.append((parts[:L], piece_inputs(parts, N) if L else None))
+    stacked = [np.concatenate([x[1][k] for x in inputs if x[1] is not None]) for k in range(4)]
+    kw = dict(offsets=np.concatenate(([0], np.cumsum(sizes))), piece_offsets=np.concatenate(([0], np.cumsum(n_parts))),
+              device="cuda")
+    got = wm.mixture_code_sums(np.concatenate(Zs), np.concatenate(ws), *stacked, **kw)
+    assert np.array_equal(got, wm.mixture_code_sums(np.concatenate(Zs), np.concatenate(ws), *stacked, **kw))
+    for s, (Z, w, (parts, _)) in enumerate(zip(Zs, ws, inputs)):
+        ref = numpy_soft_sum(Z, w, None, parts, N) if len(Z) else 0.0
+        assert got[s] == pytest.approx(ref, rel=1e-9, abs=0)
