@@ -49,8 +49,10 @@ def _soft_code_kernel(Z: wp.array2d(dtype=wp.float64), w: wp.array(dtype=wp.floa
                       S2: wp.array2d(dtype=wp.float64), S3: wp.array3d(dtype=wp.float64), s_mode: int,
                       means: wp.array2d(dtype=wp.float64), axes: wp.array3d(dtype=wp.float64),
                       prec: wp.array3d(dtype=wp.float64), offsets: wp.array(dtype=wp.float64),
+                      rows: wp.array(dtype=wp.int32), has_rows: int,
                       table: wp.array2d(dtype=wp.int32), d: int, chunk_sum: wp.array(dtype=wp.float64)):
     # table rows: chunk start row, chunk end row, first piece, end piece (of the chunk's segment).
+    # With has_rows, row r of a segment is point rows[r] of Z (a node's points, not gathered).
     # axes[l, k, :] is the k-th whitened axis of piece l (V[:, k] / sqrt(lam_k)): contiguous in j.
     c, lane = wp.tid()
     step = wp.block_dim()
@@ -60,7 +62,10 @@ def _soft_code_kernel(Z: wp.array2d(dtype=wp.float64), w: wp.array(dtype=wp.floa
     p1 = table[3, c]
     total = wp.float64(0.0)
     while r < r1:
-        wr = w[r]
+        i = r
+        if has_rows != 0:
+            i = rows[r]
+        wr = w[i]
         inv_w = wp.float64(1.0) / wp.max(wr, _TINY_W)
         lo = _INF
         acc = wp.float64(0.0)  # sum over the pieces so far of 2^(lo - code)
@@ -69,18 +74,18 @@ def _soft_code_kernel(Z: wp.array2d(dtype=wp.float64), w: wp.array(dtype=wp.floa
             for k in range(d):
                 y = wp.float64(0.0)
                 for j in range(d):
-                    y += (Z[r, j] - means[l, j]) * axes[l, k, j]
+                    y += (Z[i, j] - means[l, j]) * axes[l, k, j]
                 maha += y * y
             if s_mode == SCATTER_DIAG:
                 sc = wp.float64(0.0)
                 for a in range(d):
-                    sc += S2[r, a] * prec[l, 0, a]
+                    sc += S2[i, a] * prec[l, 0, a]
                 maha += sc * inv_w
             elif s_mode == SCATTER_FULL:
                 sc = wp.float64(0.0)
                 for a in range(d):
                     for b in range(d):
-                        sc += S3[r, a, b] * prec[l, a, b]
+                        sc += S3[i, a, b] * prec[l, a, b]
                 maha += sc * inv_w
             code = offsets[l] + _HALF_LOG2E * maha
             if code < lo:
@@ -110,6 +115,22 @@ def _float_array(x, name, shape=None):
     return a
 
 
+def _point_array(x, name, dev, check):
+    """A float64 point array: a warp array on ``dev`` passes through (unchecked), numpy is checked and kept."""
+    if isinstance(x, wp.array):
+        if x.dtype != wp.float64:
+            raise ValueError(f"{name} must have dtype float64, got {x.dtype.__name__}")
+        if x.device != dev:
+            raise ValueError(f"{name} is on {x.device}, the codes are computed on {dev}")
+        if not x.is_contiguous:
+            raise ValueError(f"{name} must be contiguous")
+        return x
+    a = _float_array(x, name)
+    if check and not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} contains NaN or infinity")
+    return a
+
+
 def _offsets(x, total, name):
     try:
         o = np.asarray(x)
@@ -131,27 +152,37 @@ def piece_arrays(means, rotations, variances):
     return axes, prec
 
 
-def mixture_code_sums(Z, weights, means, rotations, variances, code_offsets, scatter=None, *,
+def mixture_code_sums(Z, weights, means, rotations, variances, code_offsets, scatter=None, *, rows=None,
                       offsets=None, piece_offsets=None, device: str = "auto", check: bool = True) -> np.ndarray:
     """Weighted sums of the points' soft (mixture) codes, one per segment of rows.
 
     ``Z`` (n, d) points; ``weights`` (n,); ``scatter`` None, (n, d) (diagonals) or
-    (n, d, d) (each point's own scatter); ``offsets`` (n_seg + 1,) rows of each
-    segment (default: one segment). Pieces: ``means`` (L, d), ``rotations`` (L, d, d)
-    with the axes in columns, ``variances`` (L, d) positive, ``code_offsets`` (L,)
-    the point-independent bits of each piece's code (membership and normalisation);
-    ``piece_offsets`` (n_seg + 1,) the pieces of each segment (default: all for one
-    segment). Returns (n_seg,) float64: per segment, the sum over its rows of
-    ``w * -log2(sum_l 2^(-code_l))`` (``PCD._codes`` gives ``code_l``).
-    ``check=False`` skips the finiteness checks of the point arrays (callers whose
-    points were validated already); shapes are always checked.
+    (n, d, d) (each point's own scatter). ``rows`` (m,) optional indices into Z:
+    the rows coded are ``Z[rows]`` (a level's nodes, their points not gathered);
+    without it, all n rows in order (m = n). ``offsets`` (n_seg + 1,) cuts the m
+    rows into segments (default: one). Pieces: ``means`` (L, d), ``rotations``
+    (L, d, d) with the axes in columns, ``variances`` (L, d) positive,
+    ``code_offsets`` (L,) the point-independent bits of each piece's code
+    (membership and normalisation); ``piece_offsets`` (n_seg + 1,) the pieces of
+    each segment (default: all L for one segment). Returns (n_seg,) float64: per
+    segment, the sum over its rows of ``w * -log2(sum_l 2^(-code_l))`` with
+    ``code_l`` as ``PCD._codes`` gives it.
+
+    ``Z``, ``weights`` and ``scatter`` may be float64 warp arrays already on the
+    device (nothing is copied; they are not checked for NaN). ``check=False``
+    skips the finiteness checks of numpy point arrays too (callers that validated
+    their points); shapes and indices are always checked.
     """
     dev = _device(device)
-    Z = _float_array(Z, "Z")
+    Z = _point_array(Z, "Z", dev, check)
     if Z.ndim != 2:
-        raise ValueError(f"Z must be 2-D (n points, d dimensions), got shape {Z.shape}")
-    n, d = Z.shape
-    w = _float_array(weights, "weights", (n,))
+        raise ValueError(f"Z must be 2-D (n points, d dimensions), got shape {tuple(Z.shape)}")
+    n, d = (int(v) for v in Z.shape)
+    w = _point_array(weights, "weights", dev, False)
+    if tuple(w.shape) != (n,):
+        raise ValueError(f"weights must have shape ({n},), got {tuple(w.shape)}")
+    if check and isinstance(w, np.ndarray) and not (np.all(np.isfinite(w)) and np.all(w >= 0)):
+        raise ValueError("weights must be finite and >= 0")
     means = _float_array(means, "means")
     if means.ndim != 2 or means.shape[1] != d:
         raise ValueError(f"means must have shape (L, {d}), got {means.shape}")
@@ -159,41 +190,42 @@ def mixture_code_sums(Z, weights, means, rotations, variances, code_offsets, sca
     rotations = _float_array(rotations, "rotations", (L, d, d))
     variances = _float_array(variances, "variances", (L, d))
     code_offsets = _float_array(code_offsets, "code_offsets", (L,))
-    seg = _offsets([0, n] if offsets is None else offsets, n, "offsets")
+    if rows is None:
+        m = n
+    else:
+        rows = np.asarray(rows)
+        if rows.ndim != 1 or not (np.issubdtype(rows.dtype, np.integer) or rows.size == 0):
+            raise ValueError(f"rows must be a 1-D array of integer indices, got {rows.dtype} {rows.shape}")
+        if rows.size and (rows.min() < 0 or rows.max() >= n):
+            raise ValueError(f"rows must index the {n} points of Z (0 ... {n - 1})")
+        m = len(rows)
+    seg = _offsets([0, m] if offsets is None else offsets, m, "offsets")
     n_seg = len(seg) - 1
     pseg = _offsets([0, L] if piece_offsets is None else piece_offsets, L, "piece_offsets")
     if len(pseg) != n_seg + 1:
         raise ValueError(f"piece_offsets must have {n_seg + 1} entries (one range per segment), got {len(pseg)}")
     s_mode, S = SCATTER_NONE, None
     if scatter is not None:
-        S = _float_array(scatter, "scatter")
-        if S.shape == (n, d):
+        S = _point_array(scatter, "scatter", dev, check)
+        if tuple(S.shape) == (n, d):
             s_mode = SCATTER_DIAG
-        elif S.shape == (n, d, d):
+        elif tuple(S.shape) == (n, d, d):
             s_mode = SCATTER_FULL
         else:
-            raise ValueError(f"scatter must have shape ({n}, {d}) or ({n}, {d}, {d}), got {S.shape}")
+            raise ValueError(f"scatter must have shape ({n}, {d}) or ({n}, {d}, {d}), got {tuple(S.shape)}")
     for name, arr in (("means", means), ("rotations", rotations), ("code_offsets", code_offsets)):
         if not np.all(np.isfinite(arr)):
             raise ValueError(f"{name} contains NaN or infinity")
     if not (np.all(np.isfinite(variances)) and np.all(variances > 0)):
         raise ValueError("variances must be positive and finite")
-    if check:
-        if not np.all(np.isfinite(Z)):
-            raise ValueError("Z contains NaN or infinity")
-        if not (np.all(np.isfinite(w)) and np.all(w >= 0)):
-            raise ValueError("weights must be finite and >= 0")
-        if S is not None and not np.all(np.isfinite(S)):
-            raise ValueError("scatter contains NaN or infinity")
-    rows = np.diff(seg)
-    pieces = np.diff(pseg)
-    if np.any((rows > 0) & (pieces == 0)):
+    counts_rows = np.diff(seg)
+    if np.any((counts_rows > 0) & (np.diff(pseg) == 0)):
         raise ValueError("a segment with rows has no pieces to code them")
     out = np.zeros(n_seg)
-    if n == 0:
+    if m == 0:
         return out
-    if n >= 2**31 or L >= 2**31:
-        raise ValueError(f"at most {2**31 - 1} rows and pieces, got {n} and {L}")
+    if max(n, m, L) >= 2**31:
+        raise ValueError(f"at most {2**31 - 1} points, rows and pieces, got {n}, {m} and {L}")
     axes, prec = piece_arrays(means, rotations, variances)
     if s_mode == SCATTER_DIAG:
         prec = np.ascontiguousarray(np.diagonal(prec, axis1=1, axis2=2)[:, None, :])
@@ -201,24 +233,25 @@ def mixture_code_sums(Z, weights, means, rotations, variances, code_offsets, sca
         prec = np.zeros((1, 1, 1))
     # chunks never straddle a segment
     chunk = CUDA_CHUNK_ROWS if dev.is_cuda else CPU_CHUNK_ROWS
-    counts = -(-rows // chunk)
+    counts = -(-counts_rows // chunk)
     first = np.concatenate(([0], np.cumsum(counts)))
     n_chunks = int(first[-1])
     cseg = np.repeat(np.arange(n_seg), counts)
     start = seg[cseg] + (np.arange(n_chunks) - first[cseg]) * chunk
     end = np.minimum(start + chunk, seg[cseg + 1])
     table = np.stack([start, end, pseg[cseg], pseg[cseg + 1]]).astype(np.int32)
-    zeros2 = wp.zeros((1, 1), dtype=wp.float64, device=dev)
-    zeros3 = wp.zeros((1, 1, 1), dtype=wp.float64, device=dev)
-    S2 = wp.array(S, dtype=wp.float64, device=dev) if s_mode == SCATTER_DIAG else zeros2
-    S3 = wp.array(S, dtype=wp.float64, device=dev) if s_mode == SCATTER_FULL else zeros3
+
+    def up(a, dtype=wp.float64):
+        return a if isinstance(a, wp.array) else wp.array(a, dtype=dtype, device=dev)
+
+    S2 = up(S) if s_mode == SCATTER_DIAG else wp.zeros((1, 1), dtype=wp.float64, device=dev)
+    S3 = up(S) if s_mode == SCATTER_FULL else wp.zeros((1, 1, 1), dtype=wp.float64, device=dev)
+    rows_d = (wp.zeros(1, dtype=wp.int32, device=dev) if rows is None
+              else up(np.ascontiguousarray(rows, dtype=np.int32), wp.int32))
     sums = wp.empty(n_chunks, dtype=wp.float64, device=dev)
     wp.launch_tiled(_soft_code_kernel, dim=[n_chunks],
-                    inputs=[wp.array(Z, dtype=wp.float64, device=dev), wp.array(w, dtype=wp.float64, device=dev),
-                            S2, S3, s_mode, wp.array(means, dtype=wp.float64, device=dev),
-                            wp.array(axes, dtype=wp.float64, device=dev), wp.array(prec, dtype=wp.float64, device=dev),
-                            wp.array(code_offsets, dtype=wp.float64, device=dev),
-                            wp.array(table, dtype=wp.int32, device=dev), d, sums],
+                    inputs=[up(Z), up(w), S2, S3, s_mode, up(means), up(axes), up(prec), up(code_offsets),
+                            rows_d, int(rows is not None), up(table, wp.int32), d, sums],
                     block_dim=BLOCK, device=dev)
     per_chunk = sums.numpy()
     nonempty = counts > 0

@@ -87,6 +87,15 @@ def test_segments_match_one_call_per_node(monkeypatch):
             assert got[s] == 0.0
         else:
             assert got[s] == pytest.approx(numpy_soft_sum(Z, w, S, parts, N), rel=1e-9, abs=0)
+    # the same nodes as index lists into shuffled points held on the device (nothing gathered)
+    Zall, wall, Sall = np.concatenate(Zs), np.concatenate(ws), np.concatenate(Ss)
+    perm = rng.permutation(len(Zall))
+    inverse = np.argsort(perm)  # Zall[i] is now row inverse[i]
+    wp = wm.wp
+    on_device = [wp.array(a[perm], dtype=wp.float64, device="cpu") for a in (Zall, wall, Sall)]
+    by_rows = wm.mixture_code_sums(on_device[0], on_device[1], *stacked, on_device[2], rows=inverse,
+                                   offsets=offsets, piece_offsets=piece_offsets, device="cpu")
+    np.testing.assert_allclose(by_rows, got, rtol=1e-13, atol=0)
 
 
 def test_deterministic_and_independent_of_chunking(monkeypatch):
@@ -142,6 +151,10 @@ def test_bad_inputs_raise_value_error():
         (dict(offsets=[0, 20, 50], piece_offsets=[0, 2]), "piece_offsets must have 3 entries"),
         (dict(offsets=[0, 20, 50], piece_offsets=[0, 2, 2]), "has no pieces"),
         (dict(Z="points"), "Z must be an array of numbers"),
+        (dict(rows=[0, 50]), "rows must index the 50 points"),
+        (dict(rows=[0.5, 1.0]), "rows must be a 1-D array of integer"),
+        (dict(rows=[0, 1, 2], offsets=[0, 50]), "offsets must rise from 0 to 3"),
+        (dict(Z=wm.wp.array(Z, dtype=wm.wp.float32, device="cpu")), "Z must have dtype float64"),
         (dict(device="tpu"), "device"),
     ]
     for kw, message in cases:
