@@ -36,6 +36,8 @@ BLOCK = 128  # threads per chunk on a GPU (warp's CPU device runs a block as one
 CUDA_CHUNK_ROWS = 1024  # rows per chunk (one block) on a GPU: 8 rows per thread
 CPU_CHUNK_ROWS = 4096  # rows per chunk on warp's CPU device, whose threads run one after another
 SCATTER_NONE, SCATTER_DIAG, SCATTER_FULL = 0, 1, 2
+FIXED_DIMS = tuple(range(1, 17))  # d with a kernel of their own (row in registers, unrolled loops)
+KERNEL = "auto"  # "auto": the fixed-size kernel where there is one; "generic": always the runtime-d one (benchmarks)
 
 _HALF_LOG2E = wp.constant(wp.float64(0.5 / math.log(2.0)))
 _LN2 = wp.constant(wp.float64(math.log(2.0)))
@@ -98,6 +100,94 @@ def _soft_code_kernel(Z: wp.array2d(dtype=wp.float64), w: wp.array(dtype=wp.floa
     s = wp.tile_sum(wp.tile(total))
     if lane == 0:
         chunk_sum[c] = s[0]
+
+
+_FIXED_KERNELS: dict = {}
+
+
+def _fixed_kernel(D: int):
+    """The kernel for exactly ``D`` dimensions: the row in registers, loops unrolled.
+
+    The generic kernel reads ``Z[i, j] - means[l, j]`` again for every output axis
+    (three loads per multiply-add); here the row minus the piece's mean is a vector
+    of D registers and only the whitened axes are read (one broadcast load per
+    multiply-add). Each D is a module of its own, built at its first use.
+    """
+    if D in _FIXED_KERNELS:
+        return _FIXED_KERNELS[D]
+    module = f"{__name__}_d{D}"
+    wp.set_module_options({"enable_backward": False, "max_unroll": max(16, D)}, module=module)
+    vec = wp.types.vector(length=D, dtype=wp.float64)
+
+    @wp.kernel(enable_backward=False, module=module, name=f"soft_code_d{D}")
+    def soft_code(Z: wp.array2d(dtype=wp.float64), w: wp.array(dtype=wp.float64),
+                  S2: wp.array2d(dtype=wp.float64), S3: wp.array3d(dtype=wp.float64), s_mode: int,
+                  means: wp.array2d(dtype=wp.float64), axes: wp.array3d(dtype=wp.float64),
+                  prec: wp.array3d(dtype=wp.float64), offsets: wp.array(dtype=wp.float64),
+                  rows: wp.array(dtype=wp.int32), has_rows: int,
+                  table: wp.array2d(dtype=wp.int32), d: int, chunk_sum: wp.array(dtype=wp.float64)):
+        c, lane = wp.tid()
+        step = wp.block_dim()
+        r = table[0, c] + lane
+        r1 = table[1, c]
+        p0 = table[2, c]
+        p1 = table[3, c]
+        total = wp.float64(0.0)
+        while r < r1:
+            i = r
+            if has_rows != 0:
+                i = rows[r]
+            wr = w[i]
+            inv_w = wp.float64(1.0) / wp.max(wr, _TINY_W)
+            z = vec()
+            for j in range(wp.static(D)):
+                z[j] = Z[i, j]
+            lo = _INF
+            acc = wp.float64(0.0)
+            for l in range(p0, p1):
+                t = vec()
+                for j in range(wp.static(D)):
+                    t[j] = z[j] - means[l, j]
+                maha = wp.float64(0.0)
+                for k in range(wp.static(D)):
+                    y = wp.float64(0.0)
+                    for j in range(wp.static(D)):
+                        y += t[j] * axes[l, k, j]
+                    maha += y * y
+                if s_mode == SCATTER_DIAG:
+                    sc = wp.float64(0.0)
+                    for a in range(wp.static(D)):
+                        sc += S2[i, a] * prec[l, 0, a]
+                    maha += sc * inv_w
+                elif s_mode == SCATTER_FULL:
+                    sc = wp.float64(0.0)
+                    for a in range(d):
+                        for b in range(d):
+                            sc += S3[i, a, b] * prec[l, a, b]
+                    maha += sc * inv_w
+                code = offsets[l] + _HALF_LOG2E * maha
+                if code < lo:
+                    acc = acc * wp.exp((code - lo) * _LN2) + wp.float64(1.0)
+                    lo = code
+                else:
+                    acc += wp.exp((lo - code) * _LN2)
+            total += wr * (lo - wp.log(acc) * _INV_LN2)
+            r += step
+        s = wp.tile_sum(wp.tile(total))
+        if lane == 0:
+            chunk_sum[c] = s[0]
+
+    _FIXED_KERNELS[D] = soft_code
+    return soft_code
+
+
+def kernel_for(d: int):
+    """The kernel that codes d-dimensional points: a fixed-size one for d in FIXED_DIMS, else the generic one."""
+    if KERNEL not in ("auto", "generic"):
+        raise ValueError(f"KERNEL must be 'auto' or 'generic', got {KERNEL!r}")
+    if KERNEL == "auto" and d in FIXED_DIMS:
+        return _fixed_kernel(d)
+    return _soft_code_kernel
 
 
 def _device(device):
@@ -249,7 +339,7 @@ def mixture_code_sums(Z, weights, means, rotations, variances, code_offsets, sca
     rows_d = (wp.zeros(1, dtype=wp.int32, device=dev) if rows is None
               else up(np.ascontiguousarray(rows, dtype=np.int32), wp.int32))
     sums = wp.empty(n_chunks, dtype=wp.float64, device=dev)
-    wp.launch_tiled(_soft_code_kernel, dim=[n_chunks],
+    wp.launch_tiled(kernel_for(d), dim=[n_chunks],
                     inputs=[up(Z), up(w), S2, S3, s_mode, up(means), up(axes), up(prec), up(code_offsets),
                             rows_d, int(rows is not None), up(table, wp.int32), d, sums],
                     block_dim=BLOCK, device=dev)

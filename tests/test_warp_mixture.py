@@ -52,9 +52,12 @@ def piece_inputs(parts, N):
     return means, V, lam, off
 
 
-@pytest.mark.parametrize("d, L", [(1, 1), (2, 3), (3, 7), (5, 2), (8, 64), (16, 5)])
+@pytest.mark.parametrize("d, L", [(1, 1), (2, 3), (3, 7), (5, 2), (8, 64), (16, 5), (19, 3)])
 @pytest.mark.parametrize("scatter", [None, "diag", "full"])
-def test_one_node_matches_numpy(d, L, scatter):
+@pytest.mark.parametrize("kernel", ["auto", "generic"])
+def test_one_node_matches_numpy(monkeypatch, d, L, scatter, kernel):
+    # "auto": the fixed-size kernel for d <= 16 (the generic one above); "generic": the runtime-d kernel
+    monkeypatch.setattr(wm, "KERNEL", kernel)
     rng = np.random.default_rng(10 * d + L + {None: 0, "diag": 1, "full": 2}[scatter])
     n = 700
     Z, w, S, parts = random_node(rng, n, d, L, scatter)
@@ -157,6 +160,10 @@ def test_bad_inputs_raise_value_error():
         (dict(Z=wm.wp.array(Z, dtype=wm.wp.float32, device="cpu")), "Z must have dtype float64"),
         (dict(device="tpu"), "device"),
     ]
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(wm, "KERNEL", "fast")
+        with pytest.raises(ValueError, match="KERNEL must be"):
+            call()
     for kw, message in cases:
         with pytest.raises(ValueError, match=message):
             call(**kw)
@@ -166,8 +173,10 @@ def test_bad_inputs_raise_value_error():
 
 @pytest.mark.gpu
 @needs_cuda
-@pytest.mark.parametrize("d, L, scatter", [(4, 64, None), (16, 9, "diag"), (7, 5, "full")])
-def test_cuda_matches_numpy(d, L, scatter):
+@pytest.mark.parametrize("d, L, scatter", [(4, 64, None), (16, 9, "diag"), (7, 5, "full"), (24, 6, "diag")])
+@pytest.mark.parametrize("kernel", ["auto", "generic"])
+def test_cuda_matches_numpy(monkeypatch, d, L, scatter, kernel):
+    monkeypatch.setattr(wm, "KERNEL", kernel)
     rng = np.random.default_rng(300 + d)
     Z, w, S, parts = random_node(rng, 60_000, d, L, scatter)
     N = float(w.sum())
