@@ -1,6 +1,8 @@
 """Where a PCD fit spends its time, stage by stage, as n grows.
 
     python -m classmap.bench.pcd_profile --n 10k,100k --d 8 [--device cpu|cuda] [--knn-device cpu] [--out FILE]
+    python -m classmap.bench.pcd_profile --device cuda --n 100k,1M --d 16 --compare-soft-splits
+    python -m classmap.bench.pcd_profile --mixture-only --device cuda --n 100k,1M --d 16 [--pieces 2,16,64]
     python -m classmap.bench.pcd_profile --knn-only --n 100k,1M --dims 4,16 [--shapes 2x1,1x2] [--out FILE]
 
 Fits PCD to Gaussian blobs (16 centres, unit spread, centres ~6 apart) and times
@@ -11,6 +13,18 @@ still shows where it was. The table ends with the growth exponent between sizes
 (time ∝ n^a; n log n is a ≈ 1.1 over a decade). The k-NN line names the search
 that ran (ckdtree, warp-cuda, warp-cpu); ``--knn-device cpu`` makes a fit on
 another device build its graph with the cKDTree (the "before" of a comparison).
+
+``--compare-soft-splits`` (a fit on a warp device): every soft split's mixture
+code is also computed by the numpy reference on the same inputs, timed apart,
+so one run gives the soft-split time with and without the device kernel on the
+same machine (and the largest relative difference of the two); the fit time and
+the soft-split column leave the reference's time out.
+
+``--mixture-only`` times the soft-split kernel alone (``warp_mixture.mixture_code_sums``)
+on blob points coded by L pieces fitted to them: the fixed-size and the generic
+kernel against the numpy reference (``PCD._codes_of_parts`` and the log-sum),
+and one node's rows cut into many segments, in one launch against one call per
+segment (what a level-batched prune would save in per-call costs).
 
 ``--knn-only`` times ``knn_graph`` alone on the same blobs: the warp kernel on
 CUDA (for each ``--shapes`` QxR: Q queries per thread, R points per step) against the cKDTree on all host
@@ -57,6 +71,40 @@ def blobs(n: int, d: int, seed: int = 0):
     centres = rng.normal(0.0, 6.0, (16, d))
     label = rng.integers(0, 16, n)
     return centres[label] + rng.normal(0.0, 1.0, (n, d)), label
+
+
+class MixtureComparison:
+    """Wraps ``model._mixture_dl``: the fit's own path (the device kernel) timed, then the
+    numpy reference on the same inputs, timed apart; keeps the largest relative difference."""
+
+    def __init__(self, model: PCD):
+        import inspect  # noqa: PLC0415
+        if "device" not in inspect.signature(model._mixture_dl).parameters:
+            raise SystemExit("--compare-soft-splits: this PCD._mixture_dl has no device kernel to compare")
+        self.calls = self.rows = self.codes = 0
+        self.device_s = self.numpy_s = self.max_rel = 0.0
+        own = model._mixture_dl
+
+        def compared(Zs, ws, Ss, parts, N, **kwargs):
+            t0 = time.perf_counter()
+            got = own(Zs, ws, Ss, parts, N, **kwargs)
+            t1 = time.perf_counter()
+            ref = own(Zs, ws, Ss, parts, N, device="cpu")
+            t2 = time.perf_counter()
+            self.device_s += t1 - t0
+            self.numpy_s += t2 - t1
+            self.calls += 1
+            self.rows += len(Zs)
+            self.codes += len(Zs) * len(parts)
+            self.max_rel = max(self.max_rel, abs(got - ref) / max(abs(ref), 1e-300))
+            return got
+        model._mixture_dl = compared
+
+    def line(self) -> str:
+        return (f"  soft-split mixture codes: {self.calls} calls, {self.rows / 1e6:.2f}M rows, "
+                f"{self.codes / 1e6:.1f}M point-piece codes: device path {self.device_s:.2f} s, "
+                f"numpy reference {self.numpy_s:.2f} s ({self.numpy_s / max(self.device_s, 1e-12):.1f}x), "
+                f"largest relative difference {self.max_rel:.1e}")
 
 
 class StageTimes:
@@ -172,6 +220,106 @@ def knn_only(sizes, dims, qpts, k, out, echo, device="cuda", tree=True) -> int:
     return 0 if all(r[-1] is not False for r in rows) else 1
 
 
+def mixture_only(sizes, d, piece_counts, segment_counts, device, out, echo) -> int:
+    """The soft-split kernel alone against the numpy reference, and batched segments against one call each."""
+    from classmap.core import warp_mixture as wm
+    from classmap.core.pcd import Piece, weighted_stats
+    from classmap.core.backend import import_warp
+    wp = import_warp()
+    card = wp.get_device("cuda:0").name if device == "cuda" else "warp's CPU device"
+
+    def inputs(Z, w, L, N, rng):
+        parts = []
+        for _ in range(L):
+            idx = rng.choice(len(Z), min(len(Z), max(4 * d, len(Z) // L)), replace=False)
+            parts.append(Piece(*weighted_stats(Z[idx], w[idx]), "full", None))
+        params = [p.code_params() for p in parts]
+        arrays = (np.array([p.mean for p in parts]), np.array([v for v, _ in params]),
+                  np.array([lam for _, lam in params]),
+                  np.array([PCD._code_offset(p.weight, lam, N) for p, (_, lam) in zip(parts, params)]))
+        return parts, arrays
+
+    def numpy_sum(Z, w, parts, N):
+        codes = PCD._codes_of_parts(Z, w, None, parts, N)
+        lo = codes.min(axis=1)
+        return float((w * (lo - np.log2(np.exp2(lo[:, None] - codes).sum(axis=1)))).sum())
+
+    def best_of(fn, reps):
+        best, value = np.inf, None
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            value = fn()
+            best = min(best, time.perf_counter() - t0)
+        return best, value
+
+    rng = np.random.default_rng(0)
+    Zw, ww = blobs(4000, d)[0], np.ones(4000)
+    for kernel in ("auto", "generic"):  # build both kernels, untimed
+        wm.KERNEL = kernel
+        wm.mixture_code_sums(Zw, ww, *inputs(Zw, ww, 2, 4000.0, rng)[1], device=device)
+    echo(f"soft-split kernel on {card}, d = {d}")
+    lines = [f"\n### Soft-split kernel alone (warp_mixture.mixture_code_sums), d = {d}, on {card}\n",
+             "| n | pieces | numpy (s) | fixed-size kernel (s) | generic kernel (s) | speed-up (best kernel) "
+             "| point-piece codes / s (best) | GFLOP/s (2d² per code) | rel. difference |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    worst = 0.0
+    for n in sizes:
+        Z, w = blobs(n, d)[0], rng.uniform(0.5, 2.0, n)
+        N = float(w.sum())
+        for L in piece_counts:
+            parts, arrays = inputs(Z, w, L, N, rng)
+            reps = 3 if n * L <= 4_000_000 else 1
+            t_np, ref = best_of(lambda: numpy_sum(Z, w, parts, N), 1 if n * L > 4_000_000 else 2)
+            times = {}
+            for kernel in ("auto", "generic"):
+                wm.KERNEL = kernel
+                times[kernel], got = best_of(lambda: wm.mixture_code_sums(Z, w, *arrays, device=device,
+                                                                          check=False)[0], reps)
+                worst = max(worst, abs(got - ref) / abs(ref))
+            wm.KERNEL = "auto"
+            fastest = min(times.values())
+            fixed = f"{times['auto']:.4f}" if d in wm.FIXED_DIMS else "(none)"
+            lines.append(f"| {n:,} | {L} | {t_np:.3f} | {fixed} | {times['generic']:.4f} | {t_np / fastest:.0f}x | "
+                         f"{n * L / fastest:.2e} | {2.0 * d * d * n * L / fastest / 1e9:.0f} | {worst:.1e} |")
+            echo(lines[-1])
+    lines += ["", f"One node's n rows cut into S segments of 8 pieces each: one launch for all (rows= index lists "
+              f"into device-resident points) against one call per segment (the rows gathered on the host, "
+              f"as PCD's per-node soft splits do)", "",
+              "| n | segments | one launch (s) | one call per segment (s) | per-call cost (us) | same sums |",
+              "|---|---|---|---|---|---|"]
+    for n in sizes:
+        Z, w = blobs(n, d)[0], rng.uniform(0.5, 2.0, n)
+        N = float(w.sum())
+        Zd = wp.array(Z, dtype=wp.float64, device=device if device == "cpu" else "cuda:0")
+        wd = wp.array(w, dtype=wp.float64, device=Zd.device)
+        for S in segment_counts:
+            if S > n:
+                continue
+            perm = rng.permutation(n).astype(np.int32)
+            offsets = np.linspace(0, n, S + 1).astype(np.int64)
+            per = [inputs(Z[perm[a:b]], w[perm[a:b]], 8, N, rng)[1] for a, b in zip(offsets[:-1], offsets[1:])]
+            stacked = [np.concatenate([x[k] for x in per]) for k in range(4)]
+            t_one, batched = best_of(lambda: wm.mixture_code_sums(
+                Zd, wd, *stacked, rows=perm, offsets=offsets, piece_offsets=np.arange(S + 1) * 8,
+                device=device, check=False), 2)
+
+            def each():
+                return np.array([wm.mixture_code_sums(Z[perm[a:b]], w[perm[a:b]], *x, device=device, check=False)[0]
+                                 for (a, b, x) in zip(offsets[:-1], offsets[1:], per)])
+            t_each, single = best_of(each, 1 if S > 100 else 2)
+            same = bool(np.allclose(batched, single, rtol=1e-12, atol=0))
+            worst = max(worst, 0.0 if same else 1.0)
+            lines.append(f"| {n:,} | {S:,} | {t_one:.4f} | {t_each:.4f} | {(t_each - t_one) / S * 1e6:.0f} | "
+                         f"{'yes' if same else 'NO'} |")
+            echo(lines[-1])
+    text = "\n".join(lines)
+    print(text)
+    if out:
+        with open(out, "a") as fh:
+            fh.write(text + "\n")
+    return 0 if worst <= 1e-9 else 1
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", default="10k,30k,100k", help="sizes, comma-separated (k, M suffixes)")
@@ -182,6 +330,11 @@ def main(argv=None) -> int:
     ap.add_argument("--knn-device", default=None, help="build the k-NN graph on this device instead (e.g. cpu)")
     ap.add_argument("--out", default=None, help="append the table (markdown) to this file")
     ap.add_argument("--knn-only", action="store_true", help="time knn_graph alone: cuda vs cKDTree")
+    ap.add_argument("--mixture-only", action="store_true", help="time the soft-split kernel alone against numpy")
+    ap.add_argument("--pieces", default="2,16,64", help="--mixture-only: pieces per node, comma-separated")
+    ap.add_argument("--segments", default="1,100,1000", help="--mixture-only: segments per launch, comma-separated")
+    ap.add_argument("--compare-soft-splits", action="store_true", help="a fit on a warp device also codes every "
+                    "soft split with the numpy reference (timed apart): soft splits with and without the kernel")
     ap.add_argument("--dims", default="4,16", help="--knn-only: dimensions, comma-separated")
     ap.add_argument("--shapes", default="", help="--knn-only: kernel shapes QxR[xS] to try (Q queries per thread, "
                     "R points per step, S = 1 or 4 partial sums), comma-separated; --shape for a fit")
@@ -200,8 +353,17 @@ def main(argv=None) -> int:
         return knn_only(sizes, dims, qpts, args.k, args.out, echo, "cuda" if args.device == "cpu" else args.device,
                         tree=not args.no_tree)
 
+    if args.mixture_only:
+        if args.device not in ("cuda", "warp-cpu"):
+            raise SystemExit("--mixture-only times the warp kernel: --device cuda (or warp-cpu for a dry run)")
+        return mixture_only(sizes, args.d, [int(x) for x in args.pieces.split(",") if x.strip()],
+                            [int(x) for x in args.segments.split(",") if x.strip()],
+                            "cuda" if args.device == "cuda" else "cpu", args.out, echo)
+
     if args.shape:
         knn.SHAPE = parse_shape(args.shape)
+    if args.compare_soft_splits and args.device == "cpu":
+        raise SystemExit("--compare-soft-splits compares the device kernel with numpy: give --device cuda or warp-cpu")
     if args.device not in ("cpu",):
         # kernels load on first use: a small fit first, not timed
         PCD(device=args.device).fit(blobs(2000, args.d)[0])
@@ -211,11 +373,21 @@ def main(argv=None) -> int:
         model = PCD(device=args.device, n_jobs=args.n_jobs)
         if args.knn_device:
             force_knn_device(model, args.knn_device)
+        compare = MixtureComparison(model) if args.compare_soft_splits else None
         timer = StageTimes(model, echo, args.knn_device)
         echo(f"n = {n:,}, d = {args.d}, device {args.device}, k-NN graph by {timer.knn_path}")
         t0 = time.perf_counter()
         model.fit(X)
         total = time.perf_counter() - t0
+        ref_s = 0.0
+        if compare is not None:  # the reference's time is no part of the fit
+            ref_s = compare.numpy_s
+            total -= ref_s
+            for name in ("_chop", "_soft_split_gain"):
+                timer.seconds[name] -= ref_s
+            echo(compare.line())
+            echo(f"  soft splits without the kernel: {timer.seconds['_soft_split_gain'] + ref_s - compare.device_s:.2f}"
+                 f" s (with it {timer.seconds['_soft_split_gain']:.2f} s)")
         echo(f"  fit {total:.2f} s: {model.n_clusters_} clusters, {model.n_pieces_} pieces, "
              f"CHOP tree {model.chop_tree_size_} nodes, {timer.scan_rows / n:.1f} scanned rows per point")
         sec = timer.seconds
@@ -223,7 +395,7 @@ def main(argv=None) -> int:
              f"{sec.get('_node_stats', 0.0):.2f} s, prune codes {sec.get('_node_exact_dl', 0.0):.2f} s, "
              f"soft splits {sec.get('_soft_split_gain', 0.0):.2f} s")
         rows.append((n, total, dict(timer.seconds), timer.scan_seconds, timer.scan_rows / n,
-                     model.n_clusters_, model.n_pieces_))
+                     model.n_clusters_, model.n_pieces_, compare))
     knn_by = knn.knn_path(10, args.knn_device or args.device)
     lines = [f"\n### PCD fit by stage: {args.d}-d blobs (16 centres), device {args.device}, k-NN by {knn_by}\n",
              "| n | fit (s) | CHOP (s) | cut scans | child stats | prune codes | soft splits | k-NN (s) "
@@ -231,7 +403,7 @@ def main(argv=None) -> int:
              "| pieces | growth a |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     prev = None
-    for n, total, sec, scan, rows_per, k, K in rows:
+    for n, total, sec, scan, rows_per, k, K, _ in rows:
         link = sum(sec.get(s, 0.0) for s in ("_dissolve_light", "_connect", "_link"))
         grow = f"{np.log(total / prev[1]) / np.log(n / prev[0]):.2f}" if prev else ""
         lines.append(f"| {n:,} | {total:.2f} | {sec.get('_chop', 0.0):.2f} | {scan:.2f} | "
@@ -240,6 +412,17 @@ def main(argv=None) -> int:
                      f"{sec.get('_knn', 0.0):.2f} | {sec.get('_reassign', 0.0):.2f} | {sec.get('_repair', 0.0):.2f} | "
                      f"{link:.2f} | {sec.get('_store', 0.0):.2f} | {rows_per:.1f} | {k} | {K} | {grow} |")
         prev = (n, total)
+    if args.compare_soft_splits:
+        lines += ["", "Soft splits with and without the device kernel (same fit, same inputs; the numpy reference "
+                  "timed apart and left out of the table above):", "",
+                  "| n | calls | rows coded (M) | point-piece codes (M) | mixture codes, device (s) "
+                  "| mixture codes, numpy (s) | speed-up | soft splits with kernel (s) | soft splits without (s) "
+                  "| largest rel. difference |", "|---|---|---|---|---|---|---|---|---|---|"]
+        for n, total, sec, *_, c in rows:
+            soft = sec.get("_soft_split_gain", 0.0)
+            lines.append(f"| {n:,} | {c.calls} | {c.rows / 1e6:.2f} | {c.codes / 1e6:.1f} | {c.device_s:.2f} | "
+                         f"{c.numpy_s:.2f} | {c.numpy_s / max(c.device_s, 1e-12):.1f}x | {soft:.2f} | "
+                         f"{soft - c.device_s + c.numpy_s:.2f} | {c.max_rel:.1e} |")
     text = "\n".join(lines)
     print(text)
     if args.out:
