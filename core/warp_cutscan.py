@@ -184,12 +184,13 @@ def _keys32_kernel(Y: wp.array2d(dtype=wp.float64), k0: int, n: int,
 def _pregather_kernel(vals: wp.array(dtype=wp.int32), n: int, Y: wp.array2d(dtype=wp.float64), k0: int,
                       w: wp.array(dtype=wp.float64), with_w: int,
                       sy: wp.array(dtype=wp.float64), sw: wp.array(dtype=wp.float64),
-                      flags: wp.array(dtype=wp.int32)):
+                      run_start: wp.array(dtype=wp.int32), flags: wp.array(dtype=wp.int32)):
     r = wp.tid()
     v = vals[r]
     a = v // n
     i = v - a * n
     sy[r] = Y[i, k0 + a]
+    run_start[r] = 0  # cleared here, not by a launch of its own: _tie_mark_kernel sets it next
     if with_w != 0:
         wi = w[i]
         if not (wi >= wp.float64(0.0) and wi < _INF):
@@ -600,39 +601,54 @@ def _block_carry_kernel(btot: wp.array2d(dtype=wp.float64), n_blocks: int, bx: w
 
 
 @wp.kernel
-def _seg_min_kernel(ch_cost: wp.array(dtype=wp.float64), ch_vseg: wp.array(dtype=wp.int32),
-                    seg_cost: wp.array(dtype=wp.float64)):
-    c = wp.tid()
-    cost = ch_cost[c]
-    if cost < _INF:
-        wp.atomic_min(seg_cost, ch_vseg[c], cost)
+def _seg_argmin_kernel(ch_cost: wp.array(dtype=wp.float64), ch_row: wp.array(dtype=wp.int32),
+                       ch_lw: wp.array(dtype=wp.float64), seg_first: wp.array(dtype=wp.int32),
+                       seg_count: wp.array(dtype=wp.int32), sy: wp.array(dtype=wp.float64), n_seg: int, d: int,
+                       k0: int, out: wp.array(dtype=wp.float64)):
+    # One block per (axis, collection) segment, its threads striding over the segment's chunks: the
+    # first minimum (lowest cost, then lowest sorted row) by two block reductions, written for every
+    # segment (no cut: cost inf, threshold and left weight 0), so the output needs no initialisation.
+    # (Was: two fills, two rounds of atomic minima and a write kernel: five launches, now one.)
+    v, lane = wp.tid()
+    step = wp.block_dim()
+    c = seg_first[v] + lane
+    c1 = seg_first[v] + seg_count[v]
+    best = _INF
+    best_row = int(NO_ROW)
+    best_c = int(-1)
+    while c < c1:  # chunks in increasing order hold increasing rows: each thread keeps its first minimum
+        cost = ch_cost[c]
+        if cost < best:
+            best = cost
+            best_row = ch_row[c]
+            best_c = c
+        c = c + step
+    low = wp.tile_min(wp.tile(best))
+    lowest = low[0]
+    cand = int(NO_ROW)
+    if best == lowest and best < _INF:
+        cand = best_row
+    first = wp.tile_min(wp.tile(cand))
+    row = first[0]
+    a = v // n_seg
+    s = v - a * n_seg
+    at = s * d + k0 + a
+    plane = n_seg * d
+    if row != NO_ROW:
+        if cand == row:  # the one thread holding the winning chunk (rows are distinct across chunks)
+            out[at] = best
+            out[plane + at] = sy[row]  # the low side's largest projection (as cut_scan)
+            out[2 * plane + at] = ch_lw[best_c]
+    elif lane == 0:
+        out[at] = _INF
+        out[plane + at] = wp.float64(0.0)
+        out[2 * plane + at] = wp.float64(0.0)
 
 
 @wp.kernel
-def _seg_row_kernel(ch_cost: wp.array(dtype=wp.float64), ch_row: wp.array(dtype=wp.int32),
-                    ch_vseg: wp.array(dtype=wp.int32), seg_cost: wp.array(dtype=wp.float64),
-                    seg_row: wp.array(dtype=wp.int32)):
-    c = wp.tid()
-    v = ch_vseg[c]
-    cost = ch_cost[c]
-    if cost < _INF and cost == seg_cost[v]:
-        wp.atomic_min(seg_row, v, ch_row[c])  # first minimum: the lowest sorted row among equal costs
-
-
-@wp.kernel
-def _write_kernel(ch_cost: wp.array(dtype=wp.float64), ch_row: wp.array(dtype=wp.int32),
-                  ch_lw: wp.array(dtype=wp.float64), ch_vseg: wp.array(dtype=wp.int32),
-                  seg_row: wp.array(dtype=wp.int32), sy: wp.array(dtype=wp.float64), n_seg: int, k0: int,
-                  out: wp.array3d(dtype=wp.float64)):
-    c = wp.tid()
-    v = ch_vseg[c]
-    row = ch_row[c]
-    if ch_cost[c] < _INF and row == seg_row[v]:
-        a = v // n_seg
-        s = v - a * n_seg
-        out[0, s, k0 + a] = ch_cost[c]
-        out[1, s, k0 + a] = sy[row]  # the low side's largest projection (as cut_scan)
-        out[2, s, k0 + a] = ch_lw[c]
+def _flags_out_kernel(flags: wp.array(dtype=wp.int32), at: int, out: wp.array(dtype=wp.float64)):
+    # the error flags travel in the result's one download (a second download is a second round trip)
+    out[at] = wp.float64(flags[0])
 
 
 @wp.kernel
@@ -754,8 +770,9 @@ def _chunk_table(off, n, n_axes, chunk):
     vend = vstart[vseg] + lens[vseg]
     end = np.minimum(start + chunk, vend)
     tab = {"start": start, "end": end, "first": first[vseg], "last": first[vseg] + counts[vseg] - 1,
-           "vend": vend, "vseg": vseg}
-    return n_chunks, {k: v.astype(np.int32) for k, v in tab.items()}
+           "vend": vend}
+    seg_tab = {"seg_first": first.astype(np.int32), "seg_count": counts.astype(np.int32)}
+    return n_chunks, {k: v.astype(np.int32) for k, v in tab.items()}, seg_tab
 
 
 def _pick_sizes(m, n_groups, is_cuda):
@@ -867,8 +884,9 @@ def _scan(Yd, wd, Sd, offsets, n_total, min_weight, dev, keys_mode=None) -> CutS
         raise ValueError(f"CUDA_MAX_REGISTERS must be None or one of {REGISTER_CAPS}, got {CUDA_MAX_REGISTERS!r}")
     chunk_sums_k, cost_k = _moment_kernels(G, Sd is not None, CUDA_MAX_REGISTERS)
     axes_per_batch = max(1, min(d, ROWS_PER_BATCH // n))
-    out = wp.zeros((3, n_seg, d), dtype=wp.float64, device=dev)  # cost, threshold, left weight: one download
-    out[0].fill_(math.inf)
+    # cost, threshold, left weight (each n_seg x d) and the error flags: one download. Every entry is
+    # written by the segmented argmin of its axis batch.
+    out = wp.empty(3 * n_seg * d + 1, dtype=wp.float64, device=dev)
     flags = wp.zeros(1, dtype=wp.int32, device=dev)
     off32 = wp.array(off.astype(np.int32), dtype=wp.int32, device=dev)
     S_arg = Sd if Sd is not None else wp.zeros((1, 1), dtype=wp.float64, device=dev)
@@ -894,20 +912,23 @@ def _scan(Yd, wd, Sd, offsets, n_total, min_weight, dev, keys_mode=None) -> CutS
         m = A * n
         if A not in tables:
             chunk = _pick_sizes(m, n_groups, is_cuda)
-            n_chunks, tab = _chunk_table(off, n, A, chunk)
+            n_chunks, tab, seg_tab = _chunk_table(off, n, A, chunk)
             B = max(8, int(math.isqrt(max(n_chunks, 1))))
             n_blocks = -(-n_chunks // B)
-            packed = wp.array(np.stack(list(tab.values())), dtype=wp.int32, device=dev)  # one upload
-            dt = {k: packed[i] for i, k in enumerate(tab)}
+            # the chunk table and the segment table in one upload
+            flat = np.concatenate([np.stack(list(tab.values())).ravel(), seg_tab["seg_first"], seg_tab["seg_count"]])
+            packed = wp.array(flat, dtype=wp.int32, device=dev)
+            dt = {k: packed[i * n_chunks:(i + 1) * n_chunks] for i, k in enumerate(tab)}
+            base = len(tab) * n_chunks
+            dt["seg_first"] = packed[base:base + A * n_seg]
+            dt["seg_count"] = packed[base + A * n_seg:base + 2 * A * n_seg]
             scratch = {"sums": wp.empty((n_chunks, ncol), dtype=wp.float64, device=dev),
                        "excl": wp.empty((n_chunks, ncol), dtype=wp.float64, device=dev),
                        "btot": wp.empty((n_blocks, ncol), dtype=wp.float64, device=dev),
                        "bx": wp.empty((n_blocks, ncol), dtype=wp.float64, device=dev),
                        "ch_cost": wp.empty(n_chunks, dtype=wp.float64, device=dev),
                        "ch_row": wp.empty(n_chunks, dtype=wp.int32, device=dev),
-                       "ch_lw": wp.empty(n_chunks, dtype=wp.float64, device=dev),
-                       "seg_cost": wp.empty(A * n_seg, dtype=wp.float64, device=dev),
-                       "seg_row": wp.empty(A * n_seg, dtype=wp.int32, device=dev)}
+                       "ch_lw": wp.empty(n_chunks, dtype=wp.float64, device=dev)}
             tables[A] = (n_chunks, B, n_blocks, dt, scratch)
         n_chunks, B, n_blocks, dt, sc = tables[A]
         n_vseg = A * n_seg
@@ -919,9 +940,8 @@ def _scan(Yd, wd, Sd, offsets, n_total, min_weight, dev, keys_mode=None) -> CutS
             clock.mark("sort")
             # float64 projections (and, for one segment, weights) in float32 order; runs of equal
             # float32 keys reordered by the float64 value
-            wp.launch(_pregather_kernel, dim=m, inputs=[vals, n, Yd, k0, wd, int(n_vseg == 1), sy, sw, flags],
-                      device=dev)
-            run_start.zero_()
+            wp.launch(_pregather_kernel, dim=m,
+                      inputs=[vals, n, Yd, k0, wd, int(n_vseg == 1), sy, sw, run_start, flags], device=dev)
             wp.launch(_tie_mark_kernel, dim=m, inputs=[keys, sy, m, MAX_TIE_RUN, run_start, flags], device=dev)
             wp.launch(_tie_fix_kernel, dim=m,
                       inputs=[keys, sy, sw, int(n_vseg == 1), vals, m, run_start, MAX_TIE_RUN, flags], device=dev)
@@ -946,8 +966,7 @@ def _scan(Yd, wd, Sd, offsets, n_total, min_weight, dev, keys_mode=None) -> CutS
             wp.launch(_gather_kernel, dim=m, inputs=[vals, n, Yd, k0, wd, vals, sw, sy, 0, flags], device=dev)
             clock.mark("gather")
             idx_b, sy_b = vals, keys
-        if n_chunks == 0:
-            continue
+        # (m = A * n > 0 rows: every batch has chunks, and its segmented argmin writes every output entry)
         # 3-4. chunk moments and their prefix
         wp.launch(chunk_sums_k, dim=(n_chunks, n_groups),
                   inputs=[Yd, S_arg, idx_b, sw, dt["start"], dt["end"], d, n_groups, sc["sums"], flags], device=dev)
@@ -967,16 +986,13 @@ def _scan(Yd, wd, Sd, offsets, n_total, min_weight, dev, keys_mode=None) -> CutS
                             device=dev)
         clock.mark("cost")
         # 6. segmented argmin (first minimum), then the outputs
-        sc["seg_cost"].fill_(math.inf)
-        sc["seg_row"].fill_(NO_ROW)
-        wp.launch(_seg_min_kernel, dim=n_chunks, inputs=[sc["ch_cost"], dt["vseg"], sc["seg_cost"]], device=dev)
-        wp.launch(_seg_row_kernel, dim=n_chunks,
-                  inputs=[sc["ch_cost"], sc["ch_row"], dt["vseg"], sc["seg_cost"], sc["seg_row"]], device=dev)
-        wp.launch(_write_kernel, dim=n_chunks,
-                  inputs=[sc["ch_cost"], sc["ch_row"], sc["ch_lw"], dt["vseg"], sc["seg_row"], sy_b, n_seg, k0,
-                          out], device=dev)
+        wp.launch_tiled(_seg_argmin_kernel, dim=[n_vseg],
+                        inputs=[sc["ch_cost"], sc["ch_row"], sc["ch_lw"], dt["seg_first"], dt["seg_count"], sy_b,
+                                n_seg, d, k0, out], block_dim=COMBINE_BLOCK, device=dev)
         clock.mark("argmin")
-    bad = int(flags.numpy()[0])
+    wp.launch(_flags_out_kernel, dim=1, inputs=[flags, 3 * n_seg * d, out], device=dev)
+    res = out.numpy()
+    bad = int(res[-1])
     if bad & (BAD_Y | BAD_W | BAD_S | BAD_M):
         what = [name for bit, name in ((BAD_Y, "Y, the projected points (NaN, infinity or |y| > 1e150)"),
                                        (BAD_W, "weights (negative, NaN or infinity)"),
@@ -990,8 +1006,8 @@ def _scan(Yd, wd, Sd, offsets, n_total, min_weight, dev, keys_mode=None) -> CutS
         global F64_RESCANS
         F64_RESCANS += 1
         return _scan(Yd, wd, Sd, off, n_total, min_weight, dev, keys_mode="f64")
-    res = out.numpy()
-    return CutScanResult(res[0], res[1], res[2])
+    res = res[:-1].reshape(3, n_seg, d)
+    return CutScanResult(res[0].copy(), res[1].copy(), res[2].copy())
 
 
 
