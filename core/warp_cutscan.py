@@ -646,6 +646,31 @@ def _seg_argmin_kernel(ch_cost: wp.array(dtype=wp.float64), ch_row: wp.array(dty
 
 
 @wp.kernel
+def _chunk_table_kernel(seg_first: wp.array(dtype=wp.int32), seg_count: wp.array(dtype=wp.int32),
+                        vstart: wp.array(dtype=wp.int32), lens: wp.array(dtype=wp.int32), n_vseg: int, chunk: int,
+                        out: wp.array2d(dtype=wp.int32)):
+    # chunk c's segment: the last one whose first chunk is <= c (empty segments share their first
+    # chunk with the next segment, and the last of such a run is the one that holds chunks)
+    c = wp.tid()
+    lo = int(0)
+    hi = n_vseg
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if seg_first[mid] <= c:
+            lo = mid
+        else:
+            hi = mid
+    f = seg_first[lo]
+    start = vstart[lo] + (c - f) * chunk
+    vend = vstart[lo] + lens[lo]
+    out[0, c] = start
+    out[1, c] = wp.min(start + chunk, vend)
+    out[2, c] = f
+    out[3, c] = f + seg_count[lo] - 1
+    out[4, c] = vend
+
+
+@wp.kernel
 def _flags_out_kernel(flags: wp.array(dtype=wp.int32), at: int, out: wp.array(dtype=wp.float64)):
     # the error flags travel in the result's one download (a second download is a second round trip)
     out[at] = wp.float64(flags[0])
@@ -756,23 +781,17 @@ def _check_scalar(x, name, positive=False):
     return v
 
 
-def _chunk_table(off, n, n_axes, chunk):
-    """Chunks of at most ``chunk`` sorted rows that never straddle an (axis, collection) segment."""
-    n_seg = len(off) - 1
+def _segment_table(off, n, n_axes, chunk):
+    """Per (axis, collection) segment of the sorted rows: its first chunk, its number of chunks of at
+    most ``chunk`` rows (chunks never straddle a segment), its first row and its length; and the
+    number of chunks. ``_chunk_table_kernel`` turns it into the chunk table on the device."""
     lens = np.tile(np.diff(off), n_axes)
-    vstart = (np.repeat(np.arange(n_axes, dtype=np.int64) * n, n_seg) + np.tile(off[:-1], n_axes))
+    n_seg = len(off) - 1
+    vstart = np.repeat(np.arange(n_axes, dtype=np.int64) * n, n_seg) + np.tile(off[:-1], n_axes)
     counts = -(-lens // chunk)
-    first = np.concatenate(([0], np.cumsum(counts)[:-1])).astype(np.int64)
-    n_chunks = int(counts.sum())
-    vseg = np.repeat(np.arange(len(lens), dtype=np.int64), counts)
-    within = np.arange(n_chunks, dtype=np.int64) - first[vseg]
-    start = vstart[vseg] + within * chunk
-    vend = vstart[vseg] + lens[vseg]
-    end = np.minimum(start + chunk, vend)
-    tab = {"start": start, "end": end, "first": first[vseg], "last": first[vseg] + counts[vseg] - 1,
-           "vend": vend}
-    seg_tab = {"seg_first": first.astype(np.int32), "seg_count": counts.astype(np.int32)}
-    return n_chunks, {k: v.astype(np.int32) for k, v in tab.items()}, seg_tab
+    first = np.concatenate(([0], np.cumsum(counts)[:-1]))
+    tab = {"seg_first": first, "seg_count": counts, "vstart": vstart, "lens": lens}
+    return int(counts.sum()), {k: v.astype(np.int32) for k, v in tab.items()}
 
 
 def _pick_sizes(m, n_groups, is_cuda):
@@ -912,16 +931,20 @@ def _scan(Yd, wd, Sd, offsets, n_total, min_weight, dev, keys_mode=None) -> CutS
         m = A * n
         if A not in tables:
             chunk = _pick_sizes(m, n_groups, is_cuda)
-            n_chunks, tab, seg_tab = _chunk_table(off, n, A, chunk)
+            n_chunks, seg_tab = _segment_table(off, n, A, chunk)
             B = max(8, int(math.isqrt(max(n_chunks, 1))))
             n_blocks = -(-n_chunks // B)
-            # the chunk table and the segment table in one upload
-            flat = np.concatenate([np.stack(list(tab.values())).ravel(), seg_tab["seg_first"], seg_tab["seg_count"]])
-            packed = wp.array(flat, dtype=wp.int32, device=dev)
-            dt = {k: packed[i * n_chunks:(i + 1) * n_chunks] for i, k in enumerate(tab)}
-            base = len(tab) * n_chunks
-            dt["seg_first"] = packed[base:base + A * n_seg]
-            dt["seg_count"] = packed[base + A * n_seg:base + 2 * A * n_seg]
+            # The segment table goes up (one upload of 4 x A·n_seg numbers) and the chunk table is built
+            # from it on the device: host work and transfer per segment, not per chunk (a 1M x 4 scan
+            # has 16k-64k chunks; building and uploading their table on the host cost about as much as
+            # the whole kernel work of the scan).
+            packed = wp.array(np.stack(list(seg_tab.values())), dtype=wp.int32, device=dev)
+            dt = {k: packed[i] for i, k in enumerate(seg_tab)}
+            chunks = wp.empty((5, n_chunks), dtype=wp.int32, device=dev)
+            wp.launch(_chunk_table_kernel, dim=n_chunks,
+                      inputs=[dt["seg_first"], dt["seg_count"], dt["vstart"], dt["lens"], A * n_seg, chunk, chunks],
+                      device=dev)
+            dt.update({k: chunks[i] for i, k in enumerate(("start", "end", "first", "last", "vend"))})
             scratch = {"sums": wp.empty((n_chunks, ncol), dtype=wp.float64, device=dev),
                        "excl": wp.empty((n_chunks, ncol), dtype=wp.float64, device=dev),
                        "btot": wp.empty((n_blocks, ncol), dtype=wp.float64, device=dev),
