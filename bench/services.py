@@ -1,8 +1,19 @@
 """Services benchmark on loopback, every number from one run side by side.
 
-    .venv/bin/python -m classmap.bench.services [--seconds 5] [--publishers 1 2 4] [--out FILE]
+    .venv/bin/python -m classmap.bench.services [--seconds 5] [--publishers 1,2,4,8] [--out DIR]
     .venv/bin/python -m classmap.bench.services components   # the same costs in-process, no network
                                                              # (lookups after one refit: a map with contexts)
+
+It starts its own zenoh router on a free 127.0.0.1 port (a bare router session, as
+`classmap router` opens without --config) and the map and policy services as
+processes, and needs only the package and its protocol dependencies (numpy, scipy,
+msgpack, pydantic, eclipse-zenoh, threadpoolctl; matplotlib for the plot, optional):
+no MuJoCo, no Gymnasium, no benchmark data. Progress lines go to stderr; `--out DIR`
+writes results.md (the table), results.json (every number) and, with matplotlib,
+services.png there. Settings that follow the machine (`nproc`): the default
+publisher counts are 1, 2, 4 below 8 cores and 1, 2, 4, 8 from 8 cores on. With
+the defaults a run takes about 2-3 minutes on a quiet machine (5 s per ingest
+measurement, 3 measurements per publisher count).
 
 1. ingest: P publisher processes send 256-transition batches (16-dim float32
    states) as fast as the map's acknowledgements allow, through the real
@@ -23,6 +34,7 @@ import argparse
 import json
 import os
 import platform
+import shlex
 import signal
 import subprocess
 import sys
@@ -35,6 +47,38 @@ import numpy as np
 DIMS = 16
 ACTIONS = 4
 BATCH = 256
+_T0 = time.monotonic()
+
+
+def progress(message: str) -> None:
+    """One progress line on stderr (the table goes to stdout at the end)."""
+    print(f"[{time.monotonic() - _T0:6.1f} s] {message}", file=sys.stderr, flush=True)
+
+
+def default_publishers(cores: int | None = None) -> list[int]:
+    """Publisher counts of the ingest runs: 1, 2, 4 below 8 cores, 1, 2, 4, 8 from 8 on (each
+    publisher is a process of its own: more of them than cores measure the scheduler)."""
+    cores = cores or os.cpu_count() or 1
+    return [1, 2, 4] + ([8] if cores >= 8 else [])
+
+
+def publisher_counts(values) -> list[int]:
+    """--publishers as given: "1,2,4,8", "1 2 4" or both mixed; positive ints."""
+    out = []
+    for v in values:
+        for part in str(v).split(","):
+            if not part.strip():
+                continue
+            try:
+                n = int(part)
+            except ValueError:
+                raise argparse.ArgumentTypeError(f"publisher count {part!r} is not an integer") from None
+            if n < 1:
+                raise argparse.ArgumentTypeError(f"publisher count must be >= 1, got {n}")
+            out.append(n)
+    if not out:
+        raise argparse.ArgumentTypeError("no publisher count given")
+    return out
 
 
 def _space(sender: str):
@@ -59,7 +103,7 @@ def publish_main(args) -> int:
     import zenoh
 
     from classmap.schemas import TransitionBatch, encode
-    from classmap.sim_worker.client import MapClient, open_session
+    from classmap.schemas.client import MapClient, open_session
 
     session = open_session(args.connect)
     data = _batches(hash(args.id) % 1000)
@@ -153,7 +197,7 @@ def components_main(args) -> dict:
 def rawsub_main(args) -> int:
     import zenoh
 
-    from classmap.sim_worker.client import open_session
+    from classmap.schemas.client import open_session
 
     session = open_session(args.connect)
     sub = session.declare_subscriber("bench/raw/**", zenoh.handlers.FifoChannel(4096))
@@ -186,11 +230,28 @@ def rawsub_main(args) -> int:
     return 0
 
 
+def router_main(args) -> int:
+    """The benchmark's router: a zenoh session in router mode listening on --listen, as `classmap
+    router` opens one without --config (that command's module imports the worker package, which
+    imports MuJoCo; the benchmark needs neither)."""
+    from classmap.schemas.client import open_session
+
+    session = open_session(mode="router", listen=[args.listen])
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *a: stop.set())
+    signal.signal(signal.SIGINT, lambda *a: stop.set())
+    print(f"router listening on {args.listen}", flush=True)
+    while not stop.wait(0.2):
+        pass
+    session.close()
+    return 0
+
+
 def rawreply_main(args) -> int:
     """The zenoh floor of an act query: a queryable whose callback answers every get with the
     same encoded one-action ActReply (no decode, no policy, no thread hand-off)."""
     from classmap.schemas import ActReply, encode
-    from classmap.sim_worker.client import open_session
+    from classmap.schemas.client import open_session
 
     session = open_session(args.connect)
     reply = encode(ActReply(actions=np.zeros(args.n_actions, np.int64), map_version=1, policy="raw"))
@@ -245,6 +306,47 @@ def _cpu_seconds(pid: int) -> tuple[float, float]:
     return mine, children
 
 
+def machine_description() -> str:
+    model = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    model = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return f"{model}, nproc {os.cpu_count()}, {platform.system()} {platform.release()}"
+
+
+def source_commit() -> str:
+    """The git commit of the package's source tree (+ "-dirty" if it has changes), or "unknown"
+    (a copy without .git)."""
+    here = os.path.dirname(os.path.abspath(__file__))
+    try:
+        head = subprocess.run(["git", "-C", here, "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, timeout=10)
+        if head.returncode != 0:
+            return "unknown"
+        dirty = subprocess.run(["git", "-C", here, "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=10)
+        return head.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def _versions() -> dict:
+    from importlib import metadata
+
+    out = {}
+    for name in ("eclipse-zenoh", "pydantic", "numpy", "scipy", "msgpack"):
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
 def _pct(xs, q):
     return float(np.percentile(np.asarray(xs), q)) if len(xs) else float("nan")
 
@@ -252,18 +354,23 @@ def _pct(xs, q):
 def run_bench(args) -> dict:
     from classmap.schemas import ActReply, ActRequest, LookupReply, LookupRequest, MapKeys, Stats, encode
     from classmap.services.up import free_endpoint, service_command, stop_processes
-    from classmap.sim_worker.client import MapClient, open_session, query
+    from classmap.schemas.client import MapClient, open_session, query
 
     tmp = tempfile.mkdtemp(prefix="classmap-bench-")
     log = open(os.path.join(tmp, "services.log"), "w")
     endpoint = free_endpoint()
     keys = MapKeys("bench")
     procs = {}
-    results = {"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
-               "endpoint": endpoint, "seconds": args.seconds, "log": os.path.join(tmp, "services.log"),
-               "load_average_start": os.getloadavg()}
+    results = {"machine": machine_description(), "nproc": os.cpu_count(), "commit": source_commit(),
+               "command": " ".join([os.path.basename(sys.executable), "-m", "classmap.bench.services",
+                                    *(args.argv or [])]),
+               "python": platform.python_version(), "versions": _versions(),
+               "started_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime()),
+               "publishers": list(args.publishers), "policy_args": args.policy_args, "endpoint": endpoint, "seconds": args.seconds,
+               "log": os.path.join(tmp, "services.log"), "load_average_start": os.getloadavg()}
     try:
-        procs["router"] = subprocess.Popen(service_command("router", "--listen", endpoint), stdout=log,
+        progress(f"router on {endpoint}, map service (log: {results['log']})")
+        procs["router"] = subprocess.Popen(_module_cmd("router", "--listen", endpoint), stdout=log,
                                            stderr=log, start_new_session=True)
         session = open_session(endpoint)
         procs["map"] = subprocess.Popen(service_command(
@@ -278,6 +385,7 @@ def run_bench(args) -> dict:
         ingest = []
         for p in ([] if args.act_only else args.publishers):
             # -- through the services
+            progress(f"ingest, {p} publisher(s): through the map service, {args.seconds:g} s")
             before = stats()
             cpu_before = _cpu_seconds(procs["map"].pid)
             pubs = [_spawn(_module_cmd("publish", "--connect", endpoint, "--mode", "service",
@@ -295,6 +403,7 @@ def run_bench(args) -> dict:
             # -- raw zenoh, same bytes: a bare subscriber, then one that also decodes + validates
             raw_rates = {}
             for variant in ("bare", "decode"):
+                progress(f"ingest, {p} publisher(s): raw zenoh, {'bare subscriber' if variant == 'bare' else 'subscriber that decodes + validates'}")
                 ready = os.path.join(tmp, f"ready-{p}-{variant}")
                 res_path = os.path.join(tmp, f"raw-{p}-{variant}.json")
                 extra = ["--decode"] if variant == "decode" else []
@@ -332,9 +441,12 @@ def run_bench(args) -> dict:
             row["map_cpu_us_per_transition"] = 1e6 * row["map_cpu_s"] / max(1, applied)
             row["ratio_to_raw"] = row["applied_per_s"] / raw_rate if raw_rate else float("nan")
             ingest.append(row)
-            print(json.dumps(row), flush=True)
+            progress(f"ingest, {p} publisher(s): applied {row['applied_per_s']:,.0f}/s, raw {raw_rate:,.0f}/s "
+                     f"({row['ratio_to_raw']:.3f}x), lost {row['lost']}, map CPU "
+                     f"{row['map_cpu_us_per_transition']:.2f} us/transition, load {os.getloadavg()[0]:.1f}")
         results["ingest"] = ingest
         if args.act_only:
+            progress(f"warm-up: one publisher for {args.seconds:g} s, then the first refit with contexts")
             # a fitted map for the act runs: one publisher, then the first refit with contexts
             warm = _spawn(_module_cmd("publish", "--connect", endpoint, "--mode", "service", "--id", "warm",
                                       "--seconds", str(args.seconds)), log)
@@ -353,10 +465,20 @@ def run_bench(args) -> dict:
             return results  # the finally below stops the services
 
         # -- act latency and visibility while one publisher ingests
+        progress("act: policy service (counts policy) and a raw zenoh queryable")
         procs["policy"] = subprocess.Popen(service_command("policy", "--connect", endpoint, "--map", "bench",
-                                                           "--name", "policy", "--policy", "counts"), stdout=log, stderr=log,
-                                           start_new_session=True)
+                                                           "--name", "policy", "--policy", "counts",
+                                                           *shlex.split(args.policy_args)),
+                                           stdout=log, stderr=log, start_new_session=True)
         querier_states = np.random.default_rng(5).normal(size=(64, DIMS))
+
+        def policy_health():
+            from classmap.schemas import Health
+
+            try:
+                return query(session, keys.health("policy"), None, Health, timeout=5.0)
+            except Exception:  # noqa: BLE001 - a number for the table, not a reason to stop
+                return None
         deadline = time.monotonic() + 90
         while time.monotonic() < deadline:
             try:
@@ -409,21 +531,33 @@ def run_bench(args) -> dict:
                     "policy_cpu_us_per_query": 1e6 * cpu / max(1, len(lat))}
 
         time.sleep(3.0)  # let the policy fetch its replica and plan before timing it
+        progress("act, idle: raw queryable, single state, 64 states (2 s each, 1k queries/s)")
         act = {"raw_idle_single": act_latencies(1, 2.0, querier=raw_q), "idle_single": act_latencies(1, 2.0),
                "idle_batch64": act_latencies(64, 2.0)}
         load_seconds = 4 * args.act_seconds + 10
         loader = _spawn(_module_cmd("publish", "--connect", endpoint, "--mode", "service", "--id", "load",
                                     "--seconds", str(load_seconds)), log)
         time.sleep(3.0)  # let the loader start publishing
+        progress(f"act, under ingest (one publisher): raw queryable {args.act_seconds / 2:g} s, "
+                 f"single and 64 states {args.act_seconds:g} s each")
         before = stats()
+        health_before = policy_health()
         act["raw_ingest_single"] = act_latencies(1, args.act_seconds / 2, querier=raw_q)
         act["ingest_single"] = act_latencies(1, args.act_seconds)
         act["ingest_batch64"] = act_latencies(64, args.act_seconds)
         mid = stats()
         act["ingest_rate_during"] = (mid.transitions_applied - before.transitions_applied) / max(
             1e-9, mid.uptime_s - before.uptime_s)
+        health_after = policy_health()
+        if health_before is not None and health_after is not None:
+            # what the policy learned from meanwhile: transitions it counted, and those it skipped past
+            # its --observe-max-rate (batches its ring buffer dropped while it was behind are in neither)
+            span = max(1e-9, health_after.uptime_s - health_before.uptime_s)
+            for k in ("observed", "skipped"):
+                act[f"policy_{k}_per_s"] = (health_after.info.get(k, 0) - health_before.info.get(k, 0)) / span
         results["act"] = act
-        print(json.dumps(act), flush=True)
+        progress("act: " + ", ".join(f"{k} p50/p99 {v['p50_ms']:.2f}/{v['p99_ms']:.2f} ms"
+                                     for k, v in act.items() if isinstance(v, dict)))
 
         loader.send_signal(signal.SIGTERM)
         loader.wait(60)
@@ -442,6 +576,8 @@ def run_bench(args) -> dict:
             one_publisher = (results["ingest"][0]["applied_per_s"] if results["ingest"]
                              else results["warm_publisher_per_s"])
             paced_rate = max(1.0, 0.5 * one_publisher / BATCH)
+        progress(f"visibility: a publisher paced at {paced_rate * BATCH:,.0f} transitions/s, probes for "
+                 f"{args.act_seconds * 2:g} s")
         pacer = _spawn(_module_cmd("publish", "--connect", endpoint, "--mode", "service", "--id", "paced",
                                    "--seconds", str(args.act_seconds * 3 + 10), "--rate", f"{paced_rate:.3f}"), log)
         time.sleep(3.0)
@@ -466,7 +602,8 @@ def run_bench(args) -> dict:
             time.sleep(0.02)
         results["visibility"] = {"p50_ms": _pct(delays, 50) * 1e3, "p99_ms": _pct(delays, 99) * 1e3,
                                  "n": len(delays), "paced_transitions_per_s": paced_rate * BATCH}
-        print(json.dumps(results["visibility"]), flush=True)
+        progress(f"visibility: p50 {results['visibility']['p50_ms']:.1f} ms, p99 "
+                 f"{results['visibility']['p99_ms']:.1f} ms over {len(delays)} probes")
         pacer.send_signal(signal.SIGTERM)
         pacer.wait(60)
         results["map_final"] = _map_final(stats())
@@ -474,6 +611,7 @@ def run_bench(args) -> dict:
         setup.close()
         session.close()
     finally:
+        progress("stopping the services")
         for name in ("rawreply", "policy", "map", "router"):  # in this order, each given 30 s
             stop_processes(procs, [name], signal.SIGTERM, timeout=30.0)
         log.close()
@@ -489,7 +627,10 @@ def _map_final(final) -> dict:
 
 def table(results: dict) -> str:
     lines = [f"machine: {results['machine']}; {results['seconds']} s per ingest run; batches of {BATCH} "
-             f"transitions, {DIMS}-dim float32 states; loopback through one router", "",
+             f"transitions, {DIMS}-dim float32 states; loopback through one router",
+             f"command: `{results.get('command', '')}`; commit {results.get('commit', '?')}; "
+             f"started {results.get('started_utc', '?')} UTC; Python {results.get('python', '?')}; "
+             + ", ".join(f"{k} {v}" for k, v in (results.get("versions") or {}).items()), "",
              "| publishers | applied/s (map service) | received/s | raw zenoh/s (same bytes) | raw + decode/validate /s "
              "| applied / raw | sent | applied | lost | map CPU us / transition | refit CPU s |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -519,6 +660,9 @@ def table(results: dict) -> str:
                 lines.append(f"{phase}, {k}: p50 / p99 = {a[f'{phase}_{k}']['p50_ms'] / raw['p50_ms']:.1f}x / "
                              f"{a[f'{phase}_{k}']['p99_ms'] / raw['p99_ms']:.1f}x the raw zenoh queryable's")
     lines.append(f"\ningest during the loaded act runs: {a['ingest_rate_during']:,.0f} transitions/s")
+    if "policy_observed_per_s" in a:
+        lines.append(f"the policy meanwhile counted {a['policy_observed_per_s']:,.0f} transitions/s and skipped "
+                     f"{a['policy_skipped_per_s']:,.0f}/s (policy options: {results.get('policy_args') or 'defaults'})")
     v = results["visibility"]
     lines.append(f"visibility (put -> lookup reports it applied): p50 {v['p50_ms']:.1f} ms, "
                  f"p99 {v['p99_ms']:.1f} ms over {v['n']} probes, while another publisher sends "
@@ -555,6 +699,8 @@ def main(argv=None) -> int:
     rr.add_argument("--key", required=True)
     rr.add_argument("--ready", required=True)
     rr.add_argument("--n-actions", type=int, default=1)
+    ro = sub.add_parser("router")
+    ro.add_argument("--listen", required=True)
     rs = sub.add_parser("rawsub")
     rs.add_argument("--connect", required=True)
     rs.add_argument("--ready", required=True)
@@ -562,7 +708,9 @@ def main(argv=None) -> int:
     rs.add_argument("--decode", action="store_true", help="also decode + validate every batch")
     parser.add_argument("--seconds", type=float, default=5.0)
     parser.add_argument("--act-seconds", type=float, default=4.0)
-    parser.add_argument("--publishers", type=int, nargs="+", default=[1, 2, 4])
+    parser.add_argument("--publishers", nargs="+", default=None,
+                        help="publisher counts of the ingest runs, e.g. 1,2,4,8 or 1 2 4 (default: 1,2,4; "
+                             "1,2,4,8 from 8 cores on)")
     parser.add_argument("--refit-every", type=float, default=2.0)
     parser.add_argument("--max-points", type=int, default=2048)
     parser.add_argument("--ingest-only", action="store_true", help="only the ingest runs (no act, no visibility)")
@@ -571,7 +719,10 @@ def main(argv=None) -> int:
                              "(0: half the 1-publisher rate of this run)")
     parser.add_argument("--act-only", action="store_true",
                         help="no ingest runs: one publisher for --seconds, the first refit, then act and visibility")
-    parser.add_argument("--out", default=None, help="also write the results as JSON here")
+    parser.add_argument("--policy-args", default="", metavar="ARGS",
+                        help="extra options of the policy service, e.g. '--observe-max-rate 10000 --observe-chunk 16'")
+    parser.add_argument("--out", default=None, metavar="DIR",
+                        help="folder for results.md, results.json and services.png (created if missing)")
     comp = sub.add_parser("components", help="in-process costs: decode, ContextMap.add and lookup")
     comp.add_argument("--seconds", type=float, default=5.0)
     comp.add_argument("--max-points", type=int, default=2048)
@@ -587,13 +738,86 @@ def main(argv=None) -> int:
         return rawsub_main(args)
     if args.cmd == "rawreply":
         return rawreply_main(args)
+    if args.cmd == "router":
+        return router_main(args)
+    try:
+        args.publishers = publisher_counts(args.publishers) if args.publishers else default_publishers()
+    except argparse.ArgumentTypeError as exc:
+        parser.error(str(exc))
+    args.argv = list(sys.argv[1:] if argv is None else argv)
+    if args.out:
+        os.makedirs(args.out, exist_ok=True)  # before the run: a bad path fails now, not after minutes
+    progress(f"classmap.bench.services: nproc {os.cpu_count()}, publishers {args.publishers}, "
+             f"{args.seconds:g} s per ingest measurement, load {os.getloadavg()[0]:.1f}")
     results = run_bench(args)
     results["load_average_end"] = os.getloadavg()
+    results["wall_s"] = time.monotonic() - _T0
+    text = table(results)
     if args.out:
-        with open(args.out, "w") as f:
-            json.dump(results, f, indent=1)
-    print(table(results))
+        write_out(args.out, results, text)
+    print(text)
+    progress(f"done in {results['wall_s']:.0f} s" + (f"; results in {args.out}" if args.out else ""))
     return 0
+
+
+def write_out(folder: str, results: dict, text: str) -> None:
+    """results.md (the table), results.json (every number), services.log (the services' output)
+    and services.png (with matplotlib) in `folder`."""
+    import shutil
+
+    with open(os.path.join(folder, "results.md"), "w") as f:
+        f.write(text + "\n")
+    with open(os.path.join(folder, "results.json"), "w") as f:
+        json.dump(results, f, indent=1)
+    if os.path.exists(results.get("log", "")):
+        shutil.copyfile(results["log"], os.path.join(folder, "services.log"))
+    try:
+        plot(results, os.path.join(folder, "services.png"))
+    except ImportError:
+        progress("matplotlib missing: no services.png")
+
+
+def plot(results: dict, path: str) -> None:
+    """Ingest rates (map service vs raw zenoh) by publisher count; act p50/p99 against the raw queryable."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    ing = results.get("ingest") or []
+    ax = axes[0]
+    if ing:
+        pubs = [r["publishers"] for r in ing]
+        for key, label in (("applied_per_s", "map service, applied"), ("raw_decode_per_s", "raw + decode"),
+                           ("raw_per_s", "raw zenoh")):
+            ax.plot(pubs, [r[key] for r in ing], "o-", label=label)
+        ax.axhline(200_000, color="grey", ls="--", lw=1, label="target 200k/s")
+        ax.set_xscale("log", base=2)
+        ax.set_yscale("log")
+        ax.set_xticks(pubs, [str(p) for p in pubs])
+        ax.legend(fontsize=8)
+    ax.set_xlabel("publishers")
+    ax.set_ylabel("transitions/s")
+    ax.set_title("ingest")
+    ax = axes[1]
+    act = results.get("act") or {}
+    names = [k for k in ("raw_idle_single", "idle_single", "idle_batch64", "raw_ingest_single", "ingest_single",
+                         "ingest_batch64") if k in act]
+    x = np.arange(len(names))
+    ax.bar(x - 0.2, [act[k]["p50_ms"] for k in names], 0.4, label="p50")
+    ax.bar(x + 0.2, [act[k]["p99_ms"] for k in names], 0.4, label="p99")
+    ax.axhline(0.5, color="grey", ls=":", lw=1)
+    ax.axhline(3.0, color="grey", ls="--", lw=1)
+    ax.set_xticks(x, [k.replace("_", "\n", 1) for k in names], fontsize=7)
+    ax.set_yscale("log")
+    ax.set_ylabel("ms")
+    ax.set_title("act latency at 1k queries/s (targets 0.5 / 3 ms)")
+    ax.legend(fontsize=8)
+    fig.suptitle(f"{results.get('machine', '')}, commit {results.get('commit', '?')}", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 if __name__ == "__main__":

@@ -234,6 +234,8 @@ class ContextMap:
         self._n_features = F
         self._n_change = n_change
         self._dz = F + n_change + n_cat_feat + 2
+        # z of an all-continuous space is [s, s' - s, r, done] (_encode's in-place path)
+        self._z_is_plain = all(d.kind == "continuous" for d in space.dims)
         res = space.feature_resolution
         self.z_resolution = np.concatenate([
             res,
@@ -260,6 +262,16 @@ class ContextMap:
     # ------------------------------------------------------------ encoding
     def _encode(self, states, next_states, rewards, done) -> np.ndarray:
         sp = self.space
+        if self._z_is_plain:
+            # every dimension continuous: z = [s, s' - s, r, done] written in place, the same values as
+            # the general path below without its per-dimension feature loop and its column copies
+            n, d = states.shape
+            z = np.empty((n, self._dz))
+            z[:, :d] = states
+            np.subtract(next_states, states, out=z[:, d:2 * d])
+            z[:, 2 * d] = rewards
+            z[:, 2 * d + 1] = done
+            return z
         parts = [sp.features(states), sp.changes(states, next_states)]
         for i in sp.categorical_dims:
             n_cat = sp.dims[i].n_categories
@@ -324,27 +336,33 @@ class ContextMap:
 
         z = self._encode(states, next_states, rewards, done_arr)
         if self.space.n_actions == 1:
-            groups = [(0, z)]
+            self._append(0, z, None)
         else:
+            # each action's rows in arrival order, gathered straight into its pending buffer
             order = np.argsort(actions, kind="stable")
             bounds = np.searchsorted(actions[order], np.arange(self.space.n_actions + 1))
-            groups = [(a, z[order[bounds[a]:bounds[a + 1]]]) for a in range(self.space.n_actions)
-                      if bounds[a + 1] > bounds[a]]
-        for a, za in groups:
-            self._append(a, za)
+            for a in range(self.space.n_actions):
+                if bounds[a + 1] > bounds[a]:
+                    self._append(a, z, order[bounds[a]:bounds[a + 1]])
         self.n_transitions += n
         self._since_refit += n
         if self.refit_every is not None and self._since_refit >= self.refit_every:
             self.refit()
         return n
 
-    def _append(self, a: int, za: np.ndarray) -> None:
+    def _append(self, a: int, z: np.ndarray, rows: np.ndarray | None) -> None:
+        """Buffer rows `rows` of z (all of z if None) for action a, flushing full buffers to its store."""
         buf = self._pending[a]
+        total = len(z) if rows is None else len(rows)
         start = 0
-        while start < len(za):
+        while start < total:
             k = int(self._n_pending[a])
-            take = min(len(za) - start, self.flush_size - k)
-            buf[k:k + take] = za[start:start + take]
+            take = min(total - start, self.flush_size - k)
+            if rows is None:
+                buf[k:k + take] = z[start:start + take]
+            else:
+                # (mode="clip": the rows come from argsort, always valid; "raise" would buffer `out`)
+                np.take(z, rows[start:start + take], axis=0, out=buf[k:k + take], mode="clip")
             self._n_pending[a] = k + take
             start += take
             if self._n_pending[a] == self.flush_size:

@@ -231,7 +231,7 @@ def open_cli_session(endpoint: str, timeout: float):
     """A client session for a command-line tool, or None after printing why (no router there)."""
     import sys
 
-    from classmap.sim_worker.client import open_session
+    from classmap.schemas.client import open_session
 
     try:
         return open_session(endpoint, connect_timeout_s=timeout)

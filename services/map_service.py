@@ -445,8 +445,11 @@ class MapService:
         """Add the batches to the map in one call; isolate the bad one if it refuses."""
         if not batches:
             return []
-        cols = [np.concatenate([getattr(b, f) for b in batches])
-                for f in ("states", "actions", "next_states", "rewards", "done")]
+        # the float columns are cast to float64 as they are joined: one pass over them, not two
+        # (decode allows float, int and uint kinds only: all cast safely to float64)
+        cols = [np.concatenate([getattr(b, f) for b in batches], dtype=dtype)
+                for f, dtype in (("states", np.float64), ("actions", None), ("next_states", np.float64),
+                                 ("rewards", np.float64), ("done", None))]
         try:
             self._add_arrays(*cols)
             self._sample(cols[0])
@@ -927,7 +930,7 @@ class MapService:
 
 
 def run(args) -> int:
-    from classmap.sim_worker.client import open_session
+    from classmap.schemas.client import open_session
 
     from .common import install_stop_signals
 
