@@ -3,6 +3,7 @@
     python -m classmap.bench.pcd_profile --n 10k,100k --d 8 [--device cpu|cuda] [--knn-device cpu] [--out FILE]
     python -m classmap.bench.pcd_profile --device cuda --n 100k,1M --d 16 --compare-soft-splits
     python -m classmap.bench.pcd_profile --mixture-only --device cuda --n 100k,1M --d 16 [--pieces 2,16,64]
+    python -m classmap.bench.pcd_profile --level-only --device cuda --n 1M --d 16 [--segments 1,100,1000]
     python -m classmap.bench.pcd_profile --knn-only --n 100k,1M --dims 4,16 [--shapes 2x1,1x2] [--out FILE]
 
 Fits PCD to Gaussian blobs (16 centres, unit spread, centres ~6 apart) and times
@@ -25,6 +26,12 @@ on blob points coded by L pieces fitted to them: the fixed-size and the generic
 kernel against the numpy reference (``PCD._codes_of_parts`` and the log-sum),
 and one node's rows cut into many segments, in one launch against one call per
 segment (what a level-batched prune would save in per-call costs).
+
+``--level-only`` times one CHOP level's growth step both ways: the host path
+(gather each collection's points, project them on its axes, concatenate, upload,
+scan, split the index lists) against ``warp_cutscan.warp_level_scan`` (points
+resident on the device, only row indices go up, one byte per row comes back for
+the split), for n rows in S collections.
 
 ``--knn-only`` times ``knn_graph`` alone on the same blobs: the warp kernel on
 CUDA (for each ``--shapes`` QxR: Q queries per thread, R points per step) against the cKDTree on all host
@@ -320,6 +327,74 @@ def mixture_only(sizes, d, piece_counts, segment_counts, device, out, echo) -> i
     return 0 if worst <= 1e-9 else 1
 
 
+def level_only(sizes, d, segment_counts, device, out, echo) -> int:
+    """One CHOP level's growth (project, scan, split) from host arrays against device-resident points."""
+    from classmap.core import warp_cutscan as wcs
+    from classmap.core.backend import import_warp
+    wp = import_warp()
+    dev = wp.get_device("cuda:0" if device == "cuda" else "cpu")
+    card = dev.name if device == "cuda" else "warp's CPU device"
+    rng = np.random.default_rng(3)
+    lines = [f"\n### One CHOP level, host path vs device-resident points (warp_level_scan), d = {d}, on {card}\n",
+             "| n | collections | host path (s) | of it gather + project + concat (s) | device path (s) "
+             "| speed-up | same cut axes | max rel. cost difference |", "|---|---|---|---|---|---|---|---|"]
+    worst_same = True
+    for n in sizes:
+        X = blobs(n, d)[0] * 20.0
+        w = np.ones(n)
+        Xd, wd = wp.array(X, dtype=wp.float64, device=dev), wp.array(w, dtype=wp.float64, device=dev)
+        for S in segment_counts:
+            rows = rng.permutation(n)
+            off = np.linspace(0, n, S + 1).astype(np.int64)
+            idx = [rows[a:b] for a, b in zip(off[:-1], off[1:])]
+            means = np.array([X[i].mean(axis=0) for i in idx])
+            vecs = np.array([np.linalg.eigh(np.cov(X[i].T))[1][:, ::-1] for i in idx])
+            N = float(n)
+
+            def host():
+                t0 = time.perf_counter()
+                Ys = [(X[i] - m) @ V for i, m, V in zip(idx, means, vecs)]
+                Y = np.concatenate(Ys)
+                t_proj = time.perf_counter() - t0
+                res = wcs.warp_cut_scan(Y, np.concatenate([w[i] for i in idx]), off, N, 16.0, device=device)
+                k = np.argmin(res.cost, axis=1)
+                parts = [(i[y[:, a] <= t], i[y[:, a] > t]) for i, y, a, t in
+                         zip(idx, Ys, k, res.threshold[np.arange(S), k])]
+                return res, parts, t_proj
+
+            def on_device():
+                level = wcs.warp_level_scan(Xd, rows, off, means, vecs, wd, N, 16.0, device=device)
+                res = level.result
+                k = np.argmin(res.cost, axis=1)
+                low = level.low_side(k, res.threshold[np.arange(S), k])
+                parts = [(i[low[a:b]], i[~low[a:b]]) for i, a, b in zip(idx, off[:-1], off[1:])]
+                return res, parts
+            host(), on_device()  # warm-up
+            best_h, best_d, proj = np.inf, np.inf, 0.0
+            for _ in range(2):
+                t0 = time.perf_counter()
+                ref, _, t_proj = host()
+                t1 = time.perf_counter()
+                got, _ = on_device()
+                t2 = time.perf_counter()
+                if t1 - t0 < best_h:
+                    best_h, proj = t1 - t0, t_proj
+                best_d = min(best_d, t2 - t1)
+            same = bool(np.array_equal(np.argmin(ref.cost, axis=1), np.argmin(got.cost, axis=1)))
+            fin = np.isfinite(ref.cost)
+            rel = float(np.max(np.abs(got.cost[fin] - ref.cost[fin]) / np.abs(ref.cost[fin]))) if fin.any() else 0.0
+            worst_same &= same
+            lines.append(f"| {n:,} | {S:,} | {best_h:.4f} | {proj:.4f} | {best_d:.4f} | {best_h / best_d:.1f}x | "
+                         f"{'yes' if same else 'NO'} | {rel:.1e} |")
+            echo(lines[-1])
+    text = "\n".join(lines)
+    print(text)
+    if out:
+        with open(out, "a") as fh:
+            fh.write(text + "\n")
+    return 0 if worst_same else 1
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", default="10k,30k,100k", help="sizes, comma-separated (k, M suffixes)")
@@ -330,6 +405,7 @@ def main(argv=None) -> int:
     ap.add_argument("--knn-device", default=None, help="build the k-NN graph on this device instead (e.g. cpu)")
     ap.add_argument("--out", default=None, help="append the table (markdown) to this file")
     ap.add_argument("--knn-only", action="store_true", help="time knn_graph alone: cuda vs cKDTree")
+    ap.add_argument("--level-only", action="store_true", help="time one CHOP level: host path vs device-resident")
     ap.add_argument("--mixture-only", action="store_true", help="time the soft-split kernel alone against numpy")
     ap.add_argument("--pieces", default="2,16,64", help="--mixture-only: pieces per node, comma-separated")
     ap.add_argument("--segments", default="1,100,1000", help="--mixture-only: segments per launch, comma-separated")
@@ -353,6 +429,11 @@ def main(argv=None) -> int:
         return knn_only(sizes, dims, qpts, args.k, args.out, echo, "cuda" if args.device == "cpu" else args.device,
                         tree=not args.no_tree)
 
+    if args.level_only:
+        if args.device not in ("cuda", "warp-cpu"):
+            raise SystemExit("--level-only times the warp kernels: --device cuda (or warp-cpu for a dry run)")
+        return level_only(sizes, args.d, [int(x) for x in args.segments.split(",") if x.strip()],
+                          "cuda" if args.device == "cuda" else "cpu", args.out, echo)
     if args.mixture_only:
         if args.device not in ("cuda", "warp-cpu"):
             raise SystemExit("--mixture-only times the warp kernel: --device cuda (or warp-cpu for a dry run)")

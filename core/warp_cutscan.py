@@ -717,6 +717,85 @@ def _project_scatter_kernel(Sfull: wp.array3d(dtype=wp.float64), V: wp.array3d(d
     S[i, k] = acc
 
 
+@wp.kernel
+def _project_rows_kernel(X: wp.array2d(dtype=wp.float64), rows: wp.array(dtype=wp.int32),
+                         means: wp.array2d(dtype=wp.float64), V: wp.array3d(dtype=wp.float64),
+                         offsets: wp.array(dtype=wp.int32), n_seg: int, D: int,
+                         w: wp.array(dtype=wp.float64), Y: wp.array2d(dtype=wp.float64),
+                         w_out: wp.array(dtype=wp.float64)):
+    # row i of the level is point rows[i] of X, in collection lo: its projection on the collection's
+    # axes about the collection's mean (and its weight, gathered once, by the thread of axis 0)
+    i, k = wp.tid()
+    lo = int(0)
+    hi = n_seg
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if offsets[mid] <= i:
+            lo = mid
+        else:
+            hi = mid
+    p = rows[i]
+    acc = wp.float64(0.0)
+    for j in range(D):
+        acc = acc + (X[p, j] - means[lo, j]) * V[lo, j, k]
+    Y[i, k] = acc
+    if k == 0:
+        w_out[i] = w[p]
+
+
+@wp.kernel
+def _project_rows_scatter_kernel(S3: wp.array3d(dtype=wp.float64), S2: wp.array2d(dtype=wp.float64), full: int,
+                                 rows: wp.array(dtype=wp.int32), V: wp.array3d(dtype=wp.float64),
+                                 offsets: wp.array(dtype=wp.int32), n_seg: int, D: int,
+                                 out: wp.array2d(dtype=wp.float64)):
+    # diag(V^T S_p V)_k: the point's own scatter (a full matrix or its diagonal) along axis k
+    i, k = wp.tid()
+    lo = int(0)
+    hi = n_seg
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if offsets[mid] <= i:
+            lo = mid
+        else:
+            hi = mid
+    p = rows[i]
+    acc = wp.float64(0.0)
+    if full != 0:
+        for j in range(D):
+            row = wp.float64(0.0)
+            for m in range(D):
+                row = row + S3[p, j, m] * V[lo, m, k]
+            acc = acc + V[lo, j, k] * row
+    else:
+        for j in range(D):
+            v = V[lo, j, k]
+            acc = acc + S2[p, j] * v * v
+    out[i, k] = acc
+
+
+@wp.kernel
+def _split_mask_kernel(Y: wp.array2d(dtype=wp.float64), offsets: wp.array(dtype=wp.int32), n_seg: int,
+                       axis: wp.array(dtype=wp.int32), threshold: wp.array(dtype=wp.float64),
+                       mask: wp.array(dtype=wp.uint8)):
+    # 1 where the row lies on the low side of its collection's cut (y <= t, as CHOP splits), else 0;
+    # collections with axis < 0 are not cut (all 0)
+    i = wp.tid()
+    lo = int(0)
+    hi = n_seg
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if offsets[mid] <= i:
+            lo = mid
+        else:
+            hi = mid
+    a = axis[lo]
+    m = wp.uint8(0)
+    if a >= 0:
+        if Y[i, a] <= threshold[lo]:
+            m = wp.uint8(1)
+    mask[i] = m
+
+
 # ----------------------------------------------------------------------------------------------
 # host side
 
@@ -873,6 +952,108 @@ def warp_project_and_scan(X, weights, offsets, means, eigvecs, n_total: float, m
     if return_projection:
         return result, Yd.numpy()
     return result
+
+
+class DeviceLevel:
+    """One CHOP level projected on the device: the scan's result and, kept on the device, the
+    projections it was computed from (so the split uses the very values the cuts were chosen on)."""
+
+    def __init__(self, result, Y, offsets, device):
+        self.result, self.Y, self._off, self._dev = result, Y, offsets, device
+
+    def low_side(self, axis, threshold) -> np.ndarray:
+        """Boolean (m,): the level's rows on the low side (y <= t) of their collection's cut along
+        ``axis[s]`` (an eigen-axis index, or -1 for a collection that is not cut) at ``threshold[s]``."""
+        n_seg = len(self._off) - 1
+        axis = np.asarray(axis)
+        threshold = np.asarray(threshold, dtype=np.float64)
+        if axis.shape != (n_seg,) or threshold.shape != (n_seg,):
+            raise ValueError(f"axis and threshold need one entry per collection ({n_seg}), "
+                             f"got {axis.shape} and {threshold.shape}")
+        K = int(self.Y.shape[1])
+        if not np.issubdtype(axis.dtype, np.integer) or np.any((axis < -1) | (axis >= K)):
+            raise ValueError(f"axis entries must be integers in -1 ... {K - 1}")
+        if np.any(np.isnan(threshold[axis >= 0])):
+            raise ValueError("threshold is NaN for a collection that is cut")
+        m = int(self.Y.shape[0])
+        mask = wp.empty(m, dtype=wp.uint8, device=self._dev)
+        if m:
+            wp.launch(_split_mask_kernel, dim=m,
+                      inputs=[self.Y, wp.array(self._off.astype(np.int32), dtype=wp.int32, device=self._dev), n_seg,
+                              wp.array(axis.astype(np.int32), dtype=wp.int32, device=self._dev),
+                              wp.array(threshold, dtype=wp.float64, device=self._dev), mask], device=self._dev)
+        return mask.numpy().astype(bool)
+
+    def projection(self) -> np.ndarray:
+        """The projected rows (m, K) as a numpy array (a download of m x K float64: for tests)."""
+        return self.Y.numpy()
+
+
+def warp_level_scan(X, rows, offsets, means, eigvecs, weights, n_total: float, min_weight: float,
+                    scatter=None, device: str = "auto") -> DeviceLevel:
+    """A CHOP level without gathering its points on the host: project, scan, and keep the projections.
+
+    ``X`` (N, D) all points, ``weights`` (N,) and ``scatter`` (None, (N, D) diagonals or
+    (N, D, D) matrices: each point's own scatter) are best warp arrays already on the device
+    (uploaded once per fit); numpy arrays are copied. ``rows`` (m,) the level's points,
+    collection after collection (``offsets``, n_seg + 1 entries into ``rows``); ``means``
+    (n_seg, D); ``eigvecs`` (n_seg, D, K), eigenvectors in columns. Per level the host sends
+    m row indices and the collections' means and axes, and gets back the scan's result
+    (n_seg x K) and, from :meth:`DeviceLevel.low_side`, one byte per row: instead of
+    gathering, projecting and uploading m x K float64 and splitting on the host.
+    Returns a :class:`DeviceLevel` whose ``result`` is what ``cut_scan`` returns for the
+    projected rows.
+    """
+    dev = _device(device)
+    shp = _shape_of(X, "X")
+    if len(shp) != 2:
+        raise ValueError(f"X must be 2-D (N points, D dimensions), got shape {shp}")
+    N_all, D = int(shp[0]), int(shp[1])
+    try:
+        r = np.asarray(rows)
+    except Exception as exc:
+        raise ValueError(f"rows is not an array: {exc}") from exc
+    if r.ndim != 1 or not (np.issubdtype(r.dtype, np.integer) or r.size == 0):
+        raise ValueError(f"rows must be a 1-D array of point indices, got {r.dtype} {r.shape}")
+    if r.size and (r.min() < 0 or r.max() >= N_all):
+        raise ValueError(f"rows must index the {N_all} points of X")
+    m = len(r)
+    off = _check_offsets(offsets, m)
+    n_seg = len(off) - 1
+    vshp = _shape_of(eigvecs, "eigvecs")
+    if len(vshp) != 3 or vshp[0] != n_seg or vshp[1] != D or not 0 <= vshp[2] <= D:
+        raise ValueError(f"eigvecs must have shape ({n_seg}, {D}, K ≤ {D}), got {vshp}")
+    K = int(vshp[2])
+    Xd = _as_device_array(X, (N_all, D), "X", dev)
+    wd = _as_device_array(weights, (N_all,), "weights", dev)
+    Md = _as_device_array(means, (n_seg, D), "means", dev)
+    Vd = _as_device_array(eigvecs, (n_seg, D, K), "eigvecs", dev)
+    for name, arr in (("means", Md), ("eigvecs", Vd)):
+        if arr.size and not np.all(np.isfinite(arr.numpy())):
+            raise ValueError(f"{name} contains NaN or infinity")
+    Yd = wp.empty((m, K), dtype=wp.float64, device=dev)
+    wl = wp.empty(m, dtype=wp.float64, device=dev)
+    rows_d = wp.array(r.astype(np.int32), dtype=wp.int32, device=dev)
+    off32 = wp.array(off.astype(np.int32), dtype=wp.int32, device=dev)
+    if m and K:
+        wp.launch(_project_rows_kernel, dim=(m, K), inputs=[Xd, rows_d, Md, Vd, off32, n_seg, D, wd, Yd, wl],
+                  device=dev)
+    Sd = None
+    if scatter is not None:
+        sshp = _shape_of(scatter, "scatter")
+        if sshp == (N_all, D, D):
+            S3, S2, full = _as_device_array(scatter, sshp, "scatter", dev), wp.zeros((1, 1), dtype=wp.float64,
+                                                                                      device=dev), 1
+        elif sshp == (N_all, D):
+            S3, S2, full = wp.zeros((1, 1, 1), dtype=wp.float64, device=dev), _as_device_array(
+                scatter, sshp, "scatter", dev), 0
+        else:
+            raise ValueError(f"scatter must be ({N_all}, {D}) or ({N_all}, {D}, {D}), got shape {sshp}")
+        Sd = wp.empty((m, K), dtype=wp.float64, device=dev)
+        if m and K:
+            wp.launch(_project_rows_scatter_kernel, dim=(m, K), inputs=[S3, S2, full, rows_d, Vd, off32, n_seg, D, Sd],
+                      device=dev)
+    return DeviceLevel(_scan(Yd, wl, Sd, off, n_total, min_weight, dev), Yd, off, dev)
 
 
 def _device(device):

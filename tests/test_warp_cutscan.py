@@ -344,3 +344,63 @@ def test_moment_overflow_raises_value_error():
     w[::7] = 1e13
     with pytest.raises(ValueError, match="overflow"):
         warp_cut_scan(Y, w, off, float(w.sum()), 2.0, device="cpu")
+
+
+@pytest.mark.parametrize("layout", [None, "diag", "full"])
+def test_level_scan_from_device_resident_points(layout):
+    """warp_level_scan: a level given as row indices into all the points (no host gather) projects
+    as numpy does, scans as cut_scan does on those projections, and splits at y <= t."""
+    from classmap.core.pcd import scatter_in_axes
+    rng = np.random.default_rng(50 + len(layout or ""))
+    N, D, K = 3000, 5, 4
+    X = rng.normal(size=(N, D)) * rng.uniform(1.0, 30.0, size=D)
+    w = rng.integers(1, 4, size=N).astype(np.float64)
+    S = None
+    if layout == "full":
+        B = rng.normal(size=(N, D, D)) * 0.3
+        S = np.einsum("nab,ncb->nac", B, B)
+    elif layout == "diag":
+        S = rng.uniform(0.0, 0.5, size=(N, D))
+    sizes = [0, 700, 1, 40, 900, 0, 300]
+    rows = rng.permutation(N)[: sum(sizes)]
+    off = np.concatenate(([0], np.cumsum(sizes)))
+    means, vecs = [], []
+    for a, b in zip(off[:-1], off[1:]):
+        pts = X[rows[a:b]] if b - a >= 2 else X[:5]
+        means.append(pts.mean(axis=0))
+        vecs.append(np.linalg.eigh(np.cov(pts.T) + np.eye(D))[1][:, ::-1][:, :K])
+    means, vecs = np.array(means), np.array(vecs)
+    wpm = wp_cutscan.wp
+    on_device = [None if a is None else wpm.array(a, dtype=wpm.float64, device="cpu") for a in (X, w, S)]
+    level = wp_cutscan.warp_level_scan(on_device[0], rows, off, means, vecs, on_device[1], 9000.0, 3.0,
+                                       scatter=on_device[2], device="cpu")
+    Y = level.projection()
+    host = np.concatenate([(X[rows[a:b]] - means[s]) @ vecs[s] for s, (a, b) in enumerate(zip(off[:-1], off[1:]))])
+    np.testing.assert_allclose(Y, host, rtol=1e-12, atol=1e-9)
+    sd = None if S is None else np.concatenate([scatter_in_axes(S[rows[a:b]], vecs[s])
+                                                for s, (a, b) in enumerate(zip(off[:-1], off[1:]))])
+    ref = cut_scan(Y, w[rows], off, 9000.0, 3.0, sd)
+    got = level.result
+    fin = np.isfinite(ref.cost)
+    np.testing.assert_array_equal(fin, np.isfinite(got.cost))
+    np.testing.assert_allclose(got.cost[fin], ref.cost[fin], rtol=1e-9, atol=0)
+    np.testing.assert_array_equal(got.threshold, ref.threshold)
+    # the split: each collection at its best cut (none where it has no finite cut)
+    axis = np.where(np.isfinite(got.cost).any(axis=1), np.argmin(got.cost, axis=1), -1)
+    thr = got.threshold[np.arange(len(axis)), np.maximum(axis, 0)]
+    low = level.low_side(axis, thr)
+    expect = np.zeros(len(rows), dtype=bool)
+    for s, (a, b) in enumerate(zip(off[:-1], off[1:])):
+        if axis[s] >= 0:
+            expect[a:b] = Y[a:b, axis[s]] <= thr[s]
+    np.testing.assert_array_equal(low, expect)
+    assert 0 < low.sum() < len(rows)
+    for bad, message in (((axis[:-1], thr[:-1]), "one entry per collection"), ((axis + K + 1, thr), "axis entries"),
+                         ((axis.astype(float), thr), "axis entries")):
+        with pytest.raises(ValueError, match=message):
+            level.low_side(*bad)
+    with pytest.raises(ValueError, match="rows must index"):
+        wp_cutscan.warp_level_scan(X, np.append(rows[:-1], N), off, means, vecs, w, 9000.0, 3.0, device="cpu")
+    with pytest.raises(ValueError, match="scatter must be"):
+        wp_cutscan.warp_level_scan(X, rows, off, means, vecs, w, 9000.0, 3.0, scatter=np.ones((N, K - 1)),
+                                   device="cpu")
