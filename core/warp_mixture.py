@@ -49,24 +49,26 @@ _INF = wp.constant(wp.float64(math.inf))
 @wp.kernel
 def _soft_code_kernel(Z: wp.array2d(dtype=wp.float64), w: wp.array(dtype=wp.float64),
                       S2: wp.array2d(dtype=wp.float64), S3: wp.array3d(dtype=wp.float64), s_mode: int,
-                      means: wp.array2d(dtype=wp.float64), axes: wp.array3d(dtype=wp.float64),
-                      prec: wp.array3d(dtype=wp.float64), offsets: wp.array(dtype=wp.float64),
-                      rows: wp.array(dtype=wp.int32), has_rows: int,
-                      table: wp.array2d(dtype=wp.int32), d: int, chunk_sum: wp.array(dtype=wp.float64)):
-    # table rows: chunk start row, chunk end row, first piece, end piece (of the chunk's segment).
-    # With has_rows, row r of a segment is point rows[r] of Z (a node's points, not gathered).
-    # axes[l, k, :] is the k-th whitened axis of piece l (V[:, k] / sqrt(lam_k)): contiguous in j.
+                      P: wp.array(dtype=wp.float64), at_axes: int, at_prec: int, at_off: int,
+                      I: wp.array(dtype=wp.int32), nc: int, has_rows: int, d: int,
+                      chunk_sum: wp.array(dtype=wp.float64)):
+    # One upload of floats P: means (L, d) from 0, whitened axes (L, d, d) from at_axes (P[at_axes +
+    # (l d + k) d + j] is V[j, k] / sqrt(lam_k) of piece l: contiguous in j), precision matrices
+    # (L, d, d), or their diagonals (L, d), from at_prec, code offsets (L,) from at_off. One upload
+    # of ints I: per chunk c (nc of them) its start row I[c], end row I[nc + c], first piece
+    # I[2 nc + c] and end piece I[3 nc + c]; with has_rows, row r is point I[4 nc + r] of Z (a
+    # node's points, not gathered).
     c, lane = wp.tid()
     step = wp.block_dim()
-    r = table[0, c] + lane
-    r1 = table[1, c]
-    p0 = table[2, c]
-    p1 = table[3, c]
+    r = I[c] + lane
+    r1 = I[nc + c]
+    p0 = I[2 * nc + c]
+    p1 = I[3 * nc + c]
     total = wp.float64(0.0)
     while r < r1:
         i = r
         if has_rows != 0:
-            i = rows[r]
+            i = I[4 * nc + r]
         wr = w[i]
         inv_w = wp.float64(1.0) / wp.max(wr, _TINY_W)
         lo = _INF
@@ -76,20 +78,20 @@ def _soft_code_kernel(Z: wp.array2d(dtype=wp.float64), w: wp.array(dtype=wp.floa
             for k in range(d):
                 y = wp.float64(0.0)
                 for j in range(d):
-                    y += (Z[i, j] - means[l, j]) * axes[l, k, j]
+                    y += (Z[i, j] - P[l * d + j]) * P[at_axes + (l * d + k) * d + j]
                 maha += y * y
             if s_mode == SCATTER_DIAG:
                 sc = wp.float64(0.0)
                 for a in range(d):
-                    sc += S2[i, a] * prec[l, 0, a]
+                    sc += S2[i, a] * P[at_prec + l * d + a]
                 maha += sc * inv_w
             elif s_mode == SCATTER_FULL:
                 sc = wp.float64(0.0)
                 for a in range(d):
                     for b in range(d):
-                        sc += S3[i, a, b] * prec[l, a, b]
+                        sc += S3[i, a, b] * P[at_prec + (l * d + a) * d + b]
                 maha += sc * inv_w
-            code = offsets[l] + _HALF_LOG2E * maha
+            code = P[at_off + l] + _HALF_LOG2E * maha
             if code < lo:
                 acc = acc * wp.exp((code - lo) * _LN2) + wp.float64(1.0)
                 lo = code
@@ -122,21 +124,20 @@ def _fixed_kernel(D: int):
     @wp.kernel(enable_backward=False, module=module, name=f"soft_code_d{D}")
     def soft_code(Z: wp.array2d(dtype=wp.float64), w: wp.array(dtype=wp.float64),
                   S2: wp.array2d(dtype=wp.float64), S3: wp.array3d(dtype=wp.float64), s_mode: int,
-                  means: wp.array2d(dtype=wp.float64), axes: wp.array3d(dtype=wp.float64),
-                  prec: wp.array3d(dtype=wp.float64), offsets: wp.array(dtype=wp.float64),
-                  rows: wp.array(dtype=wp.int32), has_rows: int,
-                  table: wp.array2d(dtype=wp.int32), d: int, chunk_sum: wp.array(dtype=wp.float64)):
+                  P: wp.array(dtype=wp.float64), at_axes: int, at_prec: int, at_off: int,
+                  I: wp.array(dtype=wp.int32), nc: int, has_rows: int, d: int,
+                  chunk_sum: wp.array(dtype=wp.float64)):
         c, lane = wp.tid()
         step = wp.block_dim()
-        r = table[0, c] + lane
-        r1 = table[1, c]
-        p0 = table[2, c]
-        p1 = table[3, c]
+        r = I[c] + lane
+        r1 = I[nc + c]
+        p0 = I[2 * nc + c]
+        p1 = I[3 * nc + c]
         total = wp.float64(0.0)
         while r < r1:
             i = r
             if has_rows != 0:
-                i = rows[r]
+                i = I[4 * nc + r]
             wr = w[i]
             inv_w = wp.float64(1.0) / wp.max(wr, _TINY_W)
             z = vec()
@@ -147,25 +148,25 @@ def _fixed_kernel(D: int):
             for l in range(p0, p1):
                 t = vec()
                 for j in range(wp.static(D)):
-                    t[j] = z[j] - means[l, j]
+                    t[j] = z[j] - P[l * D + j]
                 maha = wp.float64(0.0)
                 for k in range(wp.static(D)):
                     y = wp.float64(0.0)
                     for j in range(wp.static(D)):
-                        y += t[j] * axes[l, k, j]
+                        y += t[j] * P[at_axes + (l * D + k) * D + j]
                     maha += y * y
                 if s_mode == SCATTER_DIAG:
                     sc = wp.float64(0.0)
                     for a in range(wp.static(D)):
-                        sc += S2[i, a] * prec[l, 0, a]
+                        sc += S2[i, a] * P[at_prec + l * D + a]
                     maha += sc * inv_w
                 elif s_mode == SCATTER_FULL:
                     sc = wp.float64(0.0)
                     for a in range(d):
                         for b in range(d):
-                            sc += S3[i, a, b] * prec[l, a, b]
+                            sc += S3[i, a, b] * P[at_prec + (l * d + a) * d + b]
                     maha += sc * inv_w
-                code = offsets[l] + _HALF_LOG2E * maha
+                code = P[at_off + l] + _HALF_LOG2E * maha
                 if code < lo:
                     acc = acc * wp.exp((code - lo) * _LN2) + wp.float64(1.0)
                     lo = code
@@ -188,6 +189,17 @@ def kernel_for(d: int):
     if KERNEL == "auto" and d in FIXED_DIMS:
         return _fixed_kernel(d)
     return _soft_code_kernel
+
+
+_PLACEHOLDERS: dict = {}
+
+
+def _placeholder(dev, ndim):
+    """A (1,)*ndim float64 array for an unused argument, one per device (not an allocation per call)."""
+    key = (str(dev), ndim)
+    if key not in _PLACEHOLDERS:
+        _PLACEHOLDERS[key] = wp.zeros((1,) * ndim, dtype=wp.float64, device=dev)
+    return _PLACEHOLDERS[key]
 
 
 def _device(device):
@@ -232,6 +244,39 @@ def _offsets(x, total, name):
     if o[0] != 0 or o[-1] != total or np.any(np.diff(o) < 0):
         raise ValueError(f"{name} must rise from 0 to {total} without decreasing; got {o[0]} ... {o[-1]}")
     return o
+
+
+_RESIDENT: list = [None]  # one slot: (weak refs to the host arrays, their device copies, the device)
+
+
+def resident_points(Z, weights, scatter=None, device: str = "auto"):
+    """Device copies of a decomposition's point arrays, uploaded at the first call and reused while
+    the same ``Z`` object comes back (a node's soft split then sends only its row indices).
+
+    One slot for the process: other arrays replace it. The host arrays are held by weak
+    reference (a finished fit's points are not kept alive; their device copy is, until the
+    slot is replaced or :func:`release_resident` empties it). Every decomposition builds its
+    ``Z`` afresh, so the identity of ``Z`` (with ``weights`` and ``scatter``) tells a new point
+    set from the old one; arrays changed in place under the same ``Z`` are not noticed."""
+    import weakref  # noqa: PLC0415
+
+    dev = _device(device)
+    slot = _RESIDENT[0]
+    if slot is not None:
+        refs, arrays, slot_dev = slot
+        if (slot_dev == dev and refs[0]() is Z and refs[1]() is weights
+                and (refs[2] is None if scatter is None else refs[2]() is scatter)):
+            return arrays
+    arrays = tuple(None if a is None else wp.array(np.ascontiguousarray(a, dtype=np.float64), dtype=wp.float64,
+                                                   device=dev) for a in (Z, weights, scatter))
+    refs = (weakref.ref(Z), weakref.ref(weights), None if scatter is None else weakref.ref(scatter))
+    _RESIDENT[0] = (refs, arrays, dev)
+    return arrays
+
+
+def release_resident():
+    """Free the device copies held by :func:`resident_points`."""
+    _RESIDENT[0] = None
 
 
 def piece_arrays(means, rotations, variances):
@@ -318,9 +363,9 @@ def mixture_code_sums(Z, weights, means, rotations, variances, code_offsets, sca
         raise ValueError(f"at most {2**31 - 1} points, rows and pieces, got {n}, {m} and {L}")
     axes, prec = piece_arrays(means, rotations, variances)
     if s_mode == SCATTER_DIAG:
-        prec = np.ascontiguousarray(np.diagonal(prec, axis1=1, axis2=2)[:, None, :])
+        prec = np.diagonal(prec, axis1=1, axis2=2)
     elif s_mode == SCATTER_NONE:
-        prec = np.zeros((1, 1, 1))
+        prec = prec[:0]
     # chunks never straddle a segment
     chunk = CUDA_CHUNK_ROWS if dev.is_cuda else CPU_CHUNK_ROWS
     counts = -(-counts_rows // chunk)
@@ -329,19 +374,21 @@ def mixture_code_sums(Z, weights, means, rotations, variances, code_offsets, sca
     cseg = np.repeat(np.arange(n_seg), counts)
     start = seg[cseg] + (np.arange(n_chunks) - first[cseg]) * chunk
     end = np.minimum(start + chunk, seg[cseg + 1])
-    table = np.stack([start, end, pseg[cseg], pseg[cseg + 1]]).astype(np.int32)
+    # two uploads for everything but the points: the pieces' floats, and the chunk table and rows
+    P = np.concatenate([means.ravel(), axes.ravel(), prec.ravel(), code_offsets])
+    at_axes, at_prec = L * d, L * d + L * d * d
+    at_off = at_prec + prec.size
+    I = np.concatenate([start, end, pseg[cseg], pseg[cseg + 1]] + ([] if rows is None else [rows])).astype(np.int32)
 
     def up(a, dtype=wp.float64):
         return a if isinstance(a, wp.array) else wp.array(a, dtype=dtype, device=dev)
 
-    S2 = up(S) if s_mode == SCATTER_DIAG else wp.zeros((1, 1), dtype=wp.float64, device=dev)
-    S3 = up(S) if s_mode == SCATTER_FULL else wp.zeros((1, 1, 1), dtype=wp.float64, device=dev)
-    rows_d = (wp.zeros(1, dtype=wp.int32, device=dev) if rows is None
-              else up(np.ascontiguousarray(rows, dtype=np.int32), wp.int32))
+    S2 = up(S) if s_mode == SCATTER_DIAG else _placeholder(dev, 2)
+    S3 = up(S) if s_mode == SCATTER_FULL else _placeholder(dev, 3)
     sums = wp.empty(n_chunks, dtype=wp.float64, device=dev)
     wp.launch_tiled(kernel_for(d), dim=[n_chunks],
-                    inputs=[up(Z), up(w), S2, S3, s_mode, up(means), up(axes), up(prec), up(code_offsets),
-                            rows_d, int(rows is not None), up(table, wp.int32), d, sums],
+                    inputs=[up(Z), up(w), S2, S3, s_mode, up(P), at_axes, at_prec, at_off, up(I, wp.int32), n_chunks,
+                            int(rows is not None), d, sums],
                     block_dim=BLOCK, device=dev)
     per_chunk = sums.numpy()
     nonempty = counts > 0
