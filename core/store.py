@@ -60,9 +60,41 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as _sparse
 
-from .backend import single_threaded_blas
+try:  # optional, as in core.backend: keep OpenBLAS on one thread for the store's small GEMMs
+    from threadpoolctl import ThreadpoolController as _ThreadpoolController
+except ImportError:  # pragma: no cover - threadpoolctl is a dependency
+    _ThreadpoolController = None
 
 __all__ = ["PointStore", "StoreChanges"]
+
+_BLAS_LIBS: list | None = None
+
+
+class _OneBlasThread:
+    """BLAS limited to one thread inside the block (what core.backend.single_threaded_blas
+    gives), by each library's own get/set calls: ~5 us an add instead of ~40-70 us for
+    threadpoolctl's limit(), which re-reads every library's info on each entry; a store
+    of a streaming PCD enters it once per add (every 64-256 points)."""
+
+    __slots__ = ("_restore",)
+
+    def __enter__(self):
+        global _BLAS_LIBS
+        if _BLAS_LIBS is None:
+            _BLAS_LIBS = ([] if _ThreadpoolController is None else
+                          list(_ThreadpoolController().select(user_api="blas").lib_controllers))
+        self._restore = []
+        for lib in _BLAS_LIBS:
+            n = lib.get_num_threads()
+            if n is not None and n != 1:
+                lib.set_num_threads(1)
+                self._restore.append((lib, n))
+        return self
+
+    def __exit__(self, *exc):
+        for lib, n in self._restore:
+            lib.set_num_threads(n)
+        return False
 
 # State keys of to_state()/from_state(), in order.
 _STATE_ARRAYS = ("weights", "means", "scatters", "ids", "nn", "nn_cost", "lb", "stale", "last_ids")
@@ -92,6 +124,17 @@ def _as_positive_vector(value, dim: int, name: str) -> np.ndarray:
     if not np.all(np.isfinite(arr)) or np.any(arr <= 0):
         raise ValueError(f"{name} must be finite and > 0, got {arr}")
     return arr
+
+
+def _smallest_stable(values: np.ndarray, k: int) -> np.ndarray:
+    """``np.argsort(values, kind="stable")[:k]``: the k smallest in ascending order,
+    ties by position. Above a few hundred values a partition first (only the
+    candidates up to the k-th value are sorted) is 2x faster than sorting all."""
+    if k >= len(values) or len(values) < 512:
+        return np.argsort(values, kind="stable")[:k]
+    kth = np.partition(values, k - 1)[k - 1]
+    sel = np.flatnonzero(values <= kth)  # every value below the k-th, and its ties, in order
+    return sel[np.argsort(values[sel], kind="stable")[:k]]
 
 
 class PointStore:
@@ -165,6 +208,20 @@ class PointStore:
         # broadcast add into the same buffer.
         self._inv_row = np.zeros((cap, 2), dtype=np.float32)
         self._inv_colT = np.zeros((2, cap), dtype=np.float32)
+        # The constant entries are written once here: every later write touches only
+        # the coordinates, |x|^2 and 1/w (and a moved point moves with its whole row).
+        self._aug_row[:, d] = 1.0
+        self._aug_colT[d + 1] = 1.0
+        self._inv_row[:, 1] = 1.0
+        self._inv_colT[0] = 1.0
+        # Absorption's columns scaled by 1 / (1/w + 1/w_j) for new points of weight w,
+        # kept up to date point by point for the last w seen (``_scol_inv`` = 1/w; None:
+        # not built): a chunk's cost GEMM then needs no (d + 2, m) product first.
+        self._scol = np.zeros((d + 2, cap), dtype=np.float32)
+        self._scol_inv: float | None = None
+        self._iota = np.arange(cap)  # a shared 0, 1, 2, ... (read-only use)
+        self._mark = np.zeros(cap, dtype=np.int8)  # scratch flags, all 0 between calls
+        self._bound = np.full(cap, np.inf, dtype=np.float32)  # scratch bounds, all inf between calls
         self._buf_a = self._buf_b = np.zeros(0, dtype=np.float32)
         self._sbuf_a = self._sbuf_b = np.zeros(self._scatter_shape(0))
         self._nn = np.zeros(cap, dtype=np.int64)
@@ -260,7 +317,9 @@ class PointStore:
         if X.ndim != 2 or X.shape[1] != self.dim:
             raise ValueError(f"X must have shape (n, {self.dim}), got {X.shape}")
         n = X.shape[0]
-        if not np.all(np.isfinite(X)):
+        # a finite sum means every entry is finite (NaN and inf propagate); only a
+        # sum that overflowed needs the entry-wise check
+        if not np.isfinite(X.sum()) and not np.isfinite(X).all():
             raise ValueError(f"X contains NaN or infinite values (row {int(np.argwhere(~np.isfinite(X))[0, 0])})")
         if sample_weight is None:
             w = np.ones(n)
@@ -271,19 +330,21 @@ class PointStore:
             if not np.all(np.isfinite(w)) or np.any(w < 0):
                 raise ValueError("sample_weight must be finite and >= 0")
         S = None if point_scatter is None else self._checked_scatter(point_scatter, n)
-        keep = w > 0
-        if not np.all(keep):
-            X, w = X[keep], w[keep]
-            S = None if S is None else S[keep]
+        unit = sample_weight is None
+        if not unit:
+            keep = w > 0
+            if not keep.all():
+                X, w = X[keep], w[keep]
+                S = None if S is None else S[keep]
         if self._origin is None and len(X):
             self._origin = X.mean(axis=0)
         # OpenBLAS runs a GEMM of at most 2^18 multiply-adds on one thread anyway,
         # and entering the limit costs ~40 us a call: only large stores need it
         small = min(self.chunk_size, len(X)) * (self.max_points + self.chunk_size) * (self.dim + 2) <= 1 << 18
-        with nullcontext() if small else single_threaded_blas():
+        with nullcontext() if small else _OneBlasThread():
             for start in range(0, len(X), self.chunk_size):
                 stop = start + self.chunk_size
-                self._add_chunk(X[start:stop], w[start:stop], None if S is None else S[start:stop])
+                self._add_chunk(X[start:stop], w[start:stop], None if S is None else S[start:stop], unit)
         return self
 
     def _checked_scatter(self, point_scatter, n: int) -> np.ndarray:
@@ -320,22 +381,23 @@ class PointStore:
         row[:, d + 1] = np.einsum("ij,ij->i", pos, pos)
         return row
 
-    def _set_mirror(self, idx: np.ndarray) -> None:
+    def _set_mirror(self, idx) -> None:
+        """Refresh the float32 pair-selection mirror of points ``idx`` (index array or slice).
+        The constant entries (the 1s) were written at construction, so only the
+        coordinates, |x|^2 and 1/w are written: about half the calls of building
+        whole rows and columns (the values are the same: -2 x is exact either way)."""
         d = self.dim
-        # one fancy-indexed write per array: column scatters into the transposed
-        # arrays cost more per call than the arithmetic (2.5x slower as six writes)
-        row = self._augmented_rows(self._mu[idx])
-        self._aug_row[idx] = row
-        col = np.empty((d + 2, len(idx)), dtype=np.float32)
-        np.multiply(row[:, :d].T, -2.0, out=col[:d])  # exact: same as rounding -2 pos
-        col[d] = row[:, d + 1]
-        col[d + 1] = 1.0
-        self._aug_colT[:, idx] = col
-        inv = np.empty((len(idx), 2), dtype=np.float32)
-        inv[:, 0] = 1.0 / self._w[idx]
-        inv[:, 1] = 1.0
-        self._inv_row[idx] = inv
-        self._inv_colT[:, idx] = inv[:, ::-1].T
+        pos = (self._mu[idx] - self._origin) / self.resolution
+        sq = np.einsum("ij,ij->i", pos, pos)
+        self._aug_row[idx, :d] = pos
+        self._aug_row[idx, d + 1] = sq
+        self._aug_colT[:d, idx] = pos.T * -2.0
+        self._aug_colT[d, idx] = sq
+        inv = 1.0 / self._w[idx]
+        self._inv_row[idx, 0] = inv
+        self._inv_colT[1, idx] = inv
+        if self._scol_inv is not None:
+            self._scol[:, idx] = self._aug_colT[:, idx] * (1.0 / (self._scol_inv + inv)).astype(np.float32)
 
     def _scratch(self, k: int, n: int) -> tuple[np.ndarray, np.ndarray]:
         """Two reusable contiguous (k, n) float32 buffers (fresh large arrays would
@@ -352,37 +414,65 @@ class PointStore:
             self._sbuf_b = np.empty(self._scatter_shape(self.chunk_size))
         return self._sbuf_a[:n], self._sbuf_b[:n]
 
-    def _cost_rows(self, rows: np.ndarray, m: int) -> np.ndarray:
+    def _cost_rows(self, rows: np.ndarray, m: int, inv=None, block=None) -> np.ndarray:
         """Ward costs (len(rows), m) in float32; a point's cost to itself is inf.
+        ``inv``: the rows' common 1/w (float32), when they share one weight;
+        ``block``: ``rows`` as a slice when they are consecutive (no gather).
         The result lives in a scratch buffer, valid until the next call."""
-        G, H = self._scratch(len(rows), m)
-        np.matmul(self._aug_row[rows], self._aug_colT[:, :m], out=G)  # squared distances (may dip below 0)
+        k = len(rows)
+        src = rows if block is None else block
+        G, H = self._scratch(k, m)
+        np.matmul(self._aug_row[src], self._aug_colT[:, :m], out=G)  # squared distances (may dip below 0)
         # w_i w_j / (w_i + w_j) = 1 / (1/w_i + 1/w_j)
-        np.matmul(self._inv_row[rows], self._inv_colT[:, :m], out=H)
-        G /= H
-        G[np.arange(len(rows)), rows] = np.inf
+        if inv is None:
+            np.matmul(self._inv_row[src], self._inv_colT[:, :m], out=H)
+            G /= H
+        else:
+            # one row 1/w + 1/w_j serves every row: the same float32 sums as the K=2
+            # GEMM's 1/w_i * 1 + 1 * 1/w_j (each is one rounding of the exact sum), and
+            # a broadcast division is 1.5-3x cheaper than that GEMM and a full division
+            h = H[0]
+            np.add(self._inv_colT[1, :m], inv, out=h)
+            G /= h
+        G[self._iota[:k], rows] = np.inf
         return G
 
-    def _update_neighbours(self, rows: np.ndarray, m: int) -> None:
-        """Make ``rows`` exact; let every point adopt a cheaper partner among them."""
-        C = self._cost_rows(rows, m)
+    def _update_neighbours(self, rows: np.ndarray, m: int, inv=None, block=None) -> None:
+        """Make ``rows`` exact; let every point adopt a cheaper partner among them.
+        ``inv`` and ``block``: see ``_cost_rows``."""
+        C = self._cost_rows(rows, m, inv, block)
+        own = rows if block is None else block
         best = C.argmin(axis=1)
-        self._nn[rows] = best
-        self._nn_cost[rows] = self._lb[rows] = np.maximum(C[np.arange(len(rows)), best], 0.0)
-        self._stale[rows] = False
+        self._nn[own] = best
+        cost = C[self._iota[:len(rows)], best]
+        np.maximum(cost, 0.0, out=cost)
+        self._nn_cost[own] = cost
+        self._lb[own] = cost
+        self._stale[own] = False
         # column-wise argmin is strided and ~15x slower than min: take the min,
         # then the argmin only of the few columns that improve
-        better = np.flatnonzero(C.min(axis=0) < self._nn_cost[:m])
+        col_min = C.min(axis=0)
+        better = np.flatnonzero(col_min < self._nn_cost[:m])
         if len(better):
-            sub = C[:, better]
-            col_best = sub.argmin(axis=0)
-            cost = np.maximum(sub[col_best, np.arange(len(better))], 0.0)
+            k = len(rows)
+            if k >= 96 and 3 * len(better) > m:
+                # many improving columns of many rows: the first row holding each
+                # column's minimum, from the (row-major) positions of the minima, is
+                # 2x cheaper than the strided argmin of the gathered columns
+                at = np.flatnonzero(C == col_min)
+                first = np.full(m, k, dtype=np.int64)
+                np.minimum.at(first, at % m, at // m)
+                col_best = first[better]
+            else:
+                col_best = np.take(C, better, axis=1).argmin(axis=0)
+            cost = np.maximum(col_min[better], 0.0)  # the minimum is the argmin's entry
             self._nn[better] = rows[col_best]
             self._nn_cost[better] = cost
             # below the lower bound means below every other partner: exact again
             exact = cost <= self._lb[better]
-            self._lb[better[exact]] = cost[exact]
-            self._stale[better[exact]] = False
+            better = better[exact]
+            self._lb[better] = cost[exact]
+            self._stale[better] = False
 
     def _pair_costs(self, i: np.ndarray, j: np.ndarray) -> np.ndarray:
         """Ward cost of each pair (i[k], j[k]) from the float32 mirror (inf where i == j)."""
@@ -394,7 +484,8 @@ class PointStore:
         cost[i == j] = np.inf
         return cost
 
-    def _absorb(self, X: np.ndarray, w: np.ndarray, S: np.ndarray | None) -> np.ndarray:
+    def _absorb(self, X: np.ndarray, w: np.ndarray, S: np.ndarray | None, equal: bool | None = None,
+                unit: bool = False) -> np.ndarray:
         """Merge every new point whose Ward-cheapest stored partner costs no more than
         every known stored pair straight into that partner; returns the mask of
         absorbed points.
@@ -407,17 +498,22 @@ class PointStore:
         Statistics: float64, about the partner's old mean (no cancellation).
         """
         m = self._m
-        b = len(X)
         d = self.dim
+        if equal is None:
+            equal = bool((w == w[0]).all())
         row = self._augmented_rows(X)
-        G, H = self._scratch(b, m)
-        if np.all(w == w[0]):
-            # equal weights (the usual case: raw transitions): scale the columns by
+        G, H = self._scratch(len(X), m)
+        if equal:
+            # equal weights (the usual case: raw transitions): columns scaled by
             # 1 / (1/w + 1/w_j) and one GEMM gives the costs (no K=2 GEMM, no division)
-            scale = (1.0 / (1.0 / w[0] + 1.0 / self._w[:m])).astype(np.float32)
-            np.matmul(row, self._aug_colT[:, :m] * scale, out=G)
+            inv_w = 1.0 / w[0]
+            if self._scol_inv != inv_w:
+                scale = (1.0 / (inv_w + 1.0 / self._w[:m])).astype(np.float32)
+                np.multiply(self._aug_colT[:, :m], scale, out=self._scol[:, :m])
+                self._scol_inv = inv_w
+            np.matmul(row, self._scol[:, :m], out=G)
         else:
-            inv = np.empty((b, 2), dtype=np.float32)
+            inv = np.empty((len(X), 2), dtype=np.float32)
             inv[:, 0] = 1.0 / w
             inv[:, 1] = 1.0
             np.matmul(row, self._aug_colT[:, :m], out=G)
@@ -430,7 +526,8 @@ class PointStore:
         # state, a grid cell) lost to the noise of stored duplicates' links and took
         # the ~4-row merge path instead of one row.
         diff = row[:, :d] - self._aug_row[best, :d]
-        cost = (np.einsum("ij,ij->i", diff, diff) / (1.0 / w + 1.0 / self._w[best])).astype(np.float32)
+        cost = (np.einsum("ij,ij->i", diff, diff)
+                / ((inv_w if equal else 1.0 / w) + 1.0 / self._w[best])).astype(np.float32)
         # Sequential Ward would merge such a point before any stored pair: its pair
         # costs no more than every known link. (Absorbing down to the chunk's b-th
         # cheapest merge instead doubled the absorbed share but changed PCD's
@@ -439,15 +536,20 @@ class PointStore:
         P = np.flatnonzero(take)
         if len(P) == 0:
             return take
-        order = np.argsort(best[P], kind="stable")
-        P, K = P[order], best[P[order]]
-        new_group = np.r_[True, K[1:] != K[:-1]]
+        # partners in ascending order (their new ids follow it), points of one partner together
+        P = P[np.argsort(best[P], kind="stable")]
+        K = best[P]
+        n_p = len(P)
+        new_group = np.empty(n_p, dtype=bool)
+        new_group[0] = True
+        np.not_equal(K[1:], K[:-1], out=new_group[1:])
         starts = np.flatnonzero(new_group)
         tk = K[starts]
+        n_k = len(tk)
         wp = w[P]
         y = X[P] - self._mu[K]
-        wy = y * wp[:, None]
-        n_p, n_k = len(P), len(tk)
+        wy = y if unit else y * wp[:, None]  # y * 1.0 is y
+        w_old = self._w[tk]
         outer, acc = self._scatter_scratch(n_p)
         if self.scatter == "diagonal":  # own scatters keep the diagonal of each outer product
             def outer_product(a, b, out=None):
@@ -456,9 +558,9 @@ class PointStore:
             def outer_product(a, b, out=None):
                 return np.multiply(a[:, :, None], b[:, None, :], out=out)
         if n_k == n_p:  # one point per partner (the usual case): Chan's rank-1 update
-            wsum, ysum = wp, wy
-            w_new = self._w[tk] + wsum
-            outer_product(y * (wp * self._w[tk] / w_new)[:, None], y, out=outer)
+            ysum = wy
+            w_new = w_old + wp
+            outer_product(y * (wp * w_old / w_new)[:, None], y, out=outer)
             if S is not None:
                 outer += S[P]
             delta = outer
@@ -477,9 +579,9 @@ class PointStore:
                 # product: faster than np.add.reduceat over them at large d (d = 34,
                 # 256 points: 0.7 ms against 1.3-5 ms)
                 group = np.cumsum(new_group) - 1
-                member = _sparse.csr_matrix((np.ones(n_p), (group, np.arange(n_p))), shape=(n_k, n_p))
+                member = _sparse.csr_matrix((np.ones(n_p), (group, self._iota[:n_p])), shape=(n_k, n_p))
                 delta = (member @ outer.reshape(n_p, -1)).reshape((n_k,) + outer.shape[1:])
-            w_new = self._w[tk] + wsum
+            w_new = w_old + wsum
             delta -= outer_product(ysum, ysum / w_new[:, None])
         # gather, add, scatter through a reused buffer (a fresh (n, d, d) temporary
         # per chunk costs more in page faults than the arithmetic)
@@ -489,30 +591,37 @@ class PointStore:
         self._S[tk] = acc
         self._mu[tk] += ysum / w_new[:, None]
         self._w[tk] = w_new
-        self._ids[tk] = np.arange(self._next_id, self._next_id + len(tk))
-        self._next_id += len(tk)
-        self._n_merges += len(P)
+        self._ids[tk] = np.arange(self._next_id, self._next_id + n_k)
+        self._next_id += n_k
+        self._n_merges += n_p
         self._set_mirror(tk)
         # Links: by reducibility cost(k + P, l) >= min(cost(k, l), min_p cost(p, l))
         # and cost(p, l) >= cost(p, k), so the group's cheapest absorbed cost is a
         # lower bound for the grown point and for whoever pointed at it. Their link
         # costs are recomputed (a true pair cost, possibly no longer the cheapest:
         # stale, refreshed when a merge round depends on it).
-        cmin = np.minimum.reduceat(cost[P], starts)
-        grown = np.zeros(m, dtype=bool)
-        grown[tk] = True
-        bound = np.full(m, np.inf, dtype=np.float32)
+        cmin = cost[P] if n_k == n_p else np.minimum.reduceat(cost[P], starts)
+        nn = self._nn[:m]
+        grown = self._mark[:m]
+        grown[tk] = 1
+        touched = np.flatnonzero(grown | grown[nn])
+        grown[tk] = 0
+        bound = self._bound[:m]
         bound[tk] = cmin
-        touched = np.flatnonzero(grown | grown[self._nn[:m]])
-        self._lb[touched] = np.minimum(self._lb[touched],
-                                       np.minimum(bound[touched], bound[self._nn[touched]]))
-        self._nn_cost[touched] = self._pair_costs(touched, self._nn[touched])
-        self._stale[touched] = self._nn_cost[touched] > self._lb[touched]
+        nn_t = nn[touched]
+        lb_t = np.minimum(self._lb[touched], np.minimum(bound[touched], bound[nn_t]))
+        bound[tk] = np.inf
+        self._lb[touched] = lb_t
+        link = self._pair_costs(touched, nn_t)
+        self._nn_cost[touched] = link
+        self._stale[touched] = link > lb_t
         return take
 
-    def _add_chunk(self, X: np.ndarray, w: np.ndarray, S: np.ndarray | None) -> None:
+    def _add_chunk(self, X: np.ndarray, w: np.ndarray, S: np.ndarray | None, unit: bool) -> None:
+        """``unit``: every weight is 1 (no sample_weight given)."""
+        equal = unit or bool((w == w[0]).all())
         if self.absorb and self._m >= self.max_points and not np.isinf(self.refresh_budget):
-            take = self._absorb(X, w, S)
+            take = self._absorb(X, w, S, equal, unit)
             if take.all():
                 return
             if take.any():
@@ -521,21 +630,19 @@ class PointStore:
                 S = None if S is None else S[keep]
         b = len(X)
         m0 = self._m
-        new = np.arange(m0, m0 + b)
+        new = slice(m0, m0 + b)
         self._w[new] = w
         self._mu[new] = X
-        if S is None:
-            self._S[new] = 0.0
-        else:
-            self._S[new] = S
+        self._S[new] = 0.0 if S is None else S
         self._ids[new] = np.arange(self._next_id, self._next_id + b)
         self._next_id += b
         self._set_mirror(new)
-        self._nn_cost[new] = self._lb[new] = np.inf
+        self._nn_cost[new] = np.inf
+        self._lb[new] = np.inf
         self._stale[new] = False
         self._m = m = m0 + b
         if m >= 2:
-            self._update_neighbours(new, m)
+            self._update_neighbours(self._iota[new], m, np.float32(1.0 / w[0]) if equal else None, new)
         while self._m > self.max_points:
             self._merge_round()
 
@@ -561,21 +668,22 @@ class PointStore:
             nn = self._nn[:m]
             cost = self._nn_cost[:m]
             stale = self._stale[:m]
-            idx = np.arange(m)
+            idx = self._iota[:m]
             cand = np.flatnonzero((nn[nn] == idx) & (idx < nn))
             if len(cand) == 0:  # float32 ties can leave no reciprocal pair
                 return np.array([int(np.argmin(cost))])
-            chosen = cand[np.argsort(cost[cand], kind="stable")[:need]]
+            chosen = cand[_smallest_stable(cost[cand], need)]
             if budget < 1 or (attempt == 1 and not np.isinf(budget)):
                 return chosen
             refresh = stale & (self._lb[:m] < cost[chosen[-1]])
-            refresh[chosen] |= stale[chosen]
-            refresh[nn[chosen]] |= stale[nn[chosen]]
+            refresh[chosen] = stale[chosen]  # refresh is a subset of stale: |= is =
+            partners = nn[chosen]
+            refresh[partners] = stale[partners]
             refresh = np.flatnonzero(refresh)
             if len(refresh) == 0:
                 return chosen
             if len(refresh) > budget:
-                refresh = refresh[np.argsort(self._lb[refresh], kind="stable")[: int(budget)]]
+                refresh = refresh[_smallest_stable(self._lb[refresh], int(budget))]
             budget -= len(refresh)
             self._update_neighbours(refresh, m)
         return chosen
@@ -584,46 +692,58 @@ class PointStore:
         I = self._choose_pairs()
         m = self._m
         nn = self._nn[:m]
-        J = nn[I].copy()
+        J = nn[I]
+        k = len(I)
 
         # Chan's pairwise merge of (w, mean, scatter), float64
         wi, wj = self._w[I], self._w[J]
         wk = wi + wj
-        diff = self._mu[J] - self._mu[I]
-        self._mu[I] = self._mu[I] + diff * (wj / wk)[:, None]
+        mu_i = self._mu[I]
+        diff = self._mu[J] - mu_i
+        self._mu[I] = mu_i + diff * (wj / wk)[:, None]
+        # S_i + S_j + w_i w_j / w_k (diff diff^T), through reused buffers (fresh (k, d, d)
+        # temporaries cost page faults at large d)
+        acc, tmp = self._scatter_scratch(k)
+        np.take(self._S, I, axis=0, out=acc)
+        np.take(self._S, J, axis=0, out=tmp)
+        acc += tmp
         if self.scatter == "diagonal":
-            self._S[I] = self._S[I] + self._S[J] + (wi * wj / wk)[:, None] * (diff * diff)
+            np.multiply(diff, diff, out=tmp)
+            tmp *= (wi * wj / wk)[:, None]
         else:
-            self._S[I] = self._S[I] + self._S[J] + (wi * wj / wk)[:, None, None] * (diff[:, :, None] * diff[:, None, :])
+            np.multiply(diff[:, :, None], diff[:, None, :], out=tmp)
+            tmp *= (wi * wj / wk)[:, None, None]
+        acc += tmp
+        self._S[I] = acc
         self._w[I] = wk
-        self._ids[I] = np.arange(self._next_id, self._next_id + len(I))
-        self._next_id += len(I)
-        self._n_merges += len(I)
+        self._ids[I] = np.arange(self._next_id, self._next_id + k)
+        self._next_id += k
+        self._n_merges += k
         self._set_mirror(I)
 
-        merged = np.zeros(m, dtype=bool)
-        merged[I] = True
-        merged[J] = True
+        mark = self._mark[:m]  # 1: merged into (I), 2: merged away (J)
+        mark[I] = 1
+        mark[J] = 2
         # Orphans lost their partner. By Ward's reducibility their cheapest cost
         # can only have grown, so the old cost stays a valid lower bound (_lb);
         # they get a provisional partner below and are recomputed only if chosen
         # or if that bound comes under the merge threshold.
-        orphans = np.flatnonzero(merged[nn] & ~merged)
+        orphans = np.flatnonzero((mark[nn] != 0) & (mark == 0))
         self._nn_cost[orphans] = np.inf
         self._stale[orphans] = True
 
         # remove J by moving the surviving tail points into the holes
-        removed = np.zeros(m, dtype=bool)
-        removed[J] = True
-        m_new = m - len(J)
+        m_new = m - k
         holes = np.sort(J[J < m_new])
-        tail = np.arange(m_new, m)
-        movers = tail[~removed[tail]]
+        movers = m_new + np.flatnonzero(mark[m_new:] != 2)
+        mark[I] = 0
+        mark[J] = 0
         if len(movers):
             for arr in (self._w, self._mu, self._S, self._ids, self._aug_row, self._inv_row,
                         self._nn, self._nn_cost, self._lb, self._stale):
                 arr[holes] = arr[movers]
-            for arr in (self._aug_colT, self._inv_colT):
+            for arr in (self._aug_colT, self._inv_colT) if self._scol_inv is None else \
+                    (self._aug_colT, self._inv_colT, self._scol):
                 arr[:, holes] = arr[:, movers]
         remap = np.arange(m)
         remap[movers] = holes
