@@ -282,6 +282,9 @@ class _Node:
     family: str = "full"
     best_dl: float = np.inf
     keep_split: bool = False
+    closed_dl: float = np.inf  # the node's closed-form code of its points (soft-split test)
+    cut_axis: np.ndarray | None = None
+    decided: bool = False  # best_dl final: a leaf, or a split whose subtree is decided
 
 
 @dataclass
@@ -793,13 +796,20 @@ class PCD:
         max_depth = int(np.ceil(DEPTH_FACTOR * np.log2(max(N / m_min, 2.0)))) + 4
         root = _Node(idx=np.flatnonzero(w > 0), depth=0, parent_basis=None)
         self._node_stats(root, Z, w, S, families, N)
-        nodes = [root]
+        # The prune runs as the tree grows: a node is decided as soon as its whole subtree
+        # is, which gives the decisions of a bottom-up pass (each depends on its subtree
+        # only) while a pruned subtree's (d, d) statistics are freed at once instead of
+        # all of them being held until the tree is complete.
+        parent_of = {}
+        n_nodes = 1
         frontier = [root]
         level = 0
         while frontier:
             self._report("chop", level, None)
             splittable = [nd for nd in frontier
                           if nd.W >= grow_floor and len(nd.idx) >= 2 and nd.depth < max_depth]
+            finished = [nd for nd in frontier
+                        if not (nd.W >= grow_floor and len(nd.idx) >= 2 and nd.depth < max_depth)]
             next_frontier = []
             if splittable:
                 # Project each collection onto its eigenvectors; scan all at once.
@@ -815,6 +825,8 @@ class PCD:
                 for j, nd in enumerate(splittable):
                     k = int(np.argmin(res.cost[j]))
                     if not np.isfinite(res.cost[j, k]):
+                        nd.V = None  # a leaf: its axes are not needed again
+                        finished.append(nd)
                         continue
                     t = float(res.threshold[j, k])
                     y = Ys[j][:, k]
@@ -829,31 +841,31 @@ class PCD:
                     sliver = len(kids[small].idx) * SLIVER_RATIO <= len(nd.idx)
                     self._node_stats(kids[1 - small], Z, w, S, families, N,
                                      parent=nd if sliver else None, sibling=kids[small])
-                    nodes.extend(kids)
+                    n_nodes += 2
                     nd.children = tuple(kids)
+                    for kid in kids:
+                        parent_of[id(kid)] = nd
                     next_frontier.extend(kids)
+                    self._close_split(nd, Z, w, S, N)
+                del Ys, Y, res
+            for nd in finished:
+                nd.leaf_dl = self._node_exact_dl(nd, Z, w, S, N)
+                nd.best_dl = nd.leaf_dl
+                nd.decided = True
+                # Decide every ancestor whose subtree is now complete.
+                up = parent_of.get(id(nd))
+                while up is not None and up.children[0].decided and up.children[1].decided:
+                    self._decide_split(up, Z, w, S, N, parent_of)
+                    up = parent_of.get(id(up))
             frontier = next_frontier
             level += 1
-        # Prune bottom-up: keep a split only where its leaves code shorter than its root.
-        for nd in sorted(nodes, key=lambda x: -x.depth):
-            nd.leaf_dl = self._node_exact_dl(nd, Z, w, S, N)
-            if nd.children is None:
-                nd.best_dl = nd.leaf_dl
-            else:
-                split_dl = nd.children[0].best_dl + nd.children[1].best_dl
-                # A split is also kept where the two children, as a mixture, code
-                # the node's points shorter than one Gaussian: overlapping
-                # Gaussians (or a uniform-looking region) are not one Gaussian
-                # even where no hard cut pays its membership bits (pcd.md §4).
-                nd.keep_split = split_dl < nd.leaf_dl or self._soft_split_gain(nd, Z, w, S, N) > 0
-                nd.best_dl = min(split_dl, nd.leaf_dl)
         piece_of = np.full(n, -1, dtype=np.int64)
         count = 0
         stack = [root]
         while stack:
             nd = stack.pop()
             if nd.children is not None and nd.keep_split:
-                axis = nd.V[:, nd.cut[0]]
+                axis = nd.cut_axis
                 history.append(Step("chop", {
                     "depth": nd.depth, "weight": nd.W, "axis": nd.cut[0],
                     # the cut plane in input coordinates: normal·x = offset
@@ -866,11 +878,50 @@ class PCD:
             else:
                 piece_of[nd.idx] = count
                 count += 1
-        self.chop_tree_size_ = len(nodes)
+        self.chop_tree_size_ = n_nodes
         return piece_of
 
     def _as_piece(self, nd):
         return Piece(nd.W, nd.mean, nd.cov, nd.family, nd.parent_basis)
+
+    def _close_split(self, nd, Z, w, S, N):
+        """Once a node is split and both children have their statistics, its decision needs
+        two numbers of it (its exact code and its closed-form code) and the history the
+        cut's axis: compute them now and drop its (d, d) axes. (Its covariance stays while
+        its parent is undecided: the parent's soft split may code with it.) A child of the
+        diagonal family keeps the axes as its basis; the others drop their reference."""
+        nd.leaf_dl = self._node_exact_dl(nd, Z, w, S, N)
+        V, lam = self._as_piece(nd).code_params()
+        Q = nd.W * variances_along(nd.cov, V)
+        nd.closed_dl = float(nd.W * self._code_offset(nd.W, lam, N) + 0.5 * LOG2E * (Q / lam).sum()
+                             + model_dl(nd.W, N, Z.shape[1], nd.family))
+        nd.cut_axis = nd.V[:, nd.cut[0]].copy()
+        for kid in nd.children:
+            if kid.family != "diag":
+                kid.parent_basis = None
+        nd.V = None
+
+    def _decide_split(self, nd, Z, w, S, N, parent_of):
+        """Keep a split only where its leaves code shorter than the node (bottom-up: both
+        children are decided). What the decision makes unneeded is freed: an unkept split's
+        subtree (the node becomes a piece), and a kept split's children's covariances where
+        they are kept splits too (only pieces are coded by the ancestors' soft splits)."""
+        split_dl = nd.children[0].best_dl + nd.children[1].best_dl
+        # A split is also kept where the two children, as a mixture, code
+        # the node's points shorter than one Gaussian: overlapping
+        # Gaussians (or a uniform-looking region) are not one Gaussian
+        # even where no hard cut pays its membership bits (pcd.md §4).
+        nd.keep_split = split_dl < nd.leaf_dl or self._soft_split_gain(nd, Z, w, S, N) > 0
+        nd.best_dl = min(split_dl, nd.leaf_dl)
+        nd.decided = True
+        for kid in nd.children:
+            del parent_of[id(kid)]
+        if nd.keep_split:
+            for kid in nd.children:
+                if kid.children is not None:
+                    kid.cov = None
+        else:
+            nd.children = None
 
     @staticmethod
     def _kept_leaves(nd, limit):
@@ -893,12 +944,8 @@ class PCD:
         Zs, ws = Z[idx], w[idx]
         Ss = None if S is None else S[idx]
         leaves = self._kept_leaves(nd, limit) or list(nd.children)
-        d = Z.shape[1]
-        # The node's own closed-form code summed over its points follows from its moments.
-        V, lam = self._as_piece(nd).code_params()
-        Q = nd.W * variances_along(nd.cov, V)
-        one = float(nd.W * self._code_offset(nd.W, lam, N) + 0.5 * LOG2E * (Q / lam).sum()
-                    + model_dl(nd.W, N, d, nd.family))
+        # The node's own closed-form code summed over its points (from its moments, when it was split).
+        one = nd.closed_dl
         parts = [self._as_piece(x) for x in leaves]
         if len(idx) >= SMALL_GEMM_ROWS:
             return one - self._mixture_dl(Zs, ws, Ss, parts, N)
