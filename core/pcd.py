@@ -955,9 +955,38 @@ class PCD:
         with single_threaded_blas():
             return one - self._mixture_dl(Zs, ws, Ss, parts, N)
 
-    def _mixture_dl(self, Zs, ws, Ss, parts, N):
-        """DL of points coded by a mixture of pieces (soft membership), plus the pieces' models."""
+    def _mixture_dl(self, Zs, ws, Ss, parts, N, device=None, rows=None):
+        """DL of points coded by a mixture of pieces (soft membership), plus the pieces' models.
+
+        ``rows``: the points are these rows of Zs, ws, Ss (then a decomposition's whole
+        arrays, which a device fit keeps on the device, so only the indices go up). On a
+        warp device (``device``; by default the fit's, as for the cut scans) one kernel
+        sums the points' mixture codes (``warp_mixture.mixture_code_sums``: the same sum
+        to ~1e-15 relative); the numpy path below is the reference."""
         d = Zs.shape[1]
+        device = self.device if device is None else device
+        if device != "cpu":
+            from .backend import resolve_device
+            target = "cpu" if device == "warp-cpu" else resolve_device(device)
+            if device == "warp-cpu" or target == "cuda":
+                from . import warp_mixture
+                params = [None] * len(parts)
+                full = [i for i, p in enumerate(parts) if p.family == "full"]
+                if full:  # one batched eigendecomposition for the full-family pieces, not one call each
+                    lam, V = np.linalg.eigh(np.array([parts[i].cov for i in full]))
+                    for i, lam_i, V_i in zip(full, floored(lam), V):
+                        params[i] = (V_i, lam_i)
+                params = [p.code_params() if q is None else q for p, q in zip(parts, params)]
+                lam = np.array([lam_p for _, lam_p in params])
+                offsets = [self._code_offset(p.weight, lam_p, N) for p, lam_p in zip(parts, lam)]
+                points = ((Zs, ws, Ss) if rows is None
+                          else warp_mixture.resident_points(Zs, ws, Ss, device=target))
+                data = warp_mixture.mixture_code_sums(
+                    points[0], points[1], np.array([p.mean for p in parts]), np.array([V_p for V_p, _ in params]),
+                    lam, offsets, points[2], rows=rows, device=target, check=False)[0]
+                return float(data + sum(float(model_dl(p.weight, N, d, p.family)) for p in parts))
+        if rows is not None:
+            Zs, ws, Ss = Zs[rows], ws[rows], None if Ss is None else Ss[rows]
         codes = self._codes_of_parts(Zs, ws, Ss, parts, N)
         lo = codes.min(axis=1)
         soft = lo - np.log2(np.exp2(lo[:, None] - codes).sum(axis=1))

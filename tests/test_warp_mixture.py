@@ -205,3 +205,69 @@ def test_cuda_segments_and_determinism():
     for s, (Z, w, (parts, _)) in enumerate(zip(Zs, ws, inputs)):
         ref = numpy_soft_sum(Z, w, None, parts, N) if len(Z) else 0.0
         assert got[s] == pytest.approx(ref, rel=1e-9, abs=0)
+
+
+def compressed_blobs(rng, n, d, layout):
+    """Weighted points with their own scatter (full matrices or diagonals), as a PointStore keeps them."""
+    centres = rng.normal(scale=8.0, size=(4, d))
+    X = centres[rng.integers(0, 4, n)] + rng.normal(size=(n, d)) * rng.uniform(0.5, 2.0, size=d)
+    w = rng.integers(1, 4, size=n).astype(np.float64)
+    B = rng.normal(size=(n, d, d)) * 0.3
+    S = np.einsum("nab,ncb->nac", B, B) * w[:, None, None]
+    return X, w, (S if layout == "full" else np.diagonal(S, axis1=1, axis2=2).copy())
+
+
+@pytest.mark.parametrize("layout", [None, "full", "diag"])
+def test_fit_soft_splits_on_the_device_match_numpy(layout):
+    """PCD's soft splits on warp's CPU device: each node's mixture DL as numpy's to 1e-9, and
+    the same decomposition (labels, DL) from a whole fit."""
+    rng = np.random.default_rng(40)
+    X, w, S = compressed_blobs(rng, 900, 3, layout or "full")
+    S = None if layout is None else S
+    model = PCD(device="warp-cpu")
+    Z = X / 0.05
+    Sz = None if S is None else S / 0.05 ** 2
+    for idx in (np.arange(900), rng.choice(900, 150, replace=False)):
+        parts = []
+        for part in np.array_split(rng.permutation(idx), 5):
+            W, mean, cov = weighted_stats(Z[part], w[part], None if Sz is None else Sz[part])
+            parts.append(Piece(W, mean, cov, ("full", "diag", "spherical", "full", "full")[len(parts)], None))
+        args = (Z[idx], w[idx], None if Sz is None else Sz[idx], parts, 5000.0)
+        got, ref = model._mixture_dl(*args), model._mixture_dl(*args, device="cpu")
+        assert got == pytest.approx(ref, rel=1e-9, abs=0)
+        # the node as row indices into all the points: the device keeps them, only the indices go up
+        by_rows = (Z, w, Sz, parts, 5000.0)
+        assert model._mixture_dl(*by_rows, rows=idx) == pytest.approx(ref, rel=1e-9, abs=0)
+        assert model._mixture_dl(*by_rows, rows=idx, device="cpu") == ref
+    kw = dict(sample_weight=w) if S is None else dict(sample_weight=w, point_scatter=S)
+    ref = PCD().fit(X, **kw)
+    dev = PCD(device="warp-cpu").fit(X, **kw)
+    assert np.array_equal(ref.labels_, dev.labels_)
+    assert dev.description_length_ == pytest.approx(ref.description_length_, rel=1e-9)
+
+
+@pytest.mark.gpu
+@needs_cuda
+def test_cuda_fit_matches_numpy():
+    rng = np.random.default_rng(41)
+    X, w, S = compressed_blobs(rng, 10_000, 6, "diag")
+    ref = PCD().fit(X, sample_weight=w, point_scatter=S)
+    dev = PCD(device="cuda").fit(X, sample_weight=w, point_scatter=S)
+    assert np.array_equal(ref.labels_, dev.labels_)
+    assert dev.description_length_ == pytest.approx(ref.description_length_, rel=1e-9)
+
+
+def test_resident_points_are_uploaded_once_per_point_set():
+    rng = np.random.default_rng(9)
+    Z, w, S, parts = random_node(rng, 400, 3, 3, "diag")
+    a = wm.resident_points(Z, w, S, device="cpu")
+    assert wm.resident_points(Z, w, S, device="cpu") is a  # the same arrays: no second upload
+    np.testing.assert_array_equal(a[0].numpy(), Z)
+    Z2 = Z.copy()
+    b = wm.resident_points(Z2, w, S, device="cpu")
+    assert b is not a and wm.resident_points(Z2, w, None, device="cpu")[2] is None
+    rows = rng.permutation(400)[:150]
+    by_rows = wm.mixture_code_sums(*b[:2], *piece_inputs(parts, 1e4), b[2], rows=rows, device="cpu")
+    assert by_rows[0] == pytest.approx(numpy_soft_sum(Z[rows], w[rows], S[rows], parts, 1e4), rel=1e-9)
+    wm.release_resident()
+    assert wm._RESIDENT[0] is None
