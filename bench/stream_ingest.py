@@ -1,6 +1,7 @@
 """Streaming ingest of the bounded PointStore and the ContextMap: rates, resident memory, lookup.
 
     .venv/bin/python -m classmap.bench.stream_ingest [--quick] [--repeats 3] [--out bench/RESULTS_contextmap.md]
+    .venv/bin/python -m classmap.bench.stream_ingest --ab REV [--repeats 5]   # old store (git REV) vs this one
 
 Rows:
   * PointStore.add in batches of 64 once the store is full (every added point forces
@@ -15,13 +16,26 @@ Rows:
     in batches of 64 and 1,024 once the stores are full, refit_every=None: "buffer only"
     (validation, encoding, buffering) and "sustained" (compression into the stores too).
   * ContextMap.refit (PCD on every action) once, then lookup of 1,024 states per call.
+
+``--ab REV``: core/store.py at git revision REV against the working tree's, on the same
+streams in alternating runs (best CPU-time rate of each over --repeats), and whether
+the two final stores are identical (ids, weights, neighbour links bit for bit; means
+and scatters to float64 rounding): PCD's stream shape (sipu/s1, 64-point chunks),
+bench rows' maze / i.i.d. shapes, and the context map's (34-dim z, diagonal scatters,
+chunks of 256, adds of 1,024; a 33-dim full-scatter variant; the services bench's
+cycled batches, which the store absorbs whole).
 """
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import os
 import platform
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -282,6 +296,114 @@ def lookup_rate(cm: ContextMap, space, n_states: int = 1024, repeats: int = 20) 
     return best / n_states
 
 
+def ab_workloads() -> dict:
+    """Streams for the old-vs-new store comparison: name -> store settings and points."""
+    out = {}
+    from classmap.bench.pcd_quality import find_data_dir
+
+    try:
+        s1 = Path(find_data_dir(None)) / "sipu" / "s1.data.gz"
+    except SystemExit:  # no clustering data here: the synthetic streams only
+        s1 = None
+    if s1 is not None and s1.exists():
+        X = np.loadtxt(s1)
+        X = X[np.random.default_rng(0).permutation(len(X))]
+        out["sipu/s1 (PCD stream shape), d=2, M=1,250, adds of 64"] = dict(
+            X=X, d=2, M=1250, res=X[:64].std(0).mean() / 10, chunk=64, batch=64, fill=1250)
+    for d in (4, 9, 16):
+        out[f"maze stream, d={d}, M=2,048, adds of 64"] = dict(
+            X=maze_points(2048 + 12000, d), d=d, M=2048, res=0.05, chunk=256, batch=64, fill=2048)
+    out["i.i.d. Gaussian, d=16, M=2,048, adds of 64"] = dict(
+        X=np.random.default_rng(0).normal(size=(2048 + 8000, 16)), d=16, M=2048, res=0.05, chunk=256, batch=64,
+        fill=2048)
+    eps = np.r_[np.full(32, 0.05), 0.1, 0.1]
+    s, a, ns, r, done = iid_stream_16d(2048 * 4 + 12000, 4, seed=3)
+    Z = np.c_[s, ns - s, r, done][a == 0]
+    out["context map z, i.i.d., d=34 diagonal, M=2,048, chunks of 256, adds of 1,024"] = dict(
+        X=Z, d=34, M=2048, res=eps, chunk=256, batch=1024, fill=2048, scatter="diagonal")
+    out["context map z, i.i.d., d=33 full, M=2,048, adds of 64"] = dict(
+        X=Z[:, :33], d=33, M=2048, res=eps[:33], chunk=64, batch=64, fill=2048)
+    s, a, ns, r, done = maze_stream_16d(-(-(2048 * 4 + 12000) // 256), seed=3)
+    Z = np.c_[s, ns - s, r, done][a % 4 == 0]
+    out["context map z, maze 16-dim, d=34 diagonal, M=2,048, chunks of 256, adds of 1,024"] = dict(
+        X=Z, d=34, M=2048, res=eps, chunk=256, batch=1024, fill=2048, scatter="diagonal")
+    # bench/services.py's publisher: 8 batches of 256 cycled, so the full store absorbs repeats
+    rng = np.random.default_rng(3)
+    zs = []
+    for _ in range(8):
+        st = rng.normal(size=(256, 16)).astype(np.float32)
+        act = rng.integers(0, 4, 256)
+        nst = st + 0.01 * rng.normal(size=st.shape).astype(np.float32)
+        rew = rng.normal(size=256).astype(np.float32)
+        zs.append(np.c_[st, nst - st, rew, rng.random(256) < 0.01].astype(np.float64)[act == 0])
+    out["services bench's cycled batches, d=34 diagonal, M=2,048, adds of 1,024"] = dict(
+        X=np.concatenate(zs * 40), d=34, M=2048, res=eps, chunk=256, batch=1024, fill=4096, scatter="diagonal")
+    return out
+
+
+def _store_module_at(rev: str, tmpdir: str):
+    """core/store.py as it was at git revision ``rev``, imported as a sibling module."""
+    root = Path(__file__).resolve().parent.parent
+    text = subprocess.run(["git", "show", f"{rev}:core/store.py"], cwd=root, check=True, capture_output=True,
+                          text=True).stdout
+    path = Path(tmpdir) / "store_at_rev.py"
+    path.write_text(text)
+    spec = importlib.util.spec_from_file_location("classmap.core._store_at_rev", path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _timed_stream(store_cls, wl):
+    store = store_cls(wl["d"], wl["M"], resolution=wl["res"], chunk_size=wl["chunk"],
+                      scatter=wl.get("scatter", "full"))
+    X, b = wl["X"], wl["batch"]
+    store.add(X[:wl["fill"]])
+    c0 = time.process_time()
+    for start in range(wl["fill"], len(X), b):
+        store.add(X[start:start + b])
+    return store, (len(X) - wl["fill"]) / (time.process_time() - c0)
+
+
+def _same_store(a, b) -> str:
+    sa, sb = a.to_state(), b.to_state()
+    bad = [k for k in ("ids", "nn", "stale", "weights", "nn_cost", "lb") if not np.array_equal(sa[k], sb[k])]
+    bad += ["next_id/n_merges"] if (sa["next_id"], sa["n_merges"]) != (sb["next_id"], sb["n_merges"]) else []
+    for k in ("means", "scatters"):
+        rel = np.abs(sa[k] - sb[k]).max() / max(np.abs(sa[k]).max(), 1e-300)
+        if rel > 1e-12:
+            bad.append(f"{k} (rel. {rel:.1e})")
+    return "identical" if not bad else "DIFFERENT: " + ", ".join(bad)
+
+
+def ab_main(rev: str, repeats: int) -> list[str]:
+    load0 = os.getloadavg()[0]
+    with tempfile.TemporaryDirectory() as tmp:
+        old = _store_module_at(rev, tmp)
+        rows = []
+        for name, wl in ab_workloads().items():
+            best_old = best_new = 0.0
+            for _ in range(repeats):  # alternate, so both see the same minutes of a shared box
+                s_old, r = _timed_stream(old.PointStore, wl)
+                best_old = max(best_old, r)
+                s_new, r = _timed_stream(PointStore, wl)
+                best_new = max(best_new, r)
+            same = _same_store(s_old, s_new)
+            rows.append((name, best_old, best_new, same))
+            print(f"{name}: {best_old:,.0f} -> {best_new:,.0f} points/s CPU ({best_new / best_old:.2f}x), {same}",
+                  flush=True)
+    lines = [f"Machine: {_cpu_name()} ({os.cpu_count()} cores), Python {platform.python_version()}, numpy "
+             f"{np.__version__}; load average {load0:.1f} before, {os.getloadavg()[0]:.1f} after. Command: "
+             f"`python -m classmap.bench.stream_ingest --ab {rev} --repeats {repeats}` (store full, best CPU-time "
+             "rate of each over the repeats, old and new alternating)\n",
+             f"| stream | {rev} points/s (CPU) | working tree points/s (CPU) | new / old | final stores |",
+             "|---|---:|---:|---:|---|"]
+    for name, o, n, same in rows:
+        lines.append(f"| {name} | {o:,.0f} | {n:,.0f} | {n / o:.2f}x | {same} |")
+    return lines
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="small sizes (a smoke run)")
@@ -294,7 +416,16 @@ def main(argv=None) -> int:
                         help="only the cell-occupancy table (why no grid pre-aggregation)")
     parser.add_argument("--target-transitions", type=int, default=40_000,
                         help="timed transitions per target row")
+    parser.add_argument("--ab", metavar="REV", default=None,
+                        help="only: core/store.py at git revision REV against the working tree's")
     args = parser.parse_args(argv)
+    if args.ab:
+        text = "\n".join(ab_main(args.ab, args.repeats)) + "\n"
+        if args.out:
+            with open(args.out, "w") as fh:
+                fh.write(text)
+        print(text)
+        return 0
     if args.cells:
         print("\n".join(cell_occupancy()))
         return 0
