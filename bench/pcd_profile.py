@@ -88,24 +88,52 @@ class MixtureComparison:
         import inspect  # noqa: PLC0415
         if "device" not in inspect.signature(model._mixture_dl).parameters:
             raise SystemExit("--compare-soft-splits: this PCD._mixture_dl has no device kernel to compare")
+        from classmap.core import warp_mixture  # noqa: PLC0415
+        # every node on the device (the fit's own threshold is left aside): the buckets below show
+        # where the kernel starts to win, i.e. what MIN_DEVICE_CODES should be on this machine
+        self.threshold = warp_mixture.MIN_DEVICE_CODES
+        warp_mixture.MIN_DEVICE_CODES = 0
         self.calls = self.rows = self.codes = 0
         self.device_s = self.numpy_s = self.max_rel = 0.0
+        self.buckets: dict[int, list] = {}  # log4 of point-piece codes -> [calls, device s, numpy s]
         own = model._mixture_dl
 
         def compared(Zs, ws, Ss, parts, N, **kwargs):
             t0 = time.perf_counter()
             got = own(Zs, ws, Ss, parts, N, **kwargs)
             t1 = time.perf_counter()
-            ref = own(Zs, ws, Ss, parts, N, device="cpu")
+            ref = own(Zs, ws, Ss, parts, N, **{**kwargs, "device": "cpu"})
             t2 = time.perf_counter()
+            rows = len(Zs) if kwargs.get("rows") is None else len(kwargs["rows"])
             self.device_s += t1 - t0
             self.numpy_s += t2 - t1
             self.calls += 1
-            self.rows += len(Zs)
-            self.codes += len(Zs) * len(parts)
+            self.rows += rows
+            self.codes += rows * len(parts)
+            b = self.buckets.setdefault(int(math.log(max(rows * len(parts), 1), 4)), [0, 0.0, 0.0])
+            b[0] += 1
+            b[1] += t1 - t0
+            b[2] += t2 - t1
             self.max_rel = max(self.max_rel, abs(got - ref) / max(abs(ref), 1e-300))
             return got
         model._mixture_dl = compared
+
+    def restore(self):
+        from classmap.core import warp_mixture  # noqa: PLC0415
+        warp_mixture.MIN_DEVICE_CODES = self.threshold
+
+    def hybrid(self):
+        """(threshold, soft-split mixture seconds): numpy below the best power-of-4 threshold, device above."""
+        best = (0, self.device_s)
+        for k in sorted(self.buckets):
+            below = sum(v[2] for b, v in self.buckets.items() if b < k)
+            above = sum(v[1] for b, v in self.buckets.items() if b >= k)
+            if below + above < best[1]:
+                best = (4 ** k, below + above)
+        top = max(self.buckets, default=0) + 1
+        if self.numpy_s < best[1]:
+            best = (4 ** top, self.numpy_s)
+        return best
 
     def line(self) -> str:
         return (f"  soft-split mixture codes: {self.calls} calls, {self.rows / 1e6:.2f}M rows, "
@@ -466,6 +494,7 @@ def main(argv=None) -> int:
             total -= ref_s
             for name in ("_chop", "_soft_split_gain"):
                 timer.seconds[name] -= ref_s
+            compare.restore()
             echo(compare.line())
             echo(f"  soft splits without the kernel: {timer.seconds['_soft_split_gain'] + ref_s - compare.device_s:.2f}"
                  f" s (with it {timer.seconds['_soft_split_gain']:.2f} s)")
@@ -504,6 +533,16 @@ def main(argv=None) -> int:
             lines.append(f"| {n:,} | {c.calls} | {c.rows / 1e6:.2f} | {c.codes / 1e6:.1f} | {c.device_s:.2f} | "
                          f"{c.numpy_s:.2f} | {c.numpy_s / max(c.device_s, 1e-12):.1f}x | {soft:.2f} | "
                          f"{soft - c.device_s + c.numpy_s:.2f} | {c.max_rel:.1e} |")
+        lines += ["", "By node size (point-piece codes = rows x pieces; every node timed both ways):", "",
+                  "| n | codes per node | calls | device (s) | numpy (s) | device per call (us) | numpy per call (us) |",
+                  "|---|---|---|---|---|---|---|"]
+        for n, total, sec, *_, c in rows:
+            for k in sorted(c.buckets):
+                calls, dev_s, np_s = c.buckets[k]
+                lines.append(f"| {n:,} | {4 ** k:,}-{4 ** (k + 1) - 1:,} | {calls} | {dev_s:.3f} | {np_s:.3f} | "
+                             f"{dev_s / calls * 1e6:.0f} | {np_s / calls * 1e6:.0f} |")
+            thr, secs = c.hybrid()
+            lines.append(f"| {n:,} | best split: numpy below {thr:,} codes, device above | | {secs:.3f} | | | |")
     text = "\n".join(lines)
     print(text)
     if args.out:

@@ -962,14 +962,19 @@ class PCD:
         arrays, which a device fit keeps on the device, so only the indices go up). On a
         warp device (``device``; by default the fit's, as for the cut scans) one kernel
         sums the points' mixture codes (``warp_mixture.mixture_code_sums``: the same sum
-        to ~1e-15 relative); the numpy path below is the reference."""
+        to ~1e-15 relative) unless the node is too small to pay for a launch
+        (``warp_mixture.MIN_DEVICE_CODES``); the numpy path below is the reference."""
         d = Zs.shape[1]
         device = self.device if device is None else device
+        target = None
         if device != "cpu":
             from .backend import resolve_device
             target = "cpu" if device == "warp-cpu" else resolve_device(device)
-            if device == "warp-cpu" or target == "cuda":
-                from . import warp_mixture
+            if device != "warp-cpu" and target != "cuda":
+                target = None  # "auto" without a GPU: numpy
+        if target is not None:
+            from . import warp_mixture
+            if (len(Zs) if rows is None else len(rows)) * len(parts) >= warp_mixture.MIN_DEVICE_CODES:
                 params = [None] * len(parts)
                 full = [i for i, p in enumerate(parts) if p.family == "full"]
                 if full:  # one batched eigendecomposition for the full-family pieces, not one call each

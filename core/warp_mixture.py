@@ -36,6 +36,10 @@ BLOCK = 128  # threads per chunk on a GPU (warp's CPU device runs a block as one
 CUDA_CHUNK_ROWS = 1024  # rows per chunk (one block) on a GPU: 8 rows per thread
 CPU_CHUNK_ROWS = 4096  # rows per chunk on warp's CPU device, whose threads run one after another
 SCATTER_NONE, SCATTER_DIAG, SCATTER_FULL = 0, 1, 2
+# PCD's soft splits of nodes with fewer point-piece codes (rows x pieces) than this stay on numpy: a
+# call costs ~0.4 ms of uploads, launch and download on warp's CPU device here (a 200-row node with 2
+# pieces: 430 us against numpy's 110 us), more than the numpy work of a small node.
+MIN_DEVICE_CODES = 4096
 FIXED_DIMS = tuple(range(1, 17))  # d with a kernel of their own (row in registers, unrolled loops)
 KERNEL = "auto"  # "auto": the fixed-size kernel where there is one; "generic": always the runtime-d one (benchmarks)
 

@@ -218,9 +218,10 @@ def compressed_blobs(rng, n, d, layout):
 
 
 @pytest.mark.parametrize("layout", [None, "full", "diag"])
-def test_fit_soft_splits_on_the_device_match_numpy(layout):
+def test_fit_soft_splits_on_the_device_match_numpy(monkeypatch, layout):
     """PCD's soft splits on warp's CPU device: each node's mixture DL as numpy's to 1e-9, and
-    the same decomposition (labels, DL) from a whole fit."""
+    the same decomposition (labels, DL) from a whole fit (every node on the device)."""
+    monkeypatch.setattr(wm, "MIN_DEVICE_CODES", 0)
     rng = np.random.default_rng(40)
     X, w, S = compressed_blobs(rng, 900, 3, layout or "full")
     S = None if layout is None else S
@@ -246,9 +247,28 @@ def test_fit_soft_splits_on_the_device_match_numpy(layout):
     assert dev.description_length_ == pytest.approx(ref.description_length_, rel=1e-9)
 
 
+def test_small_nodes_stay_on_numpy(monkeypatch):
+    """Below MIN_DEVICE_CODES point-piece codes a node is coded by numpy (bit for bit the reference);
+    at and above it by the kernel."""
+    rng = np.random.default_rng(42)
+    Z, w, S, parts = random_node(rng, 100, 3, 4, "diag")
+    model = PCD(device="warp-cpu")
+    rows = np.arange(100)
+    ref = model._mixture_dl(Z, w, S, parts, 1e4, device="cpu")
+    wm.release_resident()
+    monkeypatch.setattr(wm, "MIN_DEVICE_CODES", 401)
+    assert model._mixture_dl(Z, w, S, parts, 1e4, rows=rows) == ref
+    assert wm._RESIDENT[0] is None  # numpy: nothing went to the device
+    monkeypatch.setattr(wm, "MIN_DEVICE_CODES", 400)
+    assert model._mixture_dl(Z, w, S, parts, 1e4, rows=rows) == pytest.approx(ref, rel=1e-9)
+    assert wm._RESIDENT[0] is not None  # the kernel: the points are on the device
+    wm.release_resident()
+
+
 @pytest.mark.gpu
 @needs_cuda
-def test_cuda_fit_matches_numpy():
+def test_cuda_fit_matches_numpy(monkeypatch):
+    monkeypatch.setattr(wm, "MIN_DEVICE_CODES", 0)
     rng = np.random.default_rng(41)
     X, w, S = compressed_blobs(rng, 10_000, 6, "diag")
     ref = PCD().fit(X, sample_weight=w, point_scatter=S)
