@@ -135,6 +135,16 @@ class MixtureComparison:
             best = (4 ** top, self.numpy_s)
         return best
 
+    def gather_seconds(self, d: int) -> float:
+        """What gathering the coded rows on the host costs (as _soft_split_gain does per node: Z[idx],
+        w[idx]), from one timed gather of 1M random rows of a 1M x d array."""
+        rng = np.random.default_rng(0)
+        Z, w = rng.normal(size=(1_000_000, d)), rng.normal(size=1_000_000)
+        idx = np.sort(rng.choice(1_000_000, 500_000, replace=False))
+        t0 = time.perf_counter()
+        Z[idx], w[idx]
+        return (time.perf_counter() - t0) / len(idx) * self.rows
+
     def line(self) -> str:
         return (f"  soft-split mixture codes: {self.calls} calls, {self.rows / 1e6:.2f}M rows, "
                 f"{self.codes / 1e6:.1f}M point-piece codes: device path {self.device_s:.2f} s, "
@@ -498,6 +508,9 @@ def main(argv=None) -> int:
             echo(compare.line())
             echo(f"  soft splits without the kernel: {timer.seconds['_soft_split_gain'] + ref_s - compare.device_s:.2f}"
                  f" s (with it {timer.seconds['_soft_split_gain']:.2f} s)")
+            compare.gather_s = compare.gather_seconds(args.d)
+            echo(f"  of which the host gathers of the nodes' rows (Z[idx], w[idx]; estimated from a timed gather): "
+                 f"{compare.gather_s:.2f} s")
         echo(f"  fit {total:.2f} s: {model.n_clusters_} clusters, {model.n_pieces_} pieces, "
              f"CHOP tree {model.chop_tree_size_} nodes, {timer.scan_rows / n:.1f} scanned rows per point")
         sec = timer.seconds
@@ -527,12 +540,13 @@ def main(argv=None) -> int:
                   "timed apart and left out of the table above):", "",
                   "| n | calls | rows coded (M) | point-piece codes (M) | mixture codes, device (s) "
                   "| mixture codes, numpy (s) | speed-up | soft splits with kernel (s) | soft splits without (s) "
-                  "| largest rel. difference |", "|---|---|---|---|---|---|---|---|---|---|"]
+                  "| host gathers in them, est. (s) | largest rel. difference |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|"]
         for n, total, sec, *_, c in rows:
             soft = sec.get("_soft_split_gain", 0.0)
             lines.append(f"| {n:,} | {c.calls} | {c.rows / 1e6:.2f} | {c.codes / 1e6:.1f} | {c.device_s:.2f} | "
                          f"{c.numpy_s:.2f} | {c.numpy_s / max(c.device_s, 1e-12):.1f}x | {soft:.2f} | "
-                         f"{soft - c.device_s + c.numpy_s:.2f} | {c.max_rel:.1e} |")
+                         f"{soft - c.device_s + c.numpy_s:.2f} | {c.gather_s:.2f} | {c.max_rel:.1e} |")
         lines += ["", "By node size (point-piece codes = rows x pieces; every node timed both ways):", "",
                   "| n | codes per node | calls | device (s) | numpy (s) | device per call (us) | numpy per call (us) |",
                   "|---|---|---|---|---|---|---|"]
