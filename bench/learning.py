@@ -42,9 +42,39 @@ ENV_ALIASES = {
     "color-umaze": "classmap/ColorMazeMacro_UMaze-v0",
     "color-medium": "classmap/ColorMazeMacro_Medium-v0",
     "large": "PointMaze_Large-v3",
+    "corridor": "PointMaze_Large-v3",  # its own map (ENV_KWARGS): a 13 x 13 serpentine corridor
 }
-# Reset options of aliases whose adapter has no protocol cells (PointMaze_Large: classmap's benchmark cells).
-ENV_OPTIONS = {"large": {"reset_cell": (1, 1), "goal_cell": (7, 10)}}
+
+
+def serpentine_maze(size: int = 13) -> list[list[int]]:
+    """A size x size PointMaze map (1 = wall, outer wall included) of one corridor winding through the
+    odd rows, joined at alternate ends: (size - 2) / 2 rows of size - 2 cells. The goal-less measurement's
+    maze: at 13 x 13 a random walk visits ~31% of its 71 cells in 20k env steps (PointMaze Medium and
+    Large: 88% / 75%), so visiting twice a random walk's cells is possible there."""
+    if size < 5 or size % 2 == 0:
+        raise ValueError(f"size must be odd and >= 5, got {size!r}")
+    maze = [[1] * size for _ in range(size)]
+    rows = list(range(1, size - 1, 2))
+    for k, r in enumerate(rows):
+        maze[r][1:size - 1] = [0] * (size - 2)
+        if k + 1 < len(rows):
+            maze[r + 1][size - 2 if k % 2 == 0 else 1] = 0
+    return maze
+
+
+def _serpentine_end(size: int) -> tuple[int, int]:
+    n_rows = len(range(1, size - 1, 2))
+    return size - 2, (1 if n_rows % 2 == 0 else size - 2)
+
+
+CORRIDOR_SIZE = 13
+# Reset options of aliases whose adapter has no protocol cells (PointMaze_Large: classmap's benchmark cells;
+# the corridor: its two ends).
+ENV_OPTIONS = {"large": {"reset_cell": (1, 1), "goal_cell": (7, 10)},
+               "corridor": {"reset_cell": (1, 1), "goal_cell": _serpentine_end(CORRIDOR_SIZE)}}
+# gym.make keywords of aliases built from a PointMaze id with a map of their own. Horizon 1,000 simulator
+# steps (200 actions): PointMaze_Large's 800, a little more for the longer way.
+ENV_KWARGS = {"corridor": {"maze_map": serpentine_maze(CORRIDOR_SIZE), "max_episode_steps": 1000}}
 # Env steps are simulator steps: 200 per macro-action on the coloured mazes (5 on PointMaze).
 DEFAULT_BUDGET = {"umaze": 60_000, "medium": 200_000, "color-umaze": 3_000_000, "color-medium": 8_000_000}
 ALL_AGENTS = ("class", "random", "q1", "q05", "rmax1", "rmax05", "dqn")
@@ -68,7 +98,7 @@ def make_env(env: str):
     import classmap.sim_worker as sw
 
     if env in ENV_OPTIONS:
-        return sw.make_env(ENV_ALIASES[env], reset_options=ENV_OPTIONS[env])
+        return sw.make_env(ENV_ALIASES[env], reset_options=ENV_OPTIONS[env], **ENV_KWARGS.get(env, {}))
     return sw.make_env(ENV_ALIASES.get(env, env))
 
 
@@ -379,6 +409,8 @@ def main(argv=None) -> int:
     p.add_argument("--eval-episodes", type=int, default=100)
     p.add_argument("--coverage", action="store_true", help="also measure goal-less exploration coverage")
     p.add_argument("--coverage-envs", nargs="+", default=None, help="envs for --coverage (default: --envs)")
+    p.add_argument("--coverage-only", action="store_true",
+                   help="only the goal-less coverage runs (implies --coverage), no training runs")
     p.add_argument("--jobs", type=int, default=2, help="parallel processes (the machine is shared)")
     p.add_argument("--log", default=None, help="append progress lines to this file")
     p.add_argument("--plot-dir", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "plots"))
@@ -411,10 +443,11 @@ def main(argv=None) -> int:
         with open(args.summarise) as f:
             runs = [json.loads(line) for line in f if line.strip()]
         return _report(runs, args, command, wall=float("nan"))
-    for e in args.envs + (args.coverage_envs or []):
+    for e in ([] if args.coverage_only else args.envs) + (args.coverage_envs or []):
         make_env(e).close()  # unknown ids fail here, before any run starts
+    args.coverage |= args.coverage_only
     jobs = []
-    for env_name in args.envs:
+    for env_name in ([] if args.coverage_only else args.envs):
         budget = args.budget or DEFAULT_BUDGET.get(env_name, 200_000)
         for agent in args.agents:
             b = (args.dqn_budget or budget) if agent == "dqn" else budget

@@ -30,6 +30,13 @@ What it learns (../shared/design/learning.md), with no cell size or layout given
   optimistic one elsewhere. ``mode="explore"``
   (goal-less) ignores rewards: only the unsure pairs have value. Ties keep the previous action
   (with momentum one press from rest barely moves). ``act(obs, greedy=True)``: no optimism.
+  Rewards and ends are predicted from real outcomes, and from a context's model only within
+  ``novelty`` typical steps of a real one (``reward_model``): a goal is a point event, which a
+  context's model would spread over the whole context. A pair that leads back to its own
+  representative is worth its reward alone (``stay_pays`` off): a reward that comes some of the
+  times (a goal that moves between episodes) does not pay again by waiting. An outcome a typical
+  step away from what the plan expected rebuilds the plan within ``surprise_replan_every``
+  transitions (``surprise``).
 
 The contexts are refitted from all kept transitions when 10% more arrived (geometric schedule);
 the planner is rebuilt every ``replan_every`` transitions, warm-started. Numpy + scipy; no I/O.
@@ -65,7 +72,8 @@ SNAPSHOT_FORMAT = "classmap-class-agent/1"
 #: a reward in 3M env steps). Ties keep the previous action without preferring moving ones (that
 #: preference took 1.62M / 1.79M env steps instead of 1.24M / 1.27M on seeds 0 / 4 of the coloured U-maze).
 ROBOT_POSE_SETTINGS = {"state_dims": [0, 1, 2, 3], "cut_dims": "all", "planner_metric": "step", "max_contexts": 64,
-                       "novelty": 1.0, "support": 0.0, "prefer_moving": False}
+                       "novelty": 1.0, "support": 0.0, "prefer_moving": False, "reward_model": "context",
+                       "stay_pays": True, "surprise": 0.0}
 POSE_DIM_NAMES = ("x", "y", "cos_theta", "sin_theta")
 
 
@@ -415,12 +423,26 @@ class ClassAgent:
     to saves min_gain bits per point of its smaller side) or "each" (every cut must save that by
     itself; growth stops where no single cut does). prefer_moving: among equally valued actions, those
     predicted to move the state come first (default; off for the robot, where it slowed learning).
+    reward_model: where rewards and ends are predicted from: "near" (default: real outcomes of the
+    action within a typical step, else the context's model within `novelty` typical steps of a real
+    reward or end), "local" (real outcomes only) or "context" (the contexts' models everywhere, which
+    generalise a bump penalty over a wall's context: the robot).
+    stay_pays: whether a pair that leads back to its own representative counts its continuation (True:
+    the robot, whose turns on the spot are no stays in its pose) or its reward alone (False, default).
+    frontier: "model" (default: a prediction leaving the states seen is unsure) or "untried" (only where
+    the action was also not tried within `novelty` typical steps of the state, any speed).
+    safe_greedy: with support > 0, the greedy policy plans on its own values that also distrust steps
+    whose predicted next state is more than `support` typical steps from every state seen (default off:
+    measured worse, see bench/RESULTS_learning.md, session 6); training's "known way" never does.
+    surprise: an outcome this many typical steps (slow dims) from the expected one rebuilds the plan
+    within surprise_replan_every transitions instead of replan_every (0: off; single-stream observe()).
     planner_metric: how the planner measures distances between states: "spread" (each dim over its
     spread, the default) or "step" (the slow dims in units of their own typical move: for a robot whose
     heading turns by a fixed angle while it moves a fixed distance).
     """
 
     MODES = ("reward", "explore")
+    REWARD_MODELS = ("near", "local", "context", "arrival")
 
     def __init__(self, observation_space, action_space, mode: str = "reward", gamma: float = 0.97,
                  known_after: int = 1, epsilon=None, reward_epsilon: float = 0.01,
@@ -429,6 +451,8 @@ class ClassAgent:
                  max_transitions: int = 200_000, cut_dims="slow", slow_factor: float = 2.0,
                  fast_weight: float = 0.5, optimism: float = 1.0, local_neighbours: int = 8, novelty: float = 2.0,
                  support: float = 2.0, cut_rule: str = "subtree", prefer_moving: bool = True,
+                 reward_model: str = "near", stay_pays: bool = False, frontier: str = "model",
+                 safe_greedy: bool = False, surprise: float = 0.5, surprise_replan_every: int = 5,
                  state_dims=None, planner_metric: str = "spread", seed: int = 0):
         lo, hi, d_obs = _finite_box(observation_space)
         if state_dims is None:
@@ -509,6 +533,21 @@ class ClassAgent:
             raise ValueError(f"cut_rule must be one of {ContextTree.CUT_RULES}, got {cut_rule!r}")
         self.cut_rule = cut_rule
         self.prefer_moving = bool(prefer_moving)
+        if reward_model not in self.REWARD_MODELS:
+            raise ValueError(f"reward_model must be one of {self.REWARD_MODELS}, got {reward_model!r}")
+        self.reward_model = reward_model
+        self.stay_pays = bool(stay_pays)
+        if frontier not in ("model", "untried"):
+            raise ValueError(f'frontier must be "model" or "untried", got {frontier!r}')
+        self.frontier = frontier
+        self.safe_greedy = bool(safe_greedy)
+        if not surprise >= 0:
+            raise ValueError(f"surprise must be >= 0 (0: off), got {surprise!r}")
+        self.surprise = float(surprise)
+        if isinstance(surprise_replan_every, bool) or int(surprise_replan_every) != surprise_replan_every \
+                or surprise_replan_every < 1:
+            raise ValueError(f"surprise_replan_every must be an int >= 1, got {surprise_replan_every!r}")
+        self.surprise_replan_every = int(surprise_replan_every)
         if planner_metric not in ("spread", "step"):
             raise ValueError(f'planner_metric must be "spread" or "step", got {planner_metric!r}')
         self.planner_metric = planner_metric
@@ -568,6 +607,18 @@ class ClassAgent:
             nxt = self._predict_with_outcomes(X, self.tree.apply(X))[0]
             out = nxt[:, a] - X
         return out[0] if np.ndim(observation) == 1 else out
+
+    def expected_reward(self, observation, action):
+        """Reward the agent's planner expects of `action` from this state (float, or (n,) for a batch):
+        the mean of real outcomes within a typical step, else its context's model where reward_model
+        allows it (see reward_model), else 0."""
+        a = self._check_action(action)
+        X = self._check_states(observation)
+        if self._planner is None:
+            out = np.zeros(len(X))
+        else:
+            out = self._predict_with_outcomes(X, self.tree.apply(X))[1][:, a]
+        return float(out[0]) if np.ndim(observation) == 1 else out
 
     # -- validation ---------------------------------------------------------------------------
     def _new_tree(self) -> "ContextTree":
@@ -705,9 +756,16 @@ class ClassAgent:
             if len(sel) == 0:
                 local.append(None)
                 continue
-            local.append((cKDTree(S[sel] * metric), self._S2[sel] - S[sel], self._R[sel], self._D[sel].astype(float)))
+            local.append((cKDTree(S[sel] * metric), self._S2[sel] - S[sel], self._R[sel], self._D[sel].astype(float),
+                          cKDTree((S[sel] * metric)[:, slow]) if self.frontier == "untried" else None))
+        event = np.flatnonzero((self._R[:n] != 0) | self._D[:n])  # where rewards and ends were seen
+        kd_event = cKDTree((S[event] * metric)[:, slow]) if len(event) else None
+        arrival = None
+        if self.reward_model == "arrival":  # where each transition arrived (slow dims), with its reward and end
+            arrival = (cKDTree((self._S2[:n] * metric)[:, slow]), self._R[:n].copy(), self._D[:n].astype(float))
         self._planner = {"reps": reps, "terminal": terminal, "metric": metric, "kd": kd, "slow": slow,
-                         "reach": reach, "local": local, "kd_slow": kd_slow}
+                         "reach": reach, "local": local, "kd_slow": kd_slow, "kd_event": kd_event,
+                         "arrival": arrival}
         self._planned_at = n
         if values is None:
             self._plan(previous)
@@ -741,6 +799,36 @@ class ClassAgent:
                 rew[ok, a] = (w * loc[2][nbk]).sum(1)
                 done[ok, a] = (w * loc[3][nbk]).sum(1)
                 local_known[ok, a] = True
+        if self.reward_model == "arrival" and pl.get("arrival") is not None:
+            # Rewards and ends as properties of where a step arrives: the mean over the transitions
+            # (any action, any speed) that arrived within a typical step of the predicted next state.
+            # Where the goal moves between episodes, a place passed often without reward is worth
+            # little however it was once rewarded, and where every arrival paid is worth most.
+            kd_arr, r_arr, d_arr = pl["arrival"]
+            k = min(self.local_neighbours, kd_arr.n)
+            flat = (nxt.reshape(-1, self.dim) * pl["metric"])[:, pl["slow"]]
+            dist, nb = kd_arr.query(flat, k=k, distance_upper_bound=pl["reach"])
+            dist, nb = dist.reshape(len(flat), k), nb.reshape(len(flat), k)
+            found = np.isfinite(dist)
+            w = found / np.maximum(found.sum(1, keepdims=True), 1)
+            nbk = np.where(found, nb, 0)
+            rew = (w * r_arr[nbk]).sum(1).reshape(rew.shape)
+            done = (w * d_arr[nbk]).sum(1).reshape(done.shape)
+        elif self.reward_model != "context":
+            # A goal is a point event: a context's model spreads its one reward over the whole context
+            # (measured on PointMaze Medium seed 3: a constant model of 1 reward in 3 tries predicted
+            # r = 0.33 at the far side of a wall from the goal, and greedy episodes went there for 10k
+            # env steps). "local": rewards and ends come from real outcomes near the state only;
+            # "near": also from the context's model within `novelty` typical steps of a real reward or end.
+            trusted = local_known
+            if self.reward_model == "near":
+                kd_event = pl.get("kd_event")
+                if kd_event is not None:
+                    gap, _ = kd_event.query((X * pl["metric"])[:, pl["slow"]],
+                                            distance_upper_bound=self.novelty * pl["reach"])
+                    trusted = trusted | np.isfinite(gap)[:, None]
+            rew = np.where(trusted, rew, 0.0)
+            done = np.where(trusted, done, 0.0)
         return nxt, rew, done, local_known
 
     def _successors(self, X, leaves):
@@ -752,11 +840,21 @@ class ClassAgent:
         pl = self._planner
         nxt, rew, done, local_known = self._predict_with_outcomes(X, leaves)
         flat = nxt.reshape(-1, self.dim) * pl["metric"]
-        _, j = pl["kd"].query(flat)
+        snap, j = pl["kd"].query(flat)
         gap, _ = pl["kd_slow"].query(flat[:, pl["slow"]])
         shape = (len(X), self.n_actions)
         novel = (gap > self.novelty * pl["reach"]).reshape(shape)
         unsure = ~local_known & ((self._tries[leaves] < self.known_after) | novel)
+        if self.frontier == "untried":
+            # The frontier is only where the action was not tried within `novelty` typical steps (where
+            # the robot is, any speed): a context's model that predicts a way through a wall, or a new
+            # context whose actions have no tries yet, is no frontier where the action was tried near.
+            Xs = (X * pl["metric"])[:, pl["slow"]]
+            for a, loc in enumerate(pl["local"]):
+                if loc is not None:
+                    dist, _ = loc[4].query(Xs, k=1, distance_upper_bound=self.novelty * pl["reach"])
+                    unsure[:, a] &= ~np.isfinite(dist)
+        unsure_greedy = unsure
         if self.support > 0:
             # A context's model is trusted only near where the action was tried (within `support`
             # typical steps, fast dims included): one try at speed says little about the same action
@@ -769,17 +867,24 @@ class ClassAgent:
                     continue
                 dist, _ = loc[0].query(Xm, k=1, distance_upper_bound=self.support * pl["reach"])
                 unsure[:, a] |= ~np.isfinite(dist)
+            # For the greedy plan, nor is a step whose predicted next state is not among the states seen (fast dims included):
+            # its nearest representative can be far from it (measured on PointMaze Medium seed 2: from
+            # (-0.56, 0.37) at (4.8, -5.2) m/s the next state's nearest representative lay 0.7 m on, past
+            # a wall's corner, and greedy episodes followed that way into a dead end).
+            # (The optimistic plan keeps such steps: treating them as unsure there delayed the U-maze's
+            # first reward.)
+            unsure_greedy = unsure | (snap > self.support * pl["reach"]).reshape(shape)
         # How far each action is predicted to move the state (slow dims, in typical steps): ~0 where
         # it pushes against a wall.
         move = np.linalg.norm(((nxt - X[:, None, :]) * pl["metric"])[..., pl["slow"]], axis=2) / pl["reach"]
-        return j.reshape(shape), unsure, rew, done, move
+        return j.reshape(shape), unsure, unsure_greedy, rew, done, move
 
     def _plan(self, previous=None, sweeps: int = 400, tol: float = 1e-4) -> None:
         """Value iteration; warm-started from the previous plan's values (at the nearest old state)."""
         pl = self._planner
         reps = pl["reps"]
         leaves = self.tree.apply(reps)
-        j, unsure, rew, done, _ = self._successors(reps, leaves)
+        j, unsure_opt, unsure_greedy, rew, done, _ = self._successors(reps, leaves)
         tries = self._tries[leaves]
         reward = self.mode == "reward"
         if reward:
@@ -791,23 +896,40 @@ class ClassAgent:
             done = np.zeros_like(done)
             v_max = self.optimism
         live = ~pl["terminal"]
+        # With stay_pays off, a pair that leads back to its own representative is worth its reward alone:
+        # where a reward comes only some of the times (PointMaze's goal moves from episode to episode,
+        # unseen), value iteration counted pushing into a corner where it once paid as a retry every step
+        # (p / (1 - gamma (1 - p)): 0.93 for p = 0.3), and greedy episodes pushed there to the horizon.
+        cont = np.ones(j.shape) if self.stay_pays else (j != np.arange(len(reps))[:, None]).astype(float)
         values = {}
-        for optimistic in (True, False):
+        # Three plans: "explore" (optimistic), "exploit" (what training follows where it knows a way: a
+        # context's model is trusted near the action's tries, and the outcomes it meets correct it) and
+        # "safe" (the greedy policy, which learns nothing as it goes: also no step whose next state is
+        # not among the states seen). One strict plan for both made training fall back to optimism so
+        # often that PointMaze Medium seed 0 took 17.5k env steps instead of 6.7k.
+        kinds = ("explore", "exploit", "safe") if self.support > 0 and self.safe_greedy else ("explore", "exploit")
+        near = None
+        if previous is not None and "v_explore" in previous:
+            _, near = previous["kd"].query(reps * previous["metric"])
+        for kind in kinds:
+            optimistic = kind == "explore"
             if not optimistic and not reward:
-                values[False] = np.zeros(len(reps))
-                break
+                values[kind] = np.zeros(len(reps))
+                continue
+            unsure_kind = unsure_greedy if kind == "safe" else unsure_opt
             v = np.zeros(len(reps))
-            if previous is not None and "v_explore" in previous:
-                _, near = previous["kd"].query(reps * previous["metric"])
-                v = np.where(pl["terminal"], 0.0, previous["v_explore" if optimistic else "v_exploit"][near])
+            if near is not None:
+                old = previous.get("v_" + kind, previous["v_exploit"])
+                v = np.where(pl["terminal"], 0.0, old[near])
             for _ in range(sweeps):
-                q = rew + self.gamma * (1.0 - done) * v[j]
+                q = rew + self.gamma * (1.0 - done) * cont * v[j]
                 # unsure pairs: worth v_max to the optimistic plan; with a support radius, nothing to the
                 # greedy one (a way to the reward is known only where every step of it is). Without one
                 # (support 0: the robot), the greedy plan trusts the contexts' models as before: there the
                 # zero sent training back to optimism so often that the coloured U-maze took 2.7M env
                 # steps / never on seeds 0 / 3 instead of 1.6M / 0.96M.
-                q = np.where(unsure, v_max, q) if optimistic else (np.where(unsure, 0.0, q) if self.support > 0 else q)
+                q = np.where(unsure_kind, v_max, q) if optimistic else \
+                    (np.where(unsure_kind, 0.0, q) if self.support > 0 else q)
                 if not optimistic:
                     q = np.where(tries == 0, -1.0, q)  # never tried there: the greedy policy avoids it
                 v_new = np.where(live, q.max(1), 0.0)
@@ -815,8 +937,9 @@ class ClassAgent:
                 v = v_new
                 if delta < tol:
                     break
-            values[optimistic] = v
-        pl["v_explore"], pl["v_exploit"] = values[True], values[False]
+            values[kind] = v
+        values.setdefault("safe", values["exploit"])
+        pl["v_explore"], pl["v_exploit"], pl["v_safe"] = values["explore"], values["exploit"], values["safe"]
         pl["v_max"] = v_max
         pl["r_clip"] = (r_lo, r_hi) if reward else (0.0, 0.0)
 
@@ -825,26 +948,31 @@ class ClassAgent:
         X = self._check_states(states)
         if self._planner is None:
             return np.zeros((len(X), self.n_actions))
-        return self._q_from(self._step(X), greedy)
+        return self._q_from(self._step(X), "safe" if greedy else "explore")
 
     def _step(self, X):
         """One step of the local models from states X (validated): what both q-values need."""
         leaves = self.tree.apply(X)
-        return (leaves,) + self._successors(X, leaves)
+        return (X, leaves) + self._successors(X, leaves)
 
-    def _q_from(self, step, greedy: bool) -> np.ndarray:
-        leaves, j, unsure, rew, done, _ = step
+    def _q_from(self, step, kind: str) -> np.ndarray:
+        """q-values of one plan: "explore" (optimistic), "exploit" (training's known ways) or "safe" (greedy)."""
+        X, leaves, j, unsure_opt, unsure_greedy, rew, done, _ = step
         pl = self._planner
         tries = self._tries[leaves]
         if self.mode == "reward":
             rew = np.clip(rew, *pl["r_clip"])
         else:
             rew, done = np.zeros_like(rew), np.zeros_like(done)
-        v = pl["v_exploit" if greedy else "v_explore"]
+        v = pl["v_" + kind]
         q = rew + self.gamma * (1.0 - done) * v[j]
-        if greedy:
+        if not self.stay_pays:
+            _, own = pl["kd"].query((X * pl["metric"]))
+            q = np.where(j == own[:, None], rew, q)
+        if kind != "explore":
+            unsure = unsure_greedy if kind == "safe" and self.safe_greedy else unsure_opt
             return np.where(tries == 0, -1.0, np.where(unsure, 0.0, q) if self.support > 0 else q)
-        return np.where(unsure, pl["v_max"], q)
+        return np.where(unsure_opt, pl["v_max"], q)
 
     # -- acting and learning ------------------------------------------------------------------
     def act(self, observation, greedy: bool = False):
@@ -861,14 +989,14 @@ class ClassAgent:
         else:
             # one step of the models (tree, neighbour queries) serves both values below
             step = self._step(X)
-            leaves = step[0]
+            leaves = step[1]
             moving = step[-1] >= 0.25
-            q = self._q_from(step, greedy)
+            q = self._q_from(step, "safe" if greedy else "explore")
             if not greedy and self.mode == "reward" and self._seen_reward:
                 # Exploit where the model already knows a way to the reward from here; explore (the
                 # optimistic values) only where it knows none. Where the plan is wrong, the outcomes it
                 # meets replace the model's guesses (local outcomes win), and the plan changes.
-                q_exploit = self._q_from(step, True)
+                q_exploit = self._q_from(step, "exploit")
                 use = q_exploit.max(1) > 0
                 q = np.where(use[:, None], q_exploit, q)
         tries = self._tries[leaves]
@@ -902,18 +1030,27 @@ class ClassAgent:
         r = float(reward)
         if not math.isfinite(r):
             raise ValueError(f"reward must be finite, got {reward!r}")
+        surprised = False
+        if self.surprise > 0 and self._planner is not None:
+            # Did the plan expect this outcome? Where it did not (a typical step or more off), the plan
+            # is rebuilt at once instead of up to replan_every transitions later: a wrong "known way"
+            # (the ball stopped by a wall the plan had it pass) was otherwise repeated up to 25 times.
+            pl = self._planner
+            expected = self._predict_with_outcomes(s[None], self.tree.apply(s[None]))[0][0, a]
+            miss = np.linalg.norm(((expected - s2) * pl["metric"])[pl["slow"]]) / pl["reach"]
+            surprised = miss > self.surprise
         self._append(s, a, r, s2, bool(terminated))
         if terminated or truncated:
             self._last_action = -1
         self._tries[self.tree.apply_one(s), a] += 1
-        self._after_new(r != 0)
+        self._after_new(r != 0, surprised)
 
-    def _after_new(self, rewarded: bool) -> None:
+    def _after_new(self, rewarded: bool, surprised: bool = False) -> None:
         first_reward = rewarded and not self._seen_reward and self.mode == "reward"
         self._seen_reward |= rewarded
         if first_reward or self._n - self._fitted_at >= max(self.refit_min, self.refit_growth * self._fitted_at):
             self.refit()
-        elif self._n - self._planned_at >= self.replan_every:
+        elif self._n - self._planned_at >= (self.surprise_replan_every if surprised else self.replan_every):
             self._build_planner()  # same contexts, the newest outcomes
 
     def _append(self, s, a, r, s2, done) -> None:
@@ -960,7 +1097,8 @@ class ClassAgent:
     # -- snapshot / restore --------------------------------------------------------------------
     _PARAMS = ("mode", "gamma", "known_after", "reward_epsilon", "max_contexts", "min_context_size", "min_gain",
                "refit_growth", "refit_min", "replan_every", "max_states", "max_transitions", "cut_dims", "slow_factor",
-               "fast_weight", "optimism", "local_neighbours", "novelty", "support", "cut_rule", "prefer_moving",
+               "fast_weight", "optimism", "local_neighbours", "novelty", "support", "cut_rule", "prefer_moving", "reward_model",
+               "stay_pays", "frontier", "safe_greedy", "surprise", "surprise_replan_every",
                "state_dims", "planner_metric", "seed")
 
     def snapshot(self) -> bytes:
@@ -988,6 +1126,7 @@ class ClassAgent:
             "planned_at": self._planned_at,
             "plan": None if self._planner is None else {
                 "v_explore": arr(self._planner["v_explore"]), "v_exploit": arr(self._planner["v_exploit"]),
+                "v_safe": arr(self._planner["v_safe"]),
                 "v_max": self._planner["v_max"], "r_clip": list(self._planner["r_clip"])},
             "rng": json.dumps(self.rng.bit_generator.state),  # 128-bit ints: msgpack has 64
         }
@@ -1037,6 +1176,7 @@ class ClassAgent:
             plan = body["plan"]
             agent._build_planner(int(body["planned_at"]), {
                 "v_explore": arr(plan["v_explore"]), "v_exploit": arr(plan["v_exploit"]),
+                "v_safe": arr(plan["v_safe"] if "v_safe" in plan else plan["v_exploit"]),
                 "v_max": float(plan["v_max"]), "r_clip": tuple(plan["r_clip"])})
         agent._last_action, agent._last_greedy = body["last"]
         agent.rng.bit_generator.state = json.loads(body["rng"])

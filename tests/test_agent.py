@@ -305,3 +305,76 @@ def test_an_action_tried_only_at_speed_is_unsure_at_rest(support):
         assert optimistic[0] < agent.optimism  # trusted: the context's model says what it does
     with pytest.raises(ValueError, match="support"):
         ClassAgent(spaces.Box(-10, 10, (2,), np.float64), spaces.Discrete(2), support=-1.0)
+
+
+@pytest.mark.parametrize("reward_model", ["near", "local", "context"])
+def test_a_reward_seen_at_one_place_is_not_expected_across_its_context(reward_model):
+    """Position x in [-1, 1], 18 transitions: too few for a cut (contexts hold >= 10), so one context.
+    "east" paid once, at x = 0.9. "near" and "local" expect that reward only near x = 0.9; "context"
+    (the robot's setting) lets the context's model spread it, so far from 0.9 it is not 0."""
+    rng = np.random.default_rng(0)
+    n = 18
+    x = rng.uniform(-1, 1, n)
+    actions = np.arange(n) % 2  # 0 = east (+0.02), 1 = west (-0.02)
+    x[0] = 0.9
+    nxt = x + np.where(actions == 0, 0.02, -0.02)
+    rewards = np.zeros(n)
+    rewards[0] = 1.0
+    agent = ClassAgent(spaces.Box(-2, 2, (1,), np.float64), spaces.Discrete(2), reward_model=reward_model, seed=0)
+    agent.observe_batch(x[:, None], actions, nxt[:, None], rewards, rewards > 0)
+    assert agent.n_contexts == 1
+    assert agent.expected_reward(np.array([0.9]), 0) > 0.05  # where it was seen
+    far = agent.expected_reward(np.array([-0.8]), 0)
+    if reward_model == "context":
+        assert abs(far) > 1e-4
+    else:
+        assert far == 0.0
+    with pytest.raises(ValueError, match="reward_model"):
+        ClassAgent(spaces.Box(-2, 2, (1,), np.float64), spaces.Discrete(2), reward_model="everywhere")
+
+
+@pytest.mark.parametrize("stay_pays", [False, True])
+def test_a_reward_that_comes_some_of_the_times_does_not_pay_again_by_waiting(stay_pays):
+    """x in [0, 1]. At x = 0 "west" pushes into a wall (x stays) and paid 3 of 10 times (a goal that
+    moves from episode to episode); "east" moves +0.1 and always pays at x = 1 (10 steps away). A retry
+    of the push is worth its reward alone (stay_pays=False): the greedy policy goes east. Counted as a
+    retry every step (stay_pays=True: p / (1 - gamma (1 - p)), 0.95 for the 3 of 8 nearest tries, above
+    gamma^9 = 0.76), it pushes the wall."""
+    east, west = 0, 1
+    S, A, S2, R = [], [], [], []
+    for rep in range(5):
+        for k in range(10):  # east from 0.0 .. 0.9; the step into x = 1.0 pays and ends
+            S.append(k / 10); A.append(east); S2.append((k + 1) / 10); R.append(1.0 if k == 9 else 0.0)
+        for k in range(1, 10):  # west moves back
+            S.append(k / 10); A.append(west); S2.append((k - 1) / 10); R.append(0.0)
+    for k in range(10):  # west at the wall: stays (the paid ones end a hair off, as real ones do), paid 3 of 10
+        S.append(0.0); A.append(west); S2.append(0.001 if k < 3 else 0.0); R.append(1.0 if k < 3 else 0.0)
+    S, S2, R = np.array(S)[:, None], np.array(S2)[:, None], np.array(R)
+    agent = ClassAgent(spaces.Box(-1, 2, (1,), np.float64), spaces.Discrete(2), stay_pays=stay_pays, seed=0)
+    agent.observe_batch(S, np.array(A), S2, R, R > 0)
+    q = agent.q_values(np.array([0.0]), greedy=True)[0]
+    assert q[west] == pytest.approx(0.3, abs=0.15) if not stay_pays else q[west] > 0.6
+    assert agent.act(np.array([0.0]), greedy=True) == (east if not stay_pays else west)
+
+
+@pytest.mark.parametrize("surprise", [0.5, 0.0])
+def test_an_outcome_the_plan_did_not_expect_rebuilds_it_sooner(surprise):
+    """x in [0, 1]: "east" moved +0.05 everywhere, 200 times; then a wall appears at x = 0.5 and five
+    tries of east there stay put. With surprise on, the plan is rebuilt within surprise_replan_every (5)
+    transitions and expects the stop; with it off, the plan keeps expecting +0.05 until replan_every (25)."""
+    rng = np.random.default_rng(0)
+    x = rng.uniform(0, 1, 200)
+    actions = np.arange(200) % 2  # 0 = east, 1 = west
+    nxt = x + np.where(actions == 0, 0.05, -0.05)
+    agent = ClassAgent(spaces.Box(-1, 2, (1,), np.float64), spaces.Discrete(2), surprise=surprise, seed=0)
+    agent.observe_batch(x[:, None], actions, nxt[:, None], np.zeros(200), np.zeros(200, bool))
+    here = np.array([0.5])
+    assert agent.expected_change(here, 0)[0] == pytest.approx(0.05, abs=0.005)
+    for _ in range(5):
+        agent.observe(here, 0, 0.0, here, False)
+    if surprise:
+        assert agent.expected_change(here, 0)[0] < 0.035  # the stops are among the outcomes it expects from
+    else:
+        assert agent.expected_change(here, 0)[0] == pytest.approx(0.05, abs=0.005)
+    with pytest.raises(ValueError, match="surprise"):
+        ClassAgent(spaces.Box(-1, 2, (1,), np.float64), spaces.Discrete(2), surprise=-1.0)
