@@ -275,8 +275,8 @@ class PointStore:
     @property
     def nbytes(self) -> int:
         return sum(a.nbytes for a in (self._w, self._mu, self._S, self._ids, self._aug_row, self._aug_colT,
-                                      self._inv_row, self._inv_colT, self._nn, self._nn_cost, self._lb, self._stale,
-                                      self._last_ids))
+                                      self._inv_row, self._inv_colT, self._scol, self._nn, self._nn_cost, self._lb,
+                                      self._stale, self._last_ids, self._iota, self._mark, self._bound))
 
     # ------------------------------------------------------------- totals
     def total_weight(self) -> float:
