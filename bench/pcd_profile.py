@@ -327,6 +327,23 @@ def mixture_only(sizes, d, piece_counts, segment_counts, device, out, echo) -> i
             lines.append(f"| {n:,} | {L} | {t_np:.3f} | {fixed} | {times['generic']:.4f} | {t_np / fastest:.0f}x | "
                          f"{n * L / fastest:.2e} | {2.0 * d * d * n * L / fastest / 1e9:.0f} | {worst:.1e} |")
             echo(lines[-1])
+    lines += ["", "One reassignment round (PCD._shortest_code: each point to the cheapest of its own and its "
+              "10 neighbours' pieces, 16 pieces): numpy against warp_mixture.shortest_codes", "",
+              "| n | numpy (s) | kernel (s) | speed-up | same choices |", "|---|---|---|---|---|"]
+    for n in sizes:
+        Z, w = blobs(n, d)[0], rng.uniform(0.5, 2.0, n)
+        N = float(w.sum())
+        parts, arrays = inputs(Z, w, 16, N, rng)
+        cand = rng.integers(0, 16, size=(n, 11))
+        usable = np.ones(16, dtype=bool)
+        model = PCD()
+        t_np, (ref_choice, _) = best_of(lambda: model._shortest_code(Z, w, None, N, np.arange(n), cand, parts,
+                                                                     usable), 1)
+        wm.shortest_codes(Z[:100], w[:100], *arrays, cand[:100], device=device)  # build, untimed
+        t_k, (choice, _) = best_of(lambda: wm.shortest_codes(Z, w, *arrays, cand, device=device, check=False), 2)
+        same = float(np.mean(choice == ref_choice))
+        lines.append(f"| {n:,} | {t_np:.3f} | {t_k:.4f} | {t_np / t_k:.0f}x | {same:.6f} |")
+        echo(lines[-1])
     lines += ["", f"One node's n rows cut into S segments of 8 pieces each: one launch for all (rows= index lists "
               f"into device-resident points) against one call per segment (the rows gathered on the host, "
               f"as PCD's per-node soft splits do)", "",

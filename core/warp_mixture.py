@@ -398,3 +398,143 @@ def mixture_code_sums(Z, weights, means, rotations, variances, code_offsets, sca
     nonempty = counts > 0
     out[nonempty] = np.add.reduceat(per_chunk, first[:-1][nonempty])
     return out
+
+
+# ---------------------------------------------------------------------------------------------- reassignment
+
+@wp.kernel
+def _shortest_code_kernel(Z: wp.array2d(dtype=wp.float64), w: wp.array(dtype=wp.float64),
+                          S2: wp.array2d(dtype=wp.float64), S3: wp.array3d(dtype=wp.float64), s_mode: int,
+                          P: wp.array(dtype=wp.float64), at_axes: int, at_prec: int, at_off: int,
+                          rows: wp.array(dtype=wp.int32), has_rows: int, cand: wp.array2d(dtype=wp.int32),
+                          usable: wp.array(dtype=wp.int32), d: int,
+                          choice: wp.array(dtype=wp.int32), bits: wp.array(dtype=wp.float64)):
+    # Row r (point rows[r] with has_rows): the usable candidate piece that codes it in the fewest bits,
+    # ties to the lowest piece index (as PCD._shortest_code, which visits pieces in increasing order
+    # and replaces only on fewer bits); -1 and inf where no candidate is usable. P as in
+    # _soft_code_kernel.
+    r = wp.tid()
+    i = r
+    if has_rows != 0:
+        i = rows[r]
+    inv_w = wp.float64(1.0) / wp.max(w[i], _TINY_W)
+    best = _INF
+    best_p = int(-1)
+    for q in range(cand.shape[1]):
+        l = cand[r, q]
+        if l < 0:
+            continue
+        if usable[l] == 0:
+            continue
+        maha = wp.float64(0.0)
+        for k in range(d):
+            y = wp.float64(0.0)
+            for j in range(d):
+                y += (Z[i, j] - P[l * d + j]) * P[at_axes + (l * d + k) * d + j]
+            maha += y * y
+        if s_mode == SCATTER_DIAG:
+            sc = wp.float64(0.0)
+            for a in range(d):
+                sc += S2[i, a] * P[at_prec + l * d + a]
+            maha += sc * inv_w
+        elif s_mode == SCATTER_FULL:
+            sc = wp.float64(0.0)
+            for a in range(d):
+                for b in range(d):
+                    sc += S3[i, a, b] * P[at_prec + (l * d + a) * d + b]
+            maha += sc * inv_w
+        code = P[at_off + l] + _HALF_LOG2E * maha
+        if code < best or (code == best and l < best_p):
+            best = code
+            best_p = l
+    choice[r] = best_p
+    bits[r] = best
+
+
+def shortest_codes(Z, weights, means, rotations, variances, code_offsets, candidates, scatter=None, *,
+                   usable=None, rows=None, device: str = "auto", check: bool = True):
+    """Per row, the candidate piece that codes the point in the fewest bits: what
+    ``PCD._shortest_code`` returns, ``(piece, bits)``, as one kernel.
+
+    Points and pieces as for :func:`mixture_code_sums` (``rows`` (m,) optional indices into
+    Z; ``Z``, ``weights``, ``scatter`` may be device-resident warp arrays). ``candidates``
+    (m, k) piece indices per row (repeats allowed, -1 for none); ``usable`` (L,) bool, pieces
+    that may be chosen (default all). Returns ``choice`` (m,) int64, -1 where no candidate is
+    usable, and ``bits`` (m,) float64, inf there. Ties go to the lower piece index; the
+    kernel's codes equal numpy's to ~1e-15 relative, so two pieces closer than that may be
+    ordered differently.
+    """
+    dev = _device(device)
+    Z = _point_array(Z, "Z", dev, check)
+    if Z.ndim != 2:
+        raise ValueError(f"Z must be 2-D (n points, d dimensions), got shape {tuple(Z.shape)}")
+    n, d = (int(v) for v in Z.shape)
+    w = _point_array(weights, "weights", dev, False)
+    if tuple(w.shape) != (n,):
+        raise ValueError(f"weights must have shape ({n},), got {tuple(w.shape)}")
+    if check and isinstance(w, np.ndarray) and not (np.all(np.isfinite(w)) and np.all(w >= 0)):
+        raise ValueError("weights must be finite and >= 0")
+    means = _float_array(means, "means")
+    if means.ndim != 2 or means.shape[1] != d:
+        raise ValueError(f"means must have shape (L, {d}), got {means.shape}")
+    L = means.shape[0]
+    rotations = _float_array(rotations, "rotations", (L, d, d))
+    variances = _float_array(variances, "variances", (L, d))
+    code_offsets = _float_array(code_offsets, "code_offsets", (L,))
+    for name, arr in (("means", means), ("rotations", rotations), ("code_offsets", code_offsets)):
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"{name} contains NaN or infinity")
+    if not (np.all(np.isfinite(variances)) and np.all(variances > 0)):
+        raise ValueError("variances must be positive and finite")
+    if rows is not None:
+        rows = np.asarray(rows)
+        if rows.ndim != 1 or not (np.issubdtype(rows.dtype, np.integer) or rows.size == 0):
+            raise ValueError(f"rows must be a 1-D array of integer indices, got {rows.dtype} {rows.shape}")
+        if rows.size and (rows.min() < 0 or rows.max() >= n):
+            raise ValueError(f"rows must index the {n} points of Z (0 ... {n - 1})")
+    m = n if rows is None else len(rows)
+    cand = np.asarray(candidates)
+    if cand.ndim != 2 or cand.shape[0] != m or not (np.issubdtype(cand.dtype, np.integer) or cand.size == 0):
+        raise ValueError(f"candidates must be an integer array of shape ({m}, k), got {cand.dtype} {cand.shape}")
+    if cand.size and (cand.min() < -1 or cand.max() >= L):
+        raise ValueError(f"candidates must be piece indices 0 ... {L - 1} (or -1 for none)")
+    ok = np.ones(L, dtype=bool) if usable is None else np.asarray(usable)
+    if ok.shape != (L,) or ok.dtype != bool:
+        raise ValueError(f"usable must be a boolean array of shape ({L},), got {ok.dtype} {ok.shape}")
+    s_mode, S = SCATTER_NONE, None
+    if scatter is not None:
+        S = _point_array(scatter, "scatter", dev, check)
+        if tuple(S.shape) == (n, d):
+            s_mode = SCATTER_DIAG
+        elif tuple(S.shape) == (n, d, d):
+            s_mode = SCATTER_FULL
+        else:
+            raise ValueError(f"scatter must have shape ({n}, {d}) or ({n}, {d}, {d}), got {tuple(S.shape)}")
+    if m == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0)
+    if max(n, m, L) >= 2**31:
+        raise ValueError(f"at most {2**31 - 1} points, rows and pieces, got {n}, {m} and {L}")
+    if L == 0:
+        return np.full(m, -1, dtype=np.int64), np.full(m, np.inf)
+    axes, prec = piece_arrays(means, rotations, variances)
+    if s_mode == SCATTER_DIAG:
+        prec = np.diagonal(prec, axis1=1, axis2=2)
+    elif s_mode == SCATTER_NONE:
+        prec = prec[:0]
+    P = np.concatenate([means.ravel(), axes.ravel(), prec.ravel(), code_offsets])
+    at_axes, at_prec = L * d, L * d + L * d * d
+    at_off = at_prec + prec.size
+
+    def up(a, dtype=wp.float64):
+        return a if isinstance(a, wp.array) else wp.array(a, dtype=dtype, device=dev)
+
+    choice = wp.empty(m, dtype=wp.int32, device=dev)
+    bits = wp.empty(m, dtype=wp.float64, device=dev)
+    rows_d = wp.zeros(1, dtype=wp.int32, device=dev) if rows is None else up(rows.astype(np.int32), wp.int32)
+    wp.launch(_shortest_code_kernel, dim=m,
+              inputs=[up(Z), up(w), up(S) if s_mode == SCATTER_DIAG else _placeholder(dev, 2),
+                      up(S) if s_mode == SCATTER_FULL else _placeholder(dev, 3), s_mode, up(P), at_axes, at_prec,
+                      at_off, rows_d, int(rows is not None), up(np.ascontiguousarray(cand, dtype=np.int32), wp.int32),
+                      up(ok.astype(np.int32), wp.int32), d, choice, bits],
+              device=dev)
+    return choice.numpy().astype(np.int64), bits.numpy()

@@ -291,3 +291,49 @@ def test_resident_points_are_uploaded_once_per_point_set():
     assert by_rows[0] == pytest.approx(numpy_soft_sum(Z[rows], w[rows], S[rows], parts, 1e4), rel=1e-9)
     wm.release_resident()
     assert wm._RESIDENT[0] is None
+
+
+@pytest.mark.parametrize("scatter", [None, "diag", "full"])
+def test_shortest_codes_match_pcd_reassignment(scatter):
+    """shortest_codes gives PCD._shortest_code's choice and bits (candidates with repeats, unusable
+    pieces, rows with no usable candidate, a subset of rows)."""
+    rng = np.random.default_rng(60 + len(scatter or ""))
+    Z, w, S, parts = random_node(rng, 800, 4, 9, scatter)
+    N = 2e4
+    pieces = list(parts)
+    pieces[4] = None  # an empty label, as _fit_pieces gives
+    usable = np.array([p is not None for p in pieces])
+    usable[6] = False
+    cand = rng.integers(0, 9, size=(800, 5))
+    cand[:20] = 6  # nothing usable: -1 and inf
+    rows = np.sort(rng.choice(800, 500, replace=False))
+    model = PCD()
+    for r, c in ((np.arange(800), cand), (rows, cand[rows])):
+        ref_choice, ref_bits = model._shortest_code(Z, w, S, N, r, c, pieces, usable)
+        live = [p if p is not None else parts[0] for p in pieces]  # placeholders for unusable pieces
+        got_choice, got_bits = wm.shortest_codes(Z, w, *piece_inputs(live, N), c, S, usable=usable,
+                                                 rows=None if len(r) == 800 else r, device="cpu")
+        np.testing.assert_array_equal(got_choice, ref_choice)
+        fin = np.isfinite(ref_bits)
+        np.testing.assert_array_equal(fin, np.isfinite(got_bits))
+        np.testing.assert_allclose(got_bits[fin], ref_bits[fin], rtol=1e-12, atol=0)
+    assert (got_choice == -1).sum() > 0
+    with pytest.raises(ValueError, match="candidates must be piece indices"):
+        wm.shortest_codes(Z, w, *piece_inputs(parts, N), cand + 9, device="cpu")
+    with pytest.raises(ValueError, match="candidates must be an integer array"):
+        wm.shortest_codes(Z, w, *piece_inputs(parts, N), cand[:-1], device="cpu")
+    with pytest.raises(ValueError, match="usable must be"):
+        wm.shortest_codes(Z, w, *piece_inputs(parts, N), cand, usable=usable[:-1], device="cpu")
+
+
+@pytest.mark.gpu
+@needs_cuda
+def test_cuda_shortest_codes_match_pcd_reassignment():
+    rng = np.random.default_rng(61)
+    Z, w, S, parts = random_node(rng, 50_000, 16, 16, "diag")
+    cand = rng.integers(0, 16, size=(50_000, 11))
+    usable = np.ones(16, dtype=bool)
+    ref_choice, ref_bits = PCD()._shortest_code(Z, w, S, 1e6, np.arange(50_000), cand, parts, usable)
+    choice, bits = wm.shortest_codes(Z, w, *piece_inputs(parts, 1e6), cand, S, device="cuda")
+    assert np.mean(choice == ref_choice) > 0.9999  # codes equal to ~1e-15: only near-ties may differ
+    np.testing.assert_allclose(bits, ref_bits, rtol=1e-12, atol=0)
