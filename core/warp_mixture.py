@@ -536,5 +536,5 @@ def shortest_codes(Z, weights, means, rotations, variances, code_offsets, candid
                       up(S) if s_mode == SCATTER_FULL else _placeholder(dev, 3), s_mode, up(P), at_axes, at_prec,
                       at_off, rows_d, int(rows is not None), up(np.ascontiguousarray(cand, dtype=np.int32), wp.int32),
                       up(ok.astype(np.int32), wp.int32), d, choice, bits],
-              device=dev)
+              block_dim=BLOCK, device=dev)  # the module's one block size: another would build it again
     return choice.numpy().astype(np.int64), bits.numpy()
