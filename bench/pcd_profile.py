@@ -386,11 +386,13 @@ def level_only(sizes, d, segment_counts, device, out, echo) -> int:
     """One CHOP level's growth (project, scan, split) from host arrays against device-resident points."""
     from classmap.core import warp_cutscan as wcs
     from classmap.core.backend import import_warp
+    from classmap.core.pcd import weighted_stats
     wp = import_warp()
     dev = wp.get_device("cuda:0" if device == "cuda" else "cpu")
     card = dev.name if device == "cuda" else "warp's CPU device"
     rng = np.random.default_rng(3)
-    lines = [f"\n### One CHOP level, host path vs device-resident points (warp_level_scan), d = {d}, on {card}\n",
+    lines = [f"\n### One CHOP level (project, scan, split, children's weight/mean/covariance): host path vs "
+             f"device-resident points (warp_level_scan + DeviceLevel.split), d = {d}, on {card}\n",
              "| n | collections | host path (s) | of it gather + project + concat (s) | device path (s) "
              "| speed-up | same cut axes | max rel. cost difference |", "|---|---|---|---|---|---|---|---|"]
     worst_same = True
@@ -415,15 +417,15 @@ def level_only(sizes, d, segment_counts, device, out, echo) -> int:
                 k = np.argmin(res.cost, axis=1)
                 parts = [(i[y[:, a] <= t], i[y[:, a] > t]) for i, y, a, t in
                          zip(idx, Ys, k, res.threshold[np.arange(S), k])]
-                return res, parts, t_proj
+                stats = [weighted_stats(X[c], w[c]) for pair in parts for c in pair if len(c)]
+                return res, stats, t_proj
 
             def on_device():
                 level = wcs.warp_level_scan(Xd, rows, off, means, vecs, wd, N, 16.0, device=device)
                 res = level.result
                 k = np.argmin(res.cost, axis=1)
-                low = level.low_side(k, res.threshold[np.arange(S), k])
-                parts = [(i[low[a:b]], i[~low[a:b]]) for i, a, b in zip(idx, off[:-1], off[1:])]
-                return res, parts
+                new_rows, n_low, weight, mean, cov = level.split(k, res.threshold[np.arange(S), k])
+                return res, (weight, mean)
             host(), on_device()  # warm-up
             best_h, best_d, proj = np.inf, np.inf, 0.0
             for _ in range(2):

@@ -796,6 +796,103 @@ def _split_mask_kernel(Y: wp.array2d(dtype=wp.float64), offsets: wp.array(dtype=
     mask[i] = m
 
 
+@wp.kernel
+def _partition_kernel(low: wp.array(dtype=wp.int32), incl: wp.array(dtype=wp.int32), rows: wp.array(dtype=wp.int32),
+                      offsets: wp.array(dtype=wp.int32), n_seg: int, m: int, out: wp.array(dtype=wp.int32)):
+    # stable partition of each collection's rows: the low side first, then the high side; out[m + s]
+    # is collection s's low count (one download brings both)
+    r = wp.tid()
+    lo = int(0)
+    hi = n_seg
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if offsets[mid] <= r:
+            lo = mid
+        else:
+            hi = mid
+    start = offsets[lo]
+    end = offsets[lo + 1]
+    before = int(0)
+    if start > 0:
+        before = incl[start - 1]
+    n_low = incl[end - 1] - before
+    low_before = incl[r] - low[r] - before  # low rows of the collection ahead of r
+    if low[r] != 0:
+        out[start + low_before] = rows[r]
+    else:
+        out[start + n_low + (r - start - low_before)] = rows[r]
+    if r == start:
+        out[m + lo] = n_low
+
+
+@wp.kernel
+def _as_int_kernel(mask: wp.array(dtype=wp.uint8), out: wp.array(dtype=wp.int32)):
+    r = wp.tid()
+    out[r] = wp.int32(mask[r])
+
+
+@wp.kernel
+def _child_sums_kernel(X: wp.array2d(dtype=wp.float64), w: wp.array(dtype=wp.float64), rows: wp.array(dtype=wp.int32),
+                       ch: wp.array2d(dtype=wp.int32), D: int, part: wp.array2d(dtype=wp.float64)):
+    # chunk c's weight (column D) and weighted coordinate sums (columns 0 ... D-1); ch[0/1, c] its rows
+    c, j = wp.tid()
+    acc = wp.float64(0.0)
+    for r in range(ch[0, c], ch[1, c]):
+        p = rows[r]
+        if j == D:
+            acc += w[p]
+        else:
+            acc += w[p] * X[p, j]
+    part[c, j] = acc
+
+
+@wp.kernel
+def _child_moments_kernel(X: wp.array2d(dtype=wp.float64), w: wp.array(dtype=wp.float64),
+                          S3: wp.array3d(dtype=wp.float64), S2: wp.array2d(dtype=wp.float64), s_mode: int,
+                          rows: wp.array(dtype=wp.int32), ch: wp.array2d(dtype=wp.int32),
+                          mean: wp.array2d(dtype=wp.float64), pairs: wp.array2d(dtype=wp.int32),
+                          part: wp.array2d(dtype=wp.float64)):
+    # chunk c's centred second moment for the pair q = (a, b), a <= b, about its child's mean, plus
+    # the points' own scatter (as weighted_stats: sum w (x - mean)(x - mean)^T + sum S)
+    c, q = wp.tid()
+    a = pairs[0, q]
+    b = pairs[1, q]
+    child = ch[2, c]
+    ma = mean[child, a]
+    mb = mean[child, b]
+    acc = wp.float64(0.0)
+    for r in range(ch[0, c], ch[1, c]):
+        p = rows[r]
+        acc += w[p] * (X[p, a] - ma) * (X[p, b] - mb)
+        if s_mode == 2:
+            acc += S3[p, a, b]
+        elif s_mode == 1 and a == b:
+            acc += S2[p, a]
+    part[c, q] = acc
+
+
+@wp.kernel
+def _reduce_chunks_kernel(part: wp.array2d(dtype=wp.float64), first: wp.array(dtype=wp.int32),
+                          count: wp.array(dtype=wp.int32), out: wp.array2d(dtype=wp.float64)):
+    # per (child, column): its chunks' partial sums in chunk order (deterministic)
+    g, j = wp.tid()
+    acc = wp.float64(0.0)
+    c0 = first[g]
+    for c in range(c0, c0 + count[g]):
+        acc += part[c, j]
+    out[g, j] = acc
+
+
+@wp.kernel
+def _child_means_kernel(sums: wp.array2d(dtype=wp.float64), D: int, mean: wp.array2d(dtype=wp.float64)):
+    g, j = wp.tid()
+    W = sums[g, D]
+    m = wp.float64(0.0)
+    if W > wp.float64(0.0):
+        m = sums[g, j] / W
+    mean[g, j] = m
+
+
 # ----------------------------------------------------------------------------------------------
 # host side
 
@@ -958,12 +1055,16 @@ class DeviceLevel:
     """One CHOP level projected on the device: the scan's result and, kept on the device, the
     projections it was computed from (so the split uses the very values the cuts were chosen on)."""
 
-    def __init__(self, result, Y, offsets, device):
+    def __init__(self, result, Y, offsets, device, points=None):
         self.result, self.Y, self._off, self._dev = result, Y, offsets, device
+        self._points = points  # (X, w, scatter or None, rows) on the device, for split()
 
     def low_side(self, axis, threshold) -> np.ndarray:
         """Boolean (m,): the level's rows on the low side (y <= t) of their collection's cut along
         ``axis[s]`` (an eigen-axis index, or -1 for a collection that is not cut) at ``threshold[s]``."""
+        return self._mask(axis, threshold).numpy().astype(bool)
+
+    def _mask(self, axis, threshold):
         n_seg = len(self._off) - 1
         axis = np.asarray(axis)
         threshold = np.asarray(threshold, dtype=np.float64)
@@ -982,7 +1083,77 @@ class DeviceLevel:
                       inputs=[self.Y, wp.array(self._off.astype(np.int32), dtype=wp.int32, device=self._dev), n_seg,
                               wp.array(axis.astype(np.int32), dtype=wp.int32, device=self._dev),
                               wp.array(threshold, dtype=wp.float64, device=self._dev), mask], device=self._dev)
-        return mask.numpy().astype(bool)
+        return mask
+
+    def split(self, axis, threshold):
+        """Cut every collection (``axis[s]`` < 0: not cut, all its rows on the high side) and compute the
+        children's statistics on the device. Returns ``(rows, n_low, weight, mean, cov)``: ``rows`` (m,)
+        the level's point indices with each collection's low side first, then its high side (stable);
+        ``n_low`` (n_seg,); per child, low then high of each collection (2 n_seg of them), its weight,
+        mean (D,) and covariance (D, D) with the points' own scatter, as ``pcd.weighted_stats`` gives
+        them (to summation order; an empty child has weight 0, mean and covariance 0). The points are
+        never gathered on the host: m int32 and O(n_seg D^2) numbers come down."""
+        if self._points is None:
+            raise ValueError("this level holds no points to split (made by warp_level_scan only)")
+        X, w, S, rows_d = self._points
+        dev = self._dev
+        n_seg = len(self._off) - 1
+        m = int(self.Y.shape[0])
+        D = int(X.shape[1])
+        mask = self._mask(axis, threshold)
+        low_d = wp.empty(m, dtype=wp.int32, device=dev)
+        if m:
+            wp.launch(_as_int_kernel, dim=m, inputs=[mask, low_d], device=dev)
+        incl = wp.empty(max(m, 1), dtype=wp.int32, device=dev)
+        packed = wp.empty(m + n_seg, dtype=wp.int32, device=dev)
+        off32 = wp.array(self._off.astype(np.int32), dtype=wp.int32, device=dev)
+        if m:
+            wp.utils.array_scan(low_d, incl, inclusive=True)
+            wp.launch(_partition_kernel, dim=m, inputs=[low_d, incl, rows_d, off32, n_seg, m, packed], device=dev)
+        host = packed.numpy()
+        new_rows, n_low = host[:m], host[m:].astype(np.int64)
+        n_low[np.diff(self._off) == 0] = 0  # empty collections: nothing was written for them
+        sizes = np.stack([n_low, np.diff(self._off) - n_low], axis=1).ravel()  # children, low then high
+        n_child = 2 * n_seg
+        cstart = np.concatenate(([0], np.cumsum(sizes)[:-1]))
+        chunk = 1024 if dev.is_cuda else 4096
+        counts = -(-sizes // chunk)
+        first = np.concatenate(([0], np.cumsum(counts)[:-1]))
+        n_chunks = int(counts.sum())
+        child_of = np.repeat(np.arange(n_child), counts)
+        start = cstart[child_of] + (np.arange(n_chunks) - first[child_of]) * chunk
+        end = np.minimum(start + chunk, cstart[child_of] + sizes[child_of])
+        weight, mean, cov = np.zeros(n_child), np.zeros((n_child, D)), np.zeros((n_child, D, D))
+        if n_chunks and D:
+            ch = wp.array(np.stack([start, end, child_of]).astype(np.int32), dtype=wp.int32, device=dev)
+            red = wp.array(np.stack([first, counts]).astype(np.int32), dtype=wp.int32, device=dev)
+            rows_new = wp.array(new_rows, dtype=wp.int32, device=dev)
+            part = wp.empty((n_chunks, D + 1), dtype=wp.float64, device=dev)
+            wp.launch(_child_sums_kernel, dim=(n_chunks, D + 1), inputs=[X, w, rows_new, ch, D, part], device=dev)
+            sums = wp.empty((n_child, D + 1), dtype=wp.float64, device=dev)
+            wp.launch(_reduce_chunks_kernel, dim=(n_child, D + 1), inputs=[part, red[0], red[1], sums], device=dev)
+            means = wp.empty((n_child, D), dtype=wp.float64, device=dev)
+            wp.launch(_child_means_kernel, dim=(n_child, D), inputs=[sums, D, means], device=dev)
+            a, b = np.triu_indices(D)
+            pairs = wp.array(np.stack([a, b]).astype(np.int32), dtype=wp.int32, device=dev)
+            n_pairs = len(a)
+            part2 = wp.empty((n_chunks, n_pairs), dtype=wp.float64, device=dev)
+            s_mode = 0 if S is None else (2 if S.ndim == 3 else 1)
+            S3 = S if s_mode == 2 else wp.zeros((1, 1, 1), dtype=wp.float64, device=dev)
+            S2 = S if s_mode == 1 else wp.zeros((1, 1), dtype=wp.float64, device=dev)
+            wp.launch(_child_moments_kernel, dim=(n_chunks, n_pairs),
+                      inputs=[X, w, S3, S2, s_mode, rows_new, ch, means, pairs, part2], device=dev)
+            moments = wp.empty((n_child, n_pairs), dtype=wp.float64, device=dev)
+            wp.launch(_reduce_chunks_kernel, dim=(n_child, n_pairs), inputs=[part2, red[0], red[1], moments],
+                      device=dev)
+            s1, mo = sums.numpy(), moments.numpy()
+            weight = s1[:, D]
+            mean = np.divide(s1[:, :D], weight[:, None], out=np.zeros((n_child, D)), where=weight[:, None] > 0)
+            M = np.zeros((n_child, D, D))
+            M[:, a, b] = mo
+            M[:, b, a] = mo
+            cov = np.divide(M, weight[:, None, None], out=np.zeros_like(M), where=weight[:, None, None] > 0)
+        return new_rows.astype(np.int64), n_low, weight, mean, cov
 
     def projection(self) -> np.ndarray:
         """The projected rows (m, K) as a numpy array (a download of m x K float64: for tests)."""
@@ -1053,7 +1224,11 @@ def warp_level_scan(X, rows, offsets, means, eigvecs, weights, n_total: float, m
         if m and K:
             wp.launch(_project_rows_scatter_kernel, dim=(m, K), inputs=[S3, S2, full, rows_d, Vd, off32, n_seg, D, Sd],
                       device=dev)
-    return DeviceLevel(_scan(Yd, wl, Sd, off, n_total, min_weight, dev), Yd, off, dev)
+    S_keep = None
+    if scatter is not None:
+        S_keep = S3 if full else S2
+    return DeviceLevel(_scan(Yd, wl, Sd, off, n_total, min_weight, dev), Yd, off, dev,
+                       points=(Xd, wd, S_keep, rows_d))
 
 
 def _device(device):

@@ -404,3 +404,48 @@ def test_level_scan_from_device_resident_points(layout):
     with pytest.raises(ValueError, match="scatter must be"):
         wp_cutscan.warp_level_scan(X, rows, off, means, vecs, w, 9000.0, 3.0, scatter=np.ones((N, K - 1)),
                                    device="cpu")
+
+
+@pytest.mark.parametrize("layout", [None, "diag", "full"])
+def test_level_split_gives_the_children_and_their_statistics(layout):
+    """DeviceLevel.split: each collection's rows low side first (stable), and per child the weight,
+    mean and covariance (with the points' own scatter) of pcd.weighted_stats, without a host gather."""
+    from classmap.core.pcd import weighted_stats
+    rng = np.random.default_rng(70 + len(layout or ""))
+    N, D = 2500, 4
+    X = rng.normal(size=(N, D)) * rng.uniform(1.0, 20.0, size=D) + 300.0
+    w = rng.uniform(0.5, 3.0, size=N)
+    S = None
+    if layout == "full":
+        B = rng.normal(size=(N, D, D)) * 0.3
+        S = np.einsum("nab,ncb->nac", B, B)
+    elif layout == "diag":
+        S = rng.uniform(0.0, 0.5, size=(N, D))
+    sizes = [600, 0, 1, 900, 300]
+    rows = rng.permutation(N)[: sum(sizes)]
+    off = np.concatenate(([0], np.cumsum(sizes)))
+    means = np.array([X[rows[a:b]].mean(axis=0) if b > a else X[0] for a, b in zip(off[:-1], off[1:])])
+    vecs = np.array([np.linalg.eigh(np.cov(X[rows[a:b]].T) if b - a > 1 else np.eye(D))[1][:, ::-1]
+                     for a, b in zip(off[:-1], off[1:])])
+    level = wp_cutscan.warp_level_scan(X, rows, off, means, vecs, w, 4000.0, 3.0, scatter=S, device="cpu")
+    res = level.result
+    axis = np.where(np.isfinite(res.cost).any(axis=1), np.argmin(res.cost, axis=1), -1)
+    axis[4] = -1  # a collection left whole: everything on its high side
+    thr = res.threshold[np.arange(len(axis)), np.maximum(axis, 0)]
+    low = level.low_side(axis, thr)
+    new_rows, n_low, weight, mean, cov = level.split(axis, thr)
+    assert n_low[4] == 0 and n_low[1] == 0
+    for s, (a, b) in enumerate(zip(off[:-1], off[1:])):
+        seg = rows[a:b]
+        kids = (seg[low[a:b]], seg[~low[a:b]])
+        np.testing.assert_array_equal(new_rows[a:b], np.concatenate(kids))
+        assert n_low[s] == len(kids[0])
+        for side, kid in enumerate(kids):
+            g = 2 * s + side
+            if len(kid) == 0:
+                assert weight[g] == 0 and not mean[g].any() and not cov[g].any()
+                continue
+            W, mu, C = weighted_stats(X[kid], w[kid], None if S is None else S[kid])
+            assert weight[g] == pytest.approx(W, rel=1e-12)
+            np.testing.assert_allclose(mean[g], mu, rtol=1e-12, atol=0)
+            np.testing.assert_allclose(cov[g], C, rtol=1e-9, atol=1e-9 * np.abs(C).max())
