@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import hashlib
 import struct
+import threading
 from dataclasses import dataclass
 
 import msgpack
@@ -257,6 +258,9 @@ class ContextMap:
         self.n_transitions = 0
         self._since_refit = 0
         self._signatures: dict[tuple, int] = {}
+        # new signature ids are handed out under this lock: two threads looking up at once (a policy's
+        # act and observe threads do) must not give two tuples one id (both reading the same len)
+        self._signature_lock = threading.Lock()
         self._build_lookup_tables()
 
     # ------------------------------------------------------------ encoding
@@ -669,8 +673,8 @@ class ContextMap:
         """Context, margin (bits) and signature of each state (n, n_dims).
 
         It reads only the fitted tables (and records new signatures), which ``add`` never changes:
-        one thread may look up while another adds; not while ``refit``, ``adopt_contexts`` or
-        another lookup runs."""
+        one thread may look up while others add or look up (new signature ids are handed out under
+        a lock); not while ``refit`` or ``adopt_contexts`` runs."""
         states = self.space.validate_states(states, "states")
         return self._lookup_validated(states)
 
@@ -753,7 +757,7 @@ class ContextMap:
             t = tuple(contexts[0].tolist())
             sid = self._signatures.get(t)
             if sid is None:
-                sid = self._signatures[t] = len(self._signatures)
+                sid = self._new_signature_id(t)
             return np.array([sid], dtype=np.int64), {sid: t}
         radix = np.diff(self._ctx_offset)
         if float(np.prod(radix.astype(np.float64))) < 2 ** 62:
@@ -769,15 +773,25 @@ class ContextMap:
             t = tuple(int(c) for c in row)
             sid = self._signatures.get(t)
             if sid is None:
-                sid = self._signatures[t] = len(self._signatures)
+                sid = self._new_signature_id(t)
             ids[r] = sid
             tuples[sid] = t
         return ids[inv.reshape(-1)], tuples
 
+    def _new_signature_id(self, t: tuple) -> int:
+        """The id of signature t, a new one if no thread gave it one meanwhile."""
+        with self._signature_lock:
+            sid = self._signatures.get(t)
+            if sid is None:
+                sid = self._signatures[t] = len(self._signatures)
+            return sid
+
     def signature_table(self) -> np.ndarray:
         """(n_signatures, A): the tuple of contexts of every signature id so far."""
-        table = np.zeros((len(self._signatures), self.space.n_actions), dtype=np.int64)
-        for t, sid in self._signatures.items():
+        with self._signature_lock:  # (a lookup in another thread may add one meanwhile)
+            items = list(self._signatures.items())
+        table = np.zeros((len(items), self.space.n_actions), dtype=np.int64)
+        for t, sid in items:
             table[sid] = t
         return table
 
