@@ -43,6 +43,9 @@ def add_arguments(p) -> None:
     p.add_argument("--buffer", type=int, default=50000, help="transitions kept to relabel on new versions")
     p.add_argument("--observe-max-rate", type=float, default=50000.0,
                    help="transitions/s the policy learns from at most (the rest is skipped)")
+    p.add_argument("--observe-chunk", type=int, default=None,
+                   help=f"transitions the count policy counts between two yields to act queries "
+                        f"(default {OBSERVE_CHUNK})")
     p.add_argument("--act-max-wait", type=float, default=0.5,
                    help="seconds an act query waits for the batch a class policy is learning from (0: never)")
     p.add_argument("--checkpoint", default=None, help="folder for the policy's checkpoint (restored at start)")
@@ -161,9 +164,13 @@ class CountPolicy:
     thread_safe = True  # act reads a published model; writers take their own lock
 
     def __init__(self, n_actions: int, gamma: float = 0.97, known_after: int = 3,
-                 buffer_size: int = 50000, seed: int = 0):
+                 buffer_size: int = 50000, seed: int = 0, observe_chunk: int | None = None):
         if n_actions < 1:
             raise ValueError("n_actions must be >= 1")
+        observe_chunk = OBSERVE_CHUNK if observe_chunk is None else observe_chunk
+        if isinstance(observe_chunk, bool) or not isinstance(observe_chunk, int) or observe_chunk < 1:
+            raise ValueError(f"observe_chunk must be a positive int, got {observe_chunk!r}")
+        self.observe_chunk = observe_chunk
         self.n_actions = n_actions
         self.gamma = gamma
         self.known_after = known_after
@@ -204,10 +211,11 @@ class CountPolicy:
         n = len(cols[1])
         with self._lock:
             # in chunks, between which a waiting act query's thread takes the GIL (act goes first)
-            for lo in range(0, n, OBSERVE_CHUNK):
+            chunk = self.observe_chunk
+            for lo in range(0, n, chunk):
                 if lo:
                     time.sleep(0)
-                self._model.count(*(c[lo:lo + OBSERVE_CHUNK] for c in cols))
+                self._model.count(*(c[lo:lo + chunk] for c in cols))
             self._buffer.append(cols)
             self._buffered += len(cols[1])
             while self._buffered - len(self._buffer[0][1]) >= self.buffer_size:
@@ -387,7 +395,7 @@ class PolicyService:
     def _replica_loop(self) -> None:
         """Fetch the map's snapshot when a new version is announced (and until the first one)."""
         from classmap.schemas import SnapshotReply
-        from classmap.sim_worker.client import RemoteError, query
+        from classmap.schemas.client import RemoteError, query
 
         from .common import release_free_memory
 
@@ -610,7 +618,7 @@ def tune_for_serving() -> None:
 
 
 def run(args) -> int:
-    from classmap.sim_worker.client import open_session
+    from classmap.schemas.client import open_session
 
     from .common import install_stop_signals
 
@@ -637,9 +645,15 @@ def run(args) -> int:
         log.error("--class-param is for --policy class")
         return 2
     else:
+        try:
+            CountPolicy(2, observe_chunk=args.observe_chunk)  # a bad chunk fails now, not at the first batch
+        except ValueError as exc:
+            log.error("--observe-chunk: %s", exc)
+            return 2
+
         def factory(n):
             return CountPolicy(n, gamma=args.gamma, known_after=args.known_after, buffer_size=args.buffer,
-                               seed=args.seed)
+                               seed=args.seed, observe_chunk=args.observe_chunk)
     tune_for_serving()
     session = open_session(args.connect)
     try:

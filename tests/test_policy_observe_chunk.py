@@ -1,0 +1,55 @@
+"""The count policy's observe chunk (a real ContextMap; no network)."""
+import numpy as np
+import pytest
+
+from classmap.services.policy_service import CountPolicy
+
+context_map = pytest.importorskip("classmap.core.context_map")
+spaces = pytest.importorskip("classmap.core.spaces")
+
+
+def fitted_map(n=600, seed=0):
+    space = spaces.StateSpace(dims=[spaces.Dimension("x", "continuous", 0.1),
+                                    spaces.Dimension("y", "continuous", 0.1)], actions=["a", "b", "c"])
+    cmap = context_map.ContextMap(space, max_points_per_action=256, seed=seed)
+    rng = np.random.default_rng(seed)
+    s = np.concatenate([rng.uniform(0, 0.3, size=(n // 2, 2)), rng.uniform(0.7, 1, size=(n - n // 2, 2))])
+    a = rng.integers(0, 3, n)
+    r = (a == 2).astype(float)
+    s2 = np.clip(s + rng.normal(0, 0.01, size=s.shape), 0, 1)
+    cmap.add(s, a, s2, r, a == 2)
+    cmap.refit()
+    return cmap, (s, a, s2, r, a == 2)
+
+
+def by_signature(model):
+    """The counts keyed by map signature: (n_sa and r_sa per signature, edges between signatures)."""
+    sig_of = {row: sig for sig, row in model.index.items()}
+    sig_of[-1] = "terminal"
+    rows = {sig: (model.n_sa[row].tolist(), np.round(model.r_sa[row], 9).tolist()) for sig, row in model.index.items()}
+    edges = {(sig_of[i], j, sig_of[k]): c for (i, j, k), c in model.edges.items()}
+    return rows, edges
+
+
+@pytest.mark.parametrize("chunk", [1, 7, 64, 10_000])
+def test_any_observe_chunk_counts_the_same(chunk):
+    cmap, cols = fitted_map()
+    reference = CountPolicy(3, seed=0)
+    reference.set_map(cmap)
+    reference.observe(*cols)
+    policy = CountPolicy(3, seed=0, observe_chunk=chunk)
+    policy.set_map(cmap)
+    policy.observe(*cols)
+    assert policy.observed == reference.observed == len(cols[1])
+    # dense rows are numbered in the order signatures first appear (chunk by chunk): compare by signature
+    assert by_signature(policy._model) == by_signature(reference._model)
+    policy.replan()
+    reference.replan()
+    probe = cols[0][:50]
+    np.testing.assert_array_equal(policy.act(probe, "exploit"), reference.act(probe, "exploit"))
+
+
+@pytest.mark.parametrize("bad", [0, -3, 2.5, True, "64"])
+def test_a_bad_observe_chunk_is_refused(bad):
+    with pytest.raises(ValueError, match="observe_chunk"):
+        CountPolicy(3, observe_chunk=bad)
