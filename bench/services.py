@@ -501,11 +501,14 @@ def run_bench(args) -> dict:
         raw_q = session.declare_querier(raw_key, consolidation=zenoh.ConsolidationMode.NONE, timeout=2.0)
 
         def act_latencies(n_states: int, seconds: float, rate: float = 1000.0, querier=None):
+            # the CPU of the process that answers: the policy's, or the raw queryable's (zenoh's own share)
+            server = procs["rawreply" if querier is raw_q else "policy"]
             querier = querier or act_q
             payload = encode(ActRequest(states=querier_states[:n_states], mode="explore"))
             lat = []
             failures = 0
-            cpu0 = _cpu_seconds(procs["policy"].pid)[0]
+            cpu0 = _cpu_seconds(server.pid)[0]
+            policy_cpu0 = _cpu_seconds(procs["policy"].pid)[0]
             t0 = time.perf_counter()
             k = 0
             while time.perf_counter() - t0 < seconds:
@@ -525,10 +528,13 @@ def run_bench(args) -> dict:
                     failures += 1
                 k += 1
             elapsed = time.perf_counter() - t0
-            cpu = _cpu_seconds(procs["policy"].pid)[0] - cpu0
+            cpu = _cpu_seconds(server.pid)[0] - cpu0
+            # the policy's CPU per second: in the raw queryable's runs, what it spends unqueried
+            # (observing, planning, relabelling after a new map version) beside the act runs
+            policy_cpu_per_s = (_cpu_seconds(procs["policy"].pid)[0] - policy_cpu0) / elapsed
             return {"p50_ms": _pct(lat, 50) * 1e3, "p99_ms": _pct(lat, 99) * 1e3, "n": len(lat),
                     "failures": failures, "achieved_qps": len(lat) / elapsed,
-                    "policy_cpu_us_per_query": 1e6 * cpu / max(1, len(lat))}
+                    "policy_cpu_us_per_query": 1e6 * cpu / max(1, len(lat)), "policy_cpu_per_s": policy_cpu_per_s}
 
         time.sleep(3.0)  # let the policy fetch its replica and plan before timing it
         progress("act, idle: raw queryable, single state, 64 states (2 s each, 1k queries/s)")
@@ -642,17 +648,17 @@ def table(results: dict) -> str:
     a = results.get("act")
     if a is None:  # --ingest-only
         return "\n".join(lines + _map_lines(results))
-    lines += ["", "| act query | p50 ms | p99 ms | achieved q/s | failures | policy CPU us / query |",
-              "|---|---|---|---|---|---|"]
+    lines += ["", "| act query | p50 ms | p99 ms | achieved q/s | failures | answering process CPU us / query "
+                  "| policy process CPU s/s |", "|---|---|---|---|---|---|---|"]
     for k in ("raw_idle_single", "idle_single", "idle_batch64", "raw_ingest_single", "ingest_single",
               "ingest_batch64"):
         v = a.get(k)
         if v is None:
             continue
         name = k.replace("raw_", "raw zenoh queryable, ").replace("_", ", ")
-        cpu = "" if k.startswith("raw") else f"{v.get('policy_cpu_us_per_query', float('nan')):,.0f}"
+        cpu = f"{v.get('policy_cpu_us_per_query', float('nan')):,.0f}"
         lines.append(f"| {name} | {v['p50_ms']:.3f} | {v['p99_ms']:.3f} | "
-                     f"{v['achieved_qps']:,.0f} | {v['failures']} | {cpu} |")
+                     f"{v['achieved_qps']:,.0f} | {v['failures']} | {cpu} | {v.get('policy_cpu_per_s', float('nan')):.2f} |")
     for k in ("single", "batch64"):
         for phase in ("idle", "ingest"):
             if f"raw_{phase}_single" in a:
