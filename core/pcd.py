@@ -965,13 +965,7 @@ class PCD:
         to ~1e-15 relative) unless the node is too small to pay for a launch
         (``warp_mixture.MIN_DEVICE_CODES``); the numpy path below is the reference."""
         d = Zs.shape[1]
-        device = self.device if device is None else device
-        target = None
-        if device != "cpu":
-            from .backend import resolve_device
-            target = "cpu" if device == "warp-cpu" else resolve_device(device)
-            if device != "warp-cpu" and target != "cuda":
-                target = None  # "auto" without a GPU: numpy
+        target = self._warp_target(device)
         if target is not None:
             from . import warp_mixture
             if (len(Zs) if rows is None else len(rows)) * len(parts) >= warp_mixture.MIN_DEVICE_CODES:
@@ -1032,10 +1026,39 @@ class PCD:
             pieces.append(Piece(W, mean, cov, family, None))
         return pieces
 
+    def _warp_target(self, device=None):
+        """The warp device ("cuda" or "cpu") that a fit's device paths run on, or None for numpy."""
+        device = self.device if device is None else device
+        if device == "cpu":
+            return None
+        if device == "warp-cpu":
+            return "cpu"
+        from .backend import resolve_device
+        return "cuda" if resolve_device(device) == "cuda" else None  # "auto" without a GPU: numpy
+
     def _shortest_code(self, Z, w, S, N, rows, cand, pieces, usable):
         """For each point of ``rows``, the piece among its candidates (the row of
         ``cand``) that codes it in the fewest bits; returns (piece, bits), with
-        piece -1 and bits inf where no candidate is ``usable``."""
+        piece -1 and bits inf where no candidate is ``usable``.
+
+        On a warp device one kernel codes every row against its candidates
+        (``warp_mixture.shortest_codes``: the same choices, bits to ~1e-15 relative)
+        from the decomposition's points kept on the device, unless there are too few
+        codes to pay for a launch; the numpy loop over pieces below is the reference."""
+        target = self._warp_target()
+        if target is not None and usable.any():
+            from . import warp_mixture
+            if cand.size >= warp_mixture.MIN_DEVICE_CODES:
+                live = [p if p is not None else pieces[int(np.flatnonzero(usable)[0])] for p in pieces]
+                params = [p.code_params() for p in live]  # placeholders for empty labels: never usable
+                lam = np.array([lam_p for _, lam_p in params])
+                offsets = np.array([self._code_offset(p.weight, lam_p, N) for p, lam_p in zip(live, lam)])
+                points = warp_mixture.resident_points(Z, w, S, device=target)
+                everyone = len(rows) == len(Z) and (len(rows) == 0 or (rows[0] == 0 and rows[-1] == len(Z) - 1))
+                return warp_mixture.shortest_codes(
+                    points[0], points[1], np.array([p.mean for p in live]), np.array([V for V, _ in params]),
+                    lam, offsets, np.asarray(cand), points[2], usable=np.asarray(usable, bool),
+                    rows=None if everyone else np.asarray(rows), device=target, check=False)
         best = np.full(len(rows), np.inf)
         choice = np.full(len(rows), -1, dtype=np.int64)
         for p in np.unique(cand):

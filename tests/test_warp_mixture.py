@@ -337,3 +337,26 @@ def test_cuda_shortest_codes_match_pcd_reassignment():
     choice, bits = wm.shortest_codes(Z, w, *piece_inputs(parts, 1e6), cand, S, device="cuda")
     assert np.mean(choice == ref_choice) > 0.9999  # codes equal to ~1e-15: only near-ties may differ
     np.testing.assert_allclose(bits, ref_bits, rtol=1e-12, atol=0)
+
+
+@pytest.mark.parametrize("layout", [None, "diag"])
+def test_fit_reassignment_on_the_device_matches_numpy(monkeypatch, layout):
+    """A fit on warp's CPU device picks each point's shortest code with the kernel (reassignment
+    rounds, light pieces dissolved): the same labels and DL as the numpy fit."""
+    calls = []
+    kernel = wm.shortest_codes
+
+    def counted(*args, **kwargs):
+        calls.append(len(args[6]))
+        return kernel(*args, **kwargs)
+
+    monkeypatch.setattr(wm, "shortest_codes", counted)
+    rng = np.random.default_rng(43)
+    X, w, S = compressed_blobs(rng, 3000, 4, "diag")
+    kw = dict(sample_weight=w) if layout is None else dict(sample_weight=w, point_scatter=S)
+    ref = PCD().fit(X, **kw)
+    assert not calls  # the numpy reference never enters the kernel
+    dev = PCD(device="warp-cpu").fit(X, **kw)
+    assert calls and max(calls) == 3000  # every point's candidates in one launch
+    assert np.array_equal(ref.labels_, dev.labels_)
+    assert dev.description_length_ == pytest.approx(ref.description_length_, rel=1e-9)
