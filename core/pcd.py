@@ -941,12 +941,16 @@ class PCD:
         """Bits saved by coding a node's points with the leaves below it as a mixture
         (its two children alone when the subtree has more than ``limit`` leaves)."""
         idx = nd.idx
-        Zs, ws = Z[idx], w[idx]
-        Ss = None if S is None else S[idx]
         leaves = self._kept_leaves(nd, limit) or list(nd.children)
         # The node's own closed-form code summed over its points (from its moments, when it was split).
         one = nd.closed_dl
         parts = [self._as_piece(x) for x in leaves]
+        if self._warp_target() is not None:
+            # the node as row indices into the decomposition's points, which the device keeps: no
+            # host gather and upload of its rows (numpy, for nodes too small to launch, gathers them)
+            return one - self._mixture_dl(Z, w, S, parts, N, rows=idx)
+        Zs, ws = Z[idx], w[idx]
+        Ss = None if S is None else S[idx]
         if len(idx) >= SMALL_GEMM_ROWS:
             return one - self._mixture_dl(Zs, ws, Ss, parts, N)
         # Most nodes are small: their (rows x d) @ (d x pieces) products are over before a
