@@ -803,6 +803,9 @@ class PCD:
         parent_of = {}
         n_nodes = 1
         frontier = [root]
+        # On a warp device a level is projected, scanned and split there, from the points
+        # uploaded once (`_grow_level_on_device`); the loop below is the numpy reference.
+        device_level = self._warp_target()
         level = 0
         while frontier:
             self._report("chop", level, None)
@@ -811,7 +814,10 @@ class PCD:
             finished = [nd for nd in frontier
                         if not (nd.W >= grow_floor and len(nd.idx) >= 2 and nd.depth < max_depth)]
             next_frontier = []
-            if splittable:
+            if splittable and device_level is not None:
+                n_nodes += self._grow_level_on_device(splittable, Z, w, S, N, m_min, families, device_level,
+                                                      finished, next_frontier, parent_of)
+            elif splittable:
                 # Project each collection onto its eigenvectors; scan all at once.
                 Ys, offsets, sdiags = [], [0], []
                 for nd in splittable:
@@ -880,6 +886,56 @@ class PCD:
                 count += 1
         self.chop_tree_size_ = n_nodes
         return piece_of
+
+    def _grow_level_on_device(self, splittable, Z, w, S, N, m_min, families, target, finished, next_frontier,
+                              parent_of):
+        """One CHOP level on a warp device: every splittable node's rows projected onto its
+        eigenvectors, scanned, cut and their children's statistics computed there
+        (`warp_cutscan.warp_level_scan`, `DeviceLevel.split`), from the points kept on the
+        device for the whole fit: per level the row indices and the nodes' means and axes go
+        up, the children's rows (int32) and statistics come down. The same cuts and children
+        as the numpy loop (to rounding: projections and sums in another order). Appends the
+        leaves to ``finished`` and the children to ``next_frontier``; returns the nodes made."""
+        from . import warp_mixture
+        from .warp_cutscan import warp_level_scan
+
+        Xd, wd, Sd = warp_mixture.resident_points(Z, w, S, device=target)
+        todo = [i for i, nd in enumerate(splittable) if nd.V is None]
+        if todo:  # the levels' eigendecompositions in one batched call
+            _, V = np.linalg.eigh(np.array([splittable[i].cov for i in todo]))
+            for i, V_i in zip(todo, V):
+                splittable[i].V = V_i[:, ::-1]
+        sizes = np.array([len(nd.idx) for nd in splittable])
+        offsets = np.concatenate(([0], np.cumsum(sizes)))
+        level = warp_level_scan(Xd, np.concatenate([nd.idx for nd in splittable]), offsets,
+                                np.array([nd.mean for nd in splittable]), np.array([nd.V for nd in splittable]),
+                                wd, N, m_min, scatter=Sd, device=target)
+        cost, threshold = level.result.cost, level.result.threshold
+        best = np.argmin(cost, axis=1)
+        at = np.arange(len(splittable))
+        cut = np.isfinite(cost[at, best])
+        rows, n_low, weight, mean, cov = level.split(np.where(cut, best, -1), np.where(cut, threshold[at, best], 0.0))
+        made = 0
+        for j, nd in enumerate(splittable):
+            if not cut[j]:
+                nd.V = None  # a leaf: its axes are not needed again
+                finished.append(nd)
+                continue
+            lo, mid, hi = offsets[j], offsets[j] + n_low[j], offsets[j + 1]
+            nd.cut = (int(best[j]), float(threshold[j, best[j]]))
+            kids = []
+            for c, part in ((2 * j, rows[lo:mid]), (2 * j + 1, rows[mid:hi])):
+                kid = _Node(idx=part, depth=nd.depth + 1, parent_basis=nd.V)
+                kid.W, kid.mean, kid.cov = float(weight[c]), mean[c], cov[c]
+                _, kid.family = best_family(kid.W, kid.cov, N, families, kid.parent_basis)
+                kids.append(kid)
+            made += 2
+            nd.children = tuple(kids)
+            for kid in kids:
+                parent_of[id(kid)] = nd
+            next_frontier.extend(kids)
+            self._close_split(nd, Z, w, S, N)
+        return made
 
     def _as_piece(self, nd):
         return Piece(nd.W, nd.mean, nd.cov, nd.family, nd.parent_basis)

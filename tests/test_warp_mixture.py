@@ -360,3 +360,36 @@ def test_fit_reassignment_on_the_device_matches_numpy(monkeypatch, layout):
     assert calls and max(calls) == 3000  # every point's candidates in one launch
     assert np.array_equal(ref.labels_, dev.labels_)
     assert dev.description_length_ == pytest.approx(ref.description_length_, rel=1e-9)
+
+
+@pytest.mark.parametrize("layout", [None, "full", "diag"])
+def test_chop_levels_on_the_device_grow_the_numpy_tree(monkeypatch, layout):
+    """On warp's CPU device every CHOP level is projected, scanned and split there
+    (warp_level_scan, DeviceLevel.split): the same tree (nodes, kept cuts, their axes and
+    offsets) and the same labels and DL as the numpy loop."""
+    from classmap.core import warp_cutscan
+
+    levels = []
+    scan = warp_cutscan.warp_level_scan
+
+    def counted(*args, **kwargs):
+        levels.append(len(args[1]))
+        return scan(*args, **kwargs)
+
+    monkeypatch.setattr(warp_cutscan, "warp_level_scan", counted)
+    rng = np.random.default_rng(44)
+    X, w, S = compressed_blobs(rng, 2500, 3, layout or "full")
+    kw = dict(sample_weight=w) if layout is None else dict(sample_weight=w, point_scatter=S)
+    ref = PCD().fit(X, **kw)
+    assert not levels
+    dev = PCD(device="warp-cpu").fit(X, **kw)
+    assert levels and levels[0] == 2500  # the root's level: every point, in one launch set
+    assert dev.chop_tree_size_ == ref.chop_tree_size_
+    chops = [[s.detail for s in m.history_ if s.kind == "chop"] for m in (ref, dev)]
+    assert len(chops[0]) == len(chops[1]) > 1
+    for a, b in zip(*chops):
+        assert (a["depth"], a["axis"]) == (b["depth"], b["axis"])
+        np.testing.assert_array_equal(a["members"], b["members"])
+        assert b["offset"] == pytest.approx(a["offset"], rel=1e-9, abs=1e-9)
+    assert np.array_equal(ref.labels_, dev.labels_)
+    assert dev.description_length_ == pytest.approx(ref.description_length_, rel=1e-9)
