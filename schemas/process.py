@@ -13,6 +13,8 @@ from typing import Callable
 
 MALLOC_ARENAS = 2  # glibc malloc arenas per process (its default is 8 per core)
 _M_ARENA_MAX = -8  # mallopt's parameter number (malloc.h)
+MMAP_THRESHOLD = 256 * 1024  # bytes: larger blocks get pages of their own, returned when freed
+_M_MMAP_THRESHOLD = -3
 
 
 def limit_malloc_arenas(n: int = MALLOC_ARENAS) -> bool:
@@ -36,6 +38,35 @@ def limit_malloc_arenas(n: int = MALLOC_ARENAS) -> bool:
         return False
 
 
+def fix_mmap_threshold(nbytes: int = MMAP_THRESHOLD) -> bool:
+    """Give every malloc block above ``nbytes`` its own pages (mmap), returned to the system when
+    it is freed, for this process (as MALLOC_MMAP_THRESHOLD_=nbytes), unless
+    MALLOC_MMAP_THRESHOLD_ is set already. Returns whether it was set.
+
+    glibc's threshold is dynamic by default: each freed mmapped block raises it to that block's
+    size (up to 32 MB), so after the first large transient, arrays of up to that size come from
+    the heap, where the live blocks between them keep their pages resident after they are freed.
+    A service's large transients (a refit's hand-over and contexts, snapshots, relabelling) then
+    left its resident memory at its high-water mark: in the soak the map grew 1.24x after warm-up
+    with the dynamic threshold and 1.08x with this one (bench/RESULTS_soak.md, runs 13 and 14),
+    at no measurable cost per transition. A fixed threshold also turns the dynamic one off."""
+    if "MALLOC_MMAP_THRESHOLD_" in os.environ:
+        return False
+    try:
+        import ctypes
+
+        return bool(ctypes.CDLL("libc.so.6").mallopt(_M_MMAP_THRESHOLD, int(nbytes)))
+    except (OSError, AttributeError):
+        return False
+
+
+def tune_malloc() -> None:
+    """A long-running process's malloc settings: capped arenas and a fixed mmap threshold. Call it
+    before the process starts threads (spawned children call it again: settings are per process)."""
+    limit_malloc_arenas()
+    fix_mmap_threshold()
+
+
 def run_then_exit(entry: Callable[[], int | None]) -> None:
     """Run ``entry() -> int`` and leave the process without interpreter finalisation.
 
@@ -45,9 +76,9 @@ def run_then_exit(entry: Callable[[], int | None]) -> None:
     exception not rethrown") after having shut down cleanly. A command that has
     closed its session and written what it must by the time ``entry`` returns
     loses nothing by flushing stdio and calling `os._exit`, and keeps its status.
-    The process's malloc arenas are capped first (`limit_malloc_arenas`).
+    The process's malloc is tuned first (`tune_malloc`: capped arenas, fixed mmap threshold).
     """
-    limit_malloc_arenas()
+    tune_malloc()
     try:
         code = entry()
     except SystemExit as exc:  # argparse errors, --help, explicit exits

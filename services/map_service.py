@@ -67,6 +67,9 @@ def _refit_worker_init() -> None:
     except OSError:  # not permitted here: refit at the service's priority
         pass
     parent = os.getppid()
+    from classmap.schemas.process import tune_malloc
+
+    tune_malloc()  # spawned: the service's own malloc settings are not inherited
 
     def watch():
         while os.getppid() == parent:
