@@ -1205,6 +1205,21 @@ class PCD:
         return piece_of, pieces
 
     @staticmethod
+    def _canonical_collections(collection_of_piece, piece_of):
+        """Collections numbered 0, 1, ... in the order of their first point (collections with no
+        point after them): the numbering then follows from the partition alone, not from the
+        order in which the link hierarchy met near-equal strengths (which rounding in another
+        order, e.g. statistics summed on a device, can swap without changing the partition)."""
+        coll = PCD._relabel(collection_of_piece)
+        C = int(coll.max()) + 1 if len(coll) else 0
+        first = np.full(C, len(piece_of), dtype=np.int64)
+        if len(piece_of):
+            np.minimum.at(first, coll[piece_of], np.arange(len(piece_of)))
+        rank = np.empty(C, dtype=np.int64)
+        rank[np.lexsort((np.arange(C), first))] = np.arange(C)
+        return rank[coll]
+
+    @staticmethod
     def _relabel(labels):
         _, inv = np.unique(labels, return_inverse=True)
         return inv.astype(np.int64)
@@ -1490,7 +1505,7 @@ class PCD:
 
     # ---------------------------------------------------------------- results
     def _store(self, Z, w, S, N, piece_of, pieces, collection_of_piece, history, exact_dl=True):
-        collection_of_piece = self._relabel(collection_of_piece)
+        collection_of_piece = self._canonical_collections(collection_of_piece, piece_of)
         K = len(pieces)
         d = Z.shape[1]
         eps = self.epsilon_

@@ -393,3 +393,19 @@ def test_chop_levels_on_the_device_grow_the_numpy_tree(monkeypatch, layout):
         assert b["offset"] == pytest.approx(a["offset"], rel=1e-9, abs=1e-9)
     assert np.array_equal(ref.labels_, dev.labels_)
     assert dev.description_length_ == pytest.approx(ref.description_length_, rel=1e-9)
+
+
+def test_labels_are_numbered_by_first_point():
+    """Collections are numbered in the order of their first point, so two fits with the same
+    partition (numpy, or statistics summed in another order on a device) give the same labels."""
+    rng = np.random.default_rng(45)
+    X, w, S = compressed_blobs(rng, 2000, 3, "diag")
+    model = PCD().fit(X, sample_weight=w, point_scatter=S)
+    labels = model.labels_
+    assert model.n_clusters_ >= 3
+    _, first = np.unique(labels, return_index=True)
+    assert np.all(np.diff(first) > 0) and labels[0] == 0
+    # the same partition relabelled at random comes back numbered the same way
+    perm = rng.permutation(model.n_clusters_)
+    again = PCD._canonical_collections(perm[model.piece_collection_], model.piece_labels_)
+    np.testing.assert_array_equal(again[model.piece_labels_], labels)
