@@ -1002,9 +1002,11 @@ class PCD:
         one = nd.closed_dl
         parts = [self._as_piece(x) for x in leaves]
         if self._warp_target() is not None:
-            # the node as row indices into the decomposition's points, which the device keeps: no
-            # host gather and upload of its rows (numpy, for nodes too small to launch, gathers them)
-            return one - self._mixture_dl(Z, w, S, parts, N, rows=idx)
+            from .warp_mixture import MIN_DEVICE_CODES
+            if len(idx) * len(parts) >= MIN_DEVICE_CODES:
+                # the node as row indices into the decomposition's points, which the device keeps:
+                # no host gather and upload of its rows (smaller nodes: numpy, below)
+                return one - self._mixture_dl(Z, w, S, parts, N, rows=idx)
         Zs, ws = Z[idx], w[idx]
         Ss = None if S is None else S[idx]
         if len(idx) >= SMALL_GEMM_ROWS:
