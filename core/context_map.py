@@ -384,11 +384,12 @@ class ContextMap:
         if self.decomposer is not None:
             return self.decomposer(self.z_resolution.copy())
         from .pcd import PCD
-        # CHOP's tree keeps a (dz, dz) covariance (and eigenvectors) per node, so a refit's memory
-        # grows with the pieces. Nodes lighter than PIECE_POINTS stored points' mean weight are not
-        # split: the pieces (about 2 x max_pieces at most) and the memory are bounded by the store's
-        # cap, not by the map's structure (coloured maze, dz = 206, 1,024 points per action: refit
-        # peak 677 -> 454 MB, 307 -> 161 pieces and 18 -> 29 contexts on the busiest action).
+        # Nodes lighter than PIECE_POINTS stored points' mean weight are not split: the pieces (about
+        # 2 x max_pieces at most) are bounded by the store's cap, not by the map's structure. CHOP holds
+        # a (dz, dz) covariance per undecided node (it frees pruned subtrees as it grows), so this also
+        # bounds a refit's memory (coloured maze, dz = 206, 1,024 points per action: the refit peak was
+        # 677 -> 454 MB with the cap, and the refit process stayed under 270 MB with 74-84 contexts in
+        # the session-7 soaks, bench/RESULTS_soak.md).
         return PCD(epsilon=self.z_resolution.copy(),
                    max_pieces=max(1, self.max_points_per_action // self.PIECE_POINTS))
 
