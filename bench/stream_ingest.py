@@ -310,6 +310,10 @@ def ab_workloads() -> dict:
         X = X[np.random.default_rng(0).permutation(len(X))]
         out["sipu/s1 (PCD stream shape), d=2, M=1,250, adds of 64"] = dict(
             X=X, d=2, M=1250, res=X[:64].std(0).mean() / 10, chunk=64, batch=64, fill=1250)
+        # the small stores of bench/stream.py's typical sets (n ~ 800: M = n/4, n/10)
+        for M in (200, 80):
+            out[f"sipu/s1 (PCD stream shape), d=2, M={M}, adds of 256"] = dict(
+                X=X, d=2, M=M, res=X[:64].std(0).mean() / 10, chunk=64, batch=256, fill=M)
     for d in (4, 9, 16):
         out[f"maze stream, d={d}, M=2,048, adds of 64"] = dict(
             X=maze_points(2048 + 12000, d), d=d, M=2048, res=0.05, chunk=256, batch=64, fill=2048)

@@ -68,6 +68,9 @@ except ImportError:  # pragma: no cover - threadpoolctl is a dependency
 __all__ = ["PointStore", "StoreChanges"]
 
 _BLAS_LIBS: list | None = None
+# Stores with max_points * (dim + 5) up to this rebuild absorption's scaled columns
+# per absorbed chunk instead of keeping them up to date (see PointStore._scol_kept).
+_SCOL_REBUILD_MAX = 16384
 
 
 class _OneBlasThread:
@@ -219,6 +222,11 @@ class PointStore:
         # not built): a chunk's cost GEMM then needs no (d + 2, m) product first.
         self._scol = np.zeros((d + 2, cap), dtype=np.float32)
         self._scol_inv: float | None = None
+        # Keeping them point by point costs ~6 numpy calls per mirror update (~3 per
+        # chunk) and a column move per merge round; rebuilding them whole costs ~4
+        # calls per absorbed chunk plus O(m d) arithmetic, less for small stores (a
+        # PCD stream's M = n/10 of a few hundred points): there they are rebuilt.
+        self._scol_kept = self.max_points * (d + 5) > _SCOL_REBUILD_MAX
         self._iota = np.arange(cap)  # a shared 0, 1, 2, ... (read-only use)
         self._mark = np.zeros(cap, dtype=np.int8)  # scratch flags, all 0 between calls
         self._bound = np.full(cap, np.inf, dtype=np.float32)  # scratch bounds, all inf between calls
@@ -507,10 +515,11 @@ class PointStore:
             # equal weights (the usual case: raw transitions): columns scaled by
             # 1 / (1/w + 1/w_j) and one GEMM gives the costs (no K=2 GEMM, no division)
             inv_w = 1.0 / w[0]
-            if self._scol_inv != inv_w:
+            if self._scol_inv != inv_w:  # always None when the columns are not kept
                 scale = (1.0 / (inv_w + 1.0 / self._w[:m])).astype(np.float32)
                 np.multiply(self._aug_colT[:, :m], scale, out=self._scol[:, :m])
-                self._scol_inv = inv_w
+                if self._scol_kept:
+                    self._scol_inv = inv_w
             np.matmul(row, self._scol[:, :m], out=G)
         else:
             inv = np.empty((len(X), 2), dtype=np.float32)
