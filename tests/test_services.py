@@ -116,6 +116,9 @@ def cluster(tmp_path_factory):
     declarer = MapClient(session, "svc", "fixture", liveliness=False)
     declarer.declare_space(worker_space("svc", "fixture"), timeout=30)
     declarer.close()
+    # the policy is ready once it holds the declared map: before that every act is refused (a
+    # worker then acts at random), which on a loaded machine can outlast a short test's workers
+    wait_until(lambda: healthy(session, keys, "policy"), 60, "the policy service to hold the map")
     yield {"endpoint": endpoint, "session": session, "keys": keys, "logs": logs, "ckpt": ckpt,
            "procs": procs}
     session.close()
