@@ -245,7 +245,7 @@ def test_late_worker_is_used_killed_worker_disappears_sent_equals_received(clust
 
     def worker(name, seed):
         return start("worker", "--connect", endpoint, "--map", "svc", "--env", ENV, "--envs", "2",
-                     "--id", name, "--batch", "64", "--seed", str(seed),
+                     "--id", name, "--batch", "64", "--seed", str(seed), "--act-timeout", "5",
                      "--summary", str(tmp_path / f"{name}.json"), log_dir=logs)
 
     def applied(name):
