@@ -18,13 +18,14 @@ The estimator follows ``shared/design/pcd.md``:
 3. **MERGE, fragment repair.** Two adjacent pieces are merged while one
    Gaussian describes their union in fewer bits than the two apart.
 4. **MERGE, non-convex linking.** Pieces are linked by how dense the data stays
-   across their common boundary, relative to the pieces' own density
-   (mutual-reachability distances of the points' k-nearest-neighbour graph).
-   The boundary is compared with the denser piece's density. The links form
-   a hierarchy over the pieces; collections
-   are chosen from it by their stability across link strengths (excess of
-   mass, as HDBSCAN chooses clusters from its density tree, each collection's
-   levels capped at the median link inside it), so no single threshold decides.
+   across their common boundary (mutual-reachability distances of the points'
+   k-nearest-neighbour graph), times how little the density dips between
+   them. Levels are densities on one scale for the whole fit (HDBSCAN's
+   lambda, the densest piece's median point at 1). The links form a
+   hierarchy over the pieces; collections are chosen from it by their
+   stability across levels (excess of mass, as HDBSCAN chooses clusters from
+   its density tree, a lone piece living on as long as its points do), so no
+   single threshold decides.
 
 All statistics are weighted float64 sufficient statistics (weight, Σx, Σxxᵀ), so
 a compressed data set (weighted points with their own scatter) decomposes like
@@ -66,7 +67,6 @@ __all__ = ["PCD", "default_epsilon", "validate_points", "select_collections"]
 # all (bench/RESULTS.md); none is tuned per data set.
 LIGHT_FRACTION = 0.6  # pieces lighter than this times the median piece dissolve before linking
 BRIDGE_WEIGHT = 3.0  # weight that must cross between two pieces for their boundary density to count
-LEAF_LEVEL = 0.95  # link strength of a lone piece's own inside in the excess-of-mass selection
 DEPTH_FACTOR = 6.0  # CHOP grows at most DEPTH_FACTOR * log2(N / min_piece_size) + 4 levels
 SLIVER_RATIO = 16  # a cut's smaller side is a sliver when it has 1/SLIVER_RATIO of the points or fewer
 # Nodes below this many points code their soft split on one BLAS thread (small GEMMs).
@@ -1406,12 +1406,21 @@ class PCD:
         core = distances[np.arange(len(Z)), reach]
         # Each piece's own density scale: the weighted median core distance of its points.
         ref = np.empty(K)
-        for p in range(K):
-            idx = np.flatnonzero(piece_of == p)
+        members = [np.flatnonzero(piece_of == p) for p in range(K)]
+        for p, idx in enumerate(members):
             c = core[idx]
             o = np.argsort(c)
             cw = np.cumsum(w[idx][o])
             ref[p] = c[o][np.searchsorted(cw, 0.5 * cw[-1])]
+        # Levels are densities as HDBSCAN's lambda = 1 / distance, scaled so that the densest
+        # piece's median point is at 1: a boundary's level is ``scale / its distance`` (at
+        # most 1), a point's own level ``scale / its core distance`` (a core distance of 0,
+        # k units of weight on one spot, counts as the smallest positive one). (Each boundary was
+        # compared with the denser of its two pieces instead, so two sparse pieces in the
+        # shared fringe of two overlapping blobs linked at about 1 and chained the blobs:
+        # sipu/s4 0.258, s3 0.593; bench/RESULTS_pcd.md, session 7.)
+        positive = ref[ref > 0]
+        scale = float(positive.min()) if len(positive) else 1.0
         # Mutual reachability of every kNN edge that crosses between two pieces.
         a = np.repeat(np.arange(len(Z)), k)
         b = neighbors.ravel()
@@ -1422,7 +1431,6 @@ class PCD:
         lo, hi = np.minimum(pa, pb), np.maximum(pa, pb)
         strength = {}
         if len(lo):
-            members = [np.flatnonzero(piece_of == p) for p in range(K)]
             order = np.lexsort((mrd, hi, lo))
             slo, shi, smrd = lo[order], hi[order], mrd[order]
             # an edge is as thick as the lighter of its two points
@@ -1433,18 +1441,13 @@ class PCD:
             for (i0, c) in zip(np.flatnonzero(first), counts):
                 li, hj = int(slo[i0]), int(shi[i0])
                 # Boundary density: the third-smallest crossing mutual reachability
-                # (one stray pair is no bridge) against the denser piece's own
-                # scale ... (Comparing it with the densest scale reachable on
-                # either side instead, to see valleys between overlapping blobs,
-                # raised the blobs' mean but split uniform regions at chance
-                # density differences: the wall world of tests/test_context_map.py
-                # then held in 2 of 6 seeds instead of 5; bench/RESULTS_pcd.md.)
+                # (one stray pair is no bridge), as a level on the fit's one scale ...
                 # In weight: the crossing edge at which 3 units of weight cross
                 # (the third edge for unit weights; a stored point of weight >= 3
                 # is a bridge on its own).
                 q = smrd[i0:i0 + c]
                 third = min(int(np.searchsorted(np.cumsum(sew[i0:i0 + c]), BRIDGE_WEIGHT - 1e-9)), len(q) - 1)
-                knn = min(1.0, min(ref[li], ref[hj]) / max(q[third], 1e-300))
+                knn = min(1.0, scale / max(q[third], 1e-300))
                 # ... times the density dip between them (sees gaps in high d,
                 # where k-NN distances all look alike).
                 dip = self._dip_strength(Z, w, members[li], members[hj], pieces[li], pieces[hj], S=S)
@@ -1454,7 +1457,13 @@ class PCD:
         weights = np.array([p.weight for p in pieces])
         mcs = (float(self.min_cluster_size) if self.min_cluster_size is not None
                else max(2.0 * m_min, 0.01 * N))
-        return select_collections(K, strength, weights, mcs, leaf_level=LEAF_LEVEL)
+        # A piece lives on, after the level at which it is left alone, as long as its points
+        # do, each to its own level: a dense core outlasts the sparse fringe that links it to
+        # its neighbours, which is what lets overlapping blobs separate.
+        resolved = core[core > 0]
+        floor = float(resolved.min()) if len(resolved) else 1.0
+        point_levels = [(scale / np.maximum(core[idx], floor), w[idx]) for idx in members]
+        return select_collections(K, strength, weights, mcs, point_levels=point_levels)
 
     @staticmethod
     def _dip_strength(Z, w, ia, ib, pa, pb, grid=48, S=None):
@@ -1584,14 +1593,25 @@ class PCD:
 
 
 def select_collections(K: int, strength: dict, weights: np.ndarray, min_cluster_size: float,
-                       allow_single_cluster: bool = False, leaf_level: float = 1.0) -> np.ndarray:
+                       allow_single_cluster: bool = False, leaf_level: float = 1.0,
+                       point_levels=None) -> np.ndarray:
     """Choose collections of pieces from the hierarchy of their links.
 
     Links are added strongest first (a maximum spanning forest, i.e. a
     dendrogram over pieces with levels in (0, 1]). Walking it from the top, a
     split counts only where both sides weigh at least ``min_cluster_size``;
     lighter parts fall out of the collection at that level. A collection's
-    stability is Σ weight × (level it leaves − level it was born at), levels
+    stability is Σ weight × (level it leaves − level it was born at).
+
+    With ``point_levels`` (per piece: its points' own levels and weights, as
+    HDBSCAN's lambda of each point), levels are absolute densities: a
+    collection left with a single piece lives on as that piece's points do,
+    each to its own level (Σ w·(level − birth) over the points above the
+    birth), and no cap applies. This is what PCD's link uses (bench/RESULTS_pcd.md,
+    session 7: a dense blob core outlasts the sparse fringe that joins it to
+    the next blob).
+
+    Without them, levels are relative link strengths, each
     capped at the collection's own inside level: the median strength of the
     links inside it (``leaf_level`` for a collection of a single piece, whose
     inside counts as about fully connected; just below 1, so a split must beat
@@ -1662,11 +1682,18 @@ def select_collections(K: int, strength: dict, weights: np.ndarray, min_cluster_
         # (a lone piece: leaf_level). Links weaker than that by chance alone do
         # not make a split worth more than the whole (capped below).
         inside = edges(node)
-        top = float(np.median(inside)) if inside else leaf_level
+        if point_levels is not None:
+            top = np.inf  # absolute levels: no cap (the points' own levels end a piece)
+        else:
+            top = float(np.median(inside)) if inside else leaf_level
         cur = node
         while True:
             if cur < K:  # a single piece stays to the collection's inside level
-                clusters[cid]["stability"] += node_weight[cur] * max(top - birth, 0.0)
+                if point_levels is not None:
+                    lam, pw = point_levels[cur]
+                    clusters[cid]["stability"] += float((pw * np.maximum(lam - birth, 0.0)).sum())
+                else:
+                    clusters[cid]["stability"] += node_weight[cur] * max(top - birth, 0.0)
                 return cid
             a, b, s = children[cur]
             sc = max(min(s, top) - birth, 0.0)

@@ -127,6 +127,26 @@ def test_stray_part_of_a_piece_across_a_gap_joins_the_piece_beside_it():
     assert np.array_equal(again, fixed)
 
 
+def test_dense_cores_outlast_the_sparse_fringe_that_links_them():
+    """Levels are densities (HDBSCAN's lambda): two dense pieces joined through two sparse
+    fringe pieces, every link at the fringe's density, are two collections, because each
+    core's points live on far above the links; the same chain with every piece as sparse
+    as the fringe is one collection (the core levels are what splits it)."""
+    from classmap.core.pcd import select_collections
+
+    weights = np.array([300.0, 30.0, 30.0, 300.0])
+    strength = {(0, 1): 0.3, (1, 2): 0.3, (2, 3): 0.3}
+
+    def levels(core_level):
+        return [(np.full(int(n), lv), np.ones(int(n))) for n, lv in zip(weights, (core_level, 0.35, 0.35, core_level))]
+
+    two = select_collections(4, strength, weights, 50.0, allow_single_cluster=True, point_levels=levels(1.0))
+    assert two[0] != two[3]
+    assert len(set(two.tolist())) == 2  # the light fringe pieces join a core, not a collection of their own
+    one = select_collections(4, strength, weights, 50.0, allow_single_cluster=True, point_levels=levels(0.35))
+    assert len(set(one.tolist())) == 1
+
+
 def test_compressed_data_decomposes_alike():
     """Pairs of nearest points replaced by one weighted point with its own scatter."""
     X, y = make_blobs(2000, centers=[[0, 0], [10, 0], [5, 8]], cluster_std=1.2, random_state=4)
