@@ -44,3 +44,31 @@ def test_repeats_keep_totals_exact_through_add():
     np.testing.assert_allclose(store.total_mean(), all_points.mean(0), rtol=1e-10, atol=1e-9)
     centred = all_points - all_points.mean(0)
     np.testing.assert_allclose(np.diag(store.total_scatter()), (centred ** 2).sum(0), rtol=1e-9)
+
+
+def _stream_state(monkeypatch, rebuild_max, d, M, weights):
+    import classmap.core.store as store_mod
+
+    monkeypatch.setattr(store_mod, "_SCOL_REBUILD_MAX", rebuild_max)
+    rng = np.random.default_rng(7)
+    store = PointStore(d, M, resolution=0.1, chunk_size=64)
+    X = rng.normal(size=(1200, d)) + 4.0 * rng.integers(0, 3, size=(1200, 1))
+    for start in range(0, len(X), 100):
+        w = None if weights is None else weights[start:start + 100]
+        store.add(X[start:start + 100], sample_weight=w)
+    return store
+
+
+def test_scaled_columns_kept_or_rebuilt_give_the_same_store(monkeypatch):
+    """Small stores rebuild absorption's scaled columns per chunk, large ones keep them
+    up to date point by point: the costs, hence every merge, are the same bit for bit
+    (unit weights, and weights that change between chunks so kept columns go stale)."""
+    rng = np.random.default_rng(3)
+    for weights in (None, np.repeat(rng.choice([1.0, 2.5], size=12), 100)):
+        kept = _stream_state(monkeypatch, 0, 3, 60, weights)
+        rebuilt = _stream_state(monkeypatch, 1 << 40, 3, 60, weights)
+        assert kept._scol_kept and not rebuilt._scol_kept
+        assert kept.n_merges > 1000 and kept.n_merges == rebuilt.n_merges
+        a, b = kept.to_state(), rebuilt.to_state()
+        for key in ("ids", "weights", "means", "scatters", "nn", "nn_cost", "lb", "stale"):
+            np.testing.assert_array_equal(a[key], b[key], err_msg=key)
