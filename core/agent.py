@@ -73,7 +73,8 @@ SNAPSHOT_FORMAT = "classmap-class-agent/1"
 #: preference took 1.62M / 1.79M env steps instead of 1.24M / 1.27M on seeds 0 / 4 of the coloured U-maze).
 ROBOT_POSE_SETTINGS = {"state_dims": [0, 1, 2, 3], "cut_dims": "all", "planner_metric": "step", "max_contexts": 64,
                        "novelty": 1.0, "support": 0.0, "prefer_moving": False, "reward_model": "context",
-                       "stay_pays": True, "surprise": 0.0}
+                       "stay_pays": True, "surprise": 0.0, "reward_prior": 0.0,
+                       "greedy_reward": "plan", "greedy_fallback": False}
 POSE_DIM_NAMES = ("x", "y", "cos_theta", "sin_theta")
 
 
@@ -436,6 +437,17 @@ class ClassAgent:
     measured worse, see bench/RESULTS_learning.md, session 6); training's "known way" never does.
     surprise: an outcome this many typical steps (slow dims) from the expected one rebuilds the plan
     within surprise_replan_every transitions instead of replan_every (0: off; single-stream observe()).
+    reward_prior: outcomes of no reward (and no end) added to the real ones training's plans average the
+    reward and end of a (state, action) from (1: a reward seen in 1 of 1 tries is worth 0.5, one seen in 8 of 8
+    tries 0.89; default 0, the plain mean: 1 measured worse in training, bench/RESULTS_learning.md session 7).
+    greedy_reward: what the greedy policy (act(greedy=True)) plans on: "plan" (training's values), "local"
+    (default: its own values, with rewards and ends the means of the action's real outcomes near the state
+    with greedy_prior outcomes of nothing added, so that it goes where the reward always came, not where it
+    came once; the contexts' models as in training elsewhere) or "arrival" (rewards and ends of where a step
+    arrives, any action or speed, with greedy_prior). Its values are computed at its first act on a plan.
+    greedy_fallback: with support > 0, where the greedy plan knows no way (every value <= 0), the greedy
+    policy takes the values of a plan that trusts the contexts' models away from their tries (default on).
+    Training never uses these three: env steps to 80% are as without them.
     planner_metric: how the planner measures distances between states: "spread" (each dim over its
     spread, the default) or "step" (the slow dims in units of their own typical move: for a robot whose
     heading turns by a fixed angle while it moves a fixed distance).
@@ -453,6 +465,8 @@ class ClassAgent:
                  support: float = 2.0, cut_rule: str = "subtree", prefer_moving: bool = True,
                  reward_model: str = "near", stay_pays: bool = False, frontier: str = "model",
                  safe_greedy: bool = False, surprise: float = 0.5, surprise_replan_every: int = 5,
+                 reward_prior: float = 0.0, greedy_reward: str = "local", greedy_prior: float = 1.0,
+                 greedy_fallback: bool = True,
                  state_dims=None, planner_metric: str = "spread", seed: int = 0):
         lo, hi, d_obs = _finite_box(observation_space)
         if state_dims is None:
@@ -548,6 +562,16 @@ class ClassAgent:
                 or surprise_replan_every < 1:
             raise ValueError(f"surprise_replan_every must be an int >= 1, got {surprise_replan_every!r}")
         self.surprise_replan_every = int(surprise_replan_every)
+        if not (reward_prior >= 0 and math.isfinite(reward_prior)):
+            raise ValueError(f"reward_prior must be finite and >= 0 (0: off), got {reward_prior!r}")
+        self.reward_prior = float(reward_prior)
+        if greedy_reward not in ("plan", "local", "arrival"):
+            raise ValueError(f'greedy_reward must be "plan", "local" or "arrival", got {greedy_reward!r}')
+        self.greedy_reward = greedy_reward
+        if not (greedy_prior >= 0 and math.isfinite(greedy_prior)):
+            raise ValueError(f"greedy_prior must be finite and >= 0 (0: off), got {greedy_prior!r}")
+        self.greedy_prior = float(greedy_prior)
+        self.greedy_fallback = bool(greedy_fallback)
         if planner_metric not in ("spread", "step"):
             raise ValueError(f'planner_metric must be "spread" or "step", got {planner_metric!r}')
         self.planner_metric = planner_metric
@@ -761,7 +785,7 @@ class ClassAgent:
         event = np.flatnonzero((self._R[:n] != 0) | self._D[:n])  # where rewards and ends were seen
         kd_event = cKDTree((S[event] * metric)[:, slow]) if len(event) else None
         arrival = None
-        if self.reward_model == "arrival":  # where each transition arrived (slow dims), with its reward and end
+        if self.reward_model == "arrival" or self.greedy_reward == "arrival":  # where each transition arrived (slow dims), with its reward and end
             arrival = (cKDTree((self._S2[:n] * metric)[:, slow]), self._R[:n].copy(), self._D[:n].astype(float))
         self._planner = {"reps": reps, "terminal": terminal, "metric": metric, "kd": kd, "slow": slow,
                          "reach": reach, "local": local, "kd_slow": kd_slow, "kd_event": kd_event,
@@ -772,7 +796,7 @@ class ClassAgent:
         else:
             self._planner.update(values)
 
-    def _predict_with_outcomes(self, X, leaves):
+    def _predict_with_outcomes(self, X, leaves, prior: float | None = None):
         """Every action's predicted next state, reward, done for states X, and where they come from
         real outcomes (at least known_after tries within a typical step) instead of the context's model."""
         pl = self._planner
@@ -793,27 +817,19 @@ class ClassAgent:
                 # Mean over up to k real outcomes within reach: rewards and ends are stochastic where
                 # part of the world is hidden (PointMaze's goal moves by +-0.25 m from episode to episode).
                 w = found[ok].astype(float)
-                w /= w.sum(1, keepdims=True)
+                count = w.sum(1, keepdims=True)
                 nbk = np.where(found[ok], nb[ok], 0)
-                nxt[ok, a] = X[ok] + np.einsum("nk,nkd->nd", w, loc[1][nbk])
-                rew[ok, a] = (w * loc[2][nbk]).sum(1)
-                done[ok, a] = (w * loc[3][nbk]).sum(1)
+                nxt[ok, a] = X[ok] + np.einsum("nk,nkd->nd", w / count, loc[1][nbk])
+                # Rewards and ends: the mean with reward_prior outcomes of nothing added, so that a reward
+                # seen once counts less than one seen every time (PointMaze UMaze seed 3, session 7: greedy
+                # episodes rode the wall past the goal cell, where one of two tries had paid, instead of
+                # crossing its centre, where every try paid; 24 of 100 failed).
+                wr = w / (count + (self.reward_prior if prior is None else prior))
+                rew[ok, a] = (wr * loc[2][nbk]).sum(1)
+                done[ok, a] = (wr * loc[3][nbk]).sum(1)
                 local_known[ok, a] = True
         if self.reward_model == "arrival" and pl.get("arrival") is not None:
-            # Rewards and ends as properties of where a step arrives: the mean over the transitions
-            # (any action, any speed) that arrived within a typical step of the predicted next state.
-            # Where the goal moves between episodes, a place passed often without reward is worth
-            # little however it was once rewarded, and where every arrival paid is worth most.
-            kd_arr, r_arr, d_arr = pl["arrival"]
-            k = min(self.local_neighbours, kd_arr.n)
-            flat = (nxt.reshape(-1, self.dim) * pl["metric"])[:, pl["slow"]]
-            dist, nb = kd_arr.query(flat, k=k, distance_upper_bound=pl["reach"])
-            dist, nb = dist.reshape(len(flat), k), nb.reshape(len(flat), k)
-            found = np.isfinite(dist)
-            w = found / np.maximum(found.sum(1, keepdims=True), 1)
-            nbk = np.where(found, nb, 0)
-            rew = (w * r_arr[nbk]).sum(1).reshape(rew.shape)
-            done = (w * d_arr[nbk]).sum(1).reshape(done.shape)
+            rew, done = self._arrival_rewards(nxt, prior)
         elif self.reward_model != "context":
             # A goal is a point event: a context's model spreads its one reward over the whole context
             # (measured on PointMaze Medium seed 3: a constant model of 1 reward in 3 tries predicted
@@ -831,14 +847,34 @@ class ClassAgent:
             done = np.where(trusted, done, 0.0)
         return nxt, rew, done, local_known
 
-    def _successors(self, X, leaves):
+    def _arrival_rewards(self, nxt, prior: float | None = None):
+        """Rewards and ends as properties of where a step arrives: the mean over the transitions (any
+        action, any speed) that arrived within a typical step of each predicted next state (nxt (n, A, d)).
+        Where the goal moves between episodes, a place passed often without reward is worth little
+        however it was once rewarded, and where every arrival paid is worth most."""
+        pl = self._planner
+        kd_arr, r_arr, d_arr = pl["arrival"]
+        k = min(self.local_neighbours, kd_arr.n)
+        flat = (nxt.reshape(-1, self.dim) * pl["metric"])[:, pl["slow"]]
+        dist, nb = kd_arr.query(flat, k=k, distance_upper_bound=pl["reach"])
+        dist, nb = dist.reshape(len(flat), k), nb.reshape(len(flat), k)
+        found = np.isfinite(dist)
+        w = found / np.maximum(found.sum(1, keepdims=True) + (self.reward_prior if prior is None else prior), 1.0)
+        nbk = np.where(found, nb, 0)
+        shape = nxt.shape[:2]
+        return (w * r_arr[nbk]).sum(1).reshape(shape), (w * d_arr[nbk]).sum(1).reshape(shape)
+
+    def _successors(self, X, leaves, greedy: bool = False):
         """For states X and every action: the representative nearest the predicted next state, and
         whether the prediction is trusted. Where the action was tried known_after times within a
         typical step of the state, the prediction is the mean of those real outcomes (trusted);
         else the context's local model predicts, trusted only if the action was tried known_after
         times in that context and the prediction stays among the states seen (not novel)."""
         pl = self._planner
-        nxt, rew, done, local_known = self._predict_with_outcomes(X, leaves)
+        greedy = greedy and self._greedy_arrival()
+        nxt, rew, done, local_known = self._predict_with_outcomes(X, leaves, self.greedy_prior if greedy else None)
+        if greedy and self.greedy_reward == "arrival":
+            rew, done = self._arrival_rewards(nxt, self.greedy_prior)
         flat = nxt.reshape(-1, self.dim) * pl["metric"]
         snap, j = pl["kd"].query(flat)
         gap, _ = pl["kd_slow"].query(flat[:, pl["slow"]])
@@ -921,39 +957,77 @@ class ClassAgent:
             if near is not None:
                 old = previous.get("v_" + kind, previous["v_exploit"])
                 v = np.where(pl["terminal"], 0.0, old[near])
-            for _ in range(sweeps):
-                q = rew + self.gamma * (1.0 - done) * cont * v[j]
-                # unsure pairs: worth v_max to the optimistic plan; with a support radius, nothing to the
-                # greedy one (a way to the reward is known only where every step of it is). Without one
-                # (support 0: the robot), the greedy plan trusts the contexts' models as before: there the
-                # zero sent training back to optimism so often that the coloured U-maze took 2.7M env
-                # steps / never on seeds 0 / 3 instead of 1.6M / 0.96M.
-                q = np.where(unsure_kind, v_max, q) if optimistic else \
-                    (np.where(unsure_kind, 0.0, q) if self.support > 0 else q)
-                if not optimistic:
-                    q = np.where(tries == 0, -1.0, q)  # never tried there: the greedy policy avoids it
-                v_new = np.where(live, q.max(1), 0.0)
-                delta = float(np.max(np.abs(v_new - v)))
-                v = v_new
-                if delta < tol:
-                    break
-            values[kind] = v
+            values[kind] = self._iterate(v, j, unsure_kind, rew, done, cont, tries, live, optimistic, v_max, sweeps, tol)
         values.setdefault("safe", values["exploit"])
         pl["v_explore"], pl["v_exploit"], pl["v_safe"] = values["explore"], values["exploit"], values["safe"]
         pl["v_max"] = v_max
         pl["r_clip"] = (r_lo, r_hi) if reward else (0.0, 0.0)
+
+    def _iterate(self, v, j, unsure, rew, done, cont, tries, live, optimistic, v_max, sweeps, tol,
+                 trust: bool = False):
+        """Value iteration from values v over the representatives (successors j, rewards, ends); trust: the
+        greedy plan trusts the contexts' models of unsure pairs as without a support radius."""
+        for _ in range(sweeps):
+            q = rew + self.gamma * (1.0 - done) * cont * v[j]
+            # unsure pairs: worth v_max to the optimistic plan; with a support radius, nothing to the
+            # greedy one (a way to the reward is known only where every step of it is). Without one
+            # (support 0: the robot), the greedy plan trusts the contexts' models as before: there the
+            # zero sent training back to optimism so often that the coloured U-maze took 2.7M env
+            # steps / never on seeds 0 / 3 instead of 1.6M / 0.96M.
+            q = np.where(unsure, v_max, q) if optimistic else \
+                (np.where(unsure, 0.0, q) if self.support > 0 and not trust else q)
+            if not optimistic:
+                q = np.where(tries == 0, -1.0, q)  # never tried there: the greedy policy avoids it
+            v_new = np.where(live, q.max(1), 0.0)
+            delta = float(np.max(np.abs(v_new - v)))
+            v = v_new
+            if delta < tol:
+                break
+        return v
+
+    def _greedy_arrival(self) -> bool:
+        """Whether the greedy policy plans on its own rewards (greedy_reward "local" or "arrival")."""
+        pl = self._planner
+        return self.greedy_reward != "plan" and self.mode == "reward" and pl is not None \
+            and (self.greedy_reward == "local" or pl.get("arrival") is not None)
+
+    def _greedy_values(self, kind: str = "greedy") -> np.ndarray:
+        """The greedy policy's own values: "greedy" (greedy_reward "arrival": the exploit plan's rules,
+        rewards and ends of where each step arrives) or "lenient" (greedy_fallback: the contexts' models
+        trusted where no try is near, as without a support radius). Computed at the first greedy act on a
+        plan (training never needs them), from zero (so a restored agent gets the same values)."""
+        pl = self._planner
+        v = pl.get("v_" + kind)
+        if v is None:
+            reps = pl["reps"]
+            leaves = self.tree.apply(reps)
+            j, unsure_opt, unsure_greedy, rew, done, _ = self._successors(reps, leaves, greedy=self._greedy_arrival())
+            rew = np.clip(rew, *pl["r_clip"])
+            cont = np.ones(j.shape) if self.stay_pays else (j != np.arange(len(reps))[:, None]).astype(float)
+            v = self._iterate(np.zeros(len(reps)), j, unsure_greedy if self.safe_greedy else unsure_opt, rew, done,
+                              cont, self._tries[leaves], ~pl["terminal"], False, pl["v_max"], 400, 1e-4,
+                              trust=kind == "lenient")
+            pl["v_" + kind] = v
+        return v
+
+    def _greedy_falls_back(self) -> bool:
+        """Whether the greedy policy, where its plan knows no way (every value <= 0), takes the lenient plan's."""
+        return self.greedy_fallback and self.support > 0 and self.mode == "reward" and self._planner is not None
 
     def q_values(self, states, greedy: bool = False) -> np.ndarray:
         """(n, A) action values of states: one step of the local models, then the planned values."""
         X = self._check_states(states)
         if self._planner is None:
             return np.zeros((len(X), self.n_actions))
+        if greedy and self._greedy_arrival():
+            return self._q_from(self._step(X, greedy=True), "greedy")
         return self._q_from(self._step(X), "safe" if greedy else "explore")
 
-    def _step(self, X):
-        """One step of the local models from states X (validated): what both q-values need."""
+    def _step(self, X, greedy: bool = False):
+        """One step of the local models from states X (validated): what both q-values need (greedy: with
+        the greedy plan's rewards, see greedy_reward)."""
         leaves = self.tree.apply(X)
-        return (X, leaves) + self._successors(X, leaves)
+        return (X, leaves) + self._successors(X, leaves, greedy=greedy)
 
     def _q_from(self, step, kind: str) -> np.ndarray:
         """q-values of one plan: "explore" (optimistic), "exploit" (training's known ways) or "safe" (greedy)."""
@@ -964,13 +1038,15 @@ class ClassAgent:
             rew = np.clip(rew, *pl["r_clip"])
         else:
             rew, done = np.zeros_like(rew), np.zeros_like(done)
-        v = pl["v_" + kind]
+        v = self._greedy_values(kind) if kind in ("greedy", "lenient") else pl["v_" + kind]
         q = rew + self.gamma * (1.0 - done) * v[j]
         if not self.stay_pays:
             _, own = pl["kd"].query((X * pl["metric"]))
             q = np.where(j == own[:, None], rew, q)
         if kind != "explore":
-            unsure = unsure_greedy if kind == "safe" and self.safe_greedy else unsure_opt
+            if kind == "lenient":
+                return np.where(tries == 0, -1.0, q)
+            unsure = unsure_greedy if kind in ("safe", "greedy") and self.safe_greedy else unsure_opt
             return np.where(tries == 0, -1.0, np.where(unsure, 0.0, q) if self.support > 0 else q)
         return np.where(unsure_opt, pl["v_max"], q)
 
@@ -988,10 +1064,19 @@ class ClassAgent:
             moving = np.ones(q.shape, bool)
         else:
             # one step of the models (tree, neighbour queries) serves both values below
-            step = self._step(X)
+            arrival = greedy and self._greedy_arrival()
+            step = self._step(X, greedy=arrival)
             leaves = step[1]
             moving = step[-1] >= 0.25
-            q = self._q_from(step, "safe" if greedy else "explore")
+            q = self._q_from(step, ("greedy" if arrival else "safe") if greedy else "explore")
+            if greedy and self._greedy_falls_back():
+                # Where the greedy plan knows no way (no step of a way to the reward known from here), the
+                # lenient plan's: the contexts' models trusted away from their tries. With the strict plan
+                # alone, greedy episodes that left the known ways kept their last action to the horizon
+                # (PointMaze UMaze seed 3, session 7: along the top wall, all values 0 or -1).
+                lost = q.max(1) <= 0
+                if lost.any():
+                    q = np.where(lost[:, None], self._q_from(step, "lenient"), q)
             if not greedy and self.mode == "reward" and self._seen_reward:
                 # Exploit where the model already knows a way to the reward from here; explore (the
                 # optimistic values) only where it knows none. Where the plan is wrong, the outcomes it
@@ -1098,7 +1183,8 @@ class ClassAgent:
     _PARAMS = ("mode", "gamma", "known_after", "reward_epsilon", "max_contexts", "min_context_size", "min_gain",
                "refit_growth", "refit_min", "replan_every", "max_states", "max_transitions", "cut_dims", "slow_factor",
                "fast_weight", "optimism", "local_neighbours", "novelty", "support", "cut_rule", "prefer_moving", "reward_model",
-               "stay_pays", "frontier", "safe_greedy", "surprise", "surprise_replan_every",
+               "stay_pays", "frontier", "safe_greedy", "surprise", "surprise_replan_every", "reward_prior",
+               "greedy_reward", "greedy_prior", "greedy_fallback",
                "state_dims", "planner_metric", "seed")
 
     def snapshot(self) -> bytes:
@@ -1152,6 +1238,10 @@ class ClassAgent:
         def arr(d):
             return np.frombuffer(d["data"], dtype=np.dtype(d["dtype"])).reshape(d["shape"]).copy()
 
+        body["params"].setdefault("reward_prior", 0.0)  # snapshots from before the setting averaged plainly
+        body["params"].setdefault("greedy_reward", "plan")
+        body["params"].setdefault("greedy_fallback", False)
+        body["params"].setdefault("greedy_prior", 0.0)
         agent = cls(spaces.Box(arr(body["low"]), arr(body["high"]), dtype=np.float64),
                     spaces.Discrete(body["n_actions"]), epsilon=arr(body["epsilon"]), **body["params"])
         tr = {k: arr(v) for k, v in body["transitions"].items()}

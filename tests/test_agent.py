@@ -378,3 +378,61 @@ def test_an_outcome_the_plan_did_not_expect_rebuilds_it_sooner(surprise):
         assert agent.expected_change(here, 0)[0] == pytest.approx(0.05, abs=0.005)
     with pytest.raises(ValueError, match="surprise"):
         ClassAgent(spaces.Box(-1, 2, (1,), np.float64), spaces.Discrete(2), surprise=-1.0)
+
+
+def _once_and_every_time():
+    """x in [0, 1], steps of 0.1 both ways, 5 sweeps; a push at x = 1 ("east") pays all 5 times, one at
+    x = 0 ("west") paid the one time it was tried."""
+    east, west = 0, 1
+    S, A, S2, R = [], [], [], []
+    for rep in range(5):
+        for k in range(10):
+            S.append(k / 10); A.append(east); S2.append((k + 1) / 10); R.append(0.0)
+        for k in range(1, 11):
+            S.append(k / 10); A.append(west); S2.append((k - 1) / 10); R.append(0.0)
+        S.append(1.0); A.append(east); S2.append(1.001); R.append(1.0)  # the push at x = 1 pays every time
+    S.append(0.0); A.append(west); S2.append(-0.001); R.append(1.0)  # the push at x = 0, tried once, paid
+    # (the paid pushes end a hair off: their terminal states are not the ones the moves reach)
+    S, S2, R = np.array(S)[:, None], np.array(S2)[:, None], np.array(R)
+    return S, np.array(A), S2, R
+
+
+@pytest.mark.parametrize("reward_prior", [1.0, 0.0])
+def test_a_reward_seen_once_counts_less_than_one_seen_every_time(reward_prior):
+    """x in [0, 1], steps of 0.1 both ways, all known. A push into the wall at x = 0 ("west") paid the one
+    time it was tried; a push at x = 1 ("east") paid all 5 times. From x = 0.3 the once-paid end is 4 steps
+    away, the always-paid one 8. With reward_prior 1 (one outcome of nothing added to each mean) the push at
+    x = 0 is worth 1/2 and the one at x = 1 5/6: the greedy policy goes east (gamma^7 5/6 = 0.67 against
+    gamma^3 / 2 = 0.46). With the plain mean (0) both are worth 1 and the nearer one wins."""
+    east, west = 0, 1
+    S, A, S2, R = _once_and_every_time()
+    agent = ClassAgent(spaces.Box(-1, 2, (1,), np.float64), spaces.Discrete(2), reward_prior=reward_prior,
+                       greedy_reward="plan", seed=0)
+    agent.observe_batch(S, A, S2, R, R > 0)
+    once, every = agent.expected_reward(np.array([0.0]), west), agent.expected_reward(np.array([1.0]), east)
+    if reward_prior:
+        assert once == pytest.approx(0.5) and every == pytest.approx(5 / 6)
+    else:
+        assert once == pytest.approx(1.0) and every == pytest.approx(1.0)
+    assert agent.act(np.array([0.3]), greedy=True) == (east if reward_prior else west)
+    with pytest.raises(ValueError, match="reward_prior"):
+        ClassAgent(spaces.Box(-1, 2, (1,), np.float64), spaces.Discrete(2), reward_prior=-1.0)
+
+
+@pytest.mark.parametrize("greedy_reward", ["local", "arrival", "plan"])
+def test_the_greedy_policy_goes_where_the_reward_always_came(greedy_reward):
+    """The data above, training's plain means (reward_prior 0): training's known way from x = 0.3 is the
+    nearer push at x = 0. The greedy policy plans on its own rewards with greedy_prior 1 ("local": the
+    action's tries, "arrival": where steps arrive): it goes east, to the push that paid every time;
+    with "plan" it follows training's values (west). Training's choice is the same in all three."""
+    east, west = 0, 1
+    S, A, S2, R = _once_and_every_time()
+    agent = ClassAgent(spaces.Box(-1, 2, (1,), np.float64), spaces.Discrete(2), greedy_reward=greedy_reward,
+                       greedy_prior=1.0, seed=0)
+    agent.observe_batch(S, A, S2, R, R > 0)
+    here = np.array([0.3])
+    assert agent.act(here, greedy=True) == (west if greedy_reward == "plan" else east)
+    assert int(np.argmax(agent._q_from(agent._step(agent._check_states(here)), "exploit")[0])) == west
+    assert agent.act(here, greedy=False) == west  # training follows its known way
+    with pytest.raises(ValueError, match="greedy_reward"):
+        ClassAgent(spaces.Box(-1, 2, (1,), np.float64), spaces.Discrete(2), greedy_reward="somewhere")
