@@ -157,6 +157,65 @@ class _Model:
                 self.q_exploit = q
 
 
+class TransitionRing:
+    """The last ``capacity`` transitions, in arrays allocated (and written, so resident) at the first
+    batch: the policy's largest holding has its full size from the start instead of growing as it
+    fills, so its footprint shows at once (and an allocation that cannot be met fails at once).
+    Rows are addressed by their position in the stream (``written`` so far); the oldest are
+    overwritten."""
+
+    RELABEL_CHUNK = 4096  # rows copied out at a time (the copy is taken under the policy's lock)
+
+    def __init__(self, capacity: int):
+        if isinstance(capacity, bool) or int(capacity) != capacity or capacity < 1:
+            raise ValueError(f"buffer_size must be a positive int, got {capacity!r}")
+        self.capacity = int(capacity)
+        self.written = 0
+        self._cols = None  # states, actions, next_states, rewards, done
+
+    def __len__(self) -> int:
+        return min(self.written, self.capacity)
+
+    def check(self, cols) -> None:
+        """ValueError unless the columns have the kept rows' shapes (all or nothing, before any count)."""
+        if self._cols is not None:
+            for ring, c in zip(self._cols, cols):
+                if c.shape[1:] != ring.shape[1:]:
+                    raise ValueError(f"transitions of shape {c.shape[1:]} among kept ones of {ring.shape[1:]}")
+
+    def append(self, cols) -> None:
+        n = len(cols[1])
+        if self._cols is None:
+            self._cols = []
+            for c in cols:
+                a = np.empty((self.capacity,) + c.shape[1:], dtype=c.dtype)
+                a.fill(0)  # resident now (np.zeros' pages would come one by one as it fills)
+                self._cols.append(a)
+        if n > self.capacity:  # only the last capacity rows can be kept
+            cols = [c[n - self.capacity:] for c in cols]
+            self.written += n - self.capacity
+            n = self.capacity
+        at = self.written % self.capacity
+        first = min(n, self.capacity - at)
+        for ring, c in zip(self._cols, cols):
+            ring[at:at + first] = c[:first]
+            ring[:n - first] = c[first:]
+        self.written += n
+
+    def span(self) -> tuple[int, int]:
+        """Stream positions [start, end) of the kept rows."""
+        return self.written - len(self), self.written
+
+    def rows(self, start: int, end: int) -> list:
+        """Copies of the columns of stream positions [start, end), which must still be kept."""
+        if not (self.written - len(self) <= start <= end <= self.written):
+            raise ValueError(f"rows {start}..{end} are not kept (kept: {self.span()})")
+        if self._cols is None or start == end:
+            return []
+        idx = np.arange(start, end) % self.capacity
+        return [c[idx] for c in self._cols]
+
+
 class CountPolicy:
     """Model-based counts over map signatures with R-max exploration (see module docstring)."""
 
@@ -178,8 +237,7 @@ class CountPolicy:
         self.rng = np.random.default_rng(seed)
         self._model = _Model(None, n_actions)
         self._lock = threading.Lock()  # serialises writers; act reads the published model
-        self._buffer: list[tuple] = []
-        self._buffered = 0
+        self._kept = TransitionRing(buffer_size)
         self._dirty = False
         self.observed = 0
 
@@ -192,10 +250,17 @@ class CountPolicy:
         """New map version: relabel the kept transitions with its signatures, replan, publish."""
         model = _Model(context_map, self.n_actions)
         with self._lock:
-            buffer = list(self._buffer)
-        for cols in buffer:
-            model.count(*cols)
-            time.sleep(0)  # let a waiting act query's thread take the GIL between batches
+            start, end = self._kept.span()  # what is kept now; later batches count into the old model
+        step = TransitionRing.RELABEL_CHUNK
+        while start < end:
+            with self._lock:  # a chunk at a time: rows overwritten meanwhile were the oldest, skipped
+                start = max(start, self._kept.span()[0])
+                stop = min(end, start + step)
+                cols = self._kept.rows(start, stop) if start < stop else []
+            if cols:
+                model.count(*cols)
+            start = stop
+            time.sleep(0)  # let a waiting act query's thread take the GIL between chunks
         model.plan(self.gamma, self.known_after)
         with self._lock:
             self._model = model
@@ -210,16 +275,14 @@ class CountPolicy:
             cmap.space.validate_states(cols[2], "next_states")
         n = len(cols[1])
         with self._lock:
+            self._kept.check(cols)
             # in chunks, between which a waiting act query's thread takes the GIL (act goes first)
             chunk = self.observe_chunk
             for lo in range(0, n, chunk):
                 if lo:
                     time.sleep(0)
                 self._model.count(*(c[lo:lo + chunk] for c in cols))
-            self._buffer.append(cols)
-            self._buffered += len(cols[1])
-            while self._buffered - len(self._buffer[0][1]) >= self.buffer_size:
-                self._buffered -= len(self._buffer.pop(0)[1])
+            self._kept.append(cols)
             self._dirty = True
             self.observed += len(cols[1])
 
@@ -230,7 +293,7 @@ class CountPolicy:
         from classmap.schemas import array_to_wire
 
         with self._lock:
-            cols = [np.concatenate(c) for c in zip(*self._buffer)] if self._buffer else []
+            cols = self._kept.rows(*self._kept.span())
         return msgpack.packb({"format": POLICY_CHECKPOINT_FORMAT, "n_actions": self.n_actions,
                               "columns": [array_to_wire(c) for c in cols]}, use_bin_type=True)
 

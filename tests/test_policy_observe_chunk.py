@@ -53,3 +53,41 @@ def test_any_observe_chunk_counts_the_same(chunk):
 def test_a_bad_observe_chunk_is_refused(bad):
     with pytest.raises(ValueError, match="observe_chunk"):
         CountPolicy(3, observe_chunk=bad)
+
+
+def test_the_kept_transitions_are_the_last_buffer_size_ones_in_order():
+    """Past its capacity the policy keeps exactly the last buffer_size transitions (across batch
+    boundaries and wrap-arounds): a new map version counts them alone, as a fresh policy does."""
+    cmap, cols = fitted_map(n=900)
+    policy = CountPolicy(3, seed=0, buffer_size=250)
+    policy.set_map(cmap)
+    for lo in range(0, 900, 70):  # batches that straddle the ring's end
+        policy.observe(*(c[lo:lo + 70] for c in cols))
+    assert policy.observed == 900
+    policy.set_map(cmap)  # relabel: only what is kept
+    fresh = CountPolicy(3, seed=0)
+    fresh.set_map(cmap)
+    fresh.observe(*(c[-250:] for c in cols))
+    assert by_signature(policy._model) == by_signature(fresh._model)
+    import msgpack
+    from classmap.schemas import array_from_wire
+    kept = [array_from_wire(c) for c in msgpack.unpackb(policy.state_bytes(), raw=False)["columns"]]
+    for k, c in zip(kept, cols):
+        np.testing.assert_array_equal(k, c[-250:])
+    one_big = CountPolicy(3, seed=0, buffer_size=250)  # one batch larger than the whole buffer
+    one_big.set_map(cmap)
+    one_big.observe(*cols)
+    one_big.set_map(cmap)
+    assert by_signature(one_big._model) == by_signature(fresh._model)
+
+
+def test_kept_transitions_of_another_shape_are_refused_before_counting():
+    policy = CountPolicy(3, seed=0, buffer_size=100)
+    rng = np.random.default_rng(0)
+    policy.observe(rng.normal(size=(5, 2)), np.zeros(5, int), rng.normal(size=(5, 2)), np.zeros(5), np.zeros(5, bool))
+    with pytest.raises(ValueError, match="shape"):
+        policy.observe(rng.normal(size=(5, 3)), np.zeros(5, int), rng.normal(size=(5, 3)), np.zeros(5),
+                       np.zeros(5, bool))
+    assert policy.observed == 5
+    with pytest.raises(ValueError, match="buffer_size"):
+        CountPolicy(3, buffer_size=0)
