@@ -309,7 +309,7 @@ class PCD:
         Smallest weight a CHOP piece may have; ``None`` means ``max(d + 2, 8)``.
     min_cluster_size : float or None
         Smallest weight a linked collection must have to be chosen on its own;
-        ``None`` means ``max(2·min_piece_size, 1% of the total weight)``.
+        ``None`` means ``max(3·min_piece_size, 1% of the total weight)``.
     n_neighbors : int
         Neighbours per point in the k-nearest-neighbour graph that defines which
         pieces are adjacent and how dense their boundary is.
@@ -1455,8 +1455,11 @@ class PCD:
         for (i, j), s in strength.items():
             history.append(Step("link", {"a": i, "b": j, "strength": s}))
         weights = np.array([p.weight for p in pieces])
+        # Three minimum pieces: with density levels a sparse uniform arc or ring of pieces about
+        # 2 x min_piece_size heavy fell into one-piece collections (wut/smile's outer ring in a
+        # 97% subsample, 0.95 -> 0.24; sipu/pathbased's arc); bench/RESULTS_pcd.md, session 7.
         mcs = (float(self.min_cluster_size) if self.min_cluster_size is not None
-               else max(2.0 * m_min, 0.01 * N))
+               else max(3.0 * m_min, 0.01 * N))
         # A piece lives on, after the level at which it is left alone, as long as its points
         # do, each to its own level: a dense core outlasts the sparse fringe that links it to
         # its neighbours, which is what lets overlapping blobs separate.
