@@ -27,6 +27,7 @@ past its cap with a reader every 64 batches.
     python -m classmap.bench.stream [--data DIR] [--sets sipu/jain,...] [--groups nonconvex,...]
         [--orders 3] [--no-batch1] [--eager] [--no-river] [--no-memory] [--memory-points 100000]
         [--results bench/RESULTS_stream.md]
+    python -m classmap.bench.stream --ingest-only [--orders 3] [--sets ...]   # rates alone, minutes
     python -m classmap.bench.stream --denstream-grid
 """
 from __future__ import annotations
@@ -63,7 +64,7 @@ def lookup_us(model, X, batch=LOOKUP_BATCH, repeats=5, seed=0) -> float:
     return best / batch * 1e6
 
 
-def run_pcd_stream(X, order, M, batch, eager=False):
+def run_pcd_stream(X, order, M, batch, eager=False, labels=True):
     """Labels of every point after the stream, ingest rate, rate with the final labels.
 
     partial_fit defers the decomposition to the next read of a fitted attribute;
@@ -82,9 +83,11 @@ def run_pcd_stream(X, order, M, batch, eager=False):
     # raw points, which would otherwise be compressed inside the first read
     m._stream_compress()
     c1, t1 = time.process_time(), time.perf_counter()
+    n = len(order)
+    if not labels:
+        return None, (n / (t1 - t0), n / max(c1 - c0, 1e-9)), None, m
     labels = m.predict(X)
     c2, t2 = time.process_time(), time.perf_counter()
-    n = len(order)
     return labels, (n / (t1 - t0), n / max(c1 - c0, 1e-9)), (n / (t2 - t0), n / max(c2 - c0, 1e-9)), m
 
 
@@ -106,11 +109,14 @@ def zscored_rows(X):
     return [dict(enumerate(x)) for x in (X - mu) / sd]
 
 
-def run_river(model, rows, order):
+def run_river(model, rows, order, labels=True):
     c0, t0 = time.process_time(), time.perf_counter()
     for i in order:
         model.learn_one(rows[i])
     c1, t1 = time.process_time(), time.perf_counter()
+    if not labels:
+        n = len(order)
+        return None, (n / (t1 - t0), n / max(c1 - c0, 1e-9)), None
     try:
         labels = np.array([model.predict_one(r) for r in rows])
     except Exception:  # a model with no cluster yet
@@ -188,6 +194,42 @@ def memory_run(sampler, M, n_points=100_000, batch=64, read_every=64, samples=20
             "refits": m.n_refits_}
 
 
+def ingest_only(data, catalogue, n_orders, rivers=("denstream", "dbstream")) -> list[str]:
+    """Ingest rates alone (no labels, no batch fits, no ARI): a minute where the full run
+    takes an hour on a loaded box. CPU-time points/s of PCD's partial_fit (M = n/4, n/10,
+    batches of 64) and river's learn_one, the same shuffled streams, each set's median
+    over orders, then the median over sets (as the full run's "points/s CPU")."""
+    cols = ["pcd M=n/4 b=64", "pcd M=n/10 b=64"] + list(rivers)
+    rate = {c: [] for c in cols}
+    lines = []
+    for name, _, pre in catalogue:
+        X, y = load(data, name, pre)
+        k_true = len(np.unique(y[y > 0]))
+        rows = zscored_rows(X)
+        per = {c: [] for c in cols}
+        for seed in range(n_orders):
+            order = np.random.default_rng(seed).permutation(len(X))
+            for f in (4, 10):
+                _, r, _, _ = run_pcd_stream(X, order, max(len(X) // f, 2), 64, labels=False)
+                per[f"pcd M=n/{f} b=64"].append(r[1])
+            for rv in rivers:
+                _, r, _ = run_river(river_model(rv, k_true), rows, order, labels=False)
+                per[rv].append(r[1])
+        for c in cols:
+            rate[c].append(float(np.median(per[c])))
+        lines.append(f"| {name} | " + " | ".join(f"{rate[c][-1]:,.0f}" for c in cols) + " |")
+        print(lines[-1], flush=True)
+    med = {c: float(np.median(v)) for c, v in rate.items()}
+    head = [f"Ingest only, points/s of CPU time, median over {n_orders} order(s) per set:", "",
+            "| data set | " + " | ".join(cols) + " |", "|---|" + "---:|" * len(cols)]
+    tail = ["| **median over sets** | " + " | ".join(f"**{med[c]:,.0f}**" for c in cols) + " |", ""]
+    for c in cols[:2]:
+        beats = sum(r > max(rate[rv][i] for rv in rivers) for i, r in enumerate(rate[c]))
+        tail.append(f"- {c}: " + ", ".join(f"{med[c] / med[rv]:.2f}x {rv}" for rv in rivers)
+                    + f" (medians); faster than every river clusterer here on {beats} of {len(rate[c])} sets")
+    return head + lines + tail
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data")
@@ -201,6 +243,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-memory", action="store_true", help="skip the resident-memory run")
     ap.add_argument("--memory-points", type=int, default=100_000)
     ap.add_argument("--denstream-grid", action="store_true", help="only run DenStream's settings grid")
+    ap.add_argument("--ingest-only", action="store_true",
+                    help="only the ingest rates (PCD b=64 at n/4 and n/10 against DenStream and DBSTREAM)")
     ap.add_argument("--results", default=str(Path(__file__).with_name("RESULTS_stream.md")))
     args = ap.parse_args(argv)
     if args.orders < 1:
@@ -227,6 +271,12 @@ def main(argv=None) -> int:
     if args.groups:
         keep = set(args.groups.split(","))
         catalogue = [c for c in catalogue if c[1] in keep]
+    if args.ingest_only:
+        lines = ingest_only(data, catalogue, args.orders)
+        with open(args.results, "a") as fh:
+            fh.write(f"\n### Streaming ingest only, {time.strftime('%Y-%m-%d %H:%M')}, {machine()}\n\n"
+                     f"Command: `{command}`.\n\n" + "\n".join(lines) + "\n")
+        return 0
     configs = [(4, 64, False), (10, 64, False)] + ([] if args.no_batch1 else [(4, 1, False), (10, 1, False)])
     if args.eager:
         configs += [(4, 64, True), (10, 64, True)]
