@@ -29,7 +29,9 @@ What it learns (../shared/design/learning.md), with no cell size or layout given
   reward was seen, the agent follows the greedy plan wherever it knows a way to the reward, and the
   optimistic one elsewhere. ``mode="explore"``
   (goal-less) ignores rewards: only the unsure pairs have value. Ties keep the previous action
-  (with momentum one press from rest barely moves). ``act(obs, greedy=True)``: no optimism.
+  (with momentum one press from rest barely moves). ``act(obs, greedy=True)``: no optimism, and a
+  plan of its own (``greedy_reward``: a reward seen in one try counts less than one seen in every try;
+  ``greedy_fallback``: where it knows no way, the contexts' models trusted away from their tries).
   Rewards and ends are predicted from real outcomes, and from a context's model only within
   ``novelty`` typical steps of a real one (``reward_model``): a goal is a point event, which a
   context's model would spread over the whole context. A pair that leads back to its own
