@@ -28,7 +28,14 @@ def limit_malloc_arenas(n: int = MALLOC_ARENAS) -> bool:
     with two arenas the same step was 25 MB, the model's own growth (bench/RESULTS_soak.md,
     runs 10 and 11). Call it before the process starts threads; a no-op off glibc.
     """
-    return _mallopt(_M_ARENA_MAX, n, "MALLOC_ARENA_MAX")
+    if "MALLOC_ARENA_MAX" in os.environ:
+        return False
+    try:
+        import ctypes
+
+        return bool(ctypes.CDLL("libc.so.6").mallopt(_M_ARENA_MAX, int(n)))
+    except (OSError, AttributeError):
+        return False
 
 
 def fix_mmap_threshold(nbytes: int = MMAP_THRESHOLD) -> bool:
@@ -43,18 +50,12 @@ def fix_mmap_threshold(nbytes: int = MMAP_THRESHOLD) -> bool:
     left its resident memory at its high-water mark: in the soak the map grew 1.24x after warm-up
     with the dynamic threshold and 1.08x with this one (bench/RESULTS_soak.md, runs 13 and 14),
     at no measurable cost per transition. A fixed threshold also turns the dynamic one off."""
-    return _mallopt(_M_MMAP_THRESHOLD, nbytes, "MALLOC_MMAP_THRESHOLD_")
-
-
-def _mallopt(param: int, value: int, env_name: str) -> bool:
-    """glibc's mallopt(param, value) for this process, unless the user set the same setting
-    through its environment variable ``env_name``; False where it is not set (or off glibc)."""
-    if env_name in os.environ:
+    if "MALLOC_MMAP_THRESHOLD_" in os.environ:
         return False
     try:
         import ctypes
 
-        return bool(ctypes.CDLL("libc.so.6").mallopt(param, int(value)))
+        return bool(ctypes.CDLL("libc.so.6").mallopt(_M_MMAP_THRESHOLD, int(nbytes)))
     except (OSError, AttributeError):
         return False
 
