@@ -848,11 +848,7 @@ class PCD:
                     self._node_stats(kids[1 - small], Z, w, S, families, N,
                                      parent=nd if sliver else None, sibling=kids[small])
                     n_nodes += 2
-                    nd.children = tuple(kids)
-                    for kid in kids:
-                        parent_of[id(kid)] = nd
-                    next_frontier.extend(kids)
-                    self._close_split(nd, Z, w, S, N)
+                    self._attach_children(nd, kids, parent_of, next_frontier, Z, w, S, N)
                 del Ys, Y, res
             for nd in finished:
                 nd.leaf_dl = self._node_exact_dl(nd, Z, w, S, N)
@@ -930,12 +926,17 @@ class PCD:
                 _, kid.family = best_family(kid.W, kid.cov, N, families, kid.parent_basis)
                 kids.append(kid)
             made += 2
-            nd.children = tuple(kids)
-            for kid in kids:
-                parent_of[id(kid)] = nd
-            next_frontier.extend(kids)
-            self._close_split(nd, Z, w, S, N)
+            self._attach_children(nd, kids, parent_of, next_frontier, Z, w, S, N)
         return made
+
+    def _attach_children(self, nd, kids, parent_of, next_frontier, Z, w, S, N):
+        """A split node's two children join the tree and the next level's frontier; the node
+        keeps only what its decision needs (`_close_split`)."""
+        nd.children = tuple(kids)
+        for kid in kids:
+            parent_of[id(kid)] = nd
+        next_frontier.extend(kids)
+        self._close_split(nd, Z, w, S, N)
 
     def _as_piece(self, nd):
         return Piece(nd.W, nd.mean, nd.cov, nd.family, nd.parent_basis)
@@ -1111,8 +1112,9 @@ class PCD:
         if target is not None and usable.any():
             from . import warp_mixture
             if cand.size >= warp_mixture.MIN_DEVICE_CODES:
-                live = [p if p is not None else pieces[int(np.flatnonzero(usable)[0])] for p in pieces]
-                params = [p.code_params() for p in live]  # placeholders for empty labels: never usable
+                stand_in = pieces[int(np.flatnonzero(usable)[0])]  # for empty labels: never usable
+                live = [stand_in if p is None else p for p in pieces]
+                params = [p.code_params() for p in live]
                 lam = np.array([lam_p for _, lam_p in params])
                 offsets = np.array([self._code_offset(p.weight, lam_p, N) for p, lam_p in zip(live, lam)])
                 points = warp_mixture.resident_points(Z, w, S, device=target)
