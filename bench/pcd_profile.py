@@ -208,37 +208,47 @@ def force_knn_device(model: PCD, device: str):
     model._knn = graph
 
 
-def knn_only(sizes, dims, qpts, k, out, echo, device="cuda", tree=True) -> int:
-    """knn_graph on CUDA (per kernel shape, ``qpts`` = [(Q, R) or None]) against the cKDTree on all host cores.
+def knn_only(sizes, dims, qpts, k, out, echo, device="cuda", tree=True, tiles=(0, 128)) -> int:
+    """knn_graph on CUDA (per kernel shape, ``qpts`` = [(Q, R) or None], for the full brute force,
+    tile 0, and per tile size of the pruned search) against the cKDTree on all host cores.
 
     ``device="warp-cpu"`` runs the same kernels on warp's CPU device (a dry run of this bench).
     """
+    variants = [(q, 0) for q in qpts] if 0 in tiles else []
+    variants += [(None, t) for t in tiles if t]
+
+    def name(v):
+        return f"tile {v[1]}" if v[1] else f"brute {shape_name(v[0])}"
+
+    def use(v):
+        knn.SHAPE, knn.TILE = v[0], (v[1] or None)
+
     from classmap.core.backend import import_warp
     if device not in ("cuda", "warp-cpu"):
         raise SystemExit("--knn-only times the warp kernels: --device cuda (or warp-cpu for a dry run)")
     card = import_warp().get_device("cuda:0").name if device == "cuda" else "warp's CPU device"
     cores = os.cpu_count()
-    echo(f"knn_graph, k = {k}: warp brute force on {card} vs cKDTree (workers = all {cores} host cores)")
+    echo(f"knn_graph, k = {k}: warp brute force and tiled search on {card} vs cKDTree (workers = all {cores} host cores)")
     rows = []
     for d in dims:
-        for qpt in qpts:  # compile each kernel once, untimed
-            knn.SHAPE = qpt
+        for v in variants:  # compile each kernel once, untimed
+            use(v)
             knn.knn_graph(blobs(3000, d)[0], k, device=device)
         for n in sizes:
             Z = blobs(n, d)[0]
             cuda_s, ref = {}, None
-            for qpt in qpts:
-                knn.SHAPE = qpt
+            for v in variants:
+                use(v)
                 best = np.inf
                 for _ in range(2 if n <= 300_000 else 1):
                     t0 = time.perf_counter()
                     got = knn.knn_graph(Z, k, device=device)
                     best = min(best, time.perf_counter() - t0)
-                cuda_s[qpt] = best
+                cuda_s[v] = best
                 if ref is not None and not (np.array_equal(got[0], ref[0]) and np.array_equal(got[1], ref[1])):
-                    raise SystemExit(f"shape {shape_name(qpt)} differs from {shape_name(qpts[0])} at n={n}, d={d}")
+                    raise SystemExit(f"{name(v)} differs from {name(variants[0])} at n={n}, d={d}")
                 ref = got
-                echo(f"  n = {n:,}, d = {d}: {device} (shape {shape_name(qpt)}) {best:.3f} s")
+                echo(f"  n = {n:,}, d = {d}: {device} ({name(v)}) {best:.3f} s")
             tree_s, same = math.nan, None
             if tree:
                 t0 = time.perf_counter()
@@ -247,16 +257,16 @@ def knn_only(sizes, dims, qpts, k, out, echo, device="cuda", tree=True) -> int:
                 same = bool(np.array_equal(got[0], ref[0]) and np.array_equal(got[1], ref[1]))
                 echo(f"  n = {n:,}, d = {d}: cKDTree {tree_s:.2f} s; same arrays: {same}")
             rows.append((n, d, cuda_s, tree_s, same))
-    knn.SHAPE = None
-    head = " | ".join(f"{device} {shape_name(q)} (s)" for q in qpts)
-    lines = [f"\n### knn_graph (k = {k}): warp brute force on {card} vs cKDTree on {cores} host cores\n",
-             f"| n | d | {head} | cKDTree (s) | speed-up | pairs/s (best {device}) | same arrays |",
-             "|---|---|" + "---|" * len(qpts) + "---|---|---|---|"]
+    knn.SHAPE, knn.TILE = None, 128
+    head = " | ".join(f"{device} {name(v)} (s)" for v in variants)
+    lines = [f"\n### knn_graph (k = {k}): warp brute force and tiled search on {card} vs cKDTree on {cores} host cores\n",
+             f"| n | d | {head} | cKDTree (s) | cKDTree / fastest | same arrays |",
+             "|---|---|" + "---|" * len(variants) + "---|---|---|"]
     for n, d, cuda_s, tree_s, same in rows:
         fastest = min(cuda_s.values())
-        cells = " | ".join(f"{cuda_s[q]:.3f}" for q in qpts)
+        cells = " | ".join(f"{cuda_s[v]:.3f}" for v in variants)
         lines.append(f"| {n:,} | {d} | {cells} | {tree_s:.2f} | {tree_s / fastest:.1f}x | "
-                     f"{float(n) * (n - 1) / fastest:.2e} | {'not run' if same is None else 'yes' if same else 'NO'} |")
+                     f"{'not run' if same is None else 'yes' if same else 'NO'} |")
     text = "\n".join(lines)
     print(text)
     if out:
@@ -473,6 +483,8 @@ def main(argv=None) -> int:
                     "R points per step, S = 1 or 4 partial sums), comma-separated; --shape for a fit")
     ap.add_argument("--shape", default="", help="kernel shape QxR of the fit's k-NN search (default: knn's own)")
     ap.add_argument("--no-tree", action="store_true", help="--knn-only: skip the cKDTree reference")
+    ap.add_argument("--tiles", default="0,128", help="--knn-only: tile sizes of the pruned search, comma-separated "
+                    "(0: the full brute force, once per --shapes)")
     ap.add_argument("--k", type=int, default=10, help="--knn-only: neighbours per point")
     args = ap.parse_args(argv)
     sizes = [parse_size(x) for x in args.n.split(",") if x.strip()]
@@ -484,7 +496,7 @@ def main(argv=None) -> int:
         dims = [int(x) for x in args.dims.split(",") if x.strip()]
         qpts = [parse_shape(x) for x in args.shapes.split(",") if x.strip()] or [None]
         return knn_only(sizes, dims, qpts, args.k, args.out, echo, "cuda" if args.device == "cpu" else args.device,
-                        tree=not args.no_tree)
+                        tree=not args.no_tree, tiles=[int(x) for x in args.tiles.split(",") if x.strip()])
 
     if args.level_only:
         if args.device not in ("cuda", "warp-cpu"):

@@ -17,9 +17,13 @@ Two ways to find the candidates, both made exact by the same finish:
 
 * ``device="cpu"``: scipy's cKDTree, queried for ``k + 2`` points (self and one
   beyond the ``k``-th).
-* ``device="cuda"``, ``"auto"`` (with CUDA) and ``"warp-cpu"``: a brute-force
-  warp kernel (every query against every point, float64, top ``KP`` per query
-  kept in registers, ``KP > k``). ``"warp-cpu"`` runs the same kernel on warp's
+* ``device="cuda"``, ``"auto"`` (with CUDA) and ``"warp-cpu"``: a warp kernel,
+  float64, top ``KP`` per query kept in registers (``KP > k``). By default it is a
+  pruned brute force: the points are put in locality order (Morton code on the
+  top principal axes), cut into tiles of ``TILE`` consecutive points with their
+  bounding boxes, and each query scans its own tile, then the others outward,
+  skipping a tile whose box is farther than its current ``KP``-th candidate.
+  ``TILE = None`` scans every point (the plain brute force). ``"warp-cpu"`` runs the same kernel on warp's
   CPU device, so CI tests it. ``k`` above ``MAX_WARP_K`` (32) runs the cKDTree
   path instead (``knn_path`` says which path a call takes). The brute force costs
   n² d: on warp's CPU device (one thread) it is for tests and small sets only, and
@@ -49,6 +53,7 @@ _QUERY_BATCH = 1 << 20  # queries per kernel launch (bounds the candidate arrays
 _MAX_UNROLL = 64  # unroll the loops over columns and kept candidates (registers, not local memory)
 CUDA_BLOCK_DIM = 128  # threads per block of the search kernel (~180 registers each at qpt 2)
 SHAPE: tuple | None = None  # (queries per thread, points per step[, partial sums]): overrides _shape
+TILE: int | None = 128  # points per tile of the pruned search; None or 0: the full brute force
 
 
 def _bound_rel(d: int) -> float:
@@ -381,23 +386,46 @@ def _warp_search(Z, k, target, workers):
     Zp = np.zeros((n, dp))
     Zp[:, :d] = Z
     X = wp.array(Zp, dtype=wp.float64, device=device)
+    tile = int(TILE) if TILE else 0
+    if tile:
+        # the search runs on the points in locality order; the finish, on the original rows
+        order = locality_order(Z)
+        pos = np.empty(n, dtype=np.int64)
+        pos[order] = np.arange(n)
+        Zs = Zp[order]
+        lo, hi = _tile_boxes(Zs, tile)
+        Xs = wp.array(Zs, dtype=wp.float64, device=device)
+        LO = wp.array(lo, dtype=wp.float64, device=device)
+        HI = wp.array(hi, dtype=wp.float64, device=device)
+        ORDER = wp.array(order.astype(np.int32), dtype=wp.int32, device=device)
+        del Zs
     nb_out = np.empty((n, k), dtype=np.int64)
     d2_out = np.empty((n, k))
     todo = np.arange(n, dtype=np.int64)
     kp = 4 * math.ceil((k + 1) / 4)
     qpt, rpt, sums = _shape(dp)
     rel = _bound_rel(d)
+    # a tile is skipped only when even its box, shrunk by the rounding of both
+    # arithmetics (each within (d + 4) u of exact), is beyond the kp-th candidate
+    shrink = 1.0 - 2.0 * rel
     while len(todo):
-        kernel = _kernel(dp, kp, qpt, rpt, sums)
         left = []
-        for lo in range(0, len(todo), _QUERY_BATCH):
-            batch = todo[lo:lo + _QUERY_BATCH]
+        for lo_q in range(0, len(todo), _QUERY_BATCH):
+            batch = todo[lo_q:lo_q + _QUERY_BATCH]
             m = len(batch)
             rows = wp.array(batch.astype(np.int32), dtype=wp.int32, device=device)
             out_d2 = wp.empty((m, kp), dtype=wp.float64, device=device)
             out_nb = wp.empty((m, kp), dtype=wp.int32, device=device)
-            wp.launch(kernel, dim=(m + qpt - 1) // qpt, inputs=[X, rows, n, out_d2, out_nb], device=device,
-                      block_dim=CUDA_BLOCK_DIM if target == "cuda" else 256)
+            if tile:
+                search, to_original = _tiled_kernel(dp, kp, tile)
+                rows_s = wp.array(pos[batch].astype(np.int32), dtype=wp.int32, device=device)
+                wp.launch(search, dim=m, inputs=[Xs, LO, HI, rows_s, n, len(lo), shrink, out_d2, out_nb],
+                          device=device, block_dim=CUDA_BLOCK_DIM if target == "cuda" else 256)
+                wp.launch(to_original, dim=(m, kp), inputs=[ORDER, out_nb], device=device)
+            else:
+                wp.launch(_kernel(dp, kp, qpt, rpt, sums), dim=(m + qpt - 1) // qpt,
+                          inputs=[X, rows, n, out_d2, out_nb], device=device,
+                          block_dim=CUDA_BLOCK_DIM if target == "cuda" else 256)
             fin_nb = wp.empty((m, k), dtype=wp.int32, device=device)
             fin_d2 = wp.empty((m, k), dtype=wp.float64, device=device)
             fin_ok = wp.empty(m, dtype=wp.int32, device=device)
@@ -416,3 +444,128 @@ def _warp_search(Z, k, target, workers):
         nb, d2 = _tree_search(Z, k, workers, rows=todo)
         nb_out[todo], d2_out[todo] = nb[todo], d2[todo]
     return nb_out, d2_out
+
+
+# ---------------------------------------------------------------- warp tiled search (pruned brute force)
+def locality_order(Z: np.ndarray) -> np.ndarray:
+    """A permutation that puts near points next to each other: the Morton (Z-order) code of
+    each point's coordinates on the data's top three principal axes. Tiles of consecutive
+    points in this order are compact, so their bounding boxes let the search skip most of
+    them; the order only decides what is skipped, never the answer."""
+    n, d = Z.shape
+    if n < 2:
+        return np.arange(n, dtype=np.int64)
+    Zc = Z - Z.mean(axis=0)
+    m = min(d, 3)
+    if d > m:
+        _, vecs = np.linalg.eigh(Zc.T @ Zc)
+        P = Zc @ vecs[:, ::-1][:, :m]
+    else:
+        P = Zc
+    bits = 30 // m
+    lo, span = P.min(axis=0), np.ptp(P, axis=0)
+    span[span <= 0] = 1.0
+    cells = np.minimum(((P - lo) / span * (1 << bits)).astype(np.int64), (1 << bits) - 1)
+    code = np.zeros(n, dtype=np.int64)
+    for b in range(bits - 1, -1, -1):
+        for c in range(m):
+            code = (code << 1) | ((cells[:, c] >> b) & 1)
+    return np.argsort(code, kind="stable")
+
+
+def _tiled_kernel(dp: int, kp: int, tile: int):
+    """Top-``kp`` search of one query per thread over tiles of ``tile`` consecutive points
+    (in locality order): the query's own tile first, then outward in both directions; a tile
+    whose bounding box is farther than the query's current ``kp``-th candidate is skipped
+    (none of its points could enter). Skipped points are farther than the search's bound, so
+    the exact finish proves rows as it does after the full brute force."""
+    key = ("tiled", dp, kp, tile)
+    if key in _kernels:
+        return _kernels[key]
+    from .backend import import_warp
+    wp = import_warp()
+    f64 = wp.float64
+    qvec = wp.types.vector(length=dp, dtype=f64)
+    dvec = wp.types.vector(length=kp, dtype=f64)
+    ivec = wp.types.vector(length=kp, dtype=wp.int32)
+    inf = wp.constant(f64(math.inf))
+    quads = dp // 4
+    T = wp.constant(tile)
+
+    @wp.kernel(enable_backward=False, module="unique", module_options={"max_unroll": _MAX_UNROLL})
+    def tiled_knn(X: wp.array2d(dtype=f64), lo: wp.array2d(dtype=f64), hi: wp.array2d(dtype=f64),
+                  rows: wp.array(dtype=wp.int32), n_ref: int, n_tiles: int, shrink: f64,
+                  out_d2: wp.array2d(dtype=f64), out_nb: wp.array2d(dtype=wp.int32)):
+        i = wp.tid()
+        me = rows[i]
+        q = qvec()
+        for j in range(wp.static(dp)):
+            q[j] = X[me, j]
+        best = dvec()
+        who = ivec()
+        for s in range(wp.static(kp)):
+            best[s] = inf
+            who[s] = -1
+        t0 = me // T
+        for step in range(2 * n_tiles):
+            half = (step + 1) // 2
+            if t0 - half < 0 and t0 + half >= n_tiles:
+                break
+            tl = t0 - half
+            if step % 2 == 1:
+                tl = t0 + half
+            if tl < 0 or tl >= n_tiles:
+                continue
+            # squared distance from the query to the tile's box: no point inside is nearer
+            lb = f64(0.0)
+            for j in range(wp.static(dp)):
+                g = wp.max(f64(0.0), wp.max(lo[tl, j] - q[j], q[j] - hi[tl, j]))
+                lb = lb + g * g
+            if lb * shrink > best[kp - 1]:
+                continue
+            end = wp.min(tl * T + T, n_ref)
+            for r in range(tl * T, end):
+                s0 = f64(0.0)
+                s1 = f64(0.0)
+                s2 = f64(0.0)
+                s3 = f64(0.0)
+                for u in range(wp.static(quads)):
+                    e0 = q[4 * u] - X[r, 4 * u]
+                    e1 = q[4 * u + 1] - X[r, 4 * u + 1]
+                    e2 = q[4 * u + 2] - X[r, 4 * u + 2]
+                    e3 = q[4 * u + 3] - X[r, 4 * u + 3]
+                    s0 = s0 + e0 * e0
+                    s1 = s1 + e1 * e1
+                    s2 = s2 + e2 * e2
+                    s3 = s3 + e3 * e3
+                acc = (s0 + s1) + (s2 + s3)
+                if acc < best[kp - 1] and r != me:
+                    carry_d = acc
+                    carry_i = r
+                    for s in range(wp.static(kp)):
+                        take = carry_d < best[s]
+                        old_d = best[s]
+                        old_i = who[s]
+                        best[s] = wp.where(take, carry_d, old_d)
+                        who[s] = wp.where(take, carry_i, old_i)
+                        carry_d = wp.where(take, old_d, carry_d)
+                        carry_i = wp.where(take, old_i, carry_i)
+        for s in range(wp.static(kp)):
+            out_d2[i, s] = best[s]
+            out_nb[i, s] = who[s]
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def to_original(order: wp.array(dtype=wp.int32), cand: wp.array2d(dtype=wp.int32)):
+        i, s = wp.tid()
+        c = cand[i, s]
+        if c >= 0:
+            cand[i, s] = order[c]
+
+    _kernels[key] = (tiled_knn, to_original)
+    return _kernels[key]
+
+
+def _tile_boxes(Xs: np.ndarray, tile: int):
+    """Per tile of ``tile`` consecutive rows of ``Xs``: the componentwise min and max."""
+    starts = np.arange(0, len(Xs), tile)
+    return np.minimum.reduceat(Xs, starts, axis=0), np.maximum.reduceat(Xs, starts, axis=0)

@@ -102,6 +102,41 @@ def test_every_kernel_shape_gives_the_same_answer(shape, monkeypatch):
     assert_exact(Z, 6)
 
 
+def _hard_sets():
+    """Blobs, exact ties (a lattice), duplicates beyond any pass's kept candidates, and points
+    far from the origin whose neighbours are close (rounding at the box test matters there)."""
+    rng = np.random.default_rng(21)
+    blobs = rng.normal(0, 8, (6, 5))[rng.integers(0, 6, 500)] + rng.normal(size=(500, 5))
+    lattice = np.round(rng.normal(size=(300, 3)) * 2) / 2
+    dup = np.concatenate([rng.normal(size=(200, 2)), np.repeat([[5.0, 5.0]], 70, axis=0)])
+    far = 1e6 + rng.normal(size=(250, 4)) * 1e-3
+    wide = rng.normal(size=(260, 16)) * rng.uniform(0.1, 10.0, size=16)
+    return {"blobs": blobs, "lattice": lattice, "dup": dup[rng.permutation(270)], "far": far, "wide": wide}
+
+
+@pytest.mark.parametrize("tile", [None, 1, 5, 32, 128])
+@pytest.mark.parametrize("name", ["blobs", "lattice", "dup", "far", "wide"])
+def test_tiled_search_gives_the_exact_answer(tile, name, monkeypatch):
+    # tiles of 1-128 points (ragged last tile), against the exact reference: a tile skipped
+    # wrongly would drop a true neighbour
+    from classmap.core import knn
+    monkeypatch.setattr(knn, "TILE", tile)
+    assert_exact(_hard_sets()[name], 10)
+
+
+def test_locality_order_is_a_permutation_that_groups_near_points():
+    from classmap.core.knn import locality_order
+    rng = np.random.default_rng(2)
+    centres = rng.normal(0, 20, (8, 6))
+    label = rng.integers(0, 8, 4000)
+    Z = centres[label] + rng.normal(size=(4000, 6))
+    order = locality_order(Z)
+    assert np.array_equal(np.sort(order), np.arange(4000))
+    # consecutive points in the order mostly share a blob (a random order: 1 in 8)
+    assert (label[order][1:] == label[order][:-1]).mean() > 0.9
+    assert np.array_equal(locality_order(Z[:1]), [0])
+
+
 @pytest.mark.parametrize("device", ["cpu", "warp-cpu"])
 def test_fewer_points_than_k(device):
     Z = np.array([[0.0, 0.0], [3.0, 0.0], [0.0, 1.0], [0.0, 1.0]])
