@@ -401,7 +401,10 @@ def _warp_search(Z, k, target, workers):
         del Zs
     nb_out = np.empty((n, k), dtype=np.int64)
     d2_out = np.empty((n, k))
-    todo = np.arange(n, dtype=np.int64)
+    # Queries in locality order: the 32 threads of a warp then share a tile and need
+    # nearly the same tiles (in input order a warp's union of needed tiles was most of them,
+    # and on a GPU the tiled search ran slower than the full brute force).
+    todo = order.astype(np.int64) if tile else np.arange(n, dtype=np.int64)
     kp = 4 * math.ceil((k + 1) / 4)
     qpt, rpt, sums = _shape(dp)
     rel = _bound_rel(d)
@@ -436,6 +439,8 @@ def _warp_search(Z, k, target, workers):
             d2_out[batch[exact]] = fin_d2.numpy()[exact]
             left.append(batch[~exact])
         todo = np.concatenate(left)
+        if tile:
+            todo = todo[np.argsort(pos[todo], kind="stable")]
         if kp == _MAX_KP:
             break
         # the rows left have ties at their boundary: search them again keeping more candidates
@@ -455,22 +460,30 @@ def locality_order(Z: np.ndarray) -> np.ndarray:
     n, d = Z.shape
     if n < 2:
         return np.arange(n, dtype=np.int64)
-    Zc = Z - Z.mean(axis=0)
     m = min(d, 3)
     if d > m:
-        _, vecs = np.linalg.eigh(Zc.T @ Zc)
-        P = Zc @ vecs[:, ::-1][:, :m]
+        mean = Z.mean(axis=0)
+        _, vecs = np.linalg.eigh(np.cov(Z, rowvar=False) if n > 1 else np.eye(d))
+        axes = np.ascontiguousarray(vecs[:, ::-1][:, :m])
+        P = Z @ axes - mean @ axes  # no centred copy of Z
     else:
-        P = Zc
+        P = Z
     bits = 30 // m
     lo, span = P.min(axis=0), np.ptp(P, axis=0)
     span[span <= 0] = 1.0
     cells = np.minimum(((P - lo) / span * (1 << bits)).astype(np.int64), (1 << bits) - 1)
+    if m == 1:
+        return np.argsort(cells[:, 0])
+    # bit b of axis c goes to bit m * b + (m - 1 - c): one table lookup per axis (a table of
+    # 2^15 entries at most, m >= 2)
+    values = np.arange(1 << bits, dtype=np.int64)
+    spread = np.zeros(1 << bits, dtype=np.int64)
+    for b in range(bits):
+        spread |= ((values >> b) & 1) << (m * b)
     code = np.zeros(n, dtype=np.int64)
-    for b in range(bits - 1, -1, -1):
-        for c in range(m):
-            code = (code << 1) | ((cells[:, c] >> b) & 1)
-    return np.argsort(code, kind="stable")
+    for c in range(m):
+        code |= spread[cells[:, c]] << (m - 1 - c)
+    return np.argsort(code)  # the order of equal codes does not matter (deterministic all the same)
 
 
 def _tiled_kernel(dp: int, kp: int, tile: int):

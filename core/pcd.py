@@ -1079,8 +1079,12 @@ class PCD:
         families = tuple(self.families)
         K = int(piece_of.max()) + 1
         pieces = []
+        # each label's rows in increasing order, as np.flatnonzero(piece_of == p) would give
+        # them (the same sums), from one sort instead of K passes over every point
+        by_label = np.argsort(piece_of, kind="stable")
+        bounds = np.searchsorted(piece_of[by_label], np.arange(K + 1))
         for p in range(K):
-            idx = np.flatnonzero(piece_of == p)
+            idx = by_label[bounds[p]:bounds[p + 1]]
             if len(idx) == 0 or w[idx].sum() <= 0:
                 pieces.append(None)
                 continue
@@ -1225,8 +1229,14 @@ class PCD:
 
     @staticmethod
     def _relabel(labels):
+        """Labels renumbered 0, 1, ... in the order of their values (np.unique's inverse)."""
+        labels = np.asarray(labels)
+        if labels.size and labels.dtype.kind in "iu" and labels.min() >= 0 and labels.max() < 4 * labels.size + 1024:
+            # small non-negative ints: a count per value instead of sorting every point
+            present = np.bincount(labels) > 0
+            return (np.cumsum(present) - 1)[labels].astype(np.int64)
         _, inv = np.unique(labels, return_inverse=True)
-        return inv.astype(np.int64)
+        return inv.reshape(-1).astype(np.int64)
 
     # ---------------------------------------------------------------- MERGE 1: fragment repair
     def _adjacent_pairs(self, piece_of, neighbors):
