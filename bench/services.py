@@ -282,9 +282,13 @@ def _spawn(argv, log):
                             env=dict(os.environ, PYTHONUNBUFFERED="1"))
 
 
+STORE_PROCESS_NAME = "classmap-store"  # what the map's store processes call themselves (/proc/<pid>/comm)
+
+
 def _cpu_seconds(pid: int) -> tuple[float, float]:
-    """(CPU seconds of process pid, of its live child processes) from /proc: the map's own
-    threads and its refit process, a measure of work that does not grow with the machine's load."""
+    """(CPU seconds of process pid and its store processes, of its other child processes) from /proc:
+    the map's own threads and the store processes that absorb for it (services.map_service.StoreProcesses),
+    and its refit process, a measure of work that does not grow with the machine's load."""
     tick = os.sysconf("SC_CLK_TCK")
 
     def own(p):
@@ -302,7 +306,15 @@ def _cpu_seconds(pid: int) -> tuple[float, float]:
         if entry.isdigit() and int(entry) != pid:
             t, ppid, _ = own(int(entry))
             if ppid == pid:
-                children += t
+                try:
+                    with open(f"/proc/{entry}/comm") as f:
+                        store = f.read().strip() == STORE_PROCESS_NAME
+                except OSError:
+                    store = False
+                if store:
+                    mine += t
+                else:
+                    children += t
     return mine, children
 
 

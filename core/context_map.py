@@ -32,6 +32,7 @@ from __future__ import annotations
 import hashlib
 import struct
 import threading
+from collections import deque
 from dataclasses import dataclass
 
 import msgpack
@@ -40,7 +41,7 @@ import numpy as np
 from .pcd import scatter_sum
 from .spaces import StateSpace
 from .backend import single_threaded_blas
-from .store import PointStore
+from .store import PointStore, limit_blas_to_one_thread
 
 __all__ = ["ContextMap", "LookupResult", "SNAPSHOT_FORMAT_VERSION"]
 
@@ -174,6 +175,31 @@ class _ActionModel:
         return cls(**{k: state[k] for k in cls._FIELDS})
 
 
+class _FlushThreads:
+    """Flush workers on threads of this process (``ContextMap.set_flush_threads``): action a's
+    buffers on thread a % k, in order; the stores stay the map's own."""
+
+    remote = False
+
+    def __init__(self, k: int):
+        from concurrent.futures import ThreadPoolExecutor
+
+        # The stores' GEMMs must run on one BLAS thread (the same results as the store's own
+        # limit gives in the caller's thread, and k threads of OpenBLAS's pool each would
+        # thrash); OpenBLAS ignores a thread count set from another thread, so the flush
+        # threads cannot limit it themselves: it is limited here, for the whole process.
+        limit_blas_to_one_thread()
+        self.n_threads = k
+        self._executors = [ThreadPoolExecutor(1, thread_name_prefix=f"contextmap-flush{i}") for i in range(k)]
+
+    def submit(self, a: int, store, rows):
+        return self._executors[a % self.n_threads].submit(store.add, rows)
+
+    def close(self) -> None:
+        for ex in self._executors:
+            ex.shutdown(wait=True)
+
+
 class ContextMap:
     """Contexts of each action of a declared ``StateSpace``, learned from transitions.
 
@@ -199,6 +225,15 @@ class ContextMap:
         "auto": full up to ``FULL_SCATTER_MAX_FEATURES`` features of z, diagonal
         above (a 38-dimension coloured-maze space encodes to 206 features: full
         scatters would take 347 MB per action at 1024 points, diagonal 1.7 MB).
+    flush_threads : int
+        0 (default): a full buffer is compressed into its store inside ``add``.
+        ``k > 0``: by ``k`` background threads (action ``a`` on thread ``a % k``, so each
+        store gets its buffers in the same order), and ``add`` returns once the rows are
+        buffered: the actions' stores absorb side by side and beside the caller (their
+        GEMMs and large array loops run without the GIL). Every store gets exactly the
+        same ``add`` calls either way, so the stores are the same bit for bit; whatever
+        reads a store (refit, snapshot, stats, export) waits for its buffers first. See
+        ``set_flush_threads``.
     """
 
     FULL_SCATTER_MAX_FEATURES = 32
@@ -206,7 +241,7 @@ class ContextMap:
 
     def __init__(self, space: StateSpace, max_points_per_action: int = 2048, refit_every: int | None = 20000,
                  reward_resolution: float = 0.1, seed: int = 0, decomposer=None, flush_size: int | None = None,
-                 scatter: str = "auto"):
+                 scatter: str = "auto", flush_threads: int = 0):
         if not isinstance(space, StateSpace):
             raise ValueError(f"space must be a StateSpace, got {type(space).__name__}")
         if int(max_points_per_action) != max_points_per_action or max_points_per_action < 2:
@@ -248,8 +283,15 @@ class ContextMap:
         A = space.n_actions
         self.scatter_mode_ = (scatter if scatter != "auto" else
                               "full" if self._dz <= self.FULL_SCATTER_MAX_FEATURES else "diagonal")
-        self._stores = [PointStore(self._dz, self.max_points_per_action, resolution=self.z_resolution,
-                                   scatter=self.scatter_mode_) for _ in range(A)]
+        # background flushes (flush_threads): per action, the buffers handed to its thread and not
+        # yet absorbed, oldest first, as (future, buffer); spare buffers to swap in
+        self._workers = None
+        self._remote_newer = [False] * A  # a remote flush worker's copy is ahead of ours (ours: None)
+        self._local_newer = [False] * A  # ours changed since the remote worker got it
+        self._inflight: list[deque] = [deque() for _ in range(A)]
+        self._spare: list[list] = [[] for _ in range(A)]
+        self._store_list = [PointStore(self._dz, self.max_points_per_action, resolution=self.z_resolution,
+                                       scatter=self.scatter_mode_) for _ in range(A)]
         self._pending = [np.empty((self.flush_size, self._dz)) for _ in range(A)]
         self._n_pending = np.zeros(A, dtype=np.int64)
         self._models: list[_ActionModel | None] = [None] * A
@@ -262,6 +304,110 @@ class ContextMap:
         # act and observe threads do) must not give two tuples one id (both reading the same len)
         self._signature_lock = threading.Lock()
         self._build_lookup_tables()
+        self.set_flush_threads(flush_threads)
+
+    # ------------------------------------------------------- background flushes
+    # Buffers handed to a flush worker and not yet absorbed, per action, beyond which ``add``
+    # waits for the oldest: the backlog (and the caller's lead over the stores) stays bounded.
+    MAX_INFLIGHT_FLUSHES = 2
+
+    @property
+    def flush_threads(self) -> int:
+        """Threads absorbing the actions' buffers (``set_flush_threads``; 0 also with other workers)."""
+        return getattr(self._workers, "n_threads", 0)
+
+    @property
+    def flush_workers(self):
+        """What absorbs full buffers beside ``add``: None (``add`` itself), thread workers
+        (``set_flush_threads``) or the workers given to ``set_flush_workers``."""
+        return self._workers
+
+    def set_flush_threads(self, k: int) -> None:
+        """Compress full buffers into the stores on ``k`` background threads (0: inside ``add``,
+        the default; see the class docstring). Waits for the current workers' work first."""
+        if int(k) != k or k < 0:
+            raise ValueError(f"flush_threads must be an integer >= 0, got {k!r}")
+        k = min(int(k), self.space.n_actions)
+        self.set_flush_workers(_FlushThreads(k) if k else None)
+
+    def set_flush_workers(self, workers) -> None:
+        """Hand full buffers to ``workers`` (None: compress them inside ``add``). Waits for the
+        current workers first (and takes their stores back), then closes them.
+
+        ``workers.submit(a, store, rows)`` returns a future (``done()``, ``result()``, which raises
+        if the add failed) of ``store.add(rows)`` on action ``a``'s store, each action's in the order
+        submitted. Workers with ``remote = True`` keep their own copy of each store (in another
+        process, say): ``push(a, state)`` replaces it by ``PointStore.to_state()`` (sent before a
+        submit whenever this map's copy changed, e.g. by a refit), ``pull(a)`` returns its state
+        after everything submitted (this map then takes it as its store: whatever reads a store
+        here waits for that), ``summary(a)`` a dict of its ``n_points``, ``total_weight``, ``nbytes``
+        and ``next_id`` (for ``stats`` and ``adopt_contexts``, without the whole state), and
+        ``close()`` ends them. The stores get the same ``add`` calls either way, so they are the
+        same bit for bit (tests/test_context_map_flush_threads.py, tests/test_services_store_processes.py).
+        """
+        self.wait_for_flushes()
+        old, self._workers = self._workers, None
+        if old is not None:
+            old.close()
+        A = self.space.n_actions
+        self._remote_newer = [False] * A
+        # a remote worker starts without this map's stores: each is pushed before its first add there
+        self._local_newer = [bool(getattr(workers, "remote", False))] * A
+        self._workers = workers
+
+    def close(self) -> None:
+        """Stop the flush workers (the stores are taken back first); the map goes on without them."""
+        self.set_flush_workers(None)
+
+    def wait_for_flushes(self) -> None:
+        """Return once every buffer handed to a flush worker is in its store, and this map holds
+        every store as it is now (taken back from remote workers). RuntimeError if a background
+        flush failed (the rows it held were validated by ``add``: a bug or out of memory, not bad
+        data)."""
+        for a in range(len(self._inflight)):
+            self._wait_inflight(a, 0)
+        if self._workers is not None and getattr(self._workers, "remote", False):
+            for a in range(len(self._inflight)):
+                self._take_back(a)
+
+    def _take_back(self, a: int) -> None:
+        if self._remote_newer[a]:
+            self._store_list[a] = PointStore.from_state(self._workers.pull(a))
+            self._remote_newer[a] = False
+
+    def _wait_inflight(self, a: int, keep: int) -> None:
+        """Wait until at most ``keep`` of action ``a``'s buffers are in flight (oldest first)."""
+        q = self._inflight[a]
+        while len(q) > keep or (q and q[0][0].done()):
+            future, buf = q.popleft()
+            try:
+                future.result()
+            except Exception as exc:
+                raise RuntimeError(f"compressing a buffer of action {self.space.actions[a]!r} into its store "
+                                   f"failed: {type(exc).__name__}: {exc}") from exc
+            self._spare[a].append(buf)
+
+    def _store_summary(self, a: int) -> dict:
+        """n_points, total_weight, nbytes and next_id of action a's store as it is now, without
+        taking it back from a remote worker."""
+        self._wait_inflight(a, 0)
+        if self._workers is not None and self._remote_newer[a]:
+            return self._workers.summary(a)
+        st = self._store_list[a]
+        return {"n_points": st.n_points, "total_weight": st.total_weight(), "nbytes": st.nbytes,
+                "next_id": int(st._next_id)}
+
+    @property
+    def _stores(self) -> list:
+        """Every action's PointStore, once its background flushes are in (see ``flush_workers``)."""
+        self.wait_for_flushes()
+        return self._store_list
+
+    @_stores.setter
+    def _stores(self, stores: list) -> None:
+        self.wait_for_flushes()
+        self._store_list = stores
+        self._local_newer = [self._workers is not None and getattr(self._workers, "remote", False)] * len(stores)
 
     # ------------------------------------------------------------ encoding
     def _encode(self, states, next_states, rewards, done) -> np.ndarray:
@@ -356,10 +502,10 @@ class ContextMap:
 
     def _append(self, a: int, z: np.ndarray, rows: np.ndarray | None) -> None:
         """Buffer rows `rows` of z (all of z if None) for action a, flushing full buffers to its store."""
-        buf = self._pending[a]
         total = len(z) if rows is None else len(rows)
         start = 0
         while start < total:
+            buf = self._pending[a]  # (a background flush swaps in another buffer)
             k = int(self._n_pending[a])
             take = min(total - start, self.flush_size - k)
             if rows is None:
@@ -370,14 +516,45 @@ class ContextMap:
             self._n_pending[a] = k + take
             start += take
             if self._n_pending[a] == self.flush_size:
-                self._flush(a)
+                if self._workers is None:
+                    self._flush(a)
+                else:
+                    self._flush_in_background(a)
 
     def _flush(self, a: int) -> None:
+        """Compress action a's buffer into its store now (after its background flushes)."""
         k = int(self._n_pending[a])
         if k:
-            self._stores[a].add(self._pending[a][:k])
+            self._wait_inflight(a, 0)
+            if self._workers is not None and getattr(self._workers, "remote", False):
+                self._take_back(a)
+                self._local_newer[a] = True
+            self._store_list[a].add(self._pending[a][:k])
             self._n_pending[a] = 0
             self._dirty[a] = True
+
+    def _flush_in_background(self, a: int) -> None:
+        """Hand action a's buffer to its flush worker and buffer into a spare one."""
+        k = int(self._n_pending[a])
+        if not k:
+            return
+        buf = self._pending[a]
+        workers = self._workers
+        store = self._store_list[a]
+        if getattr(workers, "remote", False):
+            if self._local_newer[a]:
+                self._wait_inflight(a, 0)
+                workers.push(a, store.to_state())
+                self._local_newer[a] = False
+            # the worker's copy is the store now: this one is dropped (taken back when read)
+            self._remote_newer[a] = True
+            self._store_list[a] = store = None
+        future = workers.submit(a, store, buf[:k])
+        self._inflight[a].append((future, buf))
+        self._pending[a] = self._spare[a].pop() if self._spare[a] else np.empty_like(buf)
+        self._n_pending[a] = 0
+        self._dirty[a] = True
+        self._wait_inflight(a, self.MAX_INFLIGHT_FLUSHES)
 
     # --------------------------------------------------------------- refit
     def _make_decomposer(self):
@@ -412,6 +589,7 @@ class ContextMap:
             self._models[a] = fitted[a]
             self._dirty[a] = False
             self._stores[a].pop_changed()
+            self._local_newer[a] = self._workers is not None and getattr(self._workers, "remote", False)
         self.version += 1
         self._signatures = {}
         self._build_lookup_tables()
@@ -425,9 +603,10 @@ class ContextMap:
         ``adopt_contexts`` on the map this one was copied from: what a refit process
         sends back (a fraction of a snapshot), with a sha256 like snapshots."""
         self._refuse_if_serving("export contexts")
+        A = self.space.n_actions
         payload = {
             "space": self.space.to_dict(), "version": self.version, "n_transitions": self.n_transitions,
-            "dirty": self._dirty, "next_ids": [int(st._next_id) for st in self._stores],
+            "dirty": self._dirty, "next_ids": [int(self._store_summary(a)["next_id"]) for a in range(A)],
             "models": [None if m is None else m.to_state() for m in self._models],
             "signatures": self.signature_table(),
             "reward_resolution": self.reward_resolution,  # (for serving_copy; adopt_contexts ignores it)
@@ -498,7 +677,7 @@ class ContextMap:
         theirs_dirty = np.asarray(p["dirty"], dtype=bool).reshape(A)
         for a in range(A):
             # new points here since the copy (its refit flushed and fitted everything it had)
-            self._dirty[a] = bool(theirs_dirty[a] or self._stores[a]._next_id != p["next_ids"][a]
+            self._dirty[a] = bool(theirs_dirty[a] or self._store_summary(a)["next_id"] != p["next_ids"][a]
                                   or self._n_pending[a] > 0)
         self._models = models
         self._signatures = {tuple(int(c) for c in row): i for i, row in enumerate(p["signatures"])}
@@ -847,16 +1026,18 @@ class ContextMap:
 
     def stats(self) -> dict:
         A = self.space.n_actions
-        mem = sum(s.nbytes for s in self._stores) + sum(p.nbytes for p in self._pending)
+        summaries = [self._store_summary(a) for a in range(A)]
+        mem = (sum(s["nbytes"] for s in summaries) + sum(p.nbytes for p in self._pending)
+               + sum(b.nbytes for spare in self._spare for b in spare))
         for model in self._models:
             if model is not None:
                 mem += sum(v.nbytes for v in model.to_state().values() if isinstance(v, np.ndarray))
         return {
             "version": self.version,
             "transitions": self.n_transitions,
-            "points_stored": [s.n_points for s in self._stores],
+            "points_stored": [s["n_points"] for s in summaries],
             "points_pending": self._n_pending.tolist(),
-            "weights": [s.total_weight() + float(self._n_pending[a]) for a, s in enumerate(self._stores)],
+            "weights": [s["total_weight"] + float(self._n_pending[a]) for a, s in enumerate(summaries)],
             "contexts": [self.n_contexts(a) for a in range(A)],
             "pieces": [0 if m is None else len(m.piece_collection) for m in self._models],
             "signatures": len(self._signatures),

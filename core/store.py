@@ -65,7 +65,7 @@ try:  # optional, as in core.backend: keep OpenBLAS on one thread for the store'
 except ImportError:  # pragma: no cover - threadpoolctl is a dependency
     _ThreadpoolController = None
 
-__all__ = ["PointStore", "StoreChanges"]
+__all__ = ["PointStore", "StoreChanges", "limit_blas_to_one_thread"]
 
 _BLAS_LIBS: list | None = None
 # Stores with max_points * (dim + 5) up to this rebuild absorption's scaled columns
@@ -98,6 +98,25 @@ class _OneBlasThread:
         for lib, n in self._restore:
             lib.set_num_threads(n)
         return False
+
+def limit_blas_to_one_thread() -> None:
+    """Run BLAS on one thread from now on, process-wide (what ``_OneBlasThread`` gives inside its
+    block), for stores that add on threads other than the one that loaded OpenBLAS: OpenBLAS
+    0.3.31 ignores a thread count set there (the set returns, the count stays, and its GEMMs are
+    split over its pool: other float32 roundings than the one-thread product). RuntimeError if a
+    library still reports more than one thread afterwards (called from such a thread)."""
+    global _BLAS_LIBS
+    if _BLAS_LIBS is None:
+        _BLAS_LIBS = ([] if _ThreadpoolController is None else
+                      list(_ThreadpoolController().select(user_api="blas").lib_controllers))
+    for lib in _BLAS_LIBS:
+        if lib.get_num_threads() not in (None, 1):
+            lib.set_num_threads(1)
+    left = [lib.get_num_threads() for lib in _BLAS_LIBS if lib.get_num_threads() not in (None, 1)]
+    if left:
+        raise RuntimeError(f"BLAS still runs {left} threads after limiting it to one (OpenBLAS takes a thread "
+                           "count only from the thread that loaded it: call this from the main thread)")
+
 
 # State keys of to_state()/from_state(), in order.
 _STATE_ARRAYS = ("weights", "means", "scatters", "ids", "nn", "nn_cost", "lb", "stale", "last_ids")

@@ -17,6 +17,7 @@ import multiprocessing
 import os
 import threading
 import time
+from collections import deque
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any, Callable
 
@@ -38,6 +39,23 @@ def add_arguments(p) -> None:
     p.add_argument("--refit-min-new", type=int, default=256, help="new transitions needed to refit")
     p.add_argument("--refit-in", choices=["process", "thread", "off"], default="process")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--flush-in", choices=FLUSH_IN, default="process",
+                   help="where the actions' buffers are compressed into their stores: store processes "
+                        "(default), threads of the service, or the ingest thread itself")
+    p.add_argument("--flush-workers", type=int, default=None,
+                   help="store processes or threads of --flush-in (default: one per action up to the "
+                        f"cores less one, {default_flush_workers()} here at most)")
+
+
+FLUSH_IN = ("process", "thread", "ingest")
+
+
+def default_flush_workers(n_actions: int | None = None) -> int:
+    """Flush workers of a map service by default: one per core less the ingest thread's, at least 1
+    (on 2 cores the one still overlaps the stores' work with decoding and the ledgers), at most
+    one per action."""
+    k = max(1, (os.cpu_count() or 1) - 1)
+    return k if n_actions is None else min(k, n_actions)
 
 
 # Niceness of the refit process: a refit (seconds to a minute of one core) yields the CPU to the
@@ -81,6 +99,186 @@ def _refit_worker_init() -> None:
     from .common import release_free_memory_every
 
     release_free_memory_every(2.0)
+
+
+def _die_with_parent() -> None:
+    """In a child process of the service: die with it (Linux), even if it is killed with SIGKILL."""
+    import ctypes
+    import signal
+    import threading
+
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+    # PDEATHSIG follows the *thread* that started us and is Linux-only: also watch the parent itself
+    parent = os.getppid()
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(0)
+
+    threading.Thread(target=watch, name="watch-map", daemon=True).start()
+
+
+STORE_PROCESS_NAME = "classmap-store"  # (at most 15 bytes: the kernel's task name)
+
+
+def _store_process_main(conn) -> None:
+    """A store process (StoreProcesses): the PointStores of some actions, driven over ``conn``.
+    Every request gets one reply, in order: ("ok", value) or ("err", reason)."""
+    _die_with_parent()
+    try:  # its name in ps and /proc/<pid>/comm (the services benchmark counts its CPU as the map's)
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(15, STORE_PROCESS_NAME.encode())  # PR_SET_NAME
+    except (OSError, AttributeError):
+        pass
+    from classmap.schemas.process import tune_malloc
+
+    tune_malloc()  # spawned: the service's own malloc settings are not inherited
+    from classmap.core.store import PointStore, limit_blas_to_one_thread
+
+    limit_blas_to_one_thread()  # (this is the thread that loads OpenBLAS here)
+    stores: dict[int, PointStore] = {}
+    while True:
+        try:
+            msg = conn.recv()
+        except (EOFError, OSError):  # the service is gone
+            return
+        op = msg[0]
+        try:
+            if op == "add":
+                stores[msg[1]].add(msg[2])
+                value = None
+            elif op == "put":
+                stores[msg[1]] = PointStore.from_state(msg[2])
+                value = None
+            elif op == "get":
+                value = stores[msg[1]].to_state()
+            elif op == "summary":
+                st = stores[msg[1]]
+                value = {"n_points": st.n_points, "total_weight": st.total_weight(), "nbytes": st.nbytes,
+                         "next_id": int(st._next_id)}
+            elif op == "stop":
+                conn.send(("ok", None))
+                return
+            else:
+                raise ValueError(f"unknown request {op!r}")
+        except Exception as exc:  # noqa: BLE001 - reported to the service, which raises it
+            conn.send(("err", f"{type(exc).__name__}: {exc}"))
+            continue
+        conn.send(("ok", value))
+
+
+class _StoreReply:
+    """The future of one request to a store process (what ContextMap.set_flush_workers expects)."""
+
+    __slots__ = ("_host", "_proc", "ready", "value", "error")
+
+    def __init__(self, host, proc: int):
+        self._host, self._proc = host, proc
+        self.ready = False
+        self.value = self.error = None
+
+    def done(self) -> bool:
+        if not self.ready:
+            self._host._drain(self._proc, block=False)
+        return self.ready
+
+    def result(self):
+        while not self.ready:
+            self._host._drain(self._proc, block=True)
+        if self.error is not None:
+            raise RuntimeError(f"store process: {self.error}")
+        return self.value
+
+
+class StoreProcesses:
+    """ContextMap flush workers in ``k`` child processes (``ContextMap.set_flush_workers``): action
+    a's store lives in process a % k, which absorbs its buffers while the ingest thread goes on.
+    Threads of this process (``ContextMap.set_flush_threads``) share its GIL: on the 16-core host
+    four of them took the benchmark's adds from 6.3-7.0 to no better than 4.1-4.7 us a transition
+    (two threads were the best), while each process has a core of its own. A buffer is pickled to
+    its process (~278 KB per 1,024 rows of the benchmark); reading the stores (a snapshot, a
+    refit's hand-over) takes their states back, stats ask for a summary. Not thread-safe: the
+    map's own lock serialises its callers. Children die with the service (PR_SET_PDEATHSIG)."""
+
+    remote = True
+
+    def __init__(self, k: int):
+        if int(k) != k or k < 1:
+            raise ValueError(f"store processes must be an integer >= 1, got {k!r}")
+        ctx = multiprocessing.get_context("spawn")  # this process runs zenoh threads: no fork
+        self.n_processes = int(k)
+        self._conns = []
+        self._procs = []
+        self._waiting: list[deque] = []
+        for i in range(self.n_processes):
+            parent, child = ctx.Pipe(duplex=True)
+            proc = ctx.Process(target=_store_process_main, args=(child,), name=f"classmap-store{i}", daemon=True)
+            proc.start()
+            child.close()
+            self._conns.append(parent)
+            self._procs.append(proc)
+            self._waiting.append(deque())
+
+    @property
+    def pids(self) -> list[int]:
+        return [p.pid for p in self._procs]
+
+    def _send(self, a: int, msg) -> _StoreReply:
+        i = a % self.n_processes
+        reply = _StoreReply(self, i)
+        try:
+            self._conns[i].send(msg)
+        except OSError as exc:  # (BrokenPipeError: it died)
+            raise RuntimeError(f"store process {self._procs[i].pid} is gone (exit code "
+                               f"{self._procs[i].exitcode}): {exc!r}") from exc
+        self._waiting[i].append(reply)
+        return reply
+
+    def _drain(self, i: int, block: bool) -> None:
+        conn = self._conns[i]
+        while self._waiting[i] and (block or conn.poll()):
+            try:
+                status, value = conn.recv()
+            except (EOFError, OSError) as exc:
+                raise RuntimeError(f"store process {self._procs[i].pid} is gone (exit code "
+                                   f"{self._procs[i].exitcode}): {exc!r}") from exc
+            reply = self._waiting[i].popleft()
+            if status == "ok":
+                reply.value = value
+            else:
+                reply.error = value
+            reply.ready = True
+            block = False  # one reply was all a blocking caller waited for; the rest only if there
+
+    def submit(self, a: int, store, rows) -> _StoreReply:
+        return self._send(a, ("add", a, np.ascontiguousarray(rows)))
+
+    def push(self, a: int, state: dict) -> None:
+        self._send(a, ("put", a, state)).result()
+
+    def pull(self, a: int) -> dict:
+        return self._send(a, ("get", a)).result()
+
+    def summary(self, a: int) -> dict:
+        return self._send(a, ("summary", a)).result()
+
+    def close(self) -> None:
+        for i, conn in enumerate(self._conns):
+            try:
+                self._send(i, ("stop",)).result()
+            except (RuntimeError, OSError):
+                pass
+            conn.close()
+        for proc in self._procs:
+            proc.join(10.0)
+            if proc.is_alive():
+                proc.kill()
+                proc.join(5.0)
 
 
 def _refit_snapshot(snapshot: bytes | str) -> bytes:
@@ -209,7 +407,8 @@ class MapService:
                  checkpoint_every: float = 30.0, max_points_per_action: int = 2048,
                  refit_every: float = 2.0, refit_min_new: int = 256, refit_in: str = "process",
                  seed: int = 0, map_factory: Callable | None = None,
-                 map_restore: Callable | None = None, ingest_queue: int = 1024):
+                 map_restore: Callable | None = None, ingest_queue: int = 1024,
+                 flush_in: str = "process", flush_workers: int | None = None):
         import zenoh
 
         from classmap.schemas import MapKeys
@@ -227,6 +426,25 @@ class MapService:
         self.seed = seed
         self.map_factory = map_factory or default_map_factory
         self.map_restore = map_restore or default_map_restore
+        # Where the stores absorb (ContextMap.set_flush_workers): store processes (StoreProcesses),
+        # threads of this process, or the ingest thread itself. Threads need one BLAS thread for
+        # their GEMMs, a limit OpenBLAS takes only from the thread that loaded it (the service's
+        # main thread here; maps are made later, on a query's thread): where it cannot be taken
+        # they absorb in the ingest thread as before.
+        if flush_in not in FLUSH_IN:
+            raise ValueError(f"flush_in must be one of {FLUSH_IN}, got {flush_in!r}")
+        if flush_workers is not None and (int(flush_workers) != flush_workers or flush_workers < 0):
+            raise ValueError(f"flush_workers must be an integer >= 0, got {flush_workers!r}")
+        self.flush_in = "ingest" if flush_workers == 0 else flush_in
+        self.flush_workers = flush_workers
+        if self.flush_in == "thread":
+            from classmap.core.store import limit_blas_to_one_thread
+
+            try:
+                limit_blas_to_one_thread()
+            except RuntimeError as exc:
+                log.warning("stores absorb in the ingest thread: %s", exc)
+                self.flush_in = "ingest"
         self.started = time.monotonic()
 
         # Two locks, always taken in this order: map_lock (the ContextMap, its replay log and the
@@ -315,6 +533,19 @@ class MapService:
             t.start()
         # what ingest and queries freed, besides the large transients released where they end
         self._threads.append(release_free_memory_every(5.0, self.stop))
+
+    def _with_flush_workers(self, cmap):
+        """The live map, its stores absorbing where ``flush_in`` says (a map without
+        ``set_flush_workers``, from a custom factory, as it is)."""
+        if self.flush_in == "ingest" or not hasattr(cmap, "set_flush_workers"):
+            return cmap
+        k = (default_flush_workers(len(cmap.space.actions)) if self.flush_workers is None
+             else min(self.flush_workers, len(cmap.space.actions)))
+        if self.flush_in == "thread":
+            cmap.set_flush_threads(k)
+        else:
+            cmap.set_flush_workers(StoreProcesses(k))
+        return cmap
 
     # ------------------------------------------------------------ ingest
     def _reject(self, sender: str, reason: str) -> None:
@@ -608,8 +839,11 @@ class MapService:
                 fitted = self.map_restore(snap)
                 del snap
                 fitted.refit()
-            with self.map_lock, self.lookup_lock:
-                changed = self.cmap.adopt_contexts(fitted)
+            with self.map_lock:
+                if hasattr(self.cmap, "wait_for_flushes"):
+                    self.cmap.wait_for_flushes()  # (adopting reads the stores: not with lookups held off)
+                with self.lookup_lock:
+                    changed = self.cmap.adopt_contexts(fitted)
         finally:
             self._refit_running = False
         del fitted
@@ -762,7 +996,7 @@ class MapService:
         if state["space"] is not None:
             self.space = SpaceDeclaration.model_validate(state["space"])
         if state["snapshot"] is not None:
-            self.cmap = self.map_restore(state["snapshot"])
+            self.cmap = self._with_flush_workers(self.map_restore(state["snapshot"]))
         self.ledgers = {w: WorkerLedger.from_state(s) for w, s in state["ledgers"].items()}
         self.rejected_by_sender = dict(state["rejected_by_sender"])
         c = state["counters"]
@@ -790,7 +1024,7 @@ class MapService:
             raise ValueError(f"declaration is for map {space.map!r}, this is {self.map_name!r}")
         with self.map_lock, self.lock:
             if self.space is None:
-                cmap = self.map_factory(space, self.max_points_per_action, self.seed)
+                cmap = self._with_flush_workers(self.map_factory(space, self.max_points_per_action, self.seed))
                 self.space, self.cmap = space, cmap
                 if self.checkpoint_path:
                     self.write_checkpoint()  # the space first: the log's batches need it to replay
@@ -913,6 +1147,10 @@ class MapService:
         self.session.put(self.keys.transitions("_closing"), b"")
         self._threads[0].join(10.0)
         self.stop.set()
+        cmap = self.cmap
+        if cmap is not None and getattr(cmap, "flush_workers", None) is not None:
+            with self.map_lock:
+                cmap.close()  # what they hold comes back into the map; no thread or process left at exit
         if self.checkpoint_path:
             try:
                 self.write_checkpoint()
@@ -944,7 +1182,8 @@ def run(args) -> int:
                              checkpoint_every=args.checkpoint_every,
                              max_points_per_action=args.max_points_per_action,
                              refit_every=args.refit_every, refit_min_new=args.refit_min_new,
-                             refit_in=args.refit_in, seed=args.seed)
+                             refit_in=args.refit_in, seed=args.seed, flush_in=args.flush_in,
+                             flush_workers=args.flush_workers)
     except ValueError as exc:  # a checkpoint or log it must not start over: say why, touch nothing
         log.error("%s", exc)
         session.close()

@@ -1,0 +1,96 @@
+"""The map service's store processes (StoreProcesses as ContextMap flush workers): the stores absorb in
+child processes and come back the same bit for bit as when add() absorbs them itself; refits,
+snapshots, restores and stats in between; a child that dies is an error, not a silent loss."""
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+
+from classmap.core.context_map import ContextMap
+from classmap.core.spaces import Dimension, StateSpace
+from classmap.services.map_service import StoreProcesses
+
+
+def space(n_actions=3):
+    return StateSpace(dims=[Dimension(f"x{i}", resolution=0.05) for i in range(3)],
+                      actions=[f"a{i}" for i in range(n_actions)])
+
+
+def stream(n, seed=0, n_actions=3):
+    rng = np.random.default_rng(seed)
+    s = rng.normal(size=(n, 3))
+    a = rng.integers(0, n_actions, n)
+    s2 = s + 0.1 * rng.normal(size=s.shape) + a[:, None] * 0.3
+    return s, a, s2, rng.normal(size=n), rng.random(n) < 0.02
+
+
+def fill(cm, data, batch, lo=0, hi=None):
+    s, a, s2, r, d = data
+    hi = len(s) if hi is None else hi
+    for start in range(lo, hi, batch):
+        sl = slice(start, min(start + batch, hi))
+        cm.add(s[sl], a[sl], s2[sl], r[sl], d[sl])
+
+
+@pytest.mark.parametrize("k", [1, 2])
+def test_stores_in_processes_are_the_same_bit_for_bit(k):
+    data = stream(9000)
+    inline = ContextMap(space(), max_points_per_action=96, refit_every=None, flush_size=40)
+    remote = ContextMap(space(), max_points_per_action=96, refit_every=None, flush_size=40)
+    workers = StoreProcesses(k)
+    remote.set_flush_workers(workers)
+    try:
+        fill(inline, data, 250, 0, 4000)
+        fill(remote, data, 250, 0, 4000)
+        # stats from the processes' summaries, without taking the stores back
+        st_inline, st_remote = inline.stats(), remote.stats()
+        st_inline.pop("memory_bytes"), st_remote.pop("memory_bytes")
+        assert st_remote == st_inline
+        assert remote._store_list.count(None) >= 1  # (stores held by the processes only)
+        # a snapshot takes every store back: the same bytes
+        assert remote.snapshot() == inline.snapshot()
+        # a refit changes our copies (pop_changed): they are pushed before the next adds there
+        assert inline.refit() and remote.refit()
+        fill(inline, data, 250, 4000)
+        fill(remote, data, 250, 4000)
+        assert remote.snapshot() == inline.snapshot()
+        exported = remote.export_contexts()
+        assert exported == inline.export_contexts()
+    finally:
+        remote.close()
+    assert remote.flush_workers is None
+    assert all(not p.is_alive() for p in workers._procs)
+    assert remote.snapshot() == inline.snapshot()
+
+
+def test_a_restored_map_gets_its_stores_into_new_processes():
+    data = stream(5000)
+    inline = ContextMap(space(), max_points_per_action=64, refit_every=None, flush_size=32)
+    fill(inline, data, 200, 0, 2500)
+    restored = ContextMap.restore(inline.snapshot())
+    restored.set_flush_workers(StoreProcesses(2))
+    try:
+        fill(inline, data, 200, 2500)
+        fill(restored, data, 200, 2500)
+        assert restored.snapshot() == inline.snapshot()
+    finally:
+        restored.close()
+
+
+def test_a_store_process_that_dies_is_an_error():
+    data = stream(2000)
+    cm = ContextMap(space(), max_points_per_action=64, refit_every=None, flush_size=32)
+    workers = StoreProcesses(1)
+    cm.set_flush_workers(workers)
+    try:
+        fill(cm, data, 200, 0, 1000)
+        cm.wait_for_flushes()
+        os.kill(workers.pids[0], signal.SIGKILL)
+        workers._procs[0].join(10)
+        with pytest.raises(RuntimeError, match="store process"):
+            fill(cm, data, 200, 1000)
+            cm.snapshot()
+    finally:
+        workers._conns[0].close()
