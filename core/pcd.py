@@ -1332,19 +1332,40 @@ class PCD:
 
         Such pieces sit where two collections overlap or straggle; kept, they
         would bridge distinct collections in the link hierarchy.
+
+        A stream's store holds lumps of ~N / M raw points each, so its k nearest
+        stored points reach ~k·N / M raw points away, across gaps that k raw
+        neighbours never cross: a small cluster on its own (sipu/aggregation's
+        34-point ones, flame's) was handed to the cluster beside it. There a
+        point's candidates are the pieces of the neighbours within k units of
+        weight about it, the reach of a batch fit's k neighbours.
         """
         weights = np.array([p.weight for p in pieces])
         light = weights < LIGHT_FRACTION * np.median(weights)
         if not light.any() or light.all():
             return piece_of, pieces
         rows = np.flatnonzero(light[piece_of])
-        choice, bits = self._shortest_code(Z, w, S, N, rows, piece_of[neighbors[rows]], pieces, ~light)
+        cand = piece_of[neighbors[rows]]
+        if self._stream_decomposition:
+            near = self._within_weight(neighbors[rows], w, w[rows], float(neighbors.shape[1]))
+            cand = np.where(near, cand, piece_of[rows][:, None])  # a light piece: never a candidate
+        choice, bits = self._shortest_code(Z, w, S, N, rows, cand, pieces, ~light)
         moved = np.isfinite(bits)
         piece_of = piece_of.copy()
         piece_of[rows[moved]] = choice[moved]
         history.append(Step("dissolve", {"pieces": int(light.sum()), "moved": int(moved.sum())}))
         piece_of = self._relabel(piece_of)
         return piece_of, self._fit_pieces(Z, w, S, N, piece_of)
+
+    @staticmethod
+    def _within_weight(neighbors, w, own, target):
+        """Mask (n, k) of the neighbours that lie within ``target`` units of weight about
+        their point: the weight nearer than the neighbour, the point's own (``own``)
+        included, is below ``target``; the nearest neighbour always is."""
+        wn = w[neighbors]
+        near = (own[:, None] + np.cumsum(wn, axis=1) - wn) < target
+        near[:, 0] = True
+        return near
 
     def _connect(self, Z, w, S, N, piece_of, pieces, neighbors, history, rounds=3):
         """Make every piece one connected region of the k-nearest-neighbour graph.

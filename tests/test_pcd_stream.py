@@ -62,6 +62,25 @@ def test_stream_of_yinyang_matches_batch():
             assert refits == [1, 1, 1]  # one read: one decomposition of the store
 
 
+def test_small_cluster_beside_a_big_one_keeps_its_own_collection():
+    # At max_points = n/10 a stored point stands for ~10 raw points, so its 10 nearest
+    # stored points reach ~100 raw points away; the light piece of the 40-point blob
+    # was handed across the gap to the big blob beside it (2 collections, as
+    # sipu/aggregation's small clusters were). Its candidates now lie within k units
+    # of weight, as a batch fit's k neighbours do.
+    for seed in range(3):
+        rng = np.random.default_rng(seed)
+        X = np.concatenate([rng.normal(size=(300, 2)), rng.normal(size=(300, 2)) + [0.0, 12.0],
+                            rng.normal(size=(40, 2)) * 0.6 + [6.0, 0.0]])
+        y = np.repeat([0, 1, 2], [300, 300, 40])
+        order = rng.permutation(len(X))
+        m = stream(PCD(max_points=len(X) // 10), X[order], 64)
+        labels = m.predict(X)
+        assert m.n_clusters_ == 3, seed
+        assert adjusted_rand(y, labels) > 0.99, seed
+        assert adjusted_rand(y, PCD().fit(X).labels_) > 0.99  # as batch PCD
+
+
 def test_fitted_attributes_follow_the_stream():
     rng = np.random.default_rng(5)
     m = PCD(max_points=300)
