@@ -580,5 +580,15 @@ def _tiled_kernel(dp: int, kp: int, tile: int):
 
 def _tile_boxes(Xs: np.ndarray, tile: int):
     """Per tile of ``tile`` consecutive rows of ``Xs``: the componentwise min and max."""
-    starts = np.arange(0, len(Xs), tile)
-    return np.minimum.reduceat(Xs, starts, axis=0), np.maximum.reduceat(Xs, starts, axis=0)
+    n, dp = Xs.shape
+    full = n // tile
+    # whole tiles as one (tiles, tile, dp) view: a contiguous reduction (reduceat along rows
+    # strides through memory and took 0.4 s at 1M x 16); the ragged last tile apart
+    lo = np.empty((full + (n % tile > 0), dp))
+    hi = np.empty_like(lo)
+    body = Xs[:full * tile].reshape(full, tile, dp)
+    np.min(body, axis=1, out=lo[:full])
+    np.max(body, axis=1, out=hi[:full])
+    if n % tile:
+        lo[full], hi[full] = Xs[full * tile:].min(axis=0), Xs[full * tile:].max(axis=0)
+    return lo, hi
