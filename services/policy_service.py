@@ -43,6 +43,12 @@ def add_arguments(p) -> None:
     p.add_argument("--buffer", type=int, default=50000, help="transitions kept to relabel on new versions")
     p.add_argument("--observe-max-rate", type=float, default=50000.0,
                    help="transitions/s the policy learns from at most (the rest is skipped)")
+    p.add_argument("--observe-max-cpu", type=float, default=None,
+                   help="share of one core the policy spends learning from transitions at most, on "
+                        "average (batches past it are skipped, like those past --observe-max-rate): the "
+                        f"rest is left to act queries, which share the policy's GIL with it (default "
+                        f"{OBSERVE_MAX_CPU} for the count policy; 1, no limit, for a policy whose acts "
+                        "wait for what it learns, as the class policy's do)")
     p.add_argument("--observe-chunk", type=int, default=None,
                    help=f"transitions the count policy counts between two yields to act queries "
                         f"(default {OBSERVE_CHUNK})")
@@ -56,6 +62,12 @@ def add_arguments(p) -> None:
 POLICY_CHECKPOINT_FORMAT = "classmap-count-policy/1"
 # CountPolicy.observe counts in chunks of this many transitions, letting act queries in between
 OBSERVE_CHUNK = 64
+# The policy service's observe thread spends at most this share of one core's time observing, on
+# average: observing costs two lookups a transition (~25-80 us), so a map ingesting 100k+
+# transitions/s would keep it busy all the time, and act queries wait for the GIL it holds.
+OBSERVE_MAX_CPU = 0.5
+# Between two observe chunks the count policy waits (at most this long) while act queries run.
+ACT_FIRST_MAX_WAIT_S = 0.005
 # The file around any policy's state: format tag + sha256 (services.common.seal_checkpoint).
 POLICY_FILE_FORMAT = "classmap-policy-service/1"
 
@@ -107,8 +119,17 @@ class _Model:
 
     def count(self, states, actions, next_states, rewards, done) -> None:
         n = len(states)
-        # one lookup of both ends (one pass of the map's tables, one signature id pass)
-        both = self.rows(self.signatures(np.concatenate([states, next_states])), grow=True)
+        # one lookup of both ends (one pass of the map's tables, one signature id pass), each distinct
+        # state once: a worker's next state is its next transition's state, and a lookup costs tens
+        # of us a state against ~0.3 us for finding the repeats
+        ends = np.ascontiguousarray(np.concatenate([states, next_states]), dtype=np.float64)
+        if len(ends) > 2:
+            keys = ends.view(np.dtype((np.void, ends.dtype.itemsize * ends.shape[1]))).reshape(-1)
+            _, first, inv = np.unique(keys, return_index=True, return_inverse=True)
+            sigs = self.signatures(ends[first])[inv.reshape(-1)] if len(first) < len(ends) else self.signatures(ends)
+        else:
+            sigs = self.signatures(ends)
+        both = self.rows(sigs, grow=True)
         s, s2 = both[:n], both[n:]
         a = np.asarray(actions, np.int64)
         s2 = np.where(np.asarray(done, bool), -1, s2)
@@ -240,6 +261,9 @@ class CountPolicy:
         self._kept = TransitionRing(buffer_size)
         self._dirty = False
         self.observed = 0
+        # act calls running now: observe lets them finish before its next chunk (see _yield_to_acts)
+        self._acting = 0
+        self._acting_lock = threading.Lock()
 
     @property
     def map_version(self) -> int:
@@ -280,11 +304,22 @@ class CountPolicy:
             chunk = self.observe_chunk
             for lo in range(0, n, chunk):
                 if lo:
-                    time.sleep(0)
+                    self._yield_to_acts()
                 self._model.count(*(c[lo:lo + chunk] for c in cols))
             self._kept.append(cols)
             self._dirty = True
             self.observed += len(cols[1])
+
+    def _yield_to_acts(self) -> None:
+        """Let the GIL go to act queries between two observe chunks: once, and for as long as an act
+        call is running (at most ACT_FIRST_MAX_WAIT_S). An act that waited for the GIL behind a
+        chunk then runs without one more chunk's lookups beside it."""
+        time.sleep(0)
+        if not self._acting:
+            return
+        deadline = time.monotonic() + ACT_FIRST_MAX_WAIT_S
+        while self._acting and time.monotonic() < deadline:
+            time.sleep(0.0001)
 
     def state_bytes(self) -> bytes:
         """What it has learned: the kept transitions (counts are rebuilt from them on any map)."""
@@ -321,6 +356,15 @@ class CountPolicy:
     def act(self, states, mode: str = "explore") -> np.ndarray:
         if mode not in ("explore", "exploit"):
             raise ValueError(f"mode must be 'explore' or 'exploit', got {mode!r}")
+        with self._acting_lock:
+            self._acting += 1
+        try:
+            return self._act(states, mode)
+        finally:
+            with self._acting_lock:
+                self._acting -= 1
+
+    def _act(self, states, mode: str) -> np.ndarray:
         model = self._model
         states = np.asarray(states, np.float64)
         n = len(states)
@@ -357,7 +401,8 @@ def replica_from_reply(data: bytes):
 class PolicyService:
     def __init__(self, session, map_name: str = "default", *, name: str | None = None,
                  policy_factory=None, observe_max_rate: float = 50000.0, seed: int = 0,
-                 checkpoint_dir: str | None = None, checkpoint_every: float = 30.0, act_max_wait: float = 0.5):
+                 checkpoint_dir: str | None = None, checkpoint_every: float = 30.0, act_max_wait: float = 0.5,
+                 observe_max_cpu: float | None = None):
         import zenoh
 
         from classmap.schemas import MapKeys
@@ -380,6 +425,12 @@ class PolicyService:
         self.failure: str | None = None  # why the service stopped by itself
         self.policy_factory = policy_factory or (lambda n_actions: CountPolicy(n_actions, seed=seed))
         self.observe_max_rate = observe_max_rate
+        if observe_max_cpu is not None and not 0 < observe_max_cpu <= 1:
+            raise ValueError(f"observe_max_cpu must be in (0, 1] (a share of one core), got {observe_max_cpu!r}")
+        # None: OBSERVE_MAX_CPU, but no limit for a policy that plans as it observes (its acts wait for
+        # the batch it learns from anyway, and skipping batches would change what it learns)
+        self._observe_max_cpu_arg = observe_max_cpu
+        self.skipped_for_cpu = 0  # transitions skipped to keep observing within observe_max_cpu
         if not act_max_wait >= 0:
             raise ValueError(f"act_max_wait must be >= 0 seconds, got {act_max_wait!r}")
         # For a policy that plans as it observes (plans_on_observe, e.g. the class agent), an act query
@@ -521,6 +572,9 @@ class PolicyService:
 
         budget_t = time.monotonic()
         budget = 0.0
+        # observing a batch that took c seconds of this thread's CPU is followed by c (1/share - 1)
+        # seconds in which batches are skipped: on average it takes at most observe_max_cpu of a core
+        resume_at = 0.0
         while not self.stop.is_set():
             try:
                 sample = self._transitions.recv()
@@ -542,19 +596,33 @@ class PolicyService:
             if budget < batch.n:
                 self.skipped += batch.n
                 continue
+            if now < resume_at:
+                self.skipped += batch.n
+                self.skipped_for_cpu += batch.n
+                continue
             budget -= batch.n
             with self._learning:
                 self._learning_busy = True
+            cpu0 = time.thread_time()
             try:
                 with self._guard(policy):
                     policy.observe(batch.states, batch.actions, batch.next_states, batch.rewards, batch.done)
             except ValueError:
                 self.rejected += 1
             finally:
+                share = self.observe_max_cpu_for(policy)
+                if share < 1:
+                    resume_at = time.monotonic() + (time.thread_time() - cpu0) * (1 / share - 1)
                 with self._learning:
                     self._learning_busy = False
                     self._learned_batches += 1
                     self._learning.notify_all()
+
+    def observe_max_cpu_for(self, policy) -> float:
+        """The share of one core observing may take for this policy (see observe_max_cpu)."""
+        if self._observe_max_cpu_arg is not None:
+            return self._observe_max_cpu_arg
+        return 1.0 if getattr(policy, "plans_on_observe", False) else OBSERVE_MAX_CPU
 
     def _plan_loop(self) -> None:
         last_ckpt = time.monotonic()
@@ -653,6 +721,7 @@ class PolicyService:
                       detail="serving" if policy is not None else "waiting for the map",
                       info={"acts": self.acts, "act_waits": self.act_waits, "map_version": self.map_version,
                             "observed": getattr(policy, "observed", 0), "skipped": self.skipped,
+                            "skipped_for_cpu": self.skipped_for_cpu,
                             "rejected": self.rejected})
 
 
@@ -723,7 +792,7 @@ def run(args) -> int:
         service = PolicyService(
             session, args.map, name=args.name, observe_max_rate=args.observe_max_rate, seed=args.seed,
             checkpoint_dir=args.checkpoint, checkpoint_every=args.checkpoint_every, policy_factory=factory,
-            act_max_wait=args.act_max_wait)
+            act_max_wait=args.act_max_wait, observe_max_cpu=args.observe_max_cpu)
     except ValueError as exc:  # a checkpoint it must not start over
         log.error("%s", exc)
         session.close()

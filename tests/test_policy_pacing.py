@@ -3,6 +3,7 @@ learned (bounded by act_max_wait), so workers do not run ahead of the plan (real
 processes on 127.0.0.1; the policy service in this process, with a policy whose learning the test
 holds on a gate). No assertion is about time: only about what happened before what."""
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -100,3 +101,60 @@ def test_act_waits_for_the_batch_being_learned(map_service, max_wait):
         worker.close()
     with pytest.raises(ValueError, match="act_max_wait"):
         PolicyService(session, "pace", name="bad", act_max_wait=-1.0)
+
+
+class BusyPolicy:
+    """Spends ~20 ms of its thread's CPU learning each batch (once the test opens the gate)."""
+
+    thread_safe = True
+    n_actions = 8
+    map_version = 1
+
+    def __init__(self):
+        self.entered, self.gate, self.observed = threading.Event(), threading.Event(), 0
+
+    def set_map(self, context_map):
+        pass
+
+    def observe(self, states, actions, next_states, rewards, done):
+        self.entered.set()
+        assert self.gate.wait(60)
+        t0 = time.thread_time()
+        while time.thread_time() - t0 < 0.02:
+            pass
+        self.observed += len(actions)
+
+    def act(self, states, mode="explore"):
+        return np.zeros(len(states), np.int64)
+
+
+def test_observing_takes_at_most_its_share_of_a_core(map_service):
+    """observe_max_cpu 0.01: after a batch that took 20 ms of CPU the next ~2 s of batches are skipped
+    (and counted as skipped), so the act queries keep the GIL 99 % of the time."""
+    session = map_service
+    policy = BusyPolicy()
+    service = PolicyService(session, "pace", name="cpu-share", policy_factory=lambda n: policy,
+                            observe_max_cpu=0.01)
+    worker = MapClient(session, "pace", "cpu-share", liveliness=False)
+    try:
+        wait_until(lambda: service.policy is not None, 60, "the policy service's policy")
+        rng = np.random.default_rng(1)
+        s = rng.uniform(-1, 1, (64, 4))
+        batch = (s, rng.integers(0, 8, 64), s, np.zeros(64), np.zeros(64, bool))
+        worker.send(*batch)
+        assert policy.entered.wait(60), "the policy never started learning from the batch"
+        for _ in range(5):  # queued behind the batch being learned
+            worker.send(*batch)
+        assert worker.flush(60)  # the map has them all (the policy's subscription got them too)
+        policy.gate.set()
+        wait_until(lambda: policy.observed + service.skipped >= 6 * 64, 60, "every batch learned or skipped")
+        assert policy.observed >= 64
+        assert service.skipped_for_cpu >= 64 and service.skipped_for_cpu == service.skipped
+        assert policy.observed + service.skipped == 6 * 64
+    finally:
+        policy.gate.set()
+        service.stop.set()
+        worker.close()
+    for bad in (0.0, 1.5, -1):
+        with pytest.raises(ValueError, match="observe_max_cpu"):
+            PolicyService(session, "pace", name="bad", observe_max_cpu=bad)
