@@ -1483,7 +1483,8 @@ class PCD:
                 knn = min(1.0, scale / max(q[third], 1e-300))
                 # ... times the density dip between them (sees gaps in high d,
                 # where k-NN distances all look alike).
-                dip = self._dip_strength(Z, w, members[li], members[hj], pieces[li], pieces[hj], S=S)
+                dip = self._dip_strength(Z, w, members[li], members[hj], pieces[li], pieces[hj], S=S,
+                                         peaks=self._stream_decomposition)
                 strength[(li, hj)] = knn * dip
         for (i, j), s in strength.items():
             history.append(Step("link", {"a": i, "b": j, "strength": s}))
@@ -1502,7 +1503,7 @@ class PCD:
         return select_collections(K, strength, weights, mcs, point_levels=point_levels)
 
     @staticmethod
-    def _dip_strength(Z, w, ia, ib, pa, pb, grid=48, S=None):
+    def _dip_strength(Z, w, ia, ib, pa, pb, grid=48, S=None, peaks=False):
         """How little the density dips between two pieces, in (0, 1].
 
         Both pieces' points are projected on their discriminant direction
@@ -1511,6 +1512,14 @@ class PCD:
         means. The strength is the lowest density there over the lower of the two
         densities at the means: 1 where the data runs on across the boundary (two
         pieces of one band), near 0 where a gap separates them.
+
+        ``peaks`` (a stream's store): the lowest density between the means over the
+        lower of the two peaks on either side of it, each side's search reaching one
+        standard deviation of its piece past its mean. A piece of two or three stored
+        points far apart has its mean in the empty space between them, where the
+        density is as low as in any gap: over the densities at the means a dense
+        cluster of two stored points linked at 1 to the sparse piece beside it
+        (graves/zigzag at max_points = n/10).
         """
         delta = pb.mean - pa.mean
         try:
@@ -1534,6 +1543,10 @@ class PCD:
             return 1.0
         ma, mb = pa.mean @ u, pb.mean @ u
         g = np.linspace(ma, mb, grid)
+        if peaks:
+            sa, sb = np.sqrt(max(u @ pa.cov @ u, 0.0)), np.sqrt(max(u @ pb.cov @ u, 0.0))
+            ext = grid // 2
+            g = np.r_[np.linspace(ma - sa, ma, ext, endpoint=False), g, np.linspace(mb, mb + sb, ext + 1)[1:]]
         if S is None:
             dens = (wt[None, :] * np.exp(-0.5 * ((g[:, None] - t[None, :]) / h) ** 2)).sum(axis=1)
         else:
@@ -1545,10 +1558,18 @@ class PCD:
             var = h * h + np.maximum(own, 0.0) / wt
             dens = ((wt / np.sqrt(var))[None, :]
                     * np.exp(-0.5 * (g[:, None] - t[None, :]) ** 2 / var[None, :])).sum(axis=1)
-        top = min(dens[0], dens[-1])
+        if peaks:
+            ext = grid // 2
+            inner = dens[ext:ext + grid]
+            v = ext + int(np.argmin(inner))
+            low = float(inner.min())
+            top = min(float(dens[:v + 1].max()), float(dens[v:].max()))
+        else:
+            low = float(dens.min())
+            top = min(dens[0], dens[-1])
         if top <= 0:
             return 0.0
-        return float(min(1.0, dens.min() / top))
+        return float(min(1.0, low / top))
 
     # ---------------------------------------------------------------- results
     def _store(self, Z, w, S, N, piece_of, pieces, collection_of_piece, history, exact_dl=True):

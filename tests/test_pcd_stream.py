@@ -81,6 +81,36 @@ def test_small_cluster_beside_a_big_one_keeps_its_own_collection():
         assert adjusted_rand(y, PCD().fit(X).labels_) > 0.99  # as batch PCD
 
 
+def _lumps(centres, weights, sd):
+    """Stored points on the x axis: weights and scatters (sd in both axes) as a store keeps them."""
+    Z = np.array([[c, 0.0] for c in centres])
+    w = np.array(weights, dtype=float)
+    S = np.array([np.eye(2) * sd * sd * wi for wi in w])
+    return Z, w, S
+
+
+def _two_pieces(Z, w, S, ia, ib):
+    return (Piece(*weighted_stats(Z[ia], w[ia], S[ia]), "full"),
+            Piece(*weighted_stats(Z[ib], w[ib], S[ib]), "full"))
+
+
+def test_stream_dip_compares_the_valley_with_the_pieces_peaks():
+    # a dense cluster of two stored points, a gap of 25, then a sparse piece of two stored
+    # points 24 apart: that piece's mean lies between its points, where the density is as
+    # low as in the gap, so the valley over the densities at the means read as no dip at all
+    Z, w, S = _lumps([-33.0, -29.0, -4.0, 20.0], [18, 32, 7, 6], 2.0)
+    ia, ib = np.array([0, 1]), np.array([2, 3])
+    pa, pb = _two_pieces(Z, w, S, ia, ib)
+    assert PCD._dip_strength(Z, w, ia, ib, pa, pb, S=S) == pytest.approx(1.0)
+    assert PCD._dip_strength(Z, w, ia, ib, pa, pb, S=S, peaks=True) < 0.6
+    # a band of evenly spaced stored points cut in two: no dip either way
+    Z, w, S = _lumps(np.arange(0.0, 40.0, 4.0), [10] * 10, 1.5)
+    ia, ib = np.arange(5), np.arange(5, 10)
+    pa, pb = _two_pieces(Z, w, S, ia, ib)
+    assert PCD._dip_strength(Z, w, ia, ib, pa, pb, S=S) > 0.95
+    assert PCD._dip_strength(Z, w, ia, ib, pa, pb, S=S, peaks=True) > 0.95
+
+
 def test_fitted_attributes_follow_the_stream():
     rng = np.random.default_rng(5)
     m = PCD(max_points=300)
