@@ -129,6 +129,12 @@ def _store_process_main(conn) -> None:
     """A store process (StoreProcesses): the PointStores of some actions, driven over ``conn``.
     Every request gets one reply, in order: ("ok", value) or ("err", reason)."""
     _die_with_parent()
+    import signal
+
+    # Ctrl-C or a SIGTERM to the service's process group is the service's to handle: it takes the
+    # stores back before its final checkpoint, then stops us (and we die with it: PDEATHSIG)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     try:  # its name in ps and /proc/<pid>/comm (the services benchmark counts its CPU as the map's)
         import ctypes
 
@@ -479,6 +485,7 @@ class MapService:
         self._ack_publishers: dict[str, Any] = {}
         self._rate_samples: list[tuple[float, int]] = []
         self.stop = threading.Event()
+        self.failure: str | None = None  # why the service stopped by itself
         self._closing = False
         # Batches drained into one add() when the map is behind: fewer calls and one ack per
         # worker per group; 16 x 256 transitions hold map_lock ~10-20 ms at most.
@@ -608,7 +615,15 @@ class MapService:
                 raw[id(batch)] = sample.payload.to_bytes() if self._wal is not None else None
             self.timing["decode_s"] += time.perf_counter() - t0
             if good:
-                self._apply(good, raw)
+                try:
+                    self._apply(good, raw)
+                except RuntimeError as exc:  # a store process died: this map cannot go on
+                    # (what it acked is in the last checkpoint and the write-ahead log, which a
+                    # restarted map replays; no checkpoint is written over them without the stores)
+                    self.failure = f"ingest stopped: {exc}"
+                    log.error("%s", self.failure)
+                    self.stop.set()
+                    return
 
     def _apply(self, batches, raw: dict | None = None) -> None:
         touched: dict[tuple[str, str], WorkerLedger] = {}
@@ -1150,7 +1165,14 @@ class MapService:
         cmap = self.cmap
         if cmap is not None and getattr(cmap, "flush_workers", None) is not None:
             with self.map_lock:
-                cmap.close()  # what they hold comes back into the map; no thread or process left at exit
+                try:
+                    cmap.close()  # what they hold comes back into the map; no thread or process left at exit
+                except RuntimeError as exc:
+                    self.failure = self.failure or f"the stores could not be taken back: {exc}"
+                    log.error("%s", self.failure)
+        if self.failure is not None:
+            # the stores are gone: the last checkpoint and the write-ahead log hold what was acked
+            self.checkpoint_path = None
         if self.checkpoint_path:
             try:
                 self.write_checkpoint()
@@ -1194,7 +1216,7 @@ def run(args) -> int:
         pass
     service.close()
     session.close()
-    return 0
+    return 1 if service.failure else 0
 
 
 if __name__ == "__main__":  # `python -m classmap.services.map_service` is `classmap map`

@@ -94,3 +94,76 @@ def test_a_store_process_that_dies_is_an_error():
             cm.snapshot()
     finally:
         workers._conns[0].close()
+
+
+def _store_children(pid):
+    """pids of the map process's store processes (named classmap-store)."""
+    found = []
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as f:
+                ppid = int(f.read().rsplit(")", 1)[1].split()[1])
+            with open(f"/proc/{entry}/comm") as f:
+                comm = f.read().strip()
+        except OSError:
+            continue
+        if ppid == pid and comm == "classmap-store":
+            found.append(int(entry))
+    return found
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc"), reason="finds the store processes in /proc")
+def test_a_killed_store_process_stops_the_map_and_a_restart_loses_nothing(tmp_path):
+    """The map cannot go on without a store: it stops by itself (exit status 1) without writing a
+    checkpoint over the last one; restarted on the same folder it replays its write-ahead log, and
+    the worker resends what was not acknowledged: every transition sent is applied once."""
+    from classmap.schemas import MapKeys
+    from classmap.services.up import free_endpoint
+    from classmap.sim_worker.client import MapClient, open_session
+    from test_services import healthy, start, stats_of, stop, worker_space
+    from waiting import wait_until
+
+    logs, ckpt = str(tmp_path / "logs"), str(tmp_path / "ckpt")
+    os.makedirs(logs)
+    endpoint = free_endpoint()
+    keys = MapKeys("sp")
+    router = start("router", "--listen", endpoint, log_dir=logs)
+    session = open_session(endpoint)
+    map_args = ("--connect", endpoint, "--map", "sp", "--checkpoint", ckpt, "--flush-in", "process",
+                "--flush-workers", "2", "--refit-in", "off")
+    mp = start("map", *map_args, log_dir=logs)
+    client = None
+    try:
+        wait_until(lambda: healthy(session, keys, "map"), 60, "map service")
+        client = MapClient(session, "sp", "w", liveliness=False)
+        client.declare_space(worker_space("sp", "w"), timeout=30)
+        rng = np.random.default_rng(0)
+
+        def send(k):
+            for _ in range(k):
+                s = rng.uniform(-1, 1, (256, 4))
+                client.send(s, rng.integers(0, 8, 256), s + 0.01, np.zeros(256), np.zeros(256, bool))
+
+        send(20)  # 5,120 transitions: every action's buffer flushed to its store process at least once
+        assert client.flush(60)
+        # (spawned: each names itself once it has imported what it needs)
+        wait_until(lambda: len(_store_children(mp.pid)) == 2, 60, "the map's two store processes")
+        stores = _store_children(mp.pid)
+        os.kill(stores[0], signal.SIGKILL)
+        send(20)  # the next flush to the dead process stops ingest
+        wait_until(lambda: mp.poll() is not None, 60, "the map stopping by itself")
+        assert mp.returncode == 1
+        mp = start("map", *map_args, log_dir=logs)
+        wait_until(lambda: healthy(session, keys, "map"), 60, "map service back")
+        assert client.flush(120)  # unacknowledged batches resent
+        final = stats_of(session, keys).workers["w"]
+        assert final.applied_transitions == client.sent_transitions == 40 * 256
+        assert final.missing_batches == 0
+    finally:
+        if client is not None:
+            client.close()
+        session.close()
+        stop(mp)
+        stop(router)
