@@ -1099,7 +1099,6 @@ class DeviceLevel:
         dev = self._dev
         n_seg = len(self._off) - 1
         m = int(self.Y.shape[0])
-        D = int(X.shape[1])
         mask = self._mask(axis, threshold)
         low_d = wp.empty(m, dtype=wp.int32, device=dev)
         if m:
@@ -1114,50 +1113,64 @@ class DeviceLevel:
         new_rows, n_low = host[:m], host[m:].astype(np.int64)
         n_low[np.diff(self._off) == 0] = 0  # empty collections: nothing was written for them
         sizes = np.stack([n_low, np.diff(self._off) - n_low], axis=1).ravel()  # children, low then high
-        n_child = 2 * n_seg
-        cstart = np.concatenate(([0], np.cumsum(sizes)[:-1]))
-        chunk = 1024 if dev.is_cuda else 4096
-        counts = -(-sizes // chunk)
-        first = np.concatenate(([0], np.cumsum(counts)[:-1]))
-        n_chunks = int(counts.sum())
-        child_of = np.repeat(np.arange(n_child), counts)
-        start = cstart[child_of] + (np.arange(n_chunks) - first[child_of]) * chunk
-        end = np.minimum(start + chunk, cstart[child_of] + sizes[child_of])
-        weight, mean, cov = np.zeros(n_child), np.zeros((n_child, D)), np.zeros((n_child, D, D))
-        if n_chunks and D:
-            ch = wp.array(np.stack([start, end, child_of]).astype(np.int32), dtype=wp.int32, device=dev)
-            red = wp.array(np.stack([first, counts]).astype(np.int32), dtype=wp.int32, device=dev)
-            rows_new = wp.array(new_rows, dtype=wp.int32, device=dev)
-            part = wp.empty((n_chunks, D + 1), dtype=wp.float64, device=dev)
-            wp.launch(_child_sums_kernel, dim=(n_chunks, D + 1), inputs=[X, w, rows_new, ch, D, part], device=dev)
-            sums = wp.empty((n_child, D + 1), dtype=wp.float64, device=dev)
-            wp.launch(_reduce_chunks_kernel, dim=(n_child, D + 1), inputs=[part, red[0], red[1], sums], device=dev)
-            means = wp.empty((n_child, D), dtype=wp.float64, device=dev)
-            wp.launch(_child_means_kernel, dim=(n_child, D), inputs=[sums, D, means], device=dev)
-            a, b = np.triu_indices(D)
-            pairs = wp.array(np.stack([a, b]).astype(np.int32), dtype=wp.int32, device=dev)
-            n_pairs = len(a)
-            part2 = wp.empty((n_chunks, n_pairs), dtype=wp.float64, device=dev)
-            s_mode = 0 if S is None else (2 if S.ndim == 3 else 1)
-            S3 = S if s_mode == 2 else wp.zeros((1, 1, 1), dtype=wp.float64, device=dev)
-            S2 = S if s_mode == 1 else wp.zeros((1, 1), dtype=wp.float64, device=dev)
-            wp.launch(_child_moments_kernel, dim=(n_chunks, n_pairs),
-                      inputs=[X, w, S3, S2, s_mode, rows_new, ch, means, pairs, part2], device=dev)
-            moments = wp.empty((n_child, n_pairs), dtype=wp.float64, device=dev)
-            wp.launch(_reduce_chunks_kernel, dim=(n_child, n_pairs), inputs=[part2, red[0], red[1], moments],
-                      device=dev)
-            s1, mo = sums.numpy(), moments.numpy()
-            weight = s1[:, D]
-            mean = np.divide(s1[:, :D], weight[:, None], out=np.zeros((n_child, D)), where=weight[:, None] > 0)
-            M = np.zeros((n_child, D, D))
-            M[:, a, b] = mo
-            M[:, b, a] = mo
-            cov = np.divide(M, weight[:, None, None], out=np.zeros_like(M), where=weight[:, None, None] > 0)
+        weight, mean, cov = segment_stats(X, w, S, new_rows, sizes, dev)
         return new_rows.astype(np.int64), n_low, weight, mean, cov
 
     def projection(self) -> np.ndarray:
         """The projected rows (m, K) as a numpy array (a download of m x K float64: for tests)."""
         return self.Y.numpy()
+
+
+def segment_stats(X, w, S, rows, sizes, dev):
+    """Weight, mean (D,) and covariance (D, D) with the points' own scatter of consecutive segments
+    of ``rows`` (host int32/int64 indices into the device points ``X`` (n, D), ``w`` (n,), ``S``
+    (n, D, D), (n, D) or None), segment g being the next ``sizes[g]`` rows: as
+    ``pcd.weighted_stats`` gives them, to summation order (chunks of rows summed in order, then the
+    chunks in order: deterministic). An empty segment has weight, mean and covariance 0. Only the
+    row indices go up and O(segments D^2) numbers come down."""
+    sizes = np.asarray(sizes, dtype=np.int64)
+    n_child = len(sizes)
+    D = int(X.shape[1])
+    new_rows = np.asarray(rows, dtype=np.int32)
+    cstart = np.concatenate(([0], np.cumsum(sizes)[:-1])).astype(np.int64)
+    chunk = 1024 if dev.is_cuda else 4096
+    counts = -(-sizes // chunk)
+    first = np.concatenate(([0], np.cumsum(counts)[:-1]))
+    n_chunks = int(counts.sum())
+    child_of = np.repeat(np.arange(n_child), counts)
+    start = cstart[child_of] + (np.arange(n_chunks) - first[child_of]) * chunk
+    end = np.minimum(start + chunk, cstart[child_of] + sizes[child_of])
+    weight, mean, cov = np.zeros(n_child), np.zeros((n_child, D)), np.zeros((n_child, D, D))
+    if n_chunks and D:
+        ch = wp.array(np.stack([start, end, child_of]).astype(np.int32), dtype=wp.int32, device=dev)
+        red = wp.array(np.stack([first, counts]).astype(np.int32), dtype=wp.int32, device=dev)
+        rows_new = wp.array(new_rows, dtype=wp.int32, device=dev)
+        part = wp.empty((n_chunks, D + 1), dtype=wp.float64, device=dev)
+        wp.launch(_child_sums_kernel, dim=(n_chunks, D + 1), inputs=[X, w, rows_new, ch, D, part], device=dev)
+        sums = wp.empty((n_child, D + 1), dtype=wp.float64, device=dev)
+        wp.launch(_reduce_chunks_kernel, dim=(n_child, D + 1), inputs=[part, red[0], red[1], sums], device=dev)
+        means = wp.empty((n_child, D), dtype=wp.float64, device=dev)
+        wp.launch(_child_means_kernel, dim=(n_child, D), inputs=[sums, D, means], device=dev)
+        a, b = np.triu_indices(D)
+        pairs = wp.array(np.stack([a, b]).astype(np.int32), dtype=wp.int32, device=dev)
+        n_pairs = len(a)
+        part2 = wp.empty((n_chunks, n_pairs), dtype=wp.float64, device=dev)
+        s_mode = 0 if S is None else (2 if S.ndim == 3 else 1)
+        S3 = S if s_mode == 2 else wp.zeros((1, 1, 1), dtype=wp.float64, device=dev)
+        S2 = S if s_mode == 1 else wp.zeros((1, 1), dtype=wp.float64, device=dev)
+        wp.launch(_child_moments_kernel, dim=(n_chunks, n_pairs),
+                  inputs=[X, w, S3, S2, s_mode, rows_new, ch, means, pairs, part2], device=dev)
+        moments = wp.empty((n_child, n_pairs), dtype=wp.float64, device=dev)
+        wp.launch(_reduce_chunks_kernel, dim=(n_child, n_pairs), inputs=[part2, red[0], red[1], moments],
+                  device=dev)
+        s1, mo = sums.numpy(), moments.numpy()
+        weight = s1[:, D]
+        mean = np.divide(s1[:, :D], weight[:, None], out=np.zeros((n_child, D)), where=weight[:, None] > 0)
+        M = np.zeros((n_child, D, D))
+        M[:, a, b] = mo
+        M[:, b, a] = mo
+        cov = np.divide(M, weight[:, None, None], out=np.zeros_like(M), where=weight[:, None, None] > 0)
+    return weight, mean, cov
 
 
 def warp_level_scan(X, rows, offsets, means, eigvecs, weights, n_total: float, min_weight: float,
