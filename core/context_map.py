@@ -855,7 +855,11 @@ class ContextMap:
         It reads only the fitted tables (and records new signatures), which ``add`` never changes:
         one thread may look up while others add or look up (new signature ids are handed out under
         a lock); not while ``refit`` or ``adopt_contexts`` runs."""
-        states = self.space.validate_states(states, "states")
+        if not (self._lk_phi_is_state and type(states) is np.ndarray and states.dtype == np.float64
+                and states.ndim == 2 and states.shape[1] == self._n_features and np.isfinite(states).all()):
+            # (all-continuous float64 rows of the right width, finite: what validate_states checks for
+            # such a space, without its per-dimension Python loops, ~10 us of a one-state lookup)
+            states = self.space.validate_states(states, "states")
         return self._lookup_validated(states)
 
     def _lookup_validated(self, states: np.ndarray) -> LookupResult:

@@ -281,10 +281,14 @@ class CountPolicy:
                 start = max(start, self._kept.span()[0])
                 stop = min(end, start + step)
                 cols = self._kept.rows(start, stop) if start < stop else []
-            if cols:
-                model.count(*cols)
+            # counted a few observe chunks at a time, letting act queries go first in between (a
+            # relabelling of the whole ring is 2 x buffer_size lookups: seconds of CPU beside acts)
+            step_count = 4 * self.observe_chunk
+            for lo in range(0, len(cols[1]) if cols else 0, step_count):
+                model.count(*(c[lo:lo + step_count] for c in cols))
+                self._yield_to_acts()
             start = stop
-            time.sleep(0)  # let a waiting act query's thread take the GIL between chunks
+            time.sleep(0)
         model.plan(self.gamma, self.known_after)
         with self._lock:
             self._model = model
