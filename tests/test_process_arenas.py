@@ -54,8 +54,15 @@ def test_threads_share_the_capped_arenas(tmp_path):
 
 
 RETURNS = r"""
-import sys
+import ctypes, sys
 from classmap.schemas.process import run_then_exit
+
+class MallInfo2(ctypes.Structure):
+    _fields_ = [(name, ctypes.c_size_t) for name in ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks",
+                                                     "fsmblks", "uordblks", "fordblks", "keepcost")]
+
+libc = ctypes.CDLL("libc.so.6")
+libc.mallinfo2.restype = MallInfo2
 
 def rss():
     with open("/proc/self/statm") as f:
@@ -63,17 +70,22 @@ def rss():
 
 def entry():
     # a large transient freed once (it raises glibc's dynamic threshold to its size), then 3 MB
-    # arrays with small live blocks between them (as a service's heap holds), all freed
+    # arrays with live 64 kB blocks between them (as a service's heap holds), all freed; the
+    # separators are below both thresholds (heap blocks either way) and large enough that no
+    # hole left by the interpreter's start can take them instead of the heap's top
     first = bytearray(8 << 20)
     del first
+    mapped0 = libc.mallinfo2().hblkhd
     big, small = [], []
     for _ in range(30):
         big.append(bytearray(3 << 20))
-        small.append(bytearray(3000))
+        small.append(bytearray(64 << 10))
+    # where malloc put the 3 MB blocks: pages of their own (mmap) or the heap
+    mapped = (libc.mallinfo2().hblkhd - mapped0) / (90 << 20)
     full = rss()
     del big
     with open(sys.argv[1], "w") as f:
-        f.write(str((full - rss()) / (90 << 20)))
+        f.write(f"{(full - rss()) / (90 << 20)} {mapped}")
     return 0
 
 run_then_exit(entry)
@@ -81,16 +93,23 @@ run_then_exit(entry)
 
 
 def returned_fraction(tmp_path, env_extra):
+    """(share of the freed 3 MB blocks' bytes that left the resident set, share malloc had mmapped)."""
     report = tmp_path / "returned.txt"
     env = {k: v for k, v in os.environ.items() if k != "MALLOC_MMAP_THRESHOLD_"} | env_extra
     subprocess.run([sys.executable, "-c", RETURNS, str(report)], check=True, timeout=120, env=env)
-    return float(report.read_text())
+    returned, mapped = (float(x) for x in report.read_text().split())
+    return returned, mapped
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc malloc (Linux)")
 def test_freed_large_blocks_go_back_to_the_system(tmp_path):
-    # run_then_exit fixes the mmap threshold: the freed 3 MB blocks leave the resident set
-    assert returned_fraction(tmp_path, {}) > 0.9
-    # the probe itself: with blocks of this size on the heap (a 32 MB threshold, where glibc's
-    # dynamic one can climb), the same frees leave them resident
-    assert returned_fraction(tmp_path, {"MALLOC_MMAP_THRESHOLD_": str(32 << 20)}) < 0.2
+    # run_then_exit fixes the mmap threshold: the 3 MB blocks get pages of their own, and freed,
+    # they leave the resident set
+    returned, mapped = returned_fraction(tmp_path, {})
+    assert mapped > 0.9 and returned > 0.9
+    # the probe itself: with a 32 MB threshold (where glibc's dynamic one can climb) the blocks are
+    # on the heap, and the same frees leave them resident. Its threshold is checked first: a child
+    # whose setting did not take (once under pytest: 99.8 % "returned") fails here, not below
+    returned, mapped = returned_fraction(tmp_path, {"MALLOC_MMAP_THRESHOLD_": str(32 << 20)})
+    assert mapped < 0.1, f"the control's 3 MB blocks were mmapped ({mapped:.0%}): its threshold did not take"
+    assert returned < 0.2
