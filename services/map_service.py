@@ -44,17 +44,23 @@ def add_arguments(p) -> None:
                         "(default), threads of the service, or the ingest thread itself")
     p.add_argument("--flush-workers", type=int, default=None,
                    help="store processes or threads of --flush-in (default: one per action up to the "
-                        f"cores less one, {default_flush_workers()} here at most)")
+                        f"cores less one and {MAX_DEFAULT_FLUSH_WORKERS}, {default_flush_workers()} here at most)")
 
 
 FLUSH_IN = ("process", "thread", "ingest")
 
 
+# Store processes by default at most: each is an interpreter with numpy and scipy (~81 MB resident,
+# mostly shared library pages); four took the benchmark's adds (4 actions) from 10 to 3 us a
+# transition on the 16-core host, about what its ingest thread can feed (bench/RESULTS_services.md).
+MAX_DEFAULT_FLUSH_WORKERS = 4
+
+
 def default_flush_workers(n_actions: int | None = None) -> int:
     """Flush workers of a map service by default: one per core less the ingest thread's, at least 1
     (on 2 cores the one still overlaps the stores' work with decoding and the ledgers), at most
-    one per action."""
-    k = max(1, (os.cpu_count() or 1) - 1)
+    MAX_DEFAULT_FLUSH_WORKERS and one per action."""
+    k = min(MAX_DEFAULT_FLUSH_WORKERS, max(1, (os.cpu_count() or 1) - 1))
     return k if n_actions is None else min(k, n_actions)
 
 
