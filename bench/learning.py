@@ -13,7 +13,10 @@ episodes first reaches 80% (a full window of 20 episodes is required) or the env
 out; record the env steps and episodes at that moment, then the greedy policy's success over 100
 fresh episodes (other seeds), and memory (contexts, or table entries / parameters).
 Goal-less exploration (--coverage): maze cells visited after 20k env steps by CLASS's exploration
-mode and by a random walk, same episodes and horizon.
+mode and by a random walk, under two protocols (--coverage-protocols): "episodic" (training's episodes:
+its horizon, a reset to the start at each end) and "one-life" (one episode of 20k env steps from the
+start, as a robot exploring without a goal lives; on the corridor maze a hand-steered policy covers
+about 52 of its 71 cells in one 1,000-step episode, so the episodic protocol bounds every agent there).
 
     .venv/bin/python -m classmap.bench.learning --envs umaze medium --seeds 5 --jobs 2 \\
         --log /tmp/learning.log --json
@@ -43,6 +46,7 @@ ENV_ALIASES = {
     "color-medium": "classmap/ColorMazeMacro_Medium-v0",
     "large": "PointMaze_Large-v3",
     "corridor": "PointMaze_Large-v3",  # its own map (ENV_KWARGS): a 13 x 13 serpentine corridor
+    "corridor21": "PointMaze_Large-v3",  # a 21 x 21 serpentine corridor (199 cells)
 }
 
 
@@ -71,10 +75,14 @@ CORRIDOR_SIZE = 13
 # Reset options of aliases whose adapter has no protocol cells (PointMaze_Large: classmap's benchmark cells;
 # the corridor: its two ends).
 ENV_OPTIONS = {"large": {"reset_cell": (1, 1), "goal_cell": (7, 10)},
-               "corridor": {"reset_cell": (1, 1), "goal_cell": _serpentine_end(CORRIDOR_SIZE)}}
+               "corridor": {"reset_cell": (1, 1), "goal_cell": _serpentine_end(CORRIDOR_SIZE)},
+               "corridor21": {"reset_cell": (1, 1), "goal_cell": _serpentine_end(21)}}
 # gym.make keywords of aliases built from a PointMaze id with a map of their own. Horizon 1,000 simulator
 # steps (200 actions): PointMaze_Large's 800, a little more for the longer way.
-ENV_KWARGS = {"corridor": {"maze_map": serpentine_maze(CORRIDOR_SIZE), "max_episode_steps": 1000}}
+# corridor21: the one-life protocol's maze (on the 13 x 13 one a random walk of one 20k-step life visits
+# about half of the 71 cells, so twice its cells cannot be visited there).
+ENV_KWARGS = {"corridor": {"maze_map": serpentine_maze(CORRIDOR_SIZE), "max_episode_steps": 1000},
+              "corridor21": {"maze_map": serpentine_maze(21), "max_episode_steps": 1000}}
 # Env steps are simulator steps: 200 per macro-action on the coloured mazes (5 on PointMaze).
 DEFAULT_BUDGET = {"umaze": 60_000, "medium": 200_000, "color-umaze": 3_000_000, "color-medium": 8_000_000}
 ALL_AGENTS = ("class", "random", "q1", "q05", "rmax1", "rmax05", "dqn")
@@ -94,12 +102,17 @@ def class_settings(env, class_params: dict | None = None) -> dict:
     return {**settings_for_dims(names), **(class_params or {})}
 
 
-def make_env(env: str):
+def make_env(env: str, max_episode_steps: int | None = None):
+    """The env of an alias (or a Gymnasium id) through classmap.sim_worker's adapter; max_episode_steps
+    replaces the alias's horizon (the goal-less measurement's one-life protocol)."""
     import classmap.sim_worker as sw
 
+    kwargs = dict(ENV_KWARGS.get(env, {}))
+    if max_episode_steps is not None:
+        kwargs["max_episode_steps"] = int(max_episode_steps)
     if env in ENV_OPTIONS:
-        return sw.make_env(ENV_ALIASES[env], reset_options=ENV_OPTIONS[env], **ENV_KWARGS.get(env, {}))
-    return sw.make_env(ENV_ALIASES.get(env, env))
+        return sw.make_env(ENV_ALIASES[env], reset_options=ENV_OPTIONS[env], **kwargs)
+    return sw.make_env(ENV_ALIASES.get(env, env), **kwargs)
 
 
 def make_agent(name: str, env, seed: int, class_params: dict | None = None):
@@ -239,12 +252,21 @@ def run_dqn(env_name: str, seed: int, budget: int, eval_episodes: int, log=None)
     return out
 
 
+COVERAGE_PROTOCOLS = ("episodic", "one-life")
+
+
 def run_coverage(env_name: str, agent_name: str, seed: int, budget: int = 20_000, log=None,
-                 class_params: dict | None = None) -> dict:
-    """Maze cells visited within `budget` env steps: CLASS's goal-less mode or a random walk."""
+                 class_params: dict | None = None, protocol: str = "episodic") -> dict:
+    """Maze cells visited within `budget` env steps: CLASS's goal-less mode or a random walk.
+
+    protocol "episodic": the training protocol's episodes (horizon, reset to the start cell at each end);
+    "one-life": one episode of the whole budget from the start cell (a robot exploring without a goal is
+    one long life; it is reset only where the env ends it, at the goal)."""
     from .learning_baselines import MazeGrid, RandomAgent, maze_geometry
 
-    env = make_env(env_name)
+    if protocol not in COVERAGE_PROTOCOLS:
+        raise ValueError(f"protocol must be one of {COVERAGE_PROTOCOLS}, got {protocol!r}")
+    env = make_env(env_name, max_episode_steps=budget + 1000 if protocol == "one-life" else None)
     per_action = int(env.get_wrapper_attr("sim_steps_per_action"))
     walls, cell, _ = maze_geometry(env)
     grid = MazeGrid(walls, cell)
@@ -259,10 +281,11 @@ def run_coverage(env_name: str, agent_name: str, seed: int, budget: int = 20_000
     else:
         raise ValueError(f"coverage is measured for class and random, not {agent_name!r}")
     visited, visited_half = set(), set()
-    steps = 0
+    steps = resets = 0
     obs, _ = env.reset(seed=seed)
     visited.add(grid.maze_cell(obs))
     visited_half.add(half.index(obs))
+    curve = []  # (env steps, cells visited) every 500 env steps
     while steps < budget:
         a = agent.act(obs)
         nxt, r, term, trunc, info = env.step(a)
@@ -270,27 +293,31 @@ def run_coverage(env_name: str, agent_name: str, seed: int, budget: int = 20_000
         steps += per_action
         visited.add(grid.maze_cell(nxt))
         visited_half.add(half.index(nxt))
+        if steps % 500 < per_action:
+            curve.append((steps, len(visited)))
         obs = nxt
         if term or trunc:
             obs, _ = env.reset()
+            resets += 1
             visited.add(grid.maze_cell(obs))
             visited_half.add(half.index(obs))
     free = int((~walls).sum())
     out = {"env": env_name, "agent": agent_name, "seed": seed, "coverage_cells": len(visited), "free_cells": free,
-           "coverage_half_cells": len(visited_half), "env_steps": steps}
+           "coverage_half_cells": len(visited_half), "env_steps": steps, "protocol": protocol,
+           "resets": resets, "curve": curve}
     if log:
-        log(f"coverage {env_name} {agent_name} seed {seed}: {len(visited)}/{free} cells, "
-            f"{len(visited_half)} half-size cells")
+        log(f"coverage ({protocol}) {env_name} {agent_name} seed {seed}: {len(visited)}/{free} cells, "
+            f"{len(visited_half)} half-size cells, {resets} resets")
     return out
 
 
 # ---------------------------------------------------------------------------------------------
 def _job(args):
-    kind, env_name, agent_name, seed, budget, eval_episodes, log_path, class_params = args
+    kind, env_name, agent_name, seed, budget, eval_episodes, log_path, class_params, protocol = args
     log = _logger(log_path)
     try:
         if kind == "coverage":
-            return run_coverage(env_name, agent_name, seed, budget, log, class_params)
+            return run_coverage(env_name, agent_name, seed, budget, log, class_params, protocol)
         return run_one(env_name, agent_name, seed, budget, eval_episodes, log, class_params)
     except Exception as exc:  # noqa: BLE001  (one failed run must not lose the others)
         log(f"FAILED {kind} {env_name} {agent_name} seed {seed}: {exc!r}")
@@ -353,17 +380,25 @@ def markdown(rows: list[dict], coverage: list[dict], command: str, wall_s: float
                    f"{eps} | {r['greedy']:.2f} | {r['memory']:.0f} | {_k(r['budget'])} | {r['train_s']:.0f} |")
     if coverage:
         out += ["", "Goal-less exploration: maze cells (and 0.5 m cells) visited in 20k env steps, mean over seeds "
-                "(per seed), same start and horizon as training.", "",
-                "| env | agent | cells visited | per seed | 0.5 m cells visited | free cells |",
-                "| --- | --- | --- | --- | --- | --- |"]
+                "(per seed). Protocol \"episodic\": the training protocol's start and horizon (a reset at each "
+                "episode's end); \"one-life\": one episode of 20k env steps from the start.", "",
+                "| env | protocol | agent | cells visited | per seed | 0.5 m cells visited | free cells | class / random |",
+                "| --- | --- | --- | --- | --- | --- | --- | --- |"]
         for env_name in sorted({c["env"] for c in coverage}):
-            for agent in ("class", "random"):
-                cs = sorted((c for c in coverage if c["env"] == env_name and c["agent"] == agent
-                             and "coverage_cells" in c), key=lambda c: c["seed"])
-                if cs:
-                    out.append(f"| {env_name} | {agent} | {np.mean([c['coverage_cells'] for c in cs]):.1f} | "
-                               f"{', '.join(str(c['coverage_cells']) for c in cs)} | "
-                               f"{np.mean([c['coverage_half_cells'] for c in cs]):.1f} | {cs[0]['free_cells']} |")
+            for protocol in COVERAGE_PROTOCOLS:
+                means = {}
+                for agent in ("class", "random"):
+                    cs = sorted((c for c in coverage if c["env"] == env_name and c["agent"] == agent
+                                 and c.get("protocol", "episodic") == protocol and "coverage_cells" in c),
+                                key=lambda c: c["seed"])
+                    if cs:
+                        means[agent] = float(np.mean([c["coverage_cells"] for c in cs]))
+                        ratio = f"{means['class'] / means['random']:.2f}x" if agent == "random" and "class" in means \
+                            else ""
+                        out.append(f"| {env_name} | {protocol} | {agent} | {means[agent]:.1f} | "
+                                   f"{', '.join(str(c['coverage_cells']) for c in cs)} | "
+                                   f"{np.mean([c['coverage_half_cells'] for c in cs]):.1f} | {cs[0]['free_cells']} | "
+                                   f"{ratio} |")
     return "\n".join(out) + "\n"
 
 
@@ -398,12 +433,46 @@ def plot_curves(runs: list[dict], plot_dir: str) -> list[str]:
     return paths
 
 
+def plot_coverage(coverage: list[dict], plot_dir: str) -> list[str]:
+    """Cells visited against env steps, per env: CLASS's goal-less mode and a random walk, each protocol."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = []
+    os.makedirs(plot_dir, exist_ok=True)
+    for env_name in sorted({c["env"] for c in coverage if c.get("curve")}):
+        fig, ax = plt.subplots(figsize=(7, 4))
+        for pi, protocol in enumerate(COVERAGE_PROTOCOLS):
+            for ai, agent in enumerate(("class", "random")):
+                cs = [c for c in coverage if c["env"] == env_name and c["agent"] == agent and c.get("curve")
+                      and c.get("protocol", "episodic") == protocol]
+                for k, c in enumerate(cs):
+                    steps, cells = zip(*c["curve"])
+                    ax.plot(np.array(steps) / 1000, cells, color=f"C{ai}", ls="-" if pi == 0 else "--", alpha=0.7,
+                            lw=1, label=f"{agent}, {protocol}" if k == 0 else None)
+        free = next(c["free_cells"] for c in coverage if c["env"] == env_name)
+        ax.axhline(free, color="k", ls=":", lw=0.8)
+        ax.set_xlabel("env steps (thousands)")
+        ax.set_ylabel("maze cells visited")
+        ax.set_title(f"goal-less exploration: {env_name} ({free} free cells)")
+        ax.legend(fontsize=8)
+        path = os.path.join(plot_dir, f"coverage_{env_name.replace('/', '_')}.png")
+        fig.tight_layout()
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        paths.append(path)
+    return paths
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m classmap.bench.learning", description=__doc__.split("\n\n")[0])
     p.add_argument("--envs", nargs="+", default=["umaze", "medium"],
                    help=f"aliases {sorted(ENV_ALIASES)} or Gymnasium ids")
     p.add_argument("--agents", nargs="+", default=list(ALL_AGENTS), help=f"any of {ALL_AGENTS}")
     p.add_argument("--seeds", type=int, default=5, help="seeds 0..N-1")
+    p.add_argument("--seed-list", type=int, nargs="+", default=None, help="these seeds instead of 0..N-1")
     p.add_argument("--budget", type=int, default=None, help="env steps per run (default per env)")
     p.add_argument("--dqn-budget", type=int, default=None, help="env steps per DQN run (default: --budget)")
     p.add_argument("--eval-episodes", type=int, default=100)
@@ -411,6 +480,8 @@ def main(argv=None) -> int:
     p.add_argument("--coverage-envs", nargs="+", default=None, help="envs for --coverage (default: --envs)")
     p.add_argument("--coverage-only", action="store_true",
                    help="only the goal-less coverage runs (implies --coverage), no training runs")
+    p.add_argument("--coverage-protocols", nargs="+", default=list(COVERAGE_PROTOCOLS), choices=COVERAGE_PROTOCOLS,
+                   help="goal-less protocols: episodic (training's horizon and resets), one-life (one 20k-step episode)")
     p.add_argument("--jobs", type=int, default=2, help="parallel processes (the machine is shared)")
     p.add_argument("--log", default=None, help="append progress lines to this file")
     p.add_argument("--plot-dir", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "plots"))
@@ -435,6 +506,9 @@ def main(argv=None) -> int:
             p.error(f"unknown agent {a!r}; choose from {ALL_AGENTS}")
     if args.seeds < 1 or args.jobs < 1 or args.eval_episodes < 1:
         p.error("--seeds, --jobs and --eval-episodes must be >= 1")
+    if args.seed_list is not None and (not args.seed_list or min(args.seed_list) < 0):
+        p.error("--seed-list needs seeds >= 0")
+    seeds = sorted(set(args.seed_list)) if args.seed_list is not None else list(range(args.seeds))
     if args.budget is not None and args.budget < 1:
         p.error("--budget must be positive")
     log = _logger(args.log)
@@ -451,12 +525,12 @@ def main(argv=None) -> int:
         budget = args.budget or DEFAULT_BUDGET.get(env_name, 200_000)
         for agent in args.agents:
             b = (args.dqn_budget or budget) if agent == "dqn" else budget
-            jobs += [("train", env_name, agent, s, b, args.eval_episodes, args.log, class_params)
-                     for s in range(args.seeds)]
+            jobs += [("train", env_name, agent, s, b, args.eval_episodes, args.log, class_params, None)
+                     for s in seeds]
     if args.coverage:
         for env_name in args.coverage_envs or args.envs:
-            jobs += [("coverage", env_name, agent, s, 20_000, 0, args.log, class_params)
-                     for agent in ("class", "random") for s in range(args.seeds)]
+            jobs += [("coverage", env_name, agent, s, 20_000, 0, args.log, class_params, protocol)
+                     for protocol in args.coverage_protocols for agent in ("class", "random") for s in seeds]
     # Slow runs first so the pool stays busy to the end.
     order = {"dqn": 0, "q05": 1, "q1": 2, "random": 3, "rmax05": 4, "class": 5, "rmax1": 6}
     jobs.sort(key=lambda j: (j[0] != "train", order.get(j[2], 9)))
@@ -488,6 +562,7 @@ def _report(runs, args, command, wall) -> int:
     rows = summarise(train)
     md = markdown(rows, coverage, command, wall)
     plots = plot_curves(train, args.plot_dir) if train else []
+    plots += plot_coverage(coverage, args.plot_dir) if coverage else []
     if not args.no_results:
         with open(args.results, "a") as f:
             f.write(md)

@@ -73,10 +73,11 @@ SNAPSHOT_FORMAT = "classmap-class-agent/1"
 #: measured on this robot (novelty 2, tuned on PointMaze, left seed 0 of the coloured U-maze without
 #: a reward in 3M env steps). Ties keep the previous action without preferring moving ones (that
 #: preference took 1.62M / 1.79M env steps instead of 1.24M / 1.27M on seeds 0 / 4 of the coloured U-maze).
+#: cut_ties "gap": the ties of the tree it was measured with.
 ROBOT_POSE_SETTINGS = {"state_dims": [0, 1, 2, 3], "cut_dims": "all", "planner_metric": "step", "max_contexts": 64,
                        "novelty": 1.0, "support": 0.0, "prefer_moving": False, "reward_model": "context",
                        "stay_pays": True, "surprise": 0.0, "reward_prior": 0.0,
-                       "greedy_reward": "plan", "greedy_fallback": False}
+                       "greedy_reward": "plan", "greedy_fallback": False, "cut_ties": "gap", "explore_bonus": False}
 POSE_DIM_NAMES = ("x", "y", "cos_theta", "sin_theta")
 
 
@@ -134,12 +135,16 @@ class ContextTree:
     """
 
     CUT_RULES = ("subtree", "each")
+    TIES = ("bins", "gap")
 
     def __init__(self, n_actions: int, min_leaf: int = 10, max_leaves: int = 64, max_cuts: int = 48,
-                 ridge: float = 1e-3, min_gain: float = 1.0, cut_rule: str = "subtree"):
+                 ridge: float = 1e-3, min_gain: float = 1.0, cut_rule: str = "subtree", ties: str = "gap"):
         if cut_rule not in self.CUT_RULES:
             raise ValueError(f"cut_rule must be one of {self.CUT_RULES}, got {cut_rule!r}")
+        if ties not in self.TIES:
+            raise ValueError(f"ties must be one of {self.TIES}, got {ties!r}")
         self.cut_rule = cut_rule
+        self.ties = ties
         self.n_actions = int(n_actions)
         self.min_gain = float(min_gain)
         self.min_leaf = int(min_leaf)
@@ -214,9 +219,17 @@ class ContextTree:
             order = np.argsort(Xn[:, j], kind="stable")
             xs = Xn[order, j]
             lo, hi = self.min_leaf, n - self.min_leaf
-            # left = order[:i]; values closer than the state's resolution are ties, and ties never split
+            # left = order[:i]; ties never split. ties "gap": values closer than the resolution to their
+            # neighbour are ties, which in dense data leaves few cuts (PointMaze UMaze, 2.4k transitions,
+            # resolution 0.01 m: 15 places along x where the sorted positions were more than 0.01 m apart,
+            # none at the outer walls); "bins": values in one cell of the resolution are (283 places there).
+            # Bins measured worse (UMaze seeds 0-8, session 8), so gap stays the default.
             gap = self.cut_gap_[j] if self.cut_gap_ is not None else 0.0
-            cand = np.flatnonzero(xs[lo:hi + 1] - xs[lo - 1:hi] > gap) + lo
+            if self.ties == "bins" and gap > 0:
+                cells = np.floor((xs - xs[0]) / gap)
+                cand = np.flatnonzero(cells[lo:hi + 1] != cells[lo - 1:hi]) + lo
+            else:
+                cand = np.flatnonzero(xs[lo:hi + 1] - xs[lo - 1:hi] > gap) + lo
             if len(cand) == 0:
                 continue
             if len(cand) > self.max_cuts:
@@ -424,7 +437,11 @@ class ClassAgent:
     (0: everywhere in the context); with support > 0 the greedy plan gives unsure pairs no value.
     cut_rule: "subtree" (default: the tree is grown on any gain, then a cut stays where what it leads
     to saves min_gain bits per point of its smaller side) or "each" (every cut must save that by
-    itself; growth stops where no single cut does). prefer_moving: among equally valued actions, those
+    itself; growth stops where no single cut does). cut_ties: which state values a cut never separates:
+    "gap" (default: values closer than epsilon to their sorted neighbour, which leaves few places to cut
+    once the states are dense) or "bins" (values in one cell of the resolution epsilon; measured worse on
+    PointMaze UMaze, bench/RESULTS_learning.md session 8).
+    slow_rule, slow_explained: see slow_dims. prefer_moving: among equally valued actions, those
     predicted to move the state come first (default; off for the robot, where it slowed learning).
     reward_model: where rewards and ends are predicted from: "near" (default: real outcomes of the
     action within a typical step, else the context's model within `novelty` typical steps of a real
@@ -463,12 +480,13 @@ class ClassAgent:
                  max_contexts: int = 128, min_context_size: int | None = None, min_gain: float = 0.25,
                  refit_growth: float = 0.1, refit_min: int = 40, replan_every: int = 25, max_states: int = 8000,
                  max_transitions: int = 200_000, cut_dims="slow", slow_factor: float = 2.0,
+                 slow_rule: str = "explained", slow_explained: float = 0.5,
                  fast_weight: float = 0.5, optimism: float = 1.0, local_neighbours: int = 8, novelty: float = 2.0,
-                 support: float = 2.0, cut_rule: str = "subtree", prefer_moving: bool = True,
+                 support: float = 2.0, cut_rule: str = "subtree", cut_ties: str = "gap", prefer_moving: bool = True,
                  reward_model: str = "near", stay_pays: bool = False, frontier: str = "model",
                  safe_greedy: bool = False, surprise: float = 0.5, surprise_replan_every: int = 5,
                  reward_prior: float = 0.0, greedy_reward: str = "local", greedy_prior: float = 1.0,
-                 greedy_fallback: bool = True,
+                 greedy_fallback: bool = True, explore_bonus: bool = True, explore_power: float = 0.5,
                  state_dims=None, planner_metric: str = "spread", seed: int = 0):
         lo, hi, d_obs = _finite_box(observation_space)
         if state_dims is None:
@@ -532,6 +550,12 @@ class ClassAgent:
         self.max_transitions = int(max_transitions)
         self.cut_dims = cut_dims
         self.slow_factor = float(slow_factor)
+        if slow_rule not in ("explained", "ratio"):
+            raise ValueError(f'slow_rule must be "explained" or "ratio", got {slow_rule!r}')
+        if not 0.0 < slow_explained < 1.0:
+            raise ValueError(f"slow_explained must be in (0, 1), got {slow_explained!r}")
+        self.slow_rule = slow_rule
+        self.slow_explained = float(slow_explained)
         self.fast_weight = float(fast_weight)
         if not optimism > 0:
             raise ValueError(f"optimism must be > 0, got {optimism!r}")
@@ -548,6 +572,9 @@ class ClassAgent:
         if cut_rule not in ContextTree.CUT_RULES:
             raise ValueError(f"cut_rule must be one of {ContextTree.CUT_RULES}, got {cut_rule!r}")
         self.cut_rule = cut_rule
+        if cut_ties not in ContextTree.TIES:
+            raise ValueError(f"cut_ties must be one of {ContextTree.TIES}, got {cut_ties!r}")
+        self.cut_ties = cut_ties
         self.prefer_moving = bool(prefer_moving)
         if reward_model not in self.REWARD_MODELS:
             raise ValueError(f"reward_model must be one of {self.REWARD_MODELS}, got {reward_model!r}")
@@ -574,6 +601,10 @@ class ClassAgent:
             raise ValueError(f"greedy_prior must be finite and >= 0 (0: off), got {greedy_prior!r}")
         self.greedy_prior = float(greedy_prior)
         self.greedy_fallback = bool(greedy_fallback)
+        self.explore_bonus = bool(explore_bonus)
+        if not (explore_power > 0 and math.isfinite(explore_power)):
+            raise ValueError(f"explore_power must be finite and > 0, got {explore_power!r}")
+        self.explore_power = float(explore_power)
         if planner_metric not in ("spread", "step"):
             raise ValueError(f'planner_metric must be "spread" or "step", got {planner_metric!r}')
         self.planner_metric = planner_metric
@@ -650,7 +681,7 @@ class ClassAgent:
     def _new_tree(self) -> "ContextTree":
         """An unfitted ContextTree with this agent's settings."""
         return ContextTree(self.n_actions, self.min_context_size, self.max_contexts, min_gain=self.min_gain,
-                           cut_rule=self.cut_rule)
+                           cut_rule=self.cut_rule, ties=self.cut_ties)
 
     def _check_states(self, states) -> np.ndarray:
         """Validated observations as (n, observation dims), reduced to the modelled state_dims."""
@@ -676,7 +707,10 @@ class ClassAgent:
         """State dims that change slowly under actions (mean |s' - s| over their spread): where the
         robot is, not how fast it goes. With cut_dims="slow", contexts are cut along these only, and
         only the change of these (plus reward and done) decides the cuts: a context cut along a fast
-        dim is left after one step whatever the action. Slow = ratio within slow_factor of the slowest."""
+        dim is left after one step whatever the action. slow_rule "explained" (default): slow = the dims
+        whose change a linear model of the state explains for more than 1 - slow_explained of its variance
+        (positions, whose change is their velocity); where none is, or with slow_rule "ratio": the dims
+        whose ratio is within slow_factor of the slowest's."""
         if self.cut_dims == "all":
             return None
         if self.cut_dims != "slow":
@@ -684,11 +718,28 @@ class ClassAgent:
         n = self._n
         if n < 2:
             return None
-        spread = self._S[:n].std(0)
-        step = np.abs(self._S2[:n] - self._S[:n]).mean(0)
+        S, dS = self._S[:n], self._S2[:n] - self._S[:n]
+        spread = S.std(0)
         moving = spread > 1e-12
         if not moving.any():
             return None
+        if self.slow_rule == "explained" and n > self.dim + 1:
+            # A slow dim integrates others: its change is mostly a linear function of the state (a
+            # position's change is its velocity times the step), while a fast dim's change is mostly the
+            # action's (a velocity's change is the push). Measured on PointMaze UMaze seed 2, 3.2k
+            # transitions: unexplained variance 0.05 / 0.13 (x, y) against 0.73 / 0.80 (vx, vy), where
+            # the ratio rule below (x 0.16, y 0.07, vx 0.23, vy 0.27) called x fast from the 20th episode
+            # on: its contexts were bands of y alone, 8 of them, with both ends of each corridor in one.
+            # (All dims, the dim's own included: a dim whose change is a linear function of itself, a velocity
+            # that is stopped or decays alone, counts as slow too. Regressing on the other dims only was
+            # measured: UMaze seeds 0-4 7.3k env steps to 80% instead of 6.2k, session 8.)
+            X = np.hstack([S, np.ones((n, 1))])
+            coef, *_ = np.linalg.lstsq(X, dS, rcond=None)
+            unexplained = (dS - X @ coef).var(0) / np.maximum(dS.var(0), 1e-300)
+            slow = np.flatnonzero(moving & (dS.std(0) > 1e-12) & (unexplained <= self.slow_explained))
+            if len(slow):
+                return slow
+        step = np.abs(dS).mean(0)
         ratio = np.where(moving, step / np.where(moving, spread, 1.0), np.inf)
         return np.flatnonzero(ratio <= self.slow_factor * ratio[moving].min())
 
@@ -789,9 +840,11 @@ class ClassAgent:
         arrival = None
         if self.reward_model == "arrival" or self.greedy_reward == "arrival":  # where each transition arrived (slow dims), with its reward and end
             arrival = (cKDTree((self._S2[:n] * metric)[:, slow]), self._R[:n].copy(), self._D[:n].astype(float))
+        # goal-less: where the kept states are (slow dims), for how often a predicted next state was visited
+        kd_visits = cKDTree((S * metric)[:, slow]) if self._bonus_on() else None
         self._planner = {"reps": reps, "terminal": terminal, "metric": metric, "kd": kd, "slow": slow,
                          "reach": reach, "local": local, "kd_slow": kd_slow, "kd_event": kd_event,
-                         "arrival": arrival}
+                         "arrival": arrival, "kd_visits": kd_visits}
         self._planned_at = n
         if values is None:
             self._plan(previous)
@@ -881,8 +934,12 @@ class ClassAgent:
         snap, j = pl["kd"].query(flat)
         gap, _ = pl["kd_slow"].query(flat[:, pl["slow"]])
         shape = (len(X), self.n_actions)
+        if self._bonus_on():
+            rew = self._visit_bonus(flat[:, pl["slow"]]).reshape(shape)
         novel = (gap > self.novelty * pl["reach"]).reshape(shape)
-        unsure = ~local_known & ((self._tries[leaves] < self.known_after) | novel)
+        # goal-less with a visit bonus, a novel prediction is paid by the bonus (nobody was there), not
+        # by optimism: where a context's model predicted a way through a wall, the frontier stayed there
+        unsure = ~local_known & ((self._tries[leaves] < self.known_after) | (novel & ~self._bonus_on()))
         if self.frontier == "untried":
             # The frontier is only where the action was not tried within `novelty` typical steps (where
             # the robot is, any speed): a context's model that predicts a way through a wall, or a new
@@ -893,7 +950,7 @@ class ClassAgent:
                     dist, _ = loc[4].query(Xs, k=1, distance_upper_bound=self.novelty * pl["reach"])
                     unsure[:, a] &= ~np.isfinite(dist)
         unsure_greedy = unsure
-        if self.support > 0:
+        if self.support > 0 and not self._bonus_on():  # goal-less with a visit bonus: no speed-wise frontier
             # A context's model is trusted only near where the action was tried (within `support`
             # typical steps, fast dims included): one try at speed says little about the same action
             # at rest (a constant model of s' - s from pushes at 5 m/s predicted that a push from rest
@@ -930,9 +987,10 @@ class ClassAgent:
             rew = np.clip(rew, r_lo, r_hi)
             v_max = self.optimism * max(1.0, r_hi)
         else:
-            rew = np.zeros_like(rew)
+            rew = rew if self._bonus_on() else np.zeros_like(rew)  # _successors' visit bonus
             done = np.zeros_like(done)
-            v_max = self.optimism
+            # with the bonus, a pair whose outcome is unknown is worth as much as novelty ever after
+            v_max = self.optimism / (1.0 - self.gamma) if self._bonus_on() else self.optimism
         live = ~pl["terminal"]
         # With stay_pays off, a pair that leads back to its own representative is worth its reward alone:
         # where a reward comes only some of the times (PointMaze's goal moves from episode to episode,
@@ -987,6 +1045,17 @@ class ClassAgent:
                 break
         return v
 
+    def _bonus_on(self) -> bool:
+        """Whether the goal-less plan values pairs by how often they were tried near (explore_bonus)."""
+        return self.mode == "explore" and self.explore_bonus
+
+    def _visit_bonus(self, flat_slow) -> np.ndarray:
+        """Goal-less reward of arriving at each of these (metric, slow dims) predicted next states:
+        optimism / (1 + kept states within a typical step of it)^explore_power: least visited, most worth."""
+        pl = self._planner
+        counts = pl["kd_visits"].query_ball_point(flat_slow, r=pl["reach"], return_length=True)
+        return self.optimism / (1.0 + np.asarray(counts, np.float64)) ** self.explore_power
+
     def _greedy_arrival(self) -> bool:
         """Whether the greedy policy plans on its own rewards (greedy_reward "local" or "arrival")."""
         pl = self._planner
@@ -1040,6 +1109,8 @@ class ClassAgent:
             rew = np.clip(rew, *pl["r_clip"])
         else:
             rew, done = np.zeros_like(rew), np.zeros_like(done)
+            if kind == "explore" and self._bonus_on():
+                rew = step[5]  # _successors' visit bonus
         v = self._greedy_values(kind) if kind in ("greedy", "lenient") else pl["v_" + kind]
         q = rew + self.gamma * (1.0 - done) * v[j]
         if not self.stay_pays:
@@ -1183,10 +1254,10 @@ class ClassAgent:
 
     # -- snapshot / restore --------------------------------------------------------------------
     _PARAMS = ("mode", "gamma", "known_after", "reward_epsilon", "max_contexts", "min_context_size", "min_gain",
-               "refit_growth", "refit_min", "replan_every", "max_states", "max_transitions", "cut_dims", "slow_factor",
-               "fast_weight", "optimism", "local_neighbours", "novelty", "support", "cut_rule", "prefer_moving", "reward_model",
+               "refit_growth", "refit_min", "replan_every", "max_states", "max_transitions", "cut_dims", "slow_factor", "slow_rule", "slow_explained",
+               "fast_weight", "optimism", "local_neighbours", "novelty", "support", "cut_rule", "cut_ties", "prefer_moving", "reward_model",
                "stay_pays", "frontier", "safe_greedy", "surprise", "surprise_replan_every", "reward_prior",
-               "greedy_reward", "greedy_prior", "greedy_fallback",
+               "greedy_reward", "greedy_prior", "greedy_fallback", "explore_bonus", "explore_power",
                "state_dims", "planner_metric", "seed")
 
     def snapshot(self) -> bytes:
@@ -1244,6 +1315,9 @@ class ClassAgent:
         body["params"].setdefault("greedy_reward", "plan")
         body["params"].setdefault("greedy_fallback", False)
         body["params"].setdefault("greedy_prior", 0.0)
+        body["params"].setdefault("slow_rule", "ratio")  # snapshots from before the rule: its refits as before
+        body["params"].setdefault("cut_ties", "gap")
+        body["params"].setdefault("explore_bonus", False)
         agent = cls(spaces.Box(arr(body["low"]), arr(body["high"]), dtype=np.float64),
                     spaces.Discrete(body["n_actions"]), epsilon=arr(body["epsilon"]), **body["params"])
         tr = {k: arr(v) for k, v in body["transitions"].items()}
@@ -1259,7 +1333,7 @@ class ClassAgent:
         agent.tree = ContextTree.from_arrays({k: arr(v) for k, v in body["tree"].items()},
                                              n_actions=agent.n_actions, min_leaf=agent.min_context_size,
                                              max_leaves=agent.max_contexts, min_gain=agent.min_gain,
-                                             cut_rule=agent.cut_rule)
+                                             cut_rule=agent.cut_rule, ties=agent.cut_ties)
         agent.tree.cut_dims_ = body["cut_dims_"]
         agent.tree.z_weight_ = None if body["z_weight_"] is None else arr(body["z_weight_"])
         agent._slow = None if body["slow"] is None else arr(body["slow"])

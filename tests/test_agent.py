@@ -294,8 +294,10 @@ def test_an_action_tried_only_at_speed_is_unsure_at_rest(support):
     actions = np.r_[np.ones(n, np.int64), np.zeros(n, np.int64)]  # 1 = wait (at rest), 0 = push (at speed)
     states = np.c_[x, v]
     change = np.c_[np.where(actions == 0, 0.05, 0.0), -v]  # push: a little forward, then stopped
+    # cut_dims=[0]: x is the position (v, stopped by every push, changes by a linear function of itself, which
+    # slow_rule "explained" would count as slow); explore_bonus off: the frontier of unsure pairs, as training's
     agent = ClassAgent(spaces.Box(-10, 10, (2,), np.float64), spaces.Discrete(2), mode="explore",
-                       support=support, seed=0)
+                       support=support, cut_dims=[0], explore_bonus=False, seed=0)
     agent.observe_batch(states, actions, states + change, np.zeros(2 * n), np.zeros(2 * n, bool))
     at_rest = np.array([0.0, 0.0])
     optimistic = agent.q_values(at_rest)[0]
@@ -436,3 +438,92 @@ def test_the_greedy_policy_goes_where_the_reward_always_came(greedy_reward):
     assert agent.act(here, greedy=False) == west  # training follows its known way
     with pytest.raises(ValueError, match="greedy_reward"):
         ClassAgent(spaces.Box(-1, 2, (1,), np.float64), spaces.Discrete(2), greedy_reward="somewhere")
+
+
+@pytest.mark.parametrize("slow_rule", ["explained", "ratio"])
+def test_a_position_that_moves_fast_along_a_corridor_is_still_a_slow_dim(slow_rule):
+    """A point mass (x, y, vx, vy) in a long corridor along x, stopped by a wall at x = 0.8: it moves along
+    x at speed (a big step for x's spread) and barely along y. Its change of x is its velocity times the
+    step and its change of vx is the push, so the "explained" rule (what a linear model of the state
+    explains of each dim's change) finds both positions slow, and the contexts cut at the wall along x.
+    The "ratio" rule (mean |s' - s| over the spread, within slow_factor of the slowest) calls x fast
+    (PointMaze UMaze seed 2, session 8: its contexts were bands of y alone) and cuts along y only."""
+    rng = np.random.default_rng(0)
+    n, dt = 3000, 0.2
+    S = np.c_[rng.uniform(-1.5, 0.8, n), rng.uniform(-1, 1, n), rng.uniform(-5, 5, n), rng.uniform(-0.5, 0.5, n)]
+    push = rng.choice([-1.0, 1.0], (n, 2)) * [1.0, 0.1]
+    S2 = S + np.c_[S[:, 2:] * dt, push]
+    wall = S2[:, 0] > 0.8
+    S2[wall, 0], S2[wall, 2] = 0.8, 0.0
+    actions = (push[:, 0] > 0).astype(np.int64) + 2 * (push[:, 1] > 0)
+    # epsilon finer than the states' spacing (values closer than it are ties, which never split)
+    agent = ClassAgent(spaces.Box(-10, 10, (4,), np.float64), spaces.Discrete(4), slow_rule=slow_rule, epsilon=1e-4,
+                       seed=0)
+    agent.observe_batch(S, actions, S2, np.zeros(n), np.zeros(n, bool))
+    agent.refit()
+    cut_dims = set(agent.tree.feature[agent.tree.feature >= 0].tolist())
+    if slow_rule == "explained":
+        assert agent.slow_dims().tolist() == [0, 1]
+        assert 0 in cut_dims
+        # the wall has a context of its own: near it and far from it along the corridor differ
+        near, far = np.array([0.7, 0.0, 2.0, 0.0]), np.array([-1.2, 0.0, 2.0, 0.0])
+        assert agent.contexts(near) != agent.contexts(far)
+    else:
+        assert agent.slow_dims().tolist() == [1]
+        assert cut_dims <= {1}
+    with pytest.raises(ValueError, match="slow_rule"):
+        ClassAgent(spaces.Box(-10, 10, (4,), np.float64), spaces.Discrete(4), slow_rule="fastest")
+
+
+def test_the_one_life_coverage_protocol_never_resets_where_the_episodic_one_does():
+    """bench/learning.py's goal-less measurement on the corridor maze: "episodic" restarts at (1,1) at each
+    1,000-step horizon, "one-life" is one episode of the whole budget (a random walk, 2,500 env steps)."""
+    from classmap.bench.learning import run_coverage
+
+    episodic = run_coverage("corridor", "random", 0, budget=2500, protocol="episodic")
+    one_life = run_coverage("corridor", "random", 0, budget=2500, protocol="one-life")
+    assert episodic["resets"] == 2 and one_life["resets"] == 0
+    assert episodic["env_steps"] == one_life["env_steps"] == 2500
+    assert 1 <= one_life["coverage_cells"] <= one_life["free_cells"] == 71
+    assert one_life["curve"][-1] == (2500, one_life["coverage_cells"])
+    with pytest.raises(ValueError, match="protocol"):
+        run_coverage("corridor", "random", 0, budget=10, protocol="forever")
+
+
+@pytest.mark.parametrize("ties", ["gap", "bins"])
+def test_dense_states_leave_the_gap_rule_no_place_to_cut(ties):
+    """3,000 states on [0, 1] at resolution 0.01 (neighbours ~0.0003 apart), outcome +-10 either side of
+    x = 0.5: "gap" (values closer than the resolution to their neighbour never split) finds no place to cut,
+    "bins" (values in one 0.01 cell never split) cuts at the step."""
+    rng = np.random.default_rng(0)
+    X = rng.uniform(0, 1, (3000, 1))
+    Z = np.where(X[:, :1] > 0.5, 10.0, -10.0) + rng.normal(0, 1, (3000, 1))
+    tree = ContextTree(n_actions=1, min_leaf=10, max_leaves=8, min_gain=0.25, ties=ties)
+    tree.fit(X, np.zeros(3000, np.int64), Z, resolution=np.array([0.01]))
+    if ties == "gap":
+        assert tree.n_leaves == 1
+    else:
+        assert tree.n_leaves >= 2
+        assert tree.apply(np.array([[0.45]]))[0] != tree.apply(np.array([[0.55]]))[0]
+    with pytest.raises(ValueError, match="ties"):
+        ContextTree(n_actions=1, ties="never")
+
+
+def test_the_goal_less_plan_heads_for_where_it_has_been_least():
+    """x in [-1, 1], "left" / "right" move it by 0.05: 800 transitions of both in [-1, 0] (visited often),
+    one pass to the right over [0, 1] (visited once). With the visit bonus (default), from x = -0.1 the
+    goal-less plan goes right, towards the little-visited side, and values that more than going left."""
+    rng = np.random.default_rng(0)
+    x = np.r_[rng.uniform(-1, 0, 800), np.arange(0, 1, 0.05)]
+    actions = np.r_[rng.integers(0, 2, 800), np.ones(20, np.int64)]  # 0 = left, 1 = right
+    x2 = np.clip(x + np.where(actions == 1, 0.05, -0.05), -1, 1)
+    agent = ClassAgent(spaces.Box(-1, 1, (1,), np.float64), spaces.Discrete(2), mode="explore", seed=0)
+    agent.observe_batch(x[:, None], actions, x2[:, None], np.zeros(len(x)), np.zeros(len(x), bool))
+    agent.refit()
+    q = agent.q_values(np.array([-0.1]))[0]
+    assert q[1] > q[0] + 0.1, q
+    assert agent.act(np.array([-0.1])) == 1
+    bonus = agent._visit_bonus(np.array([[-0.5], [0.5]]) * agent._planner["metric"])
+    assert bonus[1] > 2 * bonus[0]  # a place passed once pays more than one passed often
+    with pytest.raises(ValueError, match="explore_power"):
+        ClassAgent(spaces.Box(-1, 1, (1,), np.float64), spaces.Discrete(2), explore_power=0.0)
