@@ -311,6 +311,53 @@ def run_coverage(env_name: str, agent_name: str, seed: int, budget: int = 20_000
     return out
 
 
+def steered_reach(env_name: str = "corridor", seed: int = 0, lookahead: int = 2, damping: float = 0.1) -> dict:
+    """Maze cells a hand-steered policy visits in one episode of the alias's horizon from its start cell:
+    it follows the maze's corridor (cells in order from the start, told to it, as no agent is) with the
+    compass action nearest (centre of the cell `lookahead` cells on along a straight stretch - position)
+    - damping x velocity. What the episodic protocol lets any agent reach in one episode."""
+    from classmap.sim_worker.adapters import COMPASS_VECTORS
+
+    from .learning_baselines import MazeGrid, maze_geometry
+
+    env = make_env(env_name)
+    walls, cell, _ = maze_geometry(env)
+    grid = MazeGrid(walls, cell)
+    H, W = walls.shape
+    obs, _ = env.reset(seed=seed)
+    path = [grid.maze_cell(obs)]
+    seen = set(path)
+    while True:  # the corridor's cells in order (a maze of one corridor: each cell has one new neighbour)
+        r, c = path[-1]
+        nxt = [(r + dr, c + dc) for dr, dc in ((0, 1), (0, -1), (1, 0), (-1, 0))
+               if 0 <= r + dr < H and 0 <= c + dc < W and not walls[r + dr, c + dc] and (r + dr, c + dc) not in seen]
+        if not nxt:
+            break
+        path.append(nxt[0])
+        seen.add(nxt[0])
+    index = {rc: i for i, rc in enumerate(path)}
+
+    def centre(rc):
+        return np.array([(rc[1] + 0.5) * cell - W * cell / 2, H * cell / 2 - (rc[0] + 0.5) * cell])
+
+    visited, furthest, steps = {path[0]}, 0, 0
+    while True:
+        i = index.get(grid.maze_cell(obs), furthest)
+        furthest = max(furthest, i)
+        j = i + 1
+        while j < min(len(path) - 1, i + lookahead) and (path[j + 1][0] == path[i][0] or path[j + 1][1] == path[i][1]):
+            j += 1
+        target = centre(path[min(j, len(path) - 1)])
+        a = int(np.argmax(COMPASS_VECTORS @ ((target - obs[:2]) - damping * obs[2:4])))
+        obs, r, term, trunc, info = env.step(a)
+        steps += int(env.get_wrapper_attr("sim_steps_per_action"))
+        visited.add(grid.maze_cell(obs))
+        if term or trunc:
+            break
+    return {"env": env_name, "seed": seed, "steered_cells": len(visited), "corridor_cells": len(path),
+            "env_steps": steps, "lookahead": lookahead, "damping": damping}
+
+
 # ---------------------------------------------------------------------------------------------
 def _job(args):
     kind, env_name, agent_name, seed, budget, eval_episodes, log_path, class_params, protocol = args
@@ -482,6 +529,8 @@ def main(argv=None) -> int:
                    help="only the goal-less coverage runs (implies --coverage), no training runs")
     p.add_argument("--coverage-protocols", nargs="+", default=list(COVERAGE_PROTOCOLS), choices=COVERAGE_PROTOCOLS,
                    help="goal-less protocols: episodic (training's horizon and resets), one-life (one 20k-step episode)")
+    p.add_argument("--steered-reach", action="store_true",
+                   help="no runs: cells a hand-steered policy visits in one episode of each --coverage-envs maze")
     p.add_argument("--jobs", type=int, default=2, help="parallel processes (the machine is shared)")
     p.add_argument("--log", default=None, help="append progress lines to this file")
     p.add_argument("--plot-dir", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "plots"))
@@ -513,6 +562,13 @@ def main(argv=None) -> int:
         p.error("--budget must be positive")
     log = _logger(args.log)
     command = "python -m classmap.bench.learning " + " ".join(argv if argv is not None else sys.argv[1:])
+    if args.steered_reach:
+        for env_name in args.coverage_envs or ["corridor"]:
+            for s in seeds:
+                r = steered_reach(env_name, s)
+                print(f"{env_name} seed {s}: a hand-steered policy visits {r['steered_cells']} of "
+                      f"{r['corridor_cells']} cells in one episode ({r['env_steps']} env steps)", file=sys.stderr)
+        return 0
     if args.summarise:
         with open(args.summarise) as f:
             runs = [json.loads(line) for line in f if line.strip()]

@@ -527,3 +527,14 @@ def test_the_goal_less_plan_heads_for_where_it_has_been_least():
     assert bonus[1] > 2 * bonus[0]  # a place passed once pays more than one passed often
     with pytest.raises(ValueError, match="explore_power"):
         ClassAgent(spaces.Box(-1, 1, (1,), np.float64), spaces.Discrete(2), explore_power=0.0)
+
+
+def test_one_episode_of_the_corridor_lets_a_good_policy_visit_twice_a_random_walks_cells():
+    """bench/learning.py's steered_reach: a policy told the corridor's cells, steering along it, visits
+    >= 46 of the 13 x 13 corridor's 71 cells in one 1,000-step episode (random walks: 22.6 cells in 20
+    such episodes), so the episodic protocol does not by itself forbid 2x a random walk there."""
+    from classmap.bench.learning import steered_reach
+
+    r = steered_reach("corridor", seed=0)
+    assert r["corridor_cells"] == 71 and r["env_steps"] == 1000
+    assert 46 <= r["steered_cells"] <= 71
