@@ -447,6 +447,7 @@ class PolicyService:
         self._learned_batches = 0
         self.waiting_acts = 0  # act queries waiting for a batch now
         self.act_waits = 0  # act queries that waited, in all
+        self.acts_inline = 0  # act queries of a policy that is not thread-safe answered in the callback
         self.policy = None
         self.space = None
         # Policies that do not say they are thread-safe get their calls serialised: act,
@@ -477,6 +478,23 @@ class PolicyService:
                                              self.stop))
         # what decoding and acting freed, besides the replicas released where they are dropped
         self._threads.append(release_free_memory_every(5.0, self.stop))
+
+    def close(self) -> None:
+        """Stop the service's threads and undeclare its queryables and subscriptions (a service
+        that is only stopped keeps answering act queries of a thread-safe policy in the callback)."""
+        self.stop.set()
+        for thread in self._threads:
+            queryable = getattr(thread, "_queryable", None)
+            if queryable is not None:
+                try:
+                    queryable.undeclare()
+                except Exception:  # noqa: BLE001 - the session may be closing already
+                    pass
+        for sub in (self._versions, self._transitions):
+            try:
+                sub.undeclare()
+            except Exception:  # noqa: BLE001
+                pass
 
     def _make_policy(self, space):
         """The policy for a declared space: policy_factory(n_actions), or (n_actions, space=...)
@@ -648,7 +666,9 @@ class PolicyService:
                 data = policy.state_bytes()
             atomic_write(self.checkpoint_path, seal_checkpoint(POLICY_FILE_FORMAT, data))
 
-    def _on_act(self, query):
+    def _on_act(self, query, may_wait: bool = True):
+        """The reply to one act query. ``may_wait``: whether it may wait for the batch a policy that
+        plans as it observes is learning (not in zenoh's callback: see ``_serve_act``)."""
         from classmap.schemas import ActReply, ActRequest, decode
 
         from .common import query_payload
@@ -660,7 +680,7 @@ class PolicyService:
         if req.states.shape[1] != len(self.space.dims):
             raise ValueError(f"states have {req.states.shape[1]} dimensions, the map declares "
                              f"{len(self.space.dims)}")
-        if self.act_max_wait > 0 and getattr(policy, "plans_on_observe", False):
+        if may_wait and self.act_max_wait > 0 and getattr(policy, "plans_on_observe", False):
             with self._learning:
                 if self._learning_busy:
                     seen = self._learned_batches
@@ -684,8 +704,9 @@ class PolicyService:
 
     def _serve_act(self) -> threading.Thread:
         """The act queryable. A thread-safe policy that never waits is answered in zenoh's callback
-        (no hand-off: the raw zenoh round trip plus the act itself); any other policy's queries, and
-        those before a policy exists, go to the act thread, so nothing waits inside a callback."""
+        (no hand-off: the raw zenoh round trip plus the act itself), and so is any other policy while
+        answering needs no waiting (``_answered_if_free``); the rest, and queries before a policy
+        exists, go to the act thread, so nothing waits inside a callback."""
         import queue
 
         pending: queue.SimpleQueue = queue.SimpleQueue()
@@ -694,7 +715,7 @@ class PolicyService:
             policy = self.policy
             if policy is not None and self._answers_inline(policy):
                 self._answer_act(query)
-            else:
+            elif policy is None or not self._answered_if_free(policy, query):
                 pending.put(query)
 
         def loop():
@@ -710,6 +731,29 @@ class PolicyService:
         t.start()
         return t
 
+    def _answered_if_free(self, policy, query) -> bool:
+        """A policy that is not thread-safe (the class policy) answered in zenoh's callback when that
+        needs no waiting: nothing else holds it (a lock taken without blocking) and it is not learning
+        from a batch (its acts wait for that batch: the act thread does). Saves the hand-off to the
+        act thread; False (nothing done) otherwise."""
+        if getattr(policy, "thread_safe", False):
+            return False
+        lock = self._policy_lock
+        if not lock.acquire(blocking=False):
+            return False
+        try:
+            if self.act_max_wait > 0 and getattr(policy, "plans_on_observe", False) and self._learning_busy:
+                return False
+            # (if a batch comes meanwhile, its learning waits for this lock: this act, asked before it
+            # began, is answered from the plan before it)
+            from .common import answer_query
+
+            answer_query(query, self.keys.act, lambda q: self._on_act(q, may_wait=False))
+            self.acts_inline += 1
+            return True
+        finally:
+            lock.release()
+
     def _answer_act(self, query) -> None:
         """Reply to one act query: the actions, or an error reply with the reason; never raises."""
         from .common import answer_query
@@ -723,7 +767,8 @@ class PolicyService:
         return Health(service=self.name, ready=policy is not None, pid=os.getpid(),
                       uptime_s=time.monotonic() - self.started,
                       detail="serving" if policy is not None else "waiting for the map",
-                      info={"acts": self.acts, "act_waits": self.act_waits, "map_version": self.map_version,
+                      info={"acts": self.acts, "act_waits": self.act_waits, "acts_inline": self.acts_inline,
+                            "map_version": self.map_version,
                             "observed": getattr(policy, "observed", 0), "skipped": self.skipped,
                             "skipped_for_cpu": self.skipped_for_cpu,
                             "rejected": self.rejected})

@@ -153,8 +153,51 @@ def test_observing_takes_at_most_its_share_of_a_core(map_service):
         assert policy.observed + service.skipped == 6 * 64
     finally:
         policy.gate.set()
-        service.stop.set()
+        service.close()  # (its act queryable would answer the next test's queries)
         worker.close()
     for bad in (0.0, 1.5, -1):
         with pytest.raises(ValueError, match="observe_max_cpu"):
             PolicyService(session, "pace", name="bad", observe_max_cpu=bad)
+
+
+class LockedGatedPolicy(GatedPolicy):
+    """GatedPolicy whose calls the service serialises (not thread-safe, as the class policy)."""
+
+    thread_safe = False
+
+
+def test_a_policy_that_is_not_thread_safe_is_answered_in_the_callback_only_when_free(map_service):
+    """Idle, its act is answered without the hand-off to the act thread; while it learns from a batch
+    (the service holds it), an act query goes to the act thread and is answered once the batch is
+    learned, as before."""
+    session = map_service
+    policy = LockedGatedPolicy()
+    service = PolicyService(session, "pace", name="locked", policy_factory=lambda n: policy, act_max_wait=60.0)
+    worker = MapClient(session, "pace", "locked", act_timeout_s=90.0, liveliness=False)
+    try:
+        wait_until(lambda: service.policy is not None, 60, "the policy service's policy")
+        rng = np.random.default_rng(2)
+        s = rng.uniform(-1, 1, (64, 4))
+        assert worker.act(s[:4]).shape == (4,)
+        assert service.acts_inline == 1 and service.act_waits == 0
+        worker.send(s, rng.integers(0, 8, 64), s, np.zeros(64), np.zeros(64, bool))
+        assert policy.entered.wait(60), "the policy never started learning from the batch"
+        answered = {}
+
+        def ask():
+            actions = worker.act(s[:4])
+            answered["gate_open"] = policy.gate.is_set()
+            answered["actions"] = actions
+
+        asker = threading.Thread(target=ask)
+        asker.start()
+        wait_until(lambda: service.waiting_acts == 1, 60, "the act query waiting for the batch")
+        policy.gate.set()
+        asker.join(60)
+        assert not asker.is_alive() and answered["gate_open"] is True
+        assert answered["actions"].shape == (4,)
+        assert service.acts_inline == 1 and service.act_waits == 1
+    finally:
+        policy.gate.set()
+        service.close()  # (its act queryable would answer the next test's queries)
+        worker.close()
