@@ -154,6 +154,7 @@ def _store_process_main(conn) -> None:
 
     limit_blas_to_one_thread()  # (this is the thread that loads OpenBLAS here)
     stores: dict[int, PointStore] = {}
+    conn.send(("ok", "ready"))  # imports done (StoreProcesses waits for this before the first buffer)
     while True:
         try:
             msg = conn.recv()
@@ -218,6 +219,7 @@ class StoreProcesses:
     map's own lock serialises its callers. Children die with the service (PR_SET_PDEATHSIG)."""
 
     remote = True
+    START_TIMEOUT_S = 120.0
 
     def __init__(self, k: int):
         if int(k) != k or k < 1:
@@ -235,6 +237,20 @@ class StoreProcesses:
             self._conns.append(parent)
             self._procs.append(proc)
             self._waiting.append(deque())
+        # Ready before the map takes its first buffer: a process's start (an interpreter importing
+        # numpy, scipy and the schemas, ~1-2 s of CPU) is not spent beside the first batches, and one
+        # that cannot start fails the map's creation, not a later flush.
+        for i in range(self.n_processes):
+            self._waiting[i].append(_StoreReply(self, i))
+        try:
+            for i in range(self.n_processes):
+                if not self._conns[i].poll(self.START_TIMEOUT_S):
+                    raise RuntimeError(f"store process {self._procs[i].pid} did not start within "
+                                       f"{self.START_TIMEOUT_S:g} s")
+                self._waiting[i][0].result()
+        except BaseException:
+            self.close()
+            raise
 
     @property
     def pids(self) -> list[int]:
@@ -280,10 +296,15 @@ class StoreProcesses:
         return self._send(a, ("summary", a)).result()
 
     def close(self) -> None:
+        """Stop the processes (each answers what it was sent, then the stop), at most ~10 s each."""
         for i, conn in enumerate(self._conns):
             try:
-                self._send(i, ("stop",)).result()
-            except (RuntimeError, OSError):
+                if self._procs[i].is_alive():
+                    conn.send(("stop",))
+                    deadline = time.monotonic() + 10.0
+                    while conn.poll(max(0.0, deadline - time.monotonic())):
+                        conn.recv()  # replies still due, then the stop's; EOF once it has exited
+            except (OSError, EOFError):
                 pass
             conn.close()
         for proc in self._procs:
