@@ -105,6 +105,16 @@ def main(argv=None):
                     help="the sweep's grid: axes per thread (G0 = the module's rule), register cap (r0 = none), "
                          "thread target, keys (f32, f64), as 'x'-separated comma lists")
     ap.add_argument("--out", default=None, help="also write the table to this file (rewritten after every line)")
+    ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                    help="set a warp_cutscan module knob before measuring (e.g. SCRATCH_BYTES=0); repeatable")
+    ap.add_argument("--mempool-hold", type=float, default=None, metavar="FRACTION",
+                    help="set the device's mempool release threshold (fraction of memory) before measuring: "
+                         "freed memory then stays mapped across synchronisations")
+    ap.add_argument("--kernel-times", default="", metavar="N:D,...",
+                    help="per shape (e.g. 1M:4,4M:4), the GPU time of each kernel of one scan (warp's CUDA "
+                         "activity timing) next to the scan's wall time, for each thread target of --kt-threads")
+    ap.add_argument("--kt-threads", default="16k,64k", help="thread targets for --kernel-times")
+    ap.add_argument("--skip-table", action="store_true", help="only the fixed cost and --kernel-times")
     args = ap.parse_args(argv)
 
     from classmap.core import warp_cutscan as wcs
@@ -119,13 +129,20 @@ def main(argv=None):
         return 2
     dev = wp.get_device("cuda:0" if device == "cuda" else "cpu")
     sync = lambda: wp.synchronize_device(dev)  # noqa: E731
+    for item in args.set:
+        name, _, value = item.partition("=")
+        old_value = getattr(wcs, name)
+        setattr(wcs, name, type(old_value)(float(value)) if isinstance(old_value, (int, float)) else value)
+    if args.mempool_hold is not None and dev.is_cuda:
+        wp.set_mempool_release_threshold(dev, args.mempool_hold)
     card = dev.name
     mem = f"{dev.total_memory / 2**30:.0f} GiB" if dev.is_cuda else "host memory"
     lines = [f"# GPU cut scan benchmark\n",
              f"card: {card} ({mem}), warp {wp.__version__}, "
              f"numpy {np.__version__}, host {platform.processor() or platform.machine()} × {os.cpu_count()} cores; "
              f"date {_dt.datetime.now(_dt.timezone.utc):%Y-%m-%d %H:%M} UTC\n",
-             f"command: `python -m classmap.bench.gpu_cutscan {' '.join(argv if argv is not None else sys.argv[1:])}`\n"]
+             f"command: `python -m classmap.bench.gpu_cutscan {' '.join(argv if argv is not None else sys.argv[1:])}`\n",
+             f"module: {wcs.__file__}\n"]
 
     def out(s=""):
         print(s, flush=True)
@@ -184,6 +201,37 @@ def main(argv=None):
     t_small, _ = timed(lambda: wcs.warp_cut_scan(Ys, ws, [0, 1024], 1024.0, 16.0, device=device), sync, 5)
     out(f"fixed cost: one scan of 1k x 4 points (default config) takes {t_small * 1e3:.3f} ms\n")
     del Ys, ws
+
+    if args.kernel_times:
+        out("## GPU time per kernel of one scan (warp's CUDA activity timing; cub's sort kernels are not "
+            "recorded: they are in 'wall - recorded')\n")
+        for shape in args.kernel_times.split(","):
+            n_s, d_s = shape.split(":")
+            n, d = parse_size(n_s), int(d_s)
+            Y = device_points(n, d)
+            w = wp.full(n, 1.0, dtype=wp.float64, device=dev)
+            for t_s in args.kt_threads.split(","):
+                threads = int(t_s[:-1]) * 1024 if t_s.endswith("k") else int(t_s)
+                use((wcs.GROUP_OVERRIDE, wcs.CUDA_MAX_REGISTERS, threads, wcs.KEYS))
+                scan = lambda: wcs.warp_cut_scan(Y, w, [0, n], float(n), 16.0, device=device)  # noqa: E731
+                t_wall, _ = timed(scan, sync, args.repeats)
+                wp.timing_begin(cuda_filter=wp.TIMING_ALL)
+                scan()
+                results = wp.timing_end()
+                per = {}
+                for r in results:
+                    per[r.name] = per.get(r.name, (0, 0.0))
+                    per[r.name] = (per[r.name][0] + 1, per[r.name][1] + r.elapsed)
+                rec = sum(v[1] for v in per.values())
+                out(f"{fmt_n(n)} x {d}, t{t_s}: wall {t_wall * 1e3:.3f} ms (min of {args.repeats}), recorded GPU "
+                    f"{rec:.3f} ms in {sum(v[0] for v in per.values())} activities: " + "; ".join(
+                        f"{k} {v[1]:.3f}" + (f" ({v[0]}x)" if v[0] > 1 else "")
+                        for k, v in sorted(per.items(), key=lambda kv: -kv[1][1])))
+            use(None)
+            del Y, w
+        out()
+    if args.skip_table:
+        sizes = []
 
     out("## One full cut scan of one collection (all d eigen-axes), points on the device\n")
     out("| n | d | scan (ms) | config | default config (ms) | per axis (ms) | sort f64 (ms) | sort f32 (ms) "

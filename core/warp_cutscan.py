@@ -52,6 +52,7 @@ values found by the kernels raise ValueError after the scan.
 from __future__ import annotations
 
 import math
+import threading
 
 import numpy as np
 
@@ -75,6 +76,7 @@ ROWS_PER_BATCH = 1 << 24  # (axis, point) rows sorted together; bounds the scrat
 STAGE_TIMES: dict | None = None  # set to a dict to get seconds per stage (synchronises: benchmarks only)
 CUDA_THREADS = 65536  # threads the chunked kernels aim for on a GPU (an H100 holds ~270k)
 CPU_CHUNK = 256  # rows per chunk on warp's CPU device, whose threads run one after another
+SCRATCH_BYTES = 1 << 30  # per device: scan scratch kept between scans (grow-only per buffer); 0: fresh per scan
 
 _F64 = wp.float64
 _LOG2_2PIE = wp.constant(wp.float64(LOG2_2PIE))
@@ -102,11 +104,11 @@ def _exp_mant(v: wp.float64):
 
 
 @wp.func
-def _side_base(W: wp.float64, d: int, n_total: wp.float64):
+def _side_base_l(W: wp.float64, d: int, lN: wp.float64):
     # DL of one side except its log-determinant term (see cutscan.side_cost), with one log2 of W:
-    # log2(W/N) = log2 W - log2 N and log2 max(W, 1) = max(log2 W, 0).
+    # log2(W/N) = log2 W - lN and log2 max(W, 1) = max(log2 W, 0). lN = log2 N comes from the caller,
+    # computed once per thread (the cost kernel's rows took six float64 log2 each, now four).
     lw = wp.log2(wp.max(W, _TINY))
-    lN = wp.log2(n_total)
     return (W * (wp.float64(0.5) * wp.float64(d) * _LOG2_2PIE) - W * (lw - lN)
             + wp.float64(d) * wp.max(lw, wp.float64(0.0)) + wp.float64(0.5) * lN)
 
@@ -398,6 +400,7 @@ def _moment_kernels(G: int, has_s: bool, max_registers: int | None = None):
         best = _INF
         best_row = int(-1)
         best_lw = wp.float64(0.0)
+        lN = wp.log2(n_total)
         one = wp.float64(1.0)
         half = wp.float64(0.5)
         r0 = ch_start[c]
@@ -462,7 +465,7 @@ def _moment_kernels(G: int, has_s: bool, max_registers: int | None = None):
                 if ok:
                     ok = sy[r + 1] > sy[r] and LW >= min_weight and RW >= min_weight
                 if ok:
-                    cval = part + _side_base(LW, d, n_total) + _side_base(RW, d, n_total)
+                    cval = part + _side_base_l(LW, d, lN) + _side_base_l(RW, d, lN)
                     if cval < best:
                         best = cval
                         best_row = r
@@ -513,6 +516,7 @@ def _combine_kernel(sy: wp.array(dtype=wp.float64),
     TW = _prefix(excl, bx, last, 0, B) + sums[last, 0] - pf
     best = _INF
     best_row = int(NO_ROW)
+    lN = wp.log2(n_total)
     r = ch_start[c] + lane
     r1 = ch_end[c]
     while r < r1:
@@ -522,7 +526,7 @@ def _combine_kernel(sy: wp.array(dtype=wp.float64),
         if ok:
             ok = sy[r + 1] > sy[r] and LW >= min_weight and RW >= min_weight
         if ok:
-            cval = _side_base(LW, d, n_total) + _side_base(RW, d, n_total)
+            cval = _side_base_l(LW, d, lN) + _side_base_l(RW, d, lN)
             for g in range(n_groups):
                 cval = cval + partial[r, g]
             if cval < best:  # rows in increasing order: the thread keeps its first minimum
@@ -1249,7 +1253,60 @@ def _device(device):
     return wp.get_device("cuda:0" if resolved == "cuda" else "cpu")
 
 
+
+_SCRATCH: dict = {}  # (device, name) -> flat warp array, kept between scans (see SCRATCH_BYTES)
+_SCRATCH_LOCK = threading.Lock()  # one scan at a time uses the kept buffers; a concurrent one allocates
+
+
+def release_scratch():
+    """Free the device buffers the scans keep between calls (they are allocated again on demand)."""
+    with _SCRATCH_LOCK:
+        _SCRATCH.clear()
+
+
+class _Scratch:
+    """The scan's working arrays. With ``keep`` (the module lock held) they are views of flat buffers
+    kept per (device, name) between scans, grown when a scan needs more, as long as the buffers kept
+    on the device stay within ``SCRATCH_BYTES``; else (or without ``keep``) fresh ``wp.empty`` arrays.
+    Nothing reads a scratch array before the scan writes it, so stale contents do not matter.
+
+    Why: a fresh allocation per scan costs an allocator call per array and, with CUDA's default
+    mempool release threshold (0: freed memory goes back to the driver at every synchronisation), the
+    pool maps its memory again for every scan."""
+
+    def __init__(self, dev, keep: bool):
+        self.dev, self.keep = dev, keep
+
+    def get(self, name, shape, dtype):
+        shape = tuple(int(x) for x in shape)
+        count = int(np.prod(shape))
+        if not self.keep or count == 0:
+            return wp.empty(shape, dtype=dtype, device=self.dev)
+        key = (str(self.dev), name)
+        buf = _SCRATCH.get(key)
+        if buf is None or buf.dtype != dtype or buf.size < count:
+            size = -(-count // 4096) * 4096
+            held = sum(b.size * wp.types.type_size_in_bytes(b.dtype)
+                       for k, b in _SCRATCH.items() if k[0] == key[0] and k != key)
+            if held + size * wp.types.type_size_in_bytes(dtype) > SCRATCH_BYTES:
+                return wp.empty(shape, dtype=dtype, device=self.dev)
+            _SCRATCH.pop(key, None)  # freed (stream-ordered) before the larger one is taken
+            buf = wp.empty(size, dtype=dtype, device=self.dev)
+            _SCRATCH[key] = buf
+        view = buf[:count]
+        return view.reshape(shape) if len(shape) > 1 else view
+
+
 def _scan(Yd, wd, Sd, offsets, n_total, min_weight, dev, keys_mode=None) -> CutScanResult:
+    keep = SCRATCH_BYTES > 0 and _SCRATCH_LOCK.acquire(blocking=False)
+    try:
+        return _scan_impl(Yd, wd, Sd, offsets, n_total, min_weight, dev, keys_mode, _Scratch(dev, keep))
+    finally:
+        if keep:
+            _SCRATCH_LOCK.release()
+
+
+def _scan_impl(Yd, wd, Sd, offsets, n_total, min_weight, dev, keys_mode, scratch) -> CutScanResult:
     n, d = int(Yd.shape[0]), int(Yd.shape[1])
     off = _check_offsets(offsets, n)
     n_total = _check_scalar(n_total, "n_total", positive=True)
@@ -1274,25 +1331,26 @@ def _scan(Yd, wd, Sd, offsets, n_total, min_weight, dev, keys_mode=None) -> CutS
     axes_per_batch = max(1, min(d, ROWS_PER_BATCH // n))
     # cost, threshold, left weight (each n_seg x d) and the error flags: one download. Every entry is
     # written by the segmented argmin of its axis batch.
-    out = wp.empty(3 * n_seg * d + 1, dtype=wp.float64, device=dev)
-    flags = wp.zeros(1, dtype=wp.int32, device=dev)
+    sa = scratch.get
+    out = sa("out", (3 * n_seg * d + 1,), wp.float64)
+    flags = sa("flags", (1,), wp.int32)
+    flags.zero_()
     off32 = wp.array(off.astype(np.int32), dtype=wp.int32, device=dev)
-    S_arg = Sd if Sd is not None else wp.zeros((1, 1), dtype=wp.float64, device=dev)
+    S_arg = Sd if Sd is not None else sa("no_scatter", (1, 1), wp.float64)  # not read without scatter
     ncol = 1 + 2 * d
     m_max = axes_per_batch * n
     multi = n_seg > 1 or axes_per_batch > 1  # more than one (axis, collection) segment per sort
     if keys_mode == "f32":
-        keys = wp.empty(2 * m_max, dtype=wp.float32, device=dev)
-        run_start = wp.empty(m_max, dtype=wp.int32, device=dev)
+        keys = sa("keys32", (2 * m_max,), wp.float32)
+        run_start = sa("run_start", (m_max,), wp.int32)
     else:
-        keys = wp.empty(2 * m_max, dtype=wp.float64, device=dev)
-    vals = wp.empty(2 * m_max, dtype=wp.int32, device=dev)
-    segkeys = wp.empty(2 * m_max, dtype=wp.int32, device=dev) if multi else None
-    idx = wp.empty(m_max, dtype=wp.int32, device=dev) if multi else None
-    sw = wp.empty(m_max, dtype=wp.float64, device=dev)
-    sy = wp.empty(m_max, dtype=wp.float64, device=dev)
-    partial = (wp.empty((m_max, n_groups + 1), dtype=wp.float64, device=dev) if n_groups > 1
-               else wp.empty((1, 1), dtype=wp.float64, device=dev))
+        keys = sa("keys64", (2 * m_max,), wp.float64)
+    vals = sa("vals", (2 * m_max,), wp.int32)
+    segkeys = sa("segkeys", (2 * m_max,), wp.int32) if multi else None
+    idx = sa("idx", (m_max,), wp.int32) if multi else None
+    sw = sa("sw", (m_max,), wp.float64)
+    sy = sa("sy", (m_max,), wp.float64)
+    partial = sa("partial", (m_max, n_groups + 1) if n_groups > 1 else (1, 1), wp.float64)
     tables = {}
     clock = _StageClock(dev, STAGE_TIMES)
     for k0 in range(0, d, axes_per_batch):
@@ -1309,19 +1367,20 @@ def _scan(Yd, wd, Sd, offsets, n_total, min_weight, dev, keys_mode=None) -> CutS
             # the whole kernel work of the scan).
             packed = wp.array(np.stack(list(seg_tab.values())), dtype=wp.int32, device=dev)
             dt = {k: packed[i] for i, k in enumerate(seg_tab)}
-            chunks = wp.empty((5, n_chunks), dtype=wp.int32, device=dev)
+            slot = len(tables)  # a scan has at most two batch sizes (the last batch may have fewer axes)
+            chunks = sa(f"chunks{slot}", (5, n_chunks), wp.int32)
             wp.launch(_chunk_table_kernel, dim=n_chunks,
                       inputs=[dt["seg_first"], dt["seg_count"], dt["vstart"], dt["lens"], A * n_seg, chunk, chunks],
                       device=dev)
             dt.update({k: chunks[i] for i, k in enumerate(("start", "end", "first", "last", "vend"))})
-            scratch = {"sums": wp.empty((n_chunks, ncol), dtype=wp.float64, device=dev),
-                       "excl": wp.empty((n_chunks, ncol), dtype=wp.float64, device=dev),
-                       "btot": wp.empty((n_blocks, ncol), dtype=wp.float64, device=dev),
-                       "bx": wp.empty((n_blocks, ncol), dtype=wp.float64, device=dev),
-                       "ch_cost": wp.empty(n_chunks, dtype=wp.float64, device=dev),
-                       "ch_row": wp.empty(n_chunks, dtype=wp.int32, device=dev),
-                       "ch_lw": wp.empty(n_chunks, dtype=wp.float64, device=dev)}
-            tables[A] = (n_chunks, B, n_blocks, dt, scratch)
+            sc = {"sums": sa(f"sums{slot}", (n_chunks, ncol), wp.float64),
+                  "excl": sa(f"excl{slot}", (n_chunks, ncol), wp.float64),
+                  "btot": sa(f"btot{slot}", (n_blocks, ncol), wp.float64),
+                  "bx": sa(f"bx{slot}", (n_blocks, ncol), wp.float64),
+                  "ch_cost": sa(f"ch_cost{slot}", (n_chunks,), wp.float64),
+                  "ch_row": sa(f"ch_row{slot}", (n_chunks,), wp.int32),
+                  "ch_lw": sa(f"ch_lw{slot}", (n_chunks,), wp.float64)}
+            tables[A] = (n_chunks, B, n_blocks, dt, sc)
         n_chunks, B, n_blocks, dt, sc = tables[A]
         n_vseg = A * n_seg
         # 1. sort by (segment, projection): projection first, then a stable sort by segment id

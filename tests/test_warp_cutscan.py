@@ -73,6 +73,50 @@ def test_many_chunks_blocks_and_axis_batches(monkeypatch, d):
     assert_same_cuts(ref, got)
 
 
+def _poison_kept_buffers():
+    # stale contents of every kept scratch buffer: NaN floats, out-of-range indices
+    for buf in wp_cutscan._SCRATCH.values():
+        if buf.dtype in (wp_cutscan.wp.float64, wp_cutscan.wp.float32):
+            buf.fill_(float("nan"))
+        else:
+            buf.fill_(-123456)
+
+
+@pytest.mark.parametrize("cap", [1 << 30, 40_000])
+def test_kept_scratch_buffers_give_the_fresh_buffer_results(monkeypatch, cap):
+    # Scans reuse their device buffers (grown, shrunk views, stale contents): each result must equal,
+    # bit for bit, the scan with fresh buffers, and the numpy reference. With the small cap some
+    # buffers are kept and the others allocated per scan.
+    monkeypatch.setattr(wp_cutscan, "CPU_CHUNK", 5)
+    rng = np.random.default_rng(21)
+    shapes = [(5, [300, 0, 250]), (2, [40]), (9, [500, 120, 3]), (3, [7, 60, 1]), (1, [900]), (6, [80, 80])]
+    levels = [random_level(rng, d, sizes, scatter=bool(i % 2)) for i, (d, sizes) in enumerate(shapes)]
+
+    def scans():
+        out = []
+        for Y, w, off, S in levels:
+            out.append(warp_cut_scan(Y, w, off, float(w.sum()) * 1.2, 2.0, S, device="cpu"))
+            _poison_kept_buffers()
+        return out
+
+    monkeypatch.setattr(wp_cutscan, "SCRATCH_BYTES", 0)
+    wp_cutscan.release_scratch()
+    fresh = scans()
+    assert not wp_cutscan._SCRATCH
+    monkeypatch.setattr(wp_cutscan, "SCRATCH_BYTES", cap)
+    for _ in range(2):  # first pass grows the buffers, second reuses them
+        kept = scans()
+        assert wp_cutscan._SCRATCH
+        held = sum(b.size * wp_cutscan.wp.types.type_size_in_bytes(b.dtype) for b in wp_cutscan._SCRATCH.values())
+        assert held <= cap
+        for (Y, w, off, S), a, b in zip(levels, fresh, kept):
+            for f in ("cost", "threshold", "left_weight"):
+                np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
+            assert_same_cuts(cut_scan(Y, w, off, float(w.sum()) * 1.2, 2.0, S), b)
+    wp_cutscan.release_scratch()
+    assert not wp_cutscan._SCRATCH
+
+
 @pytest.mark.parametrize("one_axis_per_batch", [False, True])
 def test_single_collection_and_heavy_ties(monkeypatch, one_axis_per_batch):
     if one_axis_per_batch:  # one segment per sort: the sorted keys double as the sorted projections
