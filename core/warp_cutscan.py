@@ -76,6 +76,7 @@ ROWS_PER_BATCH = 1 << 24  # (axis, point) rows sorted together; bounds the scrat
 STAGE_TIMES: dict | None = None  # set to a dict to get seconds per stage (synchronises: benchmarks only)
 CUDA_THREADS = 65536  # threads the chunked kernels aim for on a GPU (an H100 holds ~270k)
 CPU_CHUNK = 256  # rows per chunk on warp's CPU device, whose threads run one after another
+SINGLE_COLLECTION_AXIS_BATCHES = False  # one collection: one axis per batch (no segment sort, no gather pass)
 SCRATCH_BYTES = 1 << 30  # per device: scan scratch kept between scans (grow-only per buffer); 0: fresh per scan
 
 _F64 = wp.float64
@@ -1329,6 +1330,8 @@ def _scan_impl(Yd, wd, Sd, offsets, n_total, min_weight, dev, keys_mode, scratch
         raise ValueError(f"CUDA_MAX_REGISTERS must be None or one of {REGISTER_CAPS}, got {CUDA_MAX_REGISTERS!r}")
     chunk_sums_k, cost_k = _moment_kernels(G, Sd is not None, CUDA_MAX_REGISTERS)
     axes_per_batch = max(1, min(d, ROWS_PER_BATCH // n))
+    if SINGLE_COLLECTION_AXIS_BATCHES and n_seg == 1:
+        axes_per_batch = 1  # each batch is one segment: more, smaller batches (the 16M x d path)
     # cost, threshold, left weight (each n_seg x d) and the error flags: one download. Every entry is
     # written by the segmented argmin of its axis batch.
     sa = scratch.get

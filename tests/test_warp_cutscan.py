@@ -117,10 +117,12 @@ def test_kept_scratch_buffers_give_the_fresh_buffer_results(monkeypatch, cap):
     assert not wp_cutscan._SCRATCH
 
 
-@pytest.mark.parametrize("one_axis_per_batch", [False, True])
+@pytest.mark.parametrize("one_axis_per_batch", [False, "rows", "knob"])
 def test_single_collection_and_heavy_ties(monkeypatch, one_axis_per_batch):
-    if one_axis_per_batch:  # one segment per sort: the sorted keys double as the sorted projections
+    if one_axis_per_batch == "rows":  # one segment per sort: the sorted keys double as the sorted projections
         monkeypatch.setattr(wp_cutscan, "ROWS_PER_BATCH", 2000)
+    elif one_axis_per_batch == "knob":  # the same path, chosen for one collection whatever its size
+        monkeypatch.setattr(wp_cutscan, "SINGLE_COLLECTION_AXIS_BATCHES", True)
     rng = np.random.default_rng(3)
     Y = rng.integers(-4, 5, size=(2000, 6)).astype(np.float64)  # 9 distinct values per axis
     w = np.ones(len(Y))
