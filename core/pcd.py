@@ -1499,7 +1499,16 @@ class PCD:
         # its neighbours, which is what lets overlapping blobs separate.
         resolved = core[core > 0]
         floor = float(resolved.min()) if len(resolved) else 1.0
-        point_levels = [(scale / np.maximum(core[idx], floor), w[idx]) for idx in members]
+        # A stream's boundaries are one or two pairs of stored points, each the mean of ~w̄
+        # raw points: a link's level is that of typical boundary points, where a batch fit's
+        # (the crossing edge that 3 units of weight reach, among many raw edges) is near its
+        # best ones. The stored points' own levels are discounted to match, by w̄^-0.1 (1 for
+        # raw points; 0.87 at M = n/4, 0.79 at n/10); else a piece of one band outlives
+        # the links inside it and the band splits into arcs (fcps/chainlink at n/10, 6 orders:
+        # 0.66 -> 0.93, 1.00 in 5 of 6). Non-convex n/4 0.789 -> 0.797, n/10 0.778 -> 0.795;
+        # blobs n/10 0.879 -> 0.858 (bench/RESULTS_stream.md, session 8).
+        own = max(1.0, N / len(w)) ** -0.1 if self._stream_decomposition else 1.0
+        point_levels = [(own * scale / np.maximum(core[idx], floor), w[idx]) for idx in members]
         return select_collections(K, strength, weights, mcs, point_levels=point_levels)
 
     @staticmethod

@@ -81,6 +81,24 @@ def test_small_cluster_beside_a_big_one_keeps_its_own_collection():
         assert adjusted_rand(y, PCD().fit(X).labels_) > 0.99  # as batch PCD
 
 
+def test_two_interlocked_rings_at_a_tenth_stay_two():
+    # fcps/chainlink's shape: at max_points = n/10 a ring is ~10 pieces of a few stored points
+    # each, whose links (one or two pairs of stored points per boundary) read as typical
+    # boundary points; with the stored points' own levels undiscounted the pieces outlived
+    # them and the rings split into arcs (6 seeds: 4 of 6 whole, mean ARI 0.87)
+    scores = []
+    for seed in range(6):
+        rng = np.random.default_rng(seed)
+        t, u = rng.uniform(0, 2 * np.pi, 500), rng.uniform(0, 2 * np.pi, 500)
+        X = np.concatenate([np.c_[np.cos(t), np.sin(t), np.zeros(500)],
+                            np.c_[1 + np.cos(u), np.zeros(500), np.sin(u)]])
+        X += rng.normal(scale=0.15, size=X.shape)
+        y = np.repeat([0, 1], 500)
+        m = stream(PCD(max_points=100), X[rng.permutation(1000)], 64)
+        scores.append(adjusted_rand(y, m.predict(X)))
+    assert np.mean(scores) >= 0.93 and sum(s >= 0.99 for s in scores) >= 5, scores
+
+
 def _lumps(centres, weights, sd):
     """Stored points on the x axis: weights and scatters (sd in both axes) as a store keeps them."""
     Z = np.array([[c, 0.0] for c in centres])
