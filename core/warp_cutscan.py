@@ -76,7 +76,9 @@ ROWS_PER_BATCH = 1 << 24  # (axis, point) rows sorted together; bounds the scrat
 STAGE_TIMES: dict | None = None  # set to a dict to get seconds per stage (synchronises: benchmarks only)
 CUDA_THREADS = 65536  # threads the chunked kernels aim for on a GPU (an H100 holds ~270k)
 CPU_CHUNK = 256  # rows per chunk on warp's CPU device, whose threads run one after another
-SINGLE_COLLECTION_AXIS_BATCHES = False  # one collection: one axis per batch (no segment sort, no gather pass)
+# one collection: one axis per batch (no segment sort, no gather pass). Measured (H100, session 8): not
+# faster (1M x 4: 3.05 vs 2.23 ms, more launches; 4M x 4: 6.42 vs 6.41 ms), so off
+SINGLE_COLLECTION_AXIS_BATCHES = False
 SCRATCH_BYTES = 1 << 30  # per device: scan scratch kept between scans (grow-only per buffer); 0: fresh per scan
 
 _F64 = wp.float64
@@ -1271,9 +1273,10 @@ class _Scratch:
     on the device stay within ``SCRATCH_BYTES``; else (or without ``keep``) fresh ``wp.empty`` arrays.
     Nothing reads a scratch array before the scan writes it, so stale contents do not matter.
 
-    Why: a fresh allocation per scan costs an allocator call per array and, with CUDA's default
-    mempool release threshold (0: freed memory goes back to the driver at every synchronisation), the
-    pool maps its memory again for every scan."""
+    Why: with CUDA's default mempool release threshold (0: freed memory goes back to the driver at every
+    synchronisation) fresh arrays are mapped again for every scan. Measured on an H100 (session 8,
+    bench/RESULTS_gpu.md): 1M x 4 3.02 -> 2.23 ms, 4M x 4 9.07 -> 6.41 ms; the old kernels with the
+    release threshold raised (``--mempool-hold``) ran as fast, and these with ``SCRATCH_BYTES = 0`` as slow."""
 
     def __init__(self, dev, keep: bool):
         self.dev, self.keep = dev, keep
