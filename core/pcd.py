@@ -37,6 +37,7 @@ import heapq
 import inspect
 import itertools
 import math
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -1636,8 +1637,13 @@ class PCD:
         pieces = self._pieces
         out = np.empty((len(Z), len(pieces)))
         ones = np.ones(len(Z))
-        for p, (piece, params) in enumerate(zip(pieces, self._piece_code_params())):
-            out[:, p] = self._codes(Z, ones, None, piece, self.total_weight_, params)
+        params = self._piece_code_params()
+        # A lookup's (rows x d) @ (d x d) products are small: a multi-threaded BLAS on a busy machine
+        # waits for its threads longer than it computes (bench/stream.py's lookup of 1,024 states:
+        # 1.4-1.6 us a state on a quiet 2-core box, up to 31 us at load 6 with two BLAS threads)
+        with single_threaded_blas() if len(Z) <= SMALL_GEMM_ROWS else nullcontext():
+            for p, (piece, prm) in enumerate(zip(pieces, params)):
+                out[:, p] = self._codes(Z, ones, None, piece, self.total_weight_, prm)
         return out
 
     def _piece_code_params(self):
