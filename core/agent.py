@@ -28,7 +28,8 @@ What it learns (../shared/design/learning.md), with no cell size or layout given
   planned; with a support radius the greedy plan gives unsure pairs no value. In reward mode, once a
   reward was seen, the agent follows the greedy plan wherever it knows a way to the reward, and the
   optimistic one elsewhere. ``mode="explore"``
-  (goal-less) ignores rewards: only the unsure pairs have value. Ties keep the previous action
+  (goal-less) ignores rewards: each pair is worth a bonus that falls with how often its predicted
+  next state was visited (``explore_bonus``; off: only the unsure pairs have value). Ties keep the previous action
   (with momentum one press from rest barely moves). ``act(obs, greedy=True)``: no optimism, and a
   plan of its own (``greedy_reward``: a reward seen in one try counts less than one seen in every try;
   ``greedy_fallback``: where it knows no way, the contexts' models trusted away from their tries).
@@ -467,6 +468,10 @@ class ClassAgent:
     greedy_fallback: with support > 0, where the greedy plan knows no way (every value <= 0), the greedy
     policy takes the values of a plan that trusts the contexts' models away from their tries (default on).
     Training never uses these three: env steps to 80% are as without them.
+    explore_bonus: in explore mode, each (state, action) is worth optimism / (1 + N)^explore_power (0.5), N the
+    kept states within a typical step of its predicted next state (slow dims), plus where it leads; unsure (worth
+    optimism / (1 - gamma)) only where the action is untried in its context (default on; off: the frontier of
+    unsure pairs as in reward mode's optimism, and ROBOT_POSE_SETTINGS's).
     planner_metric: how the planner measures distances between states: "spread" (each dim over its
     spread, the default) or "step" (the slow dims in units of their own typical move: for a robot whose
     heading turns by a fixed angle while it moves a fixed distance).
