@@ -103,18 +103,11 @@ def test_act_waits_for_the_batch_being_learned(map_service, max_wait):
         PolicyService(session, "pace", name="bad", act_max_wait=-1.0)
 
 
-class BusyPolicy:
-    """Spends ~20 ms of its thread's CPU learning each batch (once the test opens the gate)."""
+class BusyPolicy(GatedPolicy):
+    """Spends ~20 ms of its thread's CPU learning each batch (once the test opens the gate); its acts
+    do not wait for what it learns (the count policy's kind, which the CPU share applies to)."""
 
-    thread_safe = True
-    n_actions = 8
-    map_version = 1
-
-    def __init__(self):
-        self.entered, self.gate, self.observed = threading.Event(), threading.Event(), 0
-
-    def set_map(self, context_map):
-        pass
+    plans_on_observe = False
 
     def observe(self, states, actions, next_states, rewards, done):
         self.entered.set()
@@ -123,9 +116,6 @@ class BusyPolicy:
         while time.thread_time() - t0 < 0.02:
             pass
         self.observed += len(actions)
-
-    def act(self, states, mode="explore"):
-        return np.zeros(len(states), np.int64)
 
 
 def test_observing_takes_at_most_its_share_of_a_core(map_service):

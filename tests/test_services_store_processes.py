@@ -9,21 +9,8 @@ import numpy as np
 import pytest
 
 from classmap.core.context_map import ContextMap
-from classmap.core.spaces import Dimension, StateSpace
 from classmap.services.map_service import StoreProcesses
-
-
-def space(n_actions=3):
-    return StateSpace(dims=[Dimension(f"x{i}", resolution=0.05) for i in range(3)],
-                      actions=[f"a{i}" for i in range(n_actions)])
-
-
-def stream(n, seed=0, n_actions=3):
-    rng = np.random.default_rng(seed)
-    s = rng.normal(size=(n, 3))
-    a = rng.integers(0, n_actions, n)
-    s2 = s + 0.1 * rng.normal(size=s.shape) + a[:, None] * 0.3
-    return s, a, s2, rng.normal(size=n), rng.random(n) < 0.02
+from test_context_map_flush_threads import space, stream
 
 
 def fill(cm, data, batch, lo=0, hi=None):
