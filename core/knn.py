@@ -463,7 +463,7 @@ def locality_order(Z: np.ndarray) -> np.ndarray:
     m = min(d, 3)
     if d > m:
         mean = Z.mean(axis=0)
-        _, vecs = np.linalg.eigh(np.cov(Z, rowvar=False) if n > 1 else np.eye(d))
+        _, vecs = np.linalg.eigh(np.cov(Z, rowvar=False))
         axes = np.ascontiguousarray(vecs[:, ::-1][:, :m])
         P = Z @ axes - mean @ axes  # no centred copy of Z
     else:
