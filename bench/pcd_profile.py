@@ -486,8 +486,20 @@ def main(argv=None) -> int:
     ap.add_argument("--tiles", default="0,128", help="--knn-only: tile sizes of the pruned search, comma-separated "
                     "(0: the full brute force, once per --shapes)")
     ap.add_argument("--k", type=int, default=10, help="--knn-only: neighbours per point")
+    ap.add_argument("--mempool-hold", type=float, default=None, metavar="FRACTION",
+                    help="set the CUDA device's mempool release threshold (fraction of its memory) first: freed "
+                         "device memory then stays mapped across synchronisations (CUDA's default, 0, hands it "
+                         "back to the driver at each one)")
     args = ap.parse_args(argv)
     sizes = [parse_size(x) for x in args.n.split(",") if x.strip()]
+    if args.mempool_hold is not None:
+        import warp as wp
+
+        wp.init()
+        if not wp.is_cuda_available():
+            raise SystemExit("--mempool-hold needs a CUDA device")
+        wp.set_mempool_release_threshold("cuda:0", args.mempool_hold)
+        print(f"mempool release threshold of cuda:0: {args.mempool_hold:g} of its memory", flush=True)
 
     def echo(line):
         print(line, flush=True)

@@ -79,6 +79,10 @@ CPU_CHUNK = 256  # rows per chunk on warp's CPU device, whose threads run one af
 # one collection: one axis per batch (no segment sort, no gather pass). Measured (H100, session 8): not
 # faster (1M x 4: 3.05 vs 2.23 ms, more launches; 4M x 4: 6.42 vs 6.41 ms), so off
 SINGLE_COLLECTION_AXIS_BATCHES = False
+# several (axis, collection) segments per sort, float32 keys: the weights are read with the projections before
+# the segment sort, which then moves positions in that order, so the pass after it reads the sorted arrays in
+# order instead of Y and w at random rows again (the same rows and values, one random pass fewer)
+GATHER_FROM_SORTED = True
 SCRATCH_BYTES = 1 << 30  # per device: scan scratch kept between scans (grow-only per buffer); 0: fresh per scan
 
 _F64 = wp.float64
@@ -168,6 +172,42 @@ def _gather_kernel(vals: wp.array(dtype=wp.int32), n: int, Y: wp.array2d(dtype=w
     sw[r] = wi
     if need_sy != 0:
         sy[r] = Y[i, k0 + a]
+
+
+@wp.kernel
+def _segkey_pos_kernel(vals: wp.array(dtype=wp.int32), offsets: wp.array(dtype=wp.int32), n_seg: int, n: int,
+                       keys: wp.array(dtype=wp.int32), rows: wp.array(dtype=wp.int32)):
+    # as _segkey_kernel, and the sorted (axis, row) ids move to ``rows`` while ``vals`` becomes the
+    # positions 0..m-1 that the segment sort then carries
+    r = wp.tid()
+    v = vals[r]
+    a = v // n
+    i = v - a * n
+    lo = int(0)
+    hi = n_seg
+    while hi - lo > 1:  # last segment whose start is <= i (empty segments repeat offsets)
+        mid = (lo + hi) // 2
+        if offsets[mid] <= i:
+            lo = mid
+        else:
+            hi = mid
+    keys[r] = a * n_seg + lo
+    rows[r] = v
+    vals[r] = r
+
+
+@wp.kernel
+def _gather_sorted_kernel(pos: wp.array(dtype=wp.int32), rows: wp.array(dtype=wp.int32), n: int,
+                          sy_in: wp.array(dtype=wp.float64), sw_in: wp.array(dtype=wp.float64),
+                          idx: wp.array(dtype=wp.int32), sy: wp.array(dtype=wp.float64),
+                          sw: wp.array(dtype=wp.float64)):
+    # within one segment the positions rise (a stable sort of rows already in projection order)
+    r = wp.tid()
+    p = pos[r]
+    v = rows[p]
+    idx[r] = v - (v // n) * n
+    sy[r] = sy_in[p]
+    sw[r] = sw_in[p]
 
 
 @wp.kernel
@@ -1301,6 +1341,13 @@ class _Scratch:
         return view.reshape(shape) if len(shape) > 1 else view
 
 
+def _float64_view(a, m):
+    """The first ``m`` float64 of the bytes of ``a`` (a contiguous 4-byte array of at least 2m entries),
+    without a copy: ``a`` keeps the memory alive (a scratch buffer or a local of the scan)."""
+    assert a.is_contiguous and a.size * wp.types.type_size_in_bytes(a.dtype) >= 8 * m
+    return wp.array(ptr=a.ptr, dtype=wp.float64, shape=(m,), device=a.device, copy=False)
+
+
 def _scan(Yd, wd, Sd, offsets, n_total, min_weight, dev, keys_mode=None) -> CutScanResult:
     keep = SCRATCH_BYTES > 0 and _SCRATCH_LOCK.acquire(blocking=False)
     try:
@@ -1346,6 +1393,7 @@ def _scan_impl(Yd, wd, Sd, offsets, n_total, min_weight, dev, keys_mode, scratch
     ncol = 1 + 2 * d
     m_max = axes_per_batch * n
     multi = n_seg > 1 or axes_per_batch > 1  # more than one (axis, collection) segment per sort
+    from_sorted = multi and keys_mode == "f32" and GATHER_FROM_SORTED
     if keys_mode == "f32":
         keys = sa("keys32", (2 * m_max,), wp.float32)
         run_start = sa("run_start", (m_max,), wp.int32)
@@ -1397,18 +1445,31 @@ def _scan_impl(Yd, wd, Sd, offsets, n_total, min_weight, dev, keys_mode, scratch
             clock.mark("sort")
             # float64 projections (and, for one segment, weights) in float32 order; runs of equal
             # float32 keys reordered by the float64 value
+            with_w = int(n_vseg == 1 or from_sorted)
             wp.launch(_pregather_kernel, dim=m,
-                      inputs=[vals, n, Yd, k0, wd, int(n_vseg == 1), sy, sw, run_start, flags], device=dev)
+                      inputs=[vals, n, Yd, k0, wd, with_w, sy, sw, run_start, flags], device=dev)
             wp.launch(_tie_mark_kernel, dim=m, inputs=[keys, sy, m, MAX_TIE_RUN, run_start, flags], device=dev)
             wp.launch(_tie_fix_kernel, dim=m,
-                      inputs=[keys, sy, sw, int(n_vseg == 1), vals, m, run_start, MAX_TIE_RUN, flags], device=dev)
+                      inputs=[keys, sy, sw, with_w, vals, m, run_start, MAX_TIE_RUN, flags], device=dev)
             clock.mark("ties")
         else:
             wp.launch(_keys_kernel, dim=m, inputs=[Yd, k0, n, keys, vals], device=dev)
             clock.mark("keys")
             wp.utils.radix_sort_pairs(keys, vals, m)
             clock.mark("sort")
-        if n_vseg > 1:
+        sw_b = sw
+        if n_vseg > 1 and from_sorted:
+            # run_start is free after the tie fix: it keeps the sorted row ids while the sort moves positions
+            wp.launch(_segkey_pos_kernel, dim=m, inputs=[vals, off32, n_seg, n, segkeys, run_start], device=dev)
+            wp.utils.radix_sort_pairs(segkeys, vals, m, 0, int(n_vseg - 1).bit_length())
+            clock.mark("segment sort")
+            # 2. dense sorted weights and projections, into the bytes of the float32 keys and the segment
+            # keys, which nothing reads any more
+            sy_b, sw_b = _float64_view(keys, m), _float64_view(segkeys, m)
+            wp.launch(_gather_sorted_kernel, dim=m, inputs=[vals, run_start, n, sy, sw, idx, sy_b, sw_b], device=dev)
+            clock.mark("gather")
+            idx_b = idx
+        elif n_vseg > 1:
             wp.launch(_segkey_kernel, dim=m, inputs=[vals, off32, n_seg, n, segkeys], device=dev)
             wp.utils.radix_sort_pairs(segkeys, vals, m, 0, int(n_vseg - 1).bit_length())
             clock.mark("segment sort")
@@ -1426,7 +1487,7 @@ def _scan_impl(Yd, wd, Sd, offsets, n_total, min_weight, dev, keys_mode, scratch
         # (m = A * n > 0 rows: every batch has chunks, and its segmented argmin writes every output entry)
         # 3-4. chunk moments and their prefix
         wp.launch(chunk_sums_k, dim=(n_chunks, n_groups),
-                  inputs=[Yd, S_arg, idx_b, sw, dt["start"], dt["end"], d, n_groups, sc["sums"], flags], device=dev)
+                  inputs=[Yd, S_arg, idx_b, sw_b, dt["start"], dt["end"], d, n_groups, sc["sums"], flags], device=dev)
         clock.mark("chunk sums")
         wp.launch(_block_scan_kernel, dim=(n_blocks, ncol), inputs=[sc["sums"], n_chunks, B, sc["excl"], sc["btot"]],
                   device=dev)
@@ -1436,7 +1497,7 @@ def _scan_impl(Yd, wd, Sd, offsets, n_total, min_weight, dev, keys_mode, scratch
         common = [dt["start"], dt["end"], dt["first"], dt["last"], dt["vend"], sc["sums"], sc["excl"], sc["bx"],
                   B, d, n_groups, wp.float64(n_total), wp.float64(min_weight), partial,
                   sc["ch_cost"], sc["ch_row"], sc["ch_lw"]]
-        wp.launch(cost_k, dim=(n_chunks, n_groups), inputs=[Yd, S_arg, idx_b, sw, sy_b] + common + [flags],
+        wp.launch(cost_k, dim=(n_chunks, n_groups), inputs=[Yd, S_arg, idx_b, sw_b, sy_b] + common + [flags],
                   device=dev)
         if n_groups > 1:
             wp.launch_tiled(_combine_kernel, dim=[n_chunks], inputs=[sy_b] + common, block_dim=COMBINE_BLOCK,

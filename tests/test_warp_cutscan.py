@@ -117,6 +117,30 @@ def test_kept_scratch_buffers_give_the_fresh_buffer_results(monkeypatch, cap):
     assert not wp_cutscan._SCRATCH
 
 
+def test_gather_from_the_sorted_arrays_equals_the_gather_from_the_rows(monkeypatch):
+    # Several (axis, collection) segments per sort: the pass after the segment sort reads the sorted
+    # projections and weights in order (GATHER_FROM_SORTED) instead of Y and w at random rows. The same
+    # rows and values in the same order: bit-identical results, with float32 ties fixed up, small chunks
+    # and several axis batches (so kept buffers are reused by a later batch with the other path's layout).
+    monkeypatch.setattr(wp_cutscan, "CPU_CHUNK", 4)
+    monkeypatch.setattr(wp_cutscan, "ROWS_PER_BATCH", 1500)
+    rng = np.random.default_rng(44)
+    levels = [random_level(rng, d, sizes, scatter=bool(i % 2), int_weights=bool(i % 3))
+              for i, (d, sizes) in enumerate([(4, [300, 0, 250, 9]), (7, [500, 120, 3]), (3, [700]),
+                                              (16, [60, 1, 200])])]
+    results = {}
+    for flag in (False, True):
+        monkeypatch.setattr(wp_cutscan, "GATHER_FROM_SORTED", flag)
+        results[flag] = [warp_cut_scan(Y, w, off, float(w.sum()) * 1.3, 2.0, S, device="cpu")
+                         for Y, w, off, S in levels]
+        _poison_kept_buffers()
+    for (Y, w, off, S), a, b in zip(levels, results[False], results[True]):
+        for f in ("cost", "threshold", "left_weight"):
+            np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
+        assert_same_cuts(cut_scan(Y, w, off, float(w.sum()) * 1.3, 2.0, S), b)
+        assert np.isfinite(b.cost).sum() > 0
+
+
 @pytest.mark.parametrize("one_axis_per_batch", [False, "rows", "knob"])
 def test_single_collection_and_heavy_ties(monkeypatch, one_axis_per_batch):
     if one_axis_per_batch == "rows":  # one segment per sort: the sorted keys double as the sorted projections
