@@ -54,6 +54,7 @@ totals.
 from __future__ import annotations
 
 import itertools
+import math
 from contextlib import nullcontext
 from dataclasses import dataclass
 
@@ -153,10 +154,10 @@ def _smallest_stable(values: np.ndarray, k: int) -> np.ndarray:
     ties by position. Above a few hundred values a partition first (only the
     candidates up to the k-th value are sorted) is 2x faster than sorting all."""
     if k >= len(values) or len(values) < 512:
-        return np.argsort(values, kind="stable")[:k]
+        return values.argsort(kind="stable")[:k]
     kth = np.partition(values, k - 1)[k - 1]
-    sel = np.flatnonzero(values <= kth)  # every value below the k-th, and its ties, in order
-    return sel[np.argsort(values[sel], kind="stable")[:k]]
+    sel = (values <= kth).nonzero()[0]  # every value below the k-th, and its ties, in order
+    return sel[values[sel].argsort(kind="stable")[:k]]
 
 
 class PointStore:
@@ -250,6 +251,7 @@ class PointStore:
         self._mark = np.zeros(cap, dtype=np.int8)  # scratch flags, all 0 between calls
         self._bound = np.full(cap, np.inf, dtype=np.float32)  # scratch bounds, all inf between calls
         self._buf_a = self._buf_b = np.zeros(0, dtype=np.float32)
+        self._buf_views: dict = {}  # (k, n) -> the two buffers' (k, n) views
         self._sbuf_a = self._sbuf_b = np.zeros(self._scatter_shape(0))
         self._nn = np.zeros(cap, dtype=np.int64)
         self._nn_cost = np.full(cap, np.inf, dtype=np.float32)  # cost to _nn (exact unless stale)
@@ -397,25 +399,32 @@ class PointStore:
             return full
         return S
 
-    def _augmented_rows(self, X: np.ndarray) -> np.ndarray:
+    def _augmented_rows(self, X: np.ndarray, parts: bool = False):
         """(n, d + 2) float32 rows [x, 1, |x|²] of points in resolution units about the
-        origin: one side of the GEMM that gives all pair distances."""
+        origin: one side of the GEMM that gives all pair distances. ``parts``: also the
+        float64 positions and squared norms they were rounded from (what ``_set_mirror``
+        would compute for these points), as (row, pos, sq)."""
         pos = (X - self._origin) / self.resolution
         d = self.dim
         row = np.empty((len(X), d + 2), dtype=np.float32)
         row[:, :d] = pos
         row[:, d] = 1.0
-        row[:, d + 1] = np.einsum("ij,ij->i", pos, pos)
-        return row
+        sq = np.einsum("ij,ij->i", pos, pos)
+        row[:, d + 1] = sq
+        return (row, pos, sq) if parts else row
 
-    def _set_mirror(self, idx) -> None:
+    def _set_mirror(self, idx, pos=None, sq=None) -> None:
         """Refresh the float32 pair-selection mirror of points ``idx`` (index array or slice).
         The constant entries (the 1s) were written at construction, so only the
         coordinates, |x|^2 and 1/w are written: about half the calls of building
-        whole rows and columns (the values are the same: -2 x is exact either way)."""
+        whole rows and columns (the values are the same: -2 x is exact either way).
+        ``pos``, ``sq``: the points' float64 positions in resolution units about the
+        origin and their squared norms, when the caller has them (the same values:
+        new points' means are their coordinates)."""
         d = self.dim
-        pos = (self._mu[idx] - self._origin) / self.resolution
-        sq = np.einsum("ij,ij->i", pos, pos)
+        if pos is None:
+            pos = (self._mu[idx] - self._origin) / self.resolution
+            sq = np.einsum("ij,ij->i", pos, pos)
         self._aug_row[idx, :d] = pos
         self._aug_row[idx, d + 1] = sq
         self._aug_colT[:d, idx] = pos.T * -2.0
@@ -429,10 +438,16 @@ class PointStore:
     def _scratch(self, k: int, n: int) -> tuple[np.ndarray, np.ndarray]:
         """Two reusable contiguous (k, n) float32 buffers (fresh large arrays would
         cost page faults on every call)."""
-        if self._buf_a.size < k * n:
-            self._buf_a = np.empty(k * n, dtype=np.float32)
-            self._buf_b = np.empty(k * n, dtype=np.float32)
-        return self._buf_a[: k * n].reshape(k, n), self._buf_b[: k * n].reshape(k, n)
+        views = self._buf_views.get((k, n))
+        if views is None:
+            if self._buf_a.size < k * n:
+                self._buf_a = np.empty(k * n, dtype=np.float32)
+                self._buf_b = np.empty(k * n, dtype=np.float32)
+                self._buf_views.clear()
+            elif len(self._buf_views) >= 512:  # a few hundred shapes recur; bound the memo
+                self._buf_views.clear()
+            views = self._buf_views[k, n] = (self._buf_a[: k * n].reshape(k, n), self._buf_b[: k * n].reshape(k, n))
+        return views
 
     def _scatter_scratch(self, n: int) -> tuple[np.ndarray, np.ndarray]:
         """Two reusable (n, d, d) (or (n, d)) float64 buffers for absorption (n <= chunk_size)."""
@@ -461,7 +476,10 @@ class PointStore:
             h = H[0]
             np.add(self._inv_colT[1, :m], inv, out=h)
             G /= h
-        G[self._iota[:k], rows] = np.inf
+        if block is None:
+            G[self._iota[:k], rows] = np.inf
+        else:  # rows m0, m0 + 1, ...: entries m0 + i (m + 1) of the row-major (k, m) block
+            G.reshape(-1)[block.start::m + 1] = np.inf
         return G
 
     def _update_neighbours(self, rows: np.ndarray, m: int, inv=None, block=None) -> None:
@@ -479,19 +497,19 @@ class PointStore:
         # column-wise argmin is strided and ~15x slower than min: take the min,
         # then the argmin only of the few columns that improve
         col_min = C.min(axis=0)
-        better = np.flatnonzero(col_min < self._nn_cost[:m])
+        better = (col_min < self._nn_cost[:m]).nonzero()[0]
         if len(better):
             k = len(rows)
             if k >= 96 and 3 * len(better) > m:
                 # many improving columns of many rows: the first row holding each
                 # column's minimum, from the (row-major) positions of the minima, is
                 # 2x cheaper than the strided argmin of the gathered columns
-                at = np.flatnonzero(C == col_min)
+                at = (C == col_min).ravel().nonzero()[0]
                 first = np.full(m, k, dtype=np.int64)
                 np.minimum.at(first, at % m, at // m)
                 col_best = first[better]
             else:
-                col_best = np.take(C, better, axis=1).argmin(axis=0)
+                col_best = C.take(better, axis=1).argmin(axis=0)
             cost = np.maximum(col_min[better], 0.0)  # the minimum is the argmin's entry
             self._nn[better] = rows[col_best]
             self._nn_cost[better] = cost
@@ -513,6 +531,11 @@ class PointStore:
 
     def _absorb(self, X: np.ndarray, w: np.ndarray, S: np.ndarray | None, equal: bool | None = None,
                 unit: bool = False) -> np.ndarray:
+        """``_absorb_chunk``'s mask of absorbed points."""
+        return self._absorb_chunk(X, w, S, equal, unit)[0]
+
+    def _absorb_chunk(self, X: np.ndarray, w: np.ndarray, S: np.ndarray | None, equal: bool | None = None,
+                      unit: bool = False):
         """Merge every new point whose Ward-cheapest stored partner costs no more than
         every known stored pair straight into that partner; returns the mask of
         absorbed points.
@@ -523,12 +546,14 @@ class PointStore:
         absorbed by one stored point are summed with its statistics at once). It
         costs one cost row per point instead of ~4 and no merge round.
         Statistics: float64, about the partner's old mean (no cancellation).
+        Returns (mask of absorbed points, their number, the float64 positions and
+        squared norms of the chunk's points for ``_set_mirror``).
         """
         m = self._m
         d = self.dim
         if equal is None:
             equal = bool((w == w[0]).all())
-        row = self._augmented_rows(X)
+        row, pos, sq = self._augmented_rows(X, parts=True)
         G, H = self._scratch(len(X), m)
         if equal:
             # equal weights (the usual case: raw transitions): columns scaled by
@@ -561,17 +586,17 @@ class PointStore:
         # cheapest merge instead doubled the absorbed share but changed PCD's
         # contexts on the wall world of tests/test_context_map.py.)
         take = cost <= self._nn_cost[:m].min()
-        P = np.flatnonzero(take)
+        P = take.nonzero()[0]
         if len(P) == 0:
-            return take
+            return take, 0, pos, sq
         # partners in ascending order (their new ids follow it), points of one partner together
-        P = P[np.argsort(best[P], kind="stable")]
+        P = P[best[P].argsort(kind="stable")]
         K = best[P]
         n_p = len(P)
         new_group = np.empty(n_p, dtype=bool)
         new_group[0] = True
         np.not_equal(K[1:], K[:-1], out=new_group[1:])
-        starts = np.flatnonzero(new_group)
+        starts = new_group.nonzero()[0]
         tk = K[starts]
         n_k = len(tk)
         wp = w[P]
@@ -614,7 +639,7 @@ class PointStore:
         # gather, add, scatter through a reused buffer (a fresh (n, d, d) temporary
         # per chunk costs more in page faults than the arithmetic)
         acc = acc[:n_k]
-        np.take(self._S, tk, axis=0, out=acc)
+        self._S.take(tk, axis=0, out=acc)
         acc += delta
         self._S[tk] = acc
         self._mu[tk] += ysum / w_new[:, None]
@@ -632,7 +657,7 @@ class PointStore:
         nn = self._nn[:m]
         grown = self._mark[:m]
         grown[tk] = 1
-        touched = np.flatnonzero(grown | grown[nn])
+        touched = (grown | grown[nn]).nonzero()[0]
         grown[tk] = 0
         bound = self._bound[:m]
         bound[tk] = cmin
@@ -643,18 +668,19 @@ class PointStore:
         link = self._pair_costs(touched, nn_t)
         self._nn_cost[touched] = link
         self._stale[touched] = link > lb_t
-        return take
+        return take, n_p, pos, sq
 
     def _add_chunk(self, X: np.ndarray, w: np.ndarray, S: np.ndarray | None, unit: bool) -> None:
         """``unit``: every weight is 1 (no sample_weight given)."""
         equal = unit or bool((w == w[0]).all())
-        if self.absorb and self._m >= self.max_points and not np.isinf(self.refresh_budget):
-            take = self._absorb(X, w, S, equal, unit)
-            if take.all():
+        pos = sq = None
+        if self.absorb and self._m >= self.max_points and not math.isinf(self.refresh_budget):
+            take, n_taken, pos, sq = self._absorb_chunk(X, w, S, equal, unit)
+            if n_taken == len(X):
                 return
-            if take.any():
+            if n_taken:
                 keep = ~take
-                X, w = X[keep], w[keep]
+                X, w, pos, sq = X[keep], w[keep], pos[keep], sq[keep]
                 S = None if S is None else S[keep]
         b = len(X)
         m0 = self._m
@@ -664,13 +690,15 @@ class PointStore:
         self._S[new] = 0.0 if S is None else S
         self._ids[new] = np.arange(self._next_id, self._next_id + b)
         self._next_id += b
-        self._set_mirror(new)
-        self._nn_cost[new] = np.inf
-        self._lb[new] = np.inf
-        self._stale[new] = False
+        self._set_mirror(new, pos, sq)
         self._m = m = m0 + b
         if m >= 2:
+            # sets the new points' links (nn, nn_cost, lb, stale) before reading any
             self._update_neighbours(self._iota[new], m, np.float32(1.0 / w[0]) if equal else None, new)
+        else:  # the store's first point: no partner yet
+            self._nn_cost[new] = np.inf
+            self._lb[new] = np.inf
+            self._stale[new] = False
         while self._m > self.max_points:
             self._merge_round()
 
@@ -691,23 +719,24 @@ class PointStore:
         budget = self.refresh_budget * need  # may be inf
         # choose; refresh what the choice depends on; choose again (until nothing is
         # left to refresh when the budget is unlimited, so the choice is exact)
-        attempts = itertools.count() if np.isinf(budget) else range(2)
+        unlimited = math.isinf(budget)
+        attempts = itertools.count() if unlimited else range(2)
         for attempt in attempts:
             nn = self._nn[:m]
             cost = self._nn_cost[:m]
             stale = self._stale[:m]
             idx = self._iota[:m]
-            cand = np.flatnonzero((nn[nn] == idx) & (idx < nn))
+            cand = ((nn[nn] == idx) & (idx < nn)).nonzero()[0]
             if len(cand) == 0:  # float32 ties can leave no reciprocal pair
                 return np.array([int(np.argmin(cost))])
             chosen = cand[_smallest_stable(cost[cand], need)]
-            if budget < 1 or (attempt == 1 and not np.isinf(budget)):
+            if budget < 1 or (attempt == 1 and not unlimited):
                 return chosen
             refresh = stale & (self._lb[:m] < cost[chosen[-1]])
             refresh[chosen] = stale[chosen]  # refresh is a subset of stale: |= is =
             partners = nn[chosen]
             refresh[partners] = stale[partners]
-            refresh = np.flatnonzero(refresh)
+            refresh = refresh.nonzero()[0]
             if len(refresh) == 0:
                 return chosen
             if len(refresh) > budget:
@@ -732,8 +761,8 @@ class PointStore:
         # S_i + S_j + w_i w_j / w_k (diff diff^T), through reused buffers (fresh (k, d, d)
         # temporaries cost page faults at large d)
         acc, tmp = self._scatter_scratch(k)
-        np.take(self._S, I, axis=0, out=acc)
-        np.take(self._S, J, axis=0, out=tmp)
+        self._S.take(I, axis=0, out=acc)
+        self._S.take(J, axis=0, out=tmp)
         acc += tmp
         if self.scatter == "diagonal":
             np.multiply(diff, diff, out=tmp)
@@ -756,14 +785,15 @@ class PointStore:
         # can only have grown, so the old cost stays a valid lower bound (_lb);
         # they get a provisional partner below and are recomputed only if chosen
         # or if that bound comes under the merge threshold.
-        orphans = np.flatnonzero((mark[nn] != 0) & (mark == 0))
+        orphans = ((mark[nn] != 0) & (mark == 0)).nonzero()[0]
         self._nn_cost[orphans] = np.inf
         self._stale[orphans] = True
 
         # remove J by moving the surviving tail points into the holes
         m_new = m - k
-        holes = np.sort(J[J < m_new])
-        movers = m_new + np.flatnonzero(mark[m_new:] != 2)
+        holes = J[J < m_new]
+        holes.sort()
+        movers = m_new + (mark[m_new:] != 2).nonzero()[0]
         mark[I] = 0
         mark[J] = 0
         if len(movers):
