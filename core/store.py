@@ -68,6 +68,11 @@ except ImportError:  # pragma: no cover - threadpoolctl is a dependency
 
 __all__ = ["PointStore", "StoreChanges", "limit_blas_to_one_thread"]
 
+try:  # np.einsum without its Python wrapper (np.einsum(..., optimize=False) calls it): ~3 us a call
+    from numpy._core.multiarray import c_einsum as _einsum
+except ImportError:  # pragma: no cover - other numpy layouts
+    _einsum = np.einsum
+
 _BLAS_LIBS: list | None = None
 # Stores with max_points * (dim + 5) up to this rebuild absorption's scaled columns
 # per absorbed chunk instead of keeping them up to date (see PointStore._scol_kept).
@@ -409,27 +414,31 @@ class PointStore:
         row = np.empty((len(X), d + 2), dtype=np.float32)
         row[:, :d] = pos
         row[:, d] = 1.0
-        sq = np.einsum("ij,ij->i", pos, pos)
+        sq = _einsum("ij,ij->i", pos, pos)
         row[:, d + 1] = sq
         return (row, pos, sq) if parts else row
 
-    def _set_mirror(self, idx, pos=None, sq=None) -> None:
+    def _set_mirror(self, idx, pos=None, sq=None, w=None) -> None:
         """Refresh the float32 pair-selection mirror of points ``idx`` (index array or slice).
         The constant entries (the 1s) were written at construction, so only the
         coordinates, |x|^2 and 1/w are written: about half the calls of building
         whole rows and columns (the values are the same: -2 x is exact either way).
         ``pos``, ``sq``: the points' float64 positions in resolution units about the
         origin and their squared norms, when the caller has them (the same values:
-        new points' means are their coordinates)."""
+        new points' means are their coordinates); ``pos`` alone: their means;
+        ``w``: their weights (``self._w[idx]``)."""
         d = self.dim
         if pos is None:
             pos = (self._mu[idx] - self._origin) / self.resolution
-            sq = np.einsum("ij,ij->i", pos, pos)
+        elif sq is None:
+            pos = (pos - self._origin) / self.resolution
+        if sq is None:
+            sq = _einsum("ij,ij->i", pos, pos)
         self._aug_row[idx, :d] = pos
         self._aug_row[idx, d + 1] = sq
         self._aug_colT[:d, idx] = pos.T * -2.0
         self._aug_colT[d, idx] = sq
-        inv = 1.0 / self._w[idx]
+        inv = 1.0 / (self._w[idx] if w is None else w)
         self._inv_row[idx, 0] = inv
         self._inv_colT[1, idx] = inv
         if self._scol_inv is not None:
@@ -523,7 +532,7 @@ class PointStore:
         """Ward cost of each pair (i[k], j[k]) from the float32 mirror (inf where i == j)."""
         d = self.dim
         diff = self._aug_row[i, :d] - self._aug_row[j, :d]
-        sq = np.einsum("ij,ij->i", diff, diff)
+        sq = _einsum("ij,ij->i", diff, diff)
         inv = self._inv_row[i, 0] + self._inv_colT[1, j]
         cost = sq / inv
         cost[i == j] = np.inf
@@ -579,7 +588,7 @@ class PointStore:
         # state, a grid cell) lost to the noise of stored duplicates' links and took
         # the ~4-row merge path instead of one row.
         diff = row[:, :d] - self._aug_row[best, :d]
-        cost = (np.einsum("ij,ij->i", diff, diff)
+        cost = (_einsum("ij,ij->i", diff, diff)
                 / ((inv_w if equal else 1.0 / w) + 1.0 / self._w[best])).astype(np.float32)
         # Sequential Ward would merge such a point before any stored pair: its pair
         # costs no more than every known link. (Absorbing down to the chunk's b-th
@@ -647,7 +656,7 @@ class PointStore:
         self._ids[tk] = np.arange(self._next_id, self._next_id + n_k)
         self._next_id += n_k
         self._n_merges += n_p
-        self._set_mirror(tk)
+        self._set_mirror(tk, w=w_new)
         # Links: by reducibility cost(k + P, l) >= min(cost(k, l), min_p cost(p, l))
         # and cost(p, l) >= cost(p, k), so the group's cheapest absorbed cost is a
         # lower bound for the grown point and for whoever pointed at it. Their link
@@ -690,7 +699,7 @@ class PointStore:
         self._S[new] = 0.0 if S is None else S
         self._ids[new] = np.arange(self._next_id, self._next_id + b)
         self._next_id += b
-        self._set_mirror(new, pos, sq)
+        self._set_mirror(new, pos, sq, w)
         self._m = m = m0 + b
         if m >= 2:
             # sets the new points' links (nn, nn_cost, lb, stale) before reading any
@@ -757,7 +766,8 @@ class PointStore:
         wk = wi + wj
         mu_i = self._mu[I]
         diff = self._mu[J] - mu_i
-        self._mu[I] = mu_i + diff * (wj / wk)[:, None]
+        mu_k = mu_i + diff * (wj / wk)[:, None]
+        self._mu[I] = mu_k
         # S_i + S_j + w_i w_j / w_k (diff diff^T), through reused buffers (fresh (k, d, d)
         # temporaries cost page faults at large d)
         acc, tmp = self._scatter_scratch(k)
@@ -776,16 +786,17 @@ class PointStore:
         self._ids[I] = np.arange(self._next_id, self._next_id + k)
         self._next_id += k
         self._n_merges += k
-        self._set_mirror(I)
+        self._set_mirror(I, mu_k, None, wk)
 
-        mark = self._mark[:m]  # 1: merged into (I), 2: merged away (J)
+        mark = self._mark[:m]  # 1: merged (I and J), 0: every other point
         mark[I] = 1
-        mark[J] = 2
+        mark[J] = 1
         # Orphans lost their partner. By Ward's reducibility their cheapest cost
         # can only have grown, so the old cost stays a valid lower bound (_lb);
         # they get a provisional partner below and are recomputed only if chosen
-        # or if that bound comes under the merge threshold.
-        orphans = ((mark[nn] != 0) & (mark == 0)).nonzero()[0]
+        # or if that bound comes under the merge threshold. (mark[nn] > mark: an
+        # unmerged point whose partner merged.)
+        orphans = (mark[nn] > mark).nonzero()[0]
         self._nn_cost[orphans] = np.inf
         self._stale[orphans] = True
 
@@ -793,8 +804,8 @@ class PointStore:
         m_new = m - k
         holes = J[J < m_new]
         holes.sort()
-        movers = m_new + (mark[m_new:] != 2).nonzero()[0]
-        mark[I] = 0
+        mark[I] = 0  # J alone is marked now
+        movers = m_new + (mark[m_new:] == 0).nonzero()[0]
         mark[J] = 0
         if len(movers):
             for arr in (self._w, self._mu, self._S, self._ids, self._aug_row, self._inv_row,
