@@ -41,7 +41,7 @@ from contextlib import nullcontext
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.sparse import coo_matrix
+from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 
 from .backend import single_threaded_blas
@@ -1379,12 +1379,14 @@ class PCD:
         piece that codes it shortest.
         """
         n, k = neighbors.shape
-        src = np.repeat(np.arange(n), k)
-        dst = neighbors.ravel()
         moved_total = 0
+        indptr = np.zeros(n + 1, dtype=np.int64)
         for _ in range(rounds):
-            inside = piece_of[src] == piece_of[dst]
-            G = coo_matrix((np.ones(int(inside.sum())), (src[inside], dst[inside])), shape=(n, n))
+            # the kNN rows are the graph's rows already: CSR straight from the mask (no COO sort; components
+            # are numbered by their first node either way)
+            inside = piece_of[:, None] == piece_of[neighbors]
+            np.cumsum(inside.sum(axis=1), out=indptr[1:])
+            G = csr_matrix((np.ones(int(indptr[-1]), dtype=np.int8), neighbors[inside], indptr), shape=(n, n))
             n_comp, comp = connected_components(G, directed=True, connection="weak")
             if n_comp == len(pieces):
                 break  # one component per piece
@@ -1401,8 +1403,12 @@ class PCD:
                 break
             new = piece_of.copy()
             usable = np.array([p is not None for p in pieces])
-            for c in np.unique(comp[stray]):
-                rows = np.flatnonzero(comp == c)
+            # each stray component's rows, ascending (a component is stray as a whole): one sort, not a pass
+            # over all n rows per component
+            stray_rows = np.flatnonzero(stray)
+            by_comp = stray_rows[np.argsort(comp[stray_rows], kind="stable")]
+            starts = np.flatnonzero(np.diff(comp[by_comp], prepend=-1))
+            for rows in np.split(by_comp, starts[1:]):
                 own = piece_of[rows[0]]
                 cand = np.unique(piece_of[neighbors[rows]])
                 cand = cand[(cand != own) & usable[cand]]
