@@ -201,9 +201,11 @@ def ingest_only(data, catalogue, n_orders, rivers=("denstream", "dbstream")) -> 
     over orders, then the median over sets (as the full run's "points/s CPU")."""
     cols = ["pcd M=n/4 b=64", "pcd M=n/10 b=64"] + list(rivers)
     rate = {c: [] for c in cols}
+    dims = []
     lines = []
     for name, _, pre in catalogue:
         X, y = load(data, name, pre)
+        dims.append(X.shape[1])
         k_true = len(np.unique(y[y > 0]))
         rows = zscored_rows(X)
         per = {c: [] for c in cols}
@@ -220,13 +222,21 @@ def ingest_only(data, catalogue, n_orders, rivers=("denstream", "dbstream")) -> 
         lines.append(f"| {name} | " + " | ".join(f"{rate[c][-1]:,.0f}" for c in cols) + " |")
         print(lines[-1], flush=True)
     med = {c: float(np.median(v)) for c, v in rate.items()}
+    # the issue's ingest target is on the sets with d <= 16
+    low = [i for i, d in enumerate(dims) if d <= 16]
+    med16 = {c: float(np.median([v[i] for i in low])) if low else float("nan") for c, v in rate.items()}
     head = [f"Ingest only, points/s of CPU time, median over {n_orders} order(s) per set:", "",
             "| data set | " + " | ".join(cols) + " |", "|---|" + "---:|" * len(cols)]
-    tail = ["| **median over sets** | " + " | ".join(f"**{med[c]:,.0f}**" for c in cols) + " |", ""]
+    tail = ["| **median over sets** | " + " | ".join(f"**{med[c]:,.0f}**" for c in cols) + " |",
+            f"| **median, d ≤ 16 ({len(low)} sets)** | " + " | ".join(f"**{med16[c]:,.0f}**" for c in cols) + " |",
+            ""]
     for c in cols[:2]:
         beats = sum(r > max(rate[rv][i] for rv in rivers) for i, r in enumerate(rate[c]))
         tail.append(f"- {c}: " + ", ".join(f"{med[c] / med[rv]:.2f}x {rv}" for rv in rivers)
-                    + f" (medians); faster than every river clusterer here on {beats} of {len(rate[c])} sets")
+                    + f" (medians); faster than every river clusterer here on {beats} of {len(rate[c])} sets; "
+                    + f"d ≤ 16: {med16[c]:,.0f} points/s, "
+                    + ", ".join(f"{med16[c] / med16[rv]:.2f}x {rv}" for rv in rivers)
+                    + f"; ingest target (>= 50k points/s, d ≤ 16) {'met' if med16[c] >= 50_000 else 'missed'}")
     return head + lines + tail
 
 
