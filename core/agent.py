@@ -78,7 +78,8 @@ SNAPSHOT_FORMAT = "classmap-class-agent/1"
 ROBOT_POSE_SETTINGS = {"state_dims": [0, 1, 2, 3], "cut_dims": "all", "planner_metric": "step", "max_contexts": 64,
                        "novelty": 1.0, "support": 0.0, "prefer_moving": False, "reward_model": "context",
                        "stay_pays": True, "surprise": 0.0, "reward_prior": 0.0,
-                       "greedy_reward": "plan", "greedy_fallback": False, "cut_ties": "gap", "explore_bonus": False}
+                       "greedy_reward": "plan", "greedy_fallback": False, "cut_ties": "gap", "explore_bonus": False,
+                       "exploit_warm": True}
 POSE_DIM_NAMES = ("x", "y", "cos_theta", "sin_theta")
 
 
@@ -472,6 +473,9 @@ class ClassAgent:
     kept states within a typical step of its predicted next state (slow dims), plus where it leads; unsure (worth
     optimism / (1 - gamma)) only where the action is untried in its context (default on; off: the frontier of
     unsure pairs as in reward mode's optimism, and ROBOT_POSE_SETTINGS's).
+    exploit_warm: whether the plans of known ways (training's "exploit", the greedy "safe") start from the previous
+    plan's values (True: ROBOT_POSE_SETTINGS, as measured there) or from zero (default): warm-started, values that
+    no way supports any more linger below the sweeps' tolerance, and training took them for a known way.
     planner_metric: how the planner measures distances between states: "spread" (each dim over its
     spread, the default) or "step" (the slow dims in units of their own typical move: for a robot whose
     heading turns by a fixed angle while it moves a fixed distance).
@@ -492,7 +496,7 @@ class ClassAgent:
                  safe_greedy: bool = False, surprise: float = 0.5, surprise_replan_every: int = 5,
                  reward_prior: float = 0.0, greedy_reward: str = "local", greedy_prior: float = 1.0,
                  greedy_fallback: bool = True, explore_bonus: bool = True, explore_power: float = 0.5,
-                 state_dims=None, planner_metric: str = "spread", seed: int = 0):
+                 exploit_warm: bool = False, state_dims=None, planner_metric: str = "spread", seed: int = 0):
         lo, hi, d_obs = _finite_box(observation_space)
         if state_dims is None:
             keep = np.arange(d_obs)
@@ -610,6 +614,7 @@ class ClassAgent:
         if not (explore_power > 0 and math.isfinite(explore_power)):
             raise ValueError(f"explore_power must be finite and > 0, got {explore_power!r}")
         self.explore_power = float(explore_power)
+        self.exploit_warm = bool(exploit_warm)
         if planner_metric not in ("spread", "step"):
             raise ValueError(f'planner_metric must be "spread" or "step", got {planner_metric!r}')
         self.planner_metric = planner_metric
@@ -1019,7 +1024,14 @@ class ClassAgent:
                 continue
             unsure_kind = unsure_greedy if kind == "safe" else unsure_opt
             v = np.zeros(len(reps))
-            if near is not None:
+            # The plans of known ways start from zero (exploit_warm off): warm-started, a value that no way
+            # supports any more decays by gamma per sweep, and the sweeps stop once no value moves by tol, so
+            # such values stayed (about tol / (1 - gamma) after each plan, then one sweep less per plan) and
+            # training took "a known way" from everywhere on them. Measured on PointMaze Medium seed 4 after
+            # 8k transitions (session 9): 99.7% of the representatives had an exploit value > 0 (median
+            # 2e-12, gamma^885), 1.5% from zero; training followed the 1e-12 values (ties: the last action)
+            # round the start room at 5 m/s with no exploring for 150 episodes (92.3k env steps to 80%).
+            if near is not None and (optimistic or self.exploit_warm):
                 old = previous.get("v_" + kind, previous["v_exploit"])
                 v = np.where(pl["terminal"], 0.0, old[near])
             values[kind] = self._iterate(v, j, unsure_kind, rew, done, cont, tries, live, optimistic, v_max, sweeps, tol)
@@ -1263,7 +1275,7 @@ class ClassAgent:
                "fast_weight", "optimism", "local_neighbours", "novelty", "support", "cut_rule", "cut_ties", "prefer_moving", "reward_model",
                "stay_pays", "frontier", "safe_greedy", "surprise", "surprise_replan_every", "reward_prior",
                "greedy_reward", "greedy_prior", "greedy_fallback", "explore_bonus", "explore_power",
-               "state_dims", "planner_metric", "seed")
+               "exploit_warm", "state_dims", "planner_metric", "seed")
 
     def snapshot(self) -> bytes:
         """Bytes (msgpack, format tag + sha256) holding the parameters, the kept transitions, the
@@ -1323,6 +1335,7 @@ class ClassAgent:
         body["params"].setdefault("slow_rule", "ratio")  # snapshots from before the rule: its refits as before
         body["params"].setdefault("cut_ties", "gap")
         body["params"].setdefault("explore_bonus", False)
+        body["params"].setdefault("exploit_warm", True)  # snapshots from before: every plan warm-started
         agent = cls(spaces.Box(arr(body["low"]), arr(body["high"]), dtype=np.float64),
                     spaces.Discrete(body["n_actions"]), epsilon=arr(body["epsilon"]), **body["params"])
         tr = {k: arr(v) for k, v in body["transitions"].items()}

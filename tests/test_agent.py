@@ -538,3 +538,34 @@ def test_one_episode_of_the_corridor_lets_a_good_policy_visit_twice_a_random_wal
     r = steered_reach("corridor", seed=0)
     assert r["corridor_cells"] == 71 and r["env_steps"] == 1000
     assert 46 <= r["steered_cells"] <= 71
+
+
+@pytest.mark.parametrize("exploit_warm", [False, True])
+def test_a_way_to_the_reward_that_is_gone_is_no_known_way(exploit_warm):
+    """x in [0, 1], steps of 0.1 both ways; "east" from x = 0.905 paid and ended 3 times: a known way from
+    x = 0.3. Then 40 tries of east at x = 0.9 pay nothing (the goal left): no way to a reward is known any
+    more. Planned from zero (exploit_warm off), the known-way values are <= 0 everywhere, so training
+    explores; warm-started from the old values (on), what no way supports any more decays by gamma per
+    sweep until the sweeps stop (changes under their tolerance), and stays above 0: "a known way" from
+    everywhere (PointMaze Medium seed 4, session 9: 99.7% of the states, median value 2e-12)."""
+    east, west = 0, 1
+    S, A, S2, R = [], [], [], []
+    for rep in range(5):
+        for k in range(9):
+            S.append(k / 10); A.append(east); S2.append((k + 1) / 10); R.append(0.0)
+            S.append((k + 1) / 10); A.append(west); S2.append(k / 10); R.append(0.0)
+    for rep in range(3):
+        S.append(0.905); A.append(east); S2.append(1.0); R.append(1.0)
+    S, S2, R = np.array(S)[:, None], np.array(S2)[:, None], np.array(R)
+    agent = ClassAgent(spaces.Box(-1, 2, (1,), np.float64), spaces.Discrete(2), exploit_warm=exploit_warm, seed=0)
+    agent.observe_batch(S, np.array(A), S2, R, R > 0)
+    here = agent._check_states(np.array([0.3]))
+    assert agent._q_from(agent._step(here), "exploit")[0].max() > 0.5  # east, east, ... pays
+    agent.observe_batch(np.full((40, 1), 0.9), np.full(40, east), np.full((40, 1), 1.0), np.zeros(40),
+                        np.zeros(40, bool))
+    live = ~agent._planner["terminal"]
+    if exploit_warm:
+        assert agent._q_from(agent._step(here), "exploit")[0].max() > 0
+    else:
+        assert agent._planner["v_exploit"][live].max() <= 0
+        assert agent._q_from(agent._step(here), "exploit")[0].max() <= 0
