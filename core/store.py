@@ -143,6 +143,12 @@ class StoreChanges:
     removed_ids: np.ndarray
 
 
+# Row gathers of 2-d and 3-d arrays go through ``.take(rows, axis=0)``: the same
+# values as ``a[rows]`` at a quarter of the cost for the store's small arrays
+# (1.3 against 5.5 us for 24 rows of an (m, 2) array on the shared box); 1-d
+# gathers keep ``a[rows]``, which is the cheaper of the two there.
+
+
 def _as_positive_vector(value, dim: int, name: str) -> np.ndarray:
     arr = np.asarray(value, dtype=np.float64)
     if arr.ndim == 0:
@@ -473,10 +479,12 @@ class PointStore:
         k = len(rows)
         src = rows if block is None else block
         G, H = self._scratch(k, m)
-        np.matmul(self._aug_row[src], self._aug_colT[:, :m], out=G)  # squared distances (may dip below 0)
+        A = self._aug_row[src] if block is not None else self._aug_row.take(rows, axis=0)
+        np.matmul(A, self._aug_colT[:, :m], out=G)  # squared distances (may dip below 0)
         # w_i w_j / (w_i + w_j) = 1 / (1/w_i + 1/w_j)
         if inv is None:
-            np.matmul(self._inv_row[src], self._inv_colT[:, :m], out=H)
+            np.matmul(self._inv_row[src] if block is not None else self._inv_row.take(rows, axis=0),
+                      self._inv_colT[:, :m], out=H)
             G /= H
         else:
             # one row 1/w + 1/w_j serves every row: the same float32 sums as the K=2
@@ -531,7 +539,7 @@ class PointStore:
     def _pair_costs(self, i: np.ndarray, j: np.ndarray) -> np.ndarray:
         """Ward cost of each pair (i[k], j[k]) from the float32 mirror (inf where i == j)."""
         d = self.dim
-        diff = self._aug_row[i, :d] - self._aug_row[j, :d]
+        diff = self._aug_row.take(i, axis=0)[:, :d] - self._aug_row.take(j, axis=0)[:, :d]
         sq = _einsum("ij,ij->i", diff, diff)
         inv = self._inv_row[i, 0] + self._inv_colT[1, j]
         cost = sq / inv
@@ -587,7 +595,7 @@ class PointStore:
         # a duplicate's true cost of 0, so an exact repeat of a stored point (a reset
         # state, a grid cell) lost to the noise of stored duplicates' links and took
         # the ~4-row merge path instead of one row.
-        diff = row[:, :d] - self._aug_row[best, :d]
+        diff = row[:, :d] - self._aug_row.take(best, axis=0)[:, :d]
         cost = (_einsum("ij,ij->i", diff, diff)
                 / ((inv_w if equal else 1.0 / w) + 1.0 / self._w[best])).astype(np.float32)
         # Sequential Ward would merge such a point before any stored pair: its pair
@@ -609,7 +617,7 @@ class PointStore:
         tk = K[starts]
         n_k = len(tk)
         wp = w[P]
-        y = X[P] - self._mu[K]
+        y = X.take(P, axis=0) - self._mu.take(K, axis=0)
         wy = y if unit else y * wp[:, None]  # y * 1.0 is y
         w_old = self._w[tk]
         outer, acc = self._scatter_scratch(n_p)
@@ -624,14 +632,14 @@ class PointStore:
             w_new = w_old + wp
             outer_product(y * (wp * w_old / w_new)[:, None], y, out=outer)
             if S is not None:
-                outer += S[P]
+                outer += S.take(P, axis=0)
             delta = outer
         else:
             wsum = np.add.reduceat(wp, starts)
             ysum = np.add.reduceat(wy, starts, axis=0)
             outer_product(wy, y, out=outer)
             if S is not None:
-                outer += S[P]
+                outer += S.take(P, axis=0)
             if self.scatter == "diagonal" or self.dim <= 16:
                 # (n, d) rows or small d x d blocks: a segment sum is cheap (d = 2:
                 # 2 us against 230 us for building the sparse matrix below)
@@ -651,7 +659,7 @@ class PointStore:
         self._S.take(tk, axis=0, out=acc)
         acc += delta
         self._S[tk] = acc
-        self._mu[tk] += ysum / w_new[:, None]
+        self._mu[tk] = self._mu.take(tk, axis=0) + ysum / w_new[:, None]
         self._w[tk] = w_new
         self._ids[tk] = np.arange(self._next_id, self._next_id + n_k)
         self._next_id += n_k
@@ -689,8 +697,9 @@ class PointStore:
                 return
             if n_taken:
                 keep = ~take
-                X, w, pos, sq = X[keep], w[keep], pos[keep], sq[keep]
-                S = None if S is None else S[keep]
+                keep = keep.nonzero()[0]
+                X, w, pos, sq = X.take(keep, axis=0), w[keep], pos.take(keep, axis=0), sq[keep]
+                S = None if S is None else S.take(keep, axis=0)
         b = len(X)
         m0 = self._m
         new = slice(m0, m0 + b)
@@ -764,8 +773,8 @@ class PointStore:
         # Chan's pairwise merge of (w, mean, scatter), float64
         wi, wj = self._w[I], self._w[J]
         wk = wi + wj
-        mu_i = self._mu[I]
-        diff = self._mu[J] - mu_i
+        mu_i = self._mu.take(I, axis=0)
+        diff = self._mu.take(J, axis=0) - mu_i
         mu_k = mu_i + diff * (wj / wk)[:, None]
         self._mu[I] = mu_k
         # S_i + S_j + w_i w_j / w_k (diff diff^T), through reused buffers (fresh (k, d, d)
@@ -808,12 +817,13 @@ class PointStore:
         movers = m_new + (mark[m_new:] == 0).nonzero()[0]
         mark[J] = 0
         if len(movers):
-            for arr in (self._w, self._mu, self._S, self._ids, self._aug_row, self._inv_row,
-                        self._nn, self._nn_cost, self._lb, self._stale):
+            for arr in (self._w, self._ids, self._nn, self._nn_cost, self._lb, self._stale):
                 arr[holes] = arr[movers]
+            for arr in (self._mu, self._S, self._aug_row, self._inv_row):
+                arr[holes] = arr.take(movers, axis=0)
             for arr in (self._aug_colT, self._inv_colT) if self._scol_inv is None else \
                     (self._aug_colT, self._inv_colT, self._scol):
-                arr[:, holes] = arr[:, movers]
+                arr[:, holes] = arr.take(movers, axis=1)
         remap = np.arange(m)
         remap[movers] = holes
         self._nn[:m_new] = remap[self._nn[:m_new]]
