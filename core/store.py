@@ -149,6 +149,15 @@ class StoreChanges:
 # gathers keep ``a[rows]``, which is the cheaper of the two there.
 
 
+def _row_records(a: np.ndarray) -> np.ndarray:
+    """A 1-d view of a C-contiguous array's rows as opaque records (one per row): a merge
+    round's row moves through it are 1-d fancy indexing, byte for byte the same as
+    ``a[holes] = a[movers]`` (1.5 against 7.8 us for 10 rows of an (m, 4) float32 array
+    in isolation; in the stream 1.00-1.05x, most at d = 9-16). Writing computed rows
+    through a record view made per call was slower than ``a[rows] = values``."""
+    return a.reshape(len(a), -1).view(np.dtype((np.void, a[0].nbytes))).reshape(-1)
+
+
 def _as_positive_vector(value, dim: int, name: str) -> np.ndarray:
     arr = np.asarray(value, dtype=np.float64)
     if arr.ndim == 0:
@@ -268,6 +277,11 @@ class PointStore:
         self._nn_cost = np.full(cap, np.inf, dtype=np.float32)  # cost to _nn (exact unless stale)
         self._lb = np.full(cap, np.inf, dtype=np.float32)  # lower bound of the cheapest cost
         self._stale = np.zeros(cap, dtype=bool)
+        # row-record views (see _row_records) of the row-major arrays
+        self._mu_rec = _row_records(self._mu)
+        self._S_rec = _row_records(self._S)
+        self._aug_row_rec = _row_records(self._aug_row)
+        self._inv_row_rec = _row_records(self._inv_row)
         self._origin: np.ndarray | None = None
         self._m = 0
         self._next_id = 0
@@ -659,12 +673,13 @@ class PointStore:
         self._S.take(tk, axis=0, out=acc)
         acc += delta
         self._S[tk] = acc
-        self._mu[tk] = self._mu.take(tk, axis=0) + ysum / w_new[:, None]
+        mu_t = self._mu.take(tk, axis=0) + ysum / w_new[:, None]
+        self._mu[tk] = mu_t
         self._w[tk] = w_new
         self._ids[tk] = np.arange(self._next_id, self._next_id + n_k)
         self._next_id += n_k
         self._n_merges += n_p
-        self._set_mirror(tk, w=w_new)
+        self._set_mirror(tk, mu_t, None, w_new)
         # Links: by reducibility cost(k + P, l) >= min(cost(k, l), min_p cost(p, l))
         # and cost(p, l) >= cost(p, k), so the group's cheapest absorbed cost is a
         # lower bound for the grown point and for whoever pointed at it. Their link
@@ -817,10 +832,9 @@ class PointStore:
         movers = m_new + (mark[m_new:] == 0).nonzero()[0]
         mark[J] = 0
         if len(movers):
-            for arr in (self._w, self._ids, self._nn, self._nn_cost, self._lb, self._stale):
+            for arr in (self._w, self._ids, self._nn, self._nn_cost, self._lb, self._stale,
+                        self._mu_rec, self._S_rec, self._aug_row_rec, self._inv_row_rec):
                 arr[holes] = arr[movers]
-            for arr in (self._mu, self._S, self._aug_row, self._inv_row):
-                arr[holes] = arr.take(movers, axis=0)
             for arr in (self._aug_colT, self._inv_colT) if self._scol_inv is None else \
                     (self._aug_colT, self._inv_colT, self._scol):
                 arr[:, holes] = arr.take(movers, axis=1)
