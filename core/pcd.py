@@ -218,6 +218,33 @@ STREAM_BUFFER = 256
 STREAM_RESOLUTION_POINTS = 64
 
 
+def _stream_epsilon(X: np.ndarray) -> np.ndarray:
+    """``default_epsilon(X)``, bit for bit, with every dimension at once: a stream's
+    resolution from its first points (one sort of all columns instead of a unique and
+    a median per dimension: ~0.3 ms of a d = 2 stream's few ms, 1.2 ms at d = 13).
+
+    Sorted, a column's positive steps are the gaps between its consecutive distinct
+    values (a difference of two distinct floats is never 0), in the same order as
+    ``np.diff(np.unique(col))``; their median is the middle one, or the mean of the two
+    middle ones, ``(a + b) / 2``, as ``np.median`` computes it. A constant column gets 1.
+    """
+    n, d = X.shape
+    eps = np.ones(d)
+    if n < 2:
+        return eps
+    gaps = np.diff(np.sort(X, axis=0), axis=0)
+    positive = gaps > 0
+    count = positive.sum(axis=0)
+    gaps[~positive] = np.inf  # after the positive ones once sorted
+    gaps.sort(axis=0)
+    half = count // 2
+    cols = np.arange(d)
+    upper = gaps[np.minimum(half, n - 2), cols]
+    lower = gaps[np.maximum(half - 1, 0), cols]
+    med = np.where(count % 2 == 1, upper, (lower + upper) / 2)
+    return np.where(count > 0, med, eps)
+
+
 # --------------------------------------------------------------------------- statistics
 
 def weighted_stats(Z, w, S=None):
@@ -572,7 +599,8 @@ class PCD:
             d = X.shape[1]
             first = X[:STREAM_RESOLUTION_POINTS]
             wf = np.ones(len(first)) if w is None else w[:STREAM_RESOLUTION_POINTS]
-            self.epsilon_ = self._resolve_epsilon(first)
+            # (the default resolution computed as default_epsilon would, faster)
+            self.epsilon_ = _stream_epsilon(first) if self.epsilon is None else self._resolve_epsilon(first)
             self.center_ = (wf @ first) / wf.sum() if wf.sum() > 0 else first.mean(axis=0)
             self.min_piece_size_ = (float(self.min_piece_size) if self.min_piece_size is not None
                                     else float(max(d + 2, 8)))

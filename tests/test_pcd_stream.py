@@ -274,3 +274,31 @@ def test_bad_parameter_set_mid_stream_raises_at_the_read_and_keeps_the_stream():
         m.labels_
     m.set_params(n_neighbors=10)
     assert m.total_weight_ == pytest.approx(303)
+
+
+def test_stream_resolution_is_default_epsilon_bit_for_bit():
+    """A stream's default resolution (all dimensions at once) is default_epsilon's, to the
+    bit: continuous and measured columns, repeats, constant columns, -0.0 beside 0.0,
+    subnormal gaps, odd and even gap counts, one row."""
+    from classmap.core.pcd import _stream_epsilon, default_epsilon
+
+    rng = np.random.default_rng(4)
+    cases = [np.zeros((1, 3)), np.array([[0.0, -0.0], [-0.0, 0.0], [1.0, 2.0]])]
+    for t in range(400):
+        n, d = int(rng.integers(2, 70)), int(rng.integers(1, 6))
+        X = rng.normal(size=(n, d))
+        if t % 4 == 1:
+            X = np.round(X * 10, 1)  # measured to 0.1: repeats, few distinct gaps
+        elif t % 4 == 2:
+            X = rng.integers(0, 3, size=(n, d)).astype(float)
+            X[:, 0] = 7.0  # a constant column
+        elif t % 4 == 3:
+            X = X * 1e-310  # subnormal values and gaps
+            X[rng.random((n, d)) < 0.3] = -0.0
+        cases.append(X)
+    for X in cases:
+        assert _stream_epsilon(X).tobytes() == default_epsilon(X).tobytes(), X
+    # and a stream fed with them takes it as its resolution
+    X = np.round(rng.normal(size=(300, 2)) * 10, 1)
+    model = PCD(max_points=50).partial_fit(X)
+    np.testing.assert_array_equal(model.epsilon_, default_epsilon(X[:64]))
