@@ -487,18 +487,19 @@ def main(argv=None) -> int:
                     "(0: the full brute force, once per --shapes)")
     ap.add_argument("--k", type=int, default=10, help="--knn-only: neighbours per point")
     ap.add_argument("--mempool-hold", type=float, default=None, metavar="FRACTION",
-                    help="set the CUDA device's mempool release threshold (fraction of its memory) first: freed "
-                         "device memory then stays mapped across synchronisations (CUDA's default, 0, hands it "
-                         "back to the driver at each one)")
+                    help="set the CUDA device's mempool release threshold (fraction of its memory) instead of "
+                         "the library's (core.backend.CUDA_MEMPOOL_HOLD); 0 is CUDA's default, which hands freed "
+                         "memory back to the driver at each synchronisation")
     args = ap.parse_args(argv)
     sizes = [parse_size(x) for x in args.n.split(",") if x.strip()]
     if args.mempool_hold is not None:
-        import warp as wp
+        from classmap.core import backend
 
-        wp.init()
+        wp = backend.import_warp()
         if not wp.is_cuda_available():
             raise SystemExit("--mempool-hold needs a CUDA device")
         wp.set_mempool_release_threshold("cuda:0", args.mempool_hold)
+        backend.CUDA_MEMPOOL_HOLD = None  # the library leaves the device as set here (0: CUDA's default)
         print(f"mempool release threshold of cuda:0: {args.mempool_hold:g} of its memory", flush=True)
 
     def echo(line):

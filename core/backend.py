@@ -22,6 +22,14 @@ _BLAS_THREAD_GETTERS: list = []
 _warp_module = None
 _warp_error: Exception | None = None
 
+# Fraction of a CUDA device's memory that its stream-ordered pool keeps mapped after frees. CUDA's default
+# threshold, 0, hands freed memory back to the driver at every synchronisation, so every call of a kernel
+# path maps its arrays again (measured on an H100 for the cut scan alone: 4M x 4 9.07 -> 6.41 ms held).
+# Set once per device when a PCD device path first takes it, unless the process set a threshold of its own;
+# None leaves the device as it is.
+CUDA_MEMPOOL_HOLD: float | None = 0.25
+_HELD_DEVICES: set = set()
+
 
 def import_warp():
     """Return the initialised ``warp`` module; ImportError (with the cause) if it cannot load."""
@@ -80,6 +88,18 @@ def resolve_device(device: str = "auto") -> str:
             raise ValueError(f"device='cuda' was requested but {why}")
         return "cuda"
     return "cuda" if cuda_available() else "cpu"
+
+
+def hold_cuda_memory(dev):
+    """Apply ``CUDA_MEMPOOL_HOLD`` to the warp device ``dev`` (once; a no-op for the CPU, for a device whose
+    pool already has a nonzero threshold, or without mempool support). Returns ``dev``."""
+    if CUDA_MEMPOOL_HOLD is None or not getattr(dev, "is_cuda", False) or str(dev) in _HELD_DEVICES:
+        return dev
+    wp = import_warp()
+    _HELD_DEVICES.add(str(dev))
+    if wp.is_mempool_supported(dev) and wp.get_mempool_release_threshold(dev) == 0:
+        wp.set_mempool_release_threshold(dev, float(CUDA_MEMPOOL_HOLD))
+    return dev
 
 
 def warp_device(device: str = "auto"):

@@ -56,7 +56,7 @@ import threading
 
 import numpy as np
 
-from .backend import import_warp, resolve_device
+from .backend import hold_cuda_memory, import_warp, resolve_device
 from .cutscan import CutScanResult
 from .dl import LOG2_2PIE, VAR_FLOOR
 
@@ -1293,7 +1293,7 @@ def warp_level_scan(X, rows, offsets, means, eigvecs, weights, n_total: float, m
 
 def _device(device):
     resolved = resolve_device(device)
-    return wp.get_device("cuda:0" if resolved == "cuda" else "cpu")
+    return hold_cuda_memory(wp.get_device("cuda:0" if resolved == "cuda" else "cpu"))
 
 
 

@@ -27,7 +27,7 @@ import math
 
 import numpy as np
 
-from .backend import import_warp, resolve_device
+from .backend import hold_cuda_memory, import_warp, resolve_device
 
 wp = import_warp()
 wp.set_module_options({"enable_backward": False})
@@ -208,7 +208,7 @@ def _placeholder(dev, ndim):
 
 def _device(device):
     resolved = resolve_device(device)
-    return wp.get_device("cuda:0" if resolved == "cuda" else "cpu")
+    return hold_cuda_memory(wp.get_device("cuda:0" if resolved == "cuda" else "cpu"))
 
 
 def _float_array(x, name, shape=None):

@@ -285,6 +285,34 @@ def test_bad_values_found_by_the_kernels_raise_value_error(field, value, match):
         warp_cut_scan(Y, w, [0, 6], 6.0, 1.0, S, device="cpu")
 
 
+def test_hold_cuda_memory_leaves_the_cpu_device_alone():
+    wp = wp_cutscan.wp
+    dev = wp.get_device("cpu")
+    assert backend.hold_cuda_memory(dev) is dev
+    assert "cpu" not in backend._HELD_DEVICES
+
+
+@needs_cuda
+def test_a_device_scan_keeps_freed_memory_mapped_unless_the_process_chose(monkeypatch):
+    wp = wp_cutscan.wp
+    dev = wp.get_device("cuda:0")
+    if not wp.is_mempool_supported(dev):
+        pytest.skip("no CUDA mempool on this device")
+    before = wp.get_mempool_release_threshold(dev)
+    try:
+        wp.set_mempool_release_threshold(dev, 0)
+        monkeypatch.setattr(backend, "_HELD_DEVICES", set())
+        Y, w, off, _ = random_level(np.random.default_rng(1), 3, [50, 60])
+        warp_cut_scan(Y, w, off, 200.0, 2.0, device="cuda")
+        assert wp.get_mempool_release_threshold(dev) > 0
+        wp.set_mempool_release_threshold(dev, 12345)  # the process's own choice stays
+        monkeypatch.setattr(backend, "_HELD_DEVICES", set())
+        warp_cut_scan(Y, w, off, 200.0, 2.0, device="cuda")
+        assert wp.get_mempool_release_threshold(dev) == 12345
+    finally:
+        wp.set_mempool_release_threshold(dev, before)
+
+
 def test_resolve_device():
     assert backend.resolve_device("cpu") == "cpu"
     assert backend.resolve_device("auto") == ("cuda" if HAS_CUDA else "cpu")
