@@ -271,23 +271,37 @@ class PointStore:
         self._mark = np.zeros(cap, dtype=np.int8)  # scratch flags, all 0 between calls
         self._bound = np.full(cap, np.inf, dtype=np.float32)  # scratch bounds, all inf between calls
         self._buf_a = self._buf_b = np.zeros(0, dtype=np.float32)
-        self._buf_views: dict = {}  # (k, n) -> the two buffers' (k, n) views
         self._sbuf_a = self._sbuf_b = np.zeros(self._scatter_shape(0))
         self._nn = np.zeros(cap, dtype=np.int64)
         self._nn_cost = np.full(cap, np.inf, dtype=np.float32)  # cost to _nn (exact unless stale)
         self._lb = np.full(cap, np.inf, dtype=np.float32)  # lower bound of the cheapest cost
         self._stale = np.zeros(cap, dtype=bool)
-        # row-record views (see _row_records) of the row-major arrays
-        self._mu_rec = _row_records(self._mu)
-        self._S_rec = _row_records(self._S)
-        self._aug_row_rec = _row_records(self._aug_row)
-        self._inv_row_rec = _row_records(self._inv_row)
+        self._set_derived()
         self._origin: np.ndarray | None = None
         self._m = 0
         self._next_id = 0
         self._n_merges = 0
         self._last_ids = np.zeros(0, dtype=np.int64)
         self._watermark = 0
+
+    # Views into the store's own arrays (the row records, the scratch views) must keep
+    # aliasing them: a copy or a pickle carries the arrays and rebuilds the views.
+    _DERIVED = ("_mu_rec", "_S_rec", "_aug_row_rec", "_inv_row_rec", "_buf_views")
+
+    def __getstate__(self):
+        return {k: v for k, v in self.__dict__.items() if k not in self._DERIVED}
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._set_derived()
+
+    def _set_derived(self) -> None:
+        # row-record views (see _row_records) of the row-major arrays
+        self._mu_rec = _row_records(self._mu)
+        self._S_rec = _row_records(self._S)
+        self._aug_row_rec = _row_records(self._aug_row)
+        self._inv_row_rec = _row_records(self._inv_row)
+        self._buf_views = {}  # (k, n) -> the two scratch buffers' (k, n) views
 
     def _scatter_shape(self, n: int) -> tuple:
         return (n, self.dim) if self.scatter == "diagonal" else (n, self.dim, self.dim)

@@ -305,3 +305,28 @@ def test_a_diagonal_store_keeps_the_diagonal_of_the_full_stores_statistics(absor
         PointStore(d, 4, scatter="diagonal").add(np.zeros((1, d)), point_scatter=-np.ones((1, d)))
     with pytest.raises(ValueError, match="scatter must be one of"):
         PointStore(d, 4, scatter="sparse")
+
+
+@pytest.mark.parametrize("how", ["deepcopy", "pickle"])
+def test_a_copied_store_continues_like_the_original(how):
+    """A deep copy (or a pickle round-trip) of a store is a store of its own: fed the same
+    points, it ends where the original ends, bit for bit, and leaves the original alone."""
+    import copy
+    import pickle
+
+    rng = np.random.default_rng(8)
+    a = PointStore(3, 40, resolution=0.1)
+    b = PointStore(3, 40, resolution=0.1)
+    for _ in range(6):  # past the cap: merge rounds move points
+        X = rng.normal(size=(70, 3))
+        a.add(X)
+        b.add(X)
+    c = copy.deepcopy(a) if how == "deepcopy" else pickle.loads(pickle.dumps(a))
+    for _ in range(6):
+        X, w = rng.normal(size=(70, 3)), rng.uniform(0.5, 2.0, 70)
+        c.add(X, w)
+        b.add(X, w)
+    for k, v in b.to_state().items():
+        v2 = c.to_state()[k]
+        assert np.array_equal(v2, v) if isinstance(v, np.ndarray) else v2 == v, k
+    assert a.n_merges < b.n_merges  # the original did not move with its copy
