@@ -512,10 +512,15 @@ def run_bench(args) -> dict:
             time.sleep(0.05)
         raw_q = session.declare_querier(raw_key, consolidation=zenoh.ConsolidationMode.NONE, timeout=2.0)
 
-        def act_latencies(n_states: int, seconds: float, rate: float = 1000.0, querier=None):
+        def act_latencies(n_states: int, seconds: float, rate: float = 1000.0, querier=None, name: str = ""):
             # the CPU of the process that answers: the policy's, or the raw queryable's (zenoh's own share)
             server = procs["rawreply" if querier is raw_q else "policy"]
             querier = querier or act_q
+            spies = []
+            if args.spy and name:  # the answering process, and the policy's beside the raw queryable's runs
+                spies = [_start_spy(args.spy, name, server.pid, seconds)]
+                if server is not procs["policy"]:
+                    spies.append(_start_spy(args.spy, name + "_policy", procs["policy"].pid, seconds))
             payload = encode(ActRequest(states=querier_states[:n_states], mode="explore"))
             lat = []
             failures = 0
@@ -541,6 +546,9 @@ def run_bench(args) -> dict:
                 k += 1
             elapsed = time.perf_counter() - t0
             cpu = _cpu_seconds(server.pid)[0] - cpu0
+            for spy in spies:
+                if spy is not None:
+                    spy.wait(60)
             # the policy's CPU per second: in the raw queryable's runs, what it spends unqueried
             # (observing, planning, relabelling after a new map version) beside the act runs
             policy_cpu_per_s = (_cpu_seconds(procs["policy"].pid)[0] - policy_cpu0) / elapsed
@@ -550,8 +558,9 @@ def run_bench(args) -> dict:
 
         time.sleep(3.0)  # let the policy fetch its replica and plan before timing it
         progress("act, idle: raw queryable, single state, 64 states (2 s each, 1k queries/s)")
-        act = {"raw_idle_single": act_latencies(1, 2.0, querier=raw_q), "idle_single": act_latencies(1, 2.0),
-               "idle_batch64": act_latencies(64, 2.0)}
+        act = {"raw_idle_single": act_latencies(1, 2.0, querier=raw_q, name="raw_idle_single"),
+               "idle_single": act_latencies(1, 2.0, name="idle_single"),
+               "idle_batch64": act_latencies(64, 2.0, name="idle_batch64")}
         load_seconds = 4 * args.act_seconds + 10
         loader = _spawn(_module_cmd("publish", "--connect", endpoint, "--mode", "service", "--id", "load",
                                     "--seconds", str(load_seconds)), log)
@@ -560,9 +569,9 @@ def run_bench(args) -> dict:
                  f"single and 64 states {args.act_seconds:g} s each")
         before = stats()
         health_before = policy_health()
-        act["raw_ingest_single"] = act_latencies(1, args.act_seconds / 2, querier=raw_q)
-        act["ingest_single"] = act_latencies(1, args.act_seconds)
-        act["ingest_batch64"] = act_latencies(64, args.act_seconds)
+        act["raw_ingest_single"] = act_latencies(1, args.act_seconds / 2, querier=raw_q, name="raw_ingest_single")
+        act["ingest_single"] = act_latencies(1, args.act_seconds, name="ingest_single")
+        act["ingest_batch64"] = act_latencies(64, args.act_seconds, name="ingest_batch64")
         mid = stats()
         act["ingest_rate_during"] = (mid.transitions_applied - before.transitions_applied) / max(
             1e-9, mid.uptime_s - before.uptime_s)
@@ -634,6 +643,23 @@ def run_bench(args) -> dict:
             stop_processes(procs, [name], signal.SIGTERM, timeout=30.0)
         log.close()
     return results
+
+
+def _start_spy(folder: str, name: str, pid: int, seconds: float):
+    """py-spy (next to this Python, or on PATH) sampling every thread of `pid` for `seconds`, without
+    pausing it (--nonblocking), into folder/<name>.txt as collapsed stacks (--format raw), idle
+    frames included: where the answering process's threads are, waiting or not. None without py-spy."""
+    import shutil
+
+    exe = os.path.join(os.path.dirname(sys.executable), "py-spy")
+    exe = exe if os.path.exists(exe) else shutil.which("py-spy")
+    if exe is None:
+        progress("--spy: no py-spy next to this Python or on PATH")
+        return None
+    os.makedirs(folder, exist_ok=True)
+    return subprocess.Popen([exe, "record", "--nonblocking", "--threads", "--idle", "--format", "raw", "-r", "250",
+                             "-d", str(max(1, int(seconds))), "-p", str(pid), "-o", os.path.join(folder, f"{name}.txt")],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
 def _map_final(final) -> dict:
@@ -739,6 +765,9 @@ def main(argv=None) -> int:
                         help="no ingest runs: one publisher for --seconds, the first refit, then act and visibility")
     parser.add_argument("--policy-args", default="", metavar="ARGS",
                         help="extra options of the policy service, e.g. '--observe-max-rate 10000 --observe-chunk 16'")
+    parser.add_argument("--spy", default=None, metavar="DIR",
+                        help="py-spy record (collapsed stacks, every thread, idle frames too) of the process "
+                             "answering each act run into DIR/<run>.txt (py-spy next to this Python or on PATH)")
     parser.add_argument("--out", default=None, metavar="DIR",
                         help="folder for results.md, results.json and services.png (created if missing)")
     comp = sub.add_parser("components", help="in-process costs: decode, ContextMap.add and lookup")

@@ -953,8 +953,8 @@ class ContextMap:
             rows, inv = np.unique(contexts, axis=0, return_inverse=True)
         ids = np.empty(len(rows), dtype=np.int64)
         tuples = {}
-        for r, row in enumerate(rows):
-            t = tuple(int(c) for c in row)
+        for r, row in enumerate(rows.tolist()):
+            t = tuple(row)
             sid = self._signatures.get(t)
             if sid is None:
                 sid = self._new_signature_id(t)

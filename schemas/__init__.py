@@ -25,7 +25,9 @@ from .messages import (
     array_to_wire,
     arrays_checksum,
     decode,
+    decode_act_request,
     encode,
+    encode_act_reply,
 )
 
 __all__ = [
@@ -33,5 +35,6 @@ __all__ = [
     "Ack", "ActReply", "ActRequest", "DimensionSpec", "EpisodeSummary", "ErrorReply", "Health",
     "LookupReply", "LookupRequest", "MapVersion", "Message", "MessageError", "SnapshotReply",
     "SpaceDeclaration", "Stats", "TransitionBatch", "WorkerIngest",
-    "array_from_wire", "array_to_wire", "arrays_checksum", "decode", "encode",
+    "array_from_wire", "array_to_wire", "arrays_checksum", "decode", "decode_act_request", "encode",
+    "encode_act_reply",
 ]

@@ -398,6 +398,58 @@ def _short(err: ValidationError) -> str:
     return "; ".join(parts) + more
 
 
+_ACT_REQUEST_KEYS = frozenset({"kind", "schema_version", "states", "mode", "worker"})
+_ACT_MODES = ("explore", "exploit")
+
+
+def decode_act_request(data: Any) -> "ActRequest":
+    """``decode(data, ActRequest)``: the same requests accepted, as the same model, and the same
+    reasons for the rest. A well-formed request (the fields of an ActRequest and nothing else,
+    every check of its validation passed here: the states an array of the wire layout or numbers
+    that `array_from_wire` takes, 2-D, non-empty, numeric, finite; a known mode; a valid worker
+    id or none) is built without pydantic's pass over it (``model_construct``); anything else
+    goes through `decode`, which says why it is refused. An act query's decode was ~30 us of the
+    policy's CPU (9 us on the 16-core host) for ~1 us of msgpack."""
+    raw = data.to_bytes() if hasattr(data, "to_bytes") else data
+    if isinstance(raw, (bytes, bytearray, memoryview)):
+        try:
+            body = msgpack.unpackb(raw, raw=False, strict_map_key=True)
+        except Exception:  # noqa: BLE001 - decode below says why
+            body = None
+        if (type(body) is dict and body.get("kind") == "act" and body.keys() <= _ACT_REQUEST_KEYS
+                and type(body.get("schema_version")) is int and body["schema_version"] == SCHEMA_VERSION):
+            mode = body.get("mode", "explore")
+            worker = body.get("worker")
+            if type(mode) is str and mode in _ACT_MODES and (worker is None or _valid_name(worker)):
+                try:
+                    states = _float2d(array_from_wire(body.get("states")), "states")
+                except (ValueError, TypeError):
+                    states = None
+                if type(states) is np.ndarray:
+                    return ActRequest.model_construct(schema_version=SCHEMA_VERSION, states=states, mode=mode,
+                                                      worker=worker)
+    return decode(raw, ActRequest)
+
+
+def _valid_name(value) -> bool:
+    try:
+        return type(value) is str and check_name(value) == value
+    except ValueError:
+        return False
+
+
+def encode_act_reply(actions: np.ndarray, map_version: int, policy: str) -> bytes:
+    """``encode(ActReply(actions=actions, map_version=map_version, policy=policy))``, the same bytes,
+    without building and dumping the model for a reply whose fields are the service's own: a 1-D
+    int64 array, an int and a str (anything else goes through the model, which validates it)."""
+    if (type(actions) is np.ndarray and actions.dtype == np.int64 and actions.ndim == 1
+            and type(map_version) is int and type(policy) is str):
+        return msgpack.packb({"schema_version": SCHEMA_VERSION, "actions": array_to_wire(actions),
+                              "map_version": map_version, "policy": policy, "kind": ActReply.KIND},
+                             use_bin_type=True)
+    return encode(ActReply(actions=actions, map_version=map_version, policy=policy))
+
+
 def decode(data: Any, expected: type[Message] | tuple[type[Message], ...] | None = None) -> Message:
     """msgpack bytes -> model; raises MessageError(reason) for anything invalid."""
     if hasattr(data, "to_bytes"):  # zenoh.ZBytes

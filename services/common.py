@@ -42,12 +42,14 @@ def reply_error(query: zenoh.Query, reason: str) -> None:
     query.reply_err(encode(ErrorReply(reason=reason)))
 
 
-def answer_query(query: zenoh.Query, key: str, handle: Callable[[zenoh.Query], Message]) -> None:
-    """Reply to one query with `handle(query)`'s message; a MessageError/ValueError becomes an
-    error reply with its reason, any other exception is logged and answered too. Never raises."""
+def answer_query(query: zenoh.Query, key: str, handle: Callable[[zenoh.Query], Message | bytes]) -> None:
+    """Reply to one query with `handle(query)`'s message (or its bytes, already encoded); a
+    MessageError/ValueError becomes an error reply with its reason, any other exception is logged
+    and answered too. Never raises."""
     with query:  # the final reply is sent when the query is dropped
         try:
-            query.reply(key, encode(handle(query)))
+            reply = handle(query)
+            query.reply(key, reply if type(reply) is bytes else encode(reply))
         except MessageError as exc:
             reply_error(query, exc.reason)
         except ValueError as exc:

@@ -16,6 +16,7 @@ truth, the policy learns from what it can keep up with.
 """
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import threading
@@ -54,6 +55,10 @@ def add_arguments(p) -> None:
                         f"(default {OBSERVE_CHUNK})")
     p.add_argument("--act-max-wait", type=float, default=0.5,
                    help="seconds an act query waits for the batch a class policy is learning from (0: never)")
+    p.add_argument("--switch-interval", type=float, default=None, metavar="SECONDS",
+                   help="the process's GIL switch interval: how long an act query's thread waits at most "
+                        "for the GIL each time it takes it back while the observe or plan thread holds it "
+                        f"(default {SERVING_SWITCH_INTERVAL_S:g}; Python's own is 0.005)")
     p.add_argument("--checkpoint", default=None, help="folder for the policy's checkpoint (restored at start)")
     p.add_argument("--checkpoint-every", type=float, default=30.0)
     p.add_argument("--seed", type=int, default=0)
@@ -70,6 +75,7 @@ OBSERVE_MAX_CPU = 0.5
 ACT_FIRST_MAX_WAIT_S = 0.005
 # The file around any policy's state: format tag + sha256 (services.common.seal_checkpoint).
 POLICY_FILE_FORMAT = "classmap-policy-service/1"
+_NO_GUARD = contextlib.nullcontext()  # (reusable: it holds nothing)
 
 
 class Policy(Protocol):
@@ -139,7 +145,10 @@ class _Model:
         for (i, j, k), c in zip(keys.tolist(), counts.tolist()):
             self.edges[(i, j, k)] = self.edges.get((i, j, k), 0) + c
 
-    def plan(self, gamma: float, known_after: int, sweeps: int = 200, tol: float = 1e-6) -> None:
+    def plan(self, gamma: float, known_after: int, sweeps: int = 200, tol: float = 1e-6,
+             between_sweeps=None) -> None:
+        """Value iteration (optimistic, then not) into q_explore / q_exploit; ``between_sweeps()``, if
+        given, is called after each sweep (CountPolicy lets running act queries go first there)."""
         S, A = self.n_sa.shape
         if S == 0:
             return
@@ -172,6 +181,8 @@ class _Model:
                     v = v_new
                     break
                 v = v_new
+                if between_sweeps is not None:
+                    between_sweeps()
             if optimistic:
                 self.q_explore = q
             else:
@@ -289,7 +300,7 @@ class CountPolicy:
                 self._yield_to_acts()
             start = stop
             time.sleep(0)
-        model.plan(self.gamma, self.known_after)
+        model.plan(self.gamma, self.known_after, between_sweeps=self._acts_go_first)
         with self._lock:
             self._model = model
             self._dirty = False
@@ -313,6 +324,11 @@ class CountPolicy:
             self._kept.append(cols)
             self._dirty = True
             self.observed += len(cols[1])
+
+    def _acts_go_first(self) -> None:
+        """Between two steps of planning (a sweep: ~50-500 us of the GIL): wait while act calls run."""
+        if self._acting:
+            self._yield_to_acts()
 
     def _yield_to_acts(self) -> None:
         """Let the GIL go to act queries between two observe chunks: once, and for as long as an act
@@ -355,7 +371,7 @@ class CountPolicy:
             if not self._dirty:
                 return
             self._dirty = False
-            self._model.plan(self.gamma, self.known_after)
+            self._model.plan(self.gamma, self.known_after, between_sweeps=self._acts_go_first)
 
     def act(self, states, mode: str = "explore") -> np.ndarray:
         if mode not in ("explore", "exploit"):
@@ -447,7 +463,8 @@ class PolicyService:
         self._learned_batches = 0
         self.waiting_acts = 0  # act queries waiting for a batch now
         self.act_waits = 0  # act queries that waited, in all
-        self.acts_inline = 0  # act queries of a policy that is not thread-safe answered in the callback
+        self.acts_inline = 0  # act queries of a policy whose acts may wait answered in the callback
+        self._replica_busy = False  # a replica (or version) is being fetched or installed
         self.policy = None
         self.space = None
         # Policies that do not say they are thread-safe get their calls serialised: act,
@@ -509,9 +526,7 @@ class PolicyService:
         return self.policy_factory(n_actions, space=space) if takes_space else self.policy_factory(n_actions)
 
     def _guard(self, policy):
-        import contextlib
-
-        return contextlib.nullcontext() if getattr(policy, "thread_safe", False) else self._policy_lock
+        return _NO_GUARD if getattr(policy, "thread_safe", False) else self._policy_lock
 
     def _version_loop(self) -> None:
         from classmap.schemas import MapVersion, MessageError, decode
@@ -530,64 +545,74 @@ class PolicyService:
 
     def _replica_loop(self) -> None:
         """Fetch the map's snapshot when a new version is announced (and until the first one)."""
-        from classmap.schemas import SnapshotReply
-        from classmap.schemas.client import RemoteError, query
-
-        from .common import release_free_memory
-
         while not self.stop.is_set():
             if not self._refresh.wait(1.0):
                 if self.policy is not None:
                     continue
             self._refresh.clear()
-            if self.policy is not None and not getattr(self.policy, "uses_map_contexts", True):
-                # A policy that learns from the transitions alone needs the version, not a replica:
-                # fetching one per version cost tens of MB that grew with the map's contexts.
-                version = self._want_version
-                if version != self.map_version:
-                    with self._guard(self.policy):
-                        self.policy.set_map_version(version)
-                    self.map_version = version
-                continue
+            self._replica_busy = True  # (idle() is False meanwhile: a set_map may take the policy)
             try:
-                # the contexts alone: lookups need no stored points (about half a snapshot)
-                snap = query(self.session, self.keys.snapshot + "?part=contexts", None, SnapshotReply,
-                             timeout=10.0)
-            except RemoteError:  # no space declared yet
-                snap = None
-            except Exception:  # noqa: BLE001
-                log.exception("snapshot fetch failed")
-                snap = None
-            if snap is None:
-                self.stop.wait(0.5)
-                self._refresh.set()
-                continue
-            if self.policy is None:
-                self.space = snap.space
-                policy = self._make_policy(snap.space)
-                if self._restored_state is not None and hasattr(policy, "load_state"):
-                    try:
-                        policy.load_state(self._restored_state)
-                    except Exception as exc:  # noqa: BLE001 - any failure: refuse, keep the file
-                        self.failure = (f"{self.checkpoint_path} does not fit this policy and map ({exc}); "
-                                        "refusing to start over it (move it away to start afresh)")
-                        log.error("%s", self.failure)
-                        self.stop.set()
-                        return
-                    log.info("restored %s", self.checkpoint_path)
-                self.policy = policy
-                log.info("policy %s for map %s: %d actions", self.name, self.keys.map, len(snap.space.actions))
-            if snap.version != self.map_version or self.policy.map_version == 0:
-                cmap = replica_from_reply(snap.snapshot)
-                version = snap.version
-                del snap  # its bytes are in cmap now
+                if not self._replica_step():
+                    return
+            finally:
+                self._replica_busy = False
+
+    def _replica_step(self) -> bool:
+        """One refresh of the replica (or of the version alone); False: the service must stop."""
+        from classmap.schemas import SnapshotReply
+        from classmap.schemas.client import RemoteError, query
+
+        from .common import release_free_memory
+
+        if self.policy is not None and not getattr(self.policy, "uses_map_contexts", True):
+            # A policy that learns from the transitions alone needs the version, not a replica:
+            # fetching one per version cost tens of MB that grew with the map's contexts.
+            version = self._want_version
+            if version != self.map_version:
                 with self._guard(self.policy):
-                    self.policy.set_map(cmap)
-                del cmap
+                    self.policy.set_map_version(version)
                 self.map_version = version
-            else:
-                del snap
-            release_free_memory()  # the reply and the previous replica (tens of MB) are garbage now
+            return True
+        try:
+            # the contexts alone: lookups need no stored points (about half a snapshot)
+            snap = query(self.session, self.keys.snapshot + "?part=contexts", None, SnapshotReply,
+                         timeout=10.0)
+        except RemoteError:  # no space declared yet
+            snap = None
+        except Exception:  # noqa: BLE001
+            log.exception("snapshot fetch failed")
+            snap = None
+        if snap is None:
+            self.stop.wait(0.5)
+            self._refresh.set()
+            return True
+        if self.policy is None:
+            self.space = snap.space
+            policy = self._make_policy(snap.space)
+            if self._restored_state is not None and hasattr(policy, "load_state"):
+                try:
+                    policy.load_state(self._restored_state)
+                except Exception as exc:  # noqa: BLE001 - any failure: refuse, keep the file
+                    self.failure = (f"{self.checkpoint_path} does not fit this policy and map ({exc}); "
+                                    "refusing to start over it (move it away to start afresh)")
+                    log.error("%s", self.failure)
+                    self.stop.set()
+                    return False
+                log.info("restored %s", self.checkpoint_path)
+            self.policy = policy
+            log.info("policy %s for map %s: %d actions", self.name, self.keys.map, len(snap.space.actions))
+        if snap.version != self.map_version or self.policy.map_version == 0:
+            cmap = replica_from_reply(snap.snapshot)
+            version = snap.version
+            del snap  # its bytes are in cmap now
+            with self._guard(self.policy):
+                self.policy.set_map(cmap)
+            del cmap
+            self.map_version = version
+        else:
+            del snap
+        release_free_memory()  # the reply and the previous replica (tens of MB) are garbage now
+        return True
 
     def _observe_loop(self) -> None:
         from classmap.schemas import MessageError, TransitionBatch, decode
@@ -666,14 +691,17 @@ class PolicyService:
                 data = policy.state_bytes()
             atomic_write(self.checkpoint_path, seal_checkpoint(POLICY_FILE_FORMAT, data))
 
-    def _on_act(self, query, may_wait: bool = True):
-        """The reply to one act query. ``may_wait``: whether it may wait for the batch a policy that
-        plans as it observes is learning (not in zenoh's callback: see ``_serve_act``)."""
-        from classmap.schemas import ActReply, ActRequest, decode
+    def _on_act(self, query, may_wait: bool = True) -> bytes:
+        """The reply to one act query, encoded. ``may_wait``: whether it may wait for the batch a
+        policy that plans as it observes is learning (not in zenoh's callback: see ``_serve_act``).
+        The request is decoded and validated as `decode` does (`decode_act_request`: the same
+        refusals and reasons); the reply is written as `encode(ActReply(...))` would
+        (`encode_act_reply`: the same bytes) without a model built and dumped for it."""
+        from classmap.schemas import decode_act_request, encode_act_reply
 
         from .common import query_payload
 
-        req = decode(query_payload(query), ActRequest)
+        req = decode_act_request(query_payload(query))
         policy = self.policy
         if policy is None:
             raise ValueError("the policy has no map yet (no space declared)")
@@ -694,8 +722,8 @@ class PolicyService:
         with self._guard(policy):
             actions = policy.act(req.states, req.mode)
         self.acts += 1
-        return ActReply(actions=np.asarray(actions, np.int64), map_version=self.map_version,
-                        policy=getattr(policy, "name", type(policy).__name__))
+        return encode_act_reply(np.asarray(actions, np.int64), self.map_version,
+                                getattr(policy, "name", type(policy).__name__))
 
     def _answers_inline(self, policy) -> bool:
         """Whether act queries are answered inside zenoh's callback: for a thread-safe policy that
@@ -712,6 +740,8 @@ class PolicyService:
         pending: queue.SimpleQueue = queue.SimpleQueue()
 
         def on_query(query):
+            if self.stop.is_set():  # a stopped service answers nothing (close() undeclares this queryable)
+                return
             policy = self.policy
             if policy is not None and self._answers_inline(policy):
                 self._answer_act(query)
@@ -732,12 +762,21 @@ class PolicyService:
         return t
 
     def _answered_if_free(self, policy, query) -> bool:
-        """A policy that is not thread-safe (the class policy) answered in zenoh's callback when that
-        needs no waiting: nothing else holds it (a lock taken without blocking) and it is not learning
-        from a batch (its acts wait for that batch: the act thread does). Saves the hand-off to the
-        act thread; False (nothing done) otherwise."""
+        """A policy whose acts may have to wait (one that plans as it observes, as the class policy,
+        or one that is not thread-safe) answered in zenoh's callback when that needs no waiting: it
+        is not learning from a batch (its acts wait for that batch: the act thread does) and, if it is
+        not thread-safe, nothing else holds it (its lock taken without blocking). Saves the hand-off
+        to the act thread; False (nothing done) otherwise."""
         if getattr(policy, "thread_safe", False):
-            return False
+            # (a thread-safe policy gets here only if it plans as it observes, as the class policy
+            # does: its acts wait for the batch being learned, none now)
+            if self.act_max_wait > 0 and self._learning_busy:
+                return False
+            from .common import answer_query
+
+            self.acts_inline += 1  # (counted before the reply leaves: whoever got it sees the count)
+            answer_query(query, self.keys.act, lambda q: self._on_act(q, may_wait=False))
+            return True
         lock = self._policy_lock
         if not lock.acquire(blocking=False):
             return False
@@ -748,8 +787,8 @@ class PolicyService:
             # began, is answered from the plan before it)
             from .common import answer_query
 
+            self.acts_inline += 1  # (counted before the reply leaves: whoever got it sees the count)
             answer_query(query, self.keys.act, lambda q: self._on_act(q, may_wait=False))
-            self.acts_inline += 1
             return True
         finally:
             lock.release()
@@ -760,6 +799,21 @@ class PolicyService:
 
         answer_query(query, self.keys.act, self._on_act)
 
+    def idle(self) -> bool:
+        """Whether an act query asked now would be answered without waiting for anything: a policy
+        exists, no replica is being fetched or installed, no batch is being learned and, for a
+        policy that is not thread-safe, nothing holds it (its lock is free this instant; the plan
+        thread takes it a moment every 0.2 s). In the health reply's info as ``idle``."""
+        policy = self.policy
+        if policy is None or self._replica_busy or self._learning_busy:
+            return False
+        if getattr(policy, "thread_safe", False):
+            return True
+        if not self._policy_lock.acquire(blocking=False):
+            return False
+        self._policy_lock.release()
+        return True
+
     def _on_health(self, query):
         from classmap.schemas import Health
 
@@ -768,6 +822,7 @@ class PolicyService:
                       uptime_s=time.monotonic() - self.started,
                       detail="serving" if policy is not None else "waiting for the map",
                       info={"acts": self.acts, "act_waits": self.act_waits, "acts_inline": self.acts_inline,
+                            "idle": self.idle(),
                             "map_version": self.map_version,
                             "observed": getattr(policy, "observed", 0), "skipped": self.skipped,
                             "skipped_for_cpu": self.skipped_for_cpu,
@@ -780,7 +835,7 @@ class PolicyService:
 SERVING_SWITCH_INTERVAL_S = 0.0005
 
 
-def tune_for_serving() -> None:
+def tune_for_serving(switch_interval: float | None = None) -> None:
     """This process serves latency-bound queries on few cores: one BLAS thread (an act's products
     are small; waking BLAS threads on a loaded 2-core machine cost more than the product, and
     threadpoolctl lets only one Python thread change OpenBLAS's count, so a per-call limit in the
@@ -795,7 +850,7 @@ def tune_for_serving() -> None:
         pass
     else:
         threadpool_limits(1, user_api="blas")
-    sys.setswitchinterval(SERVING_SWITCH_INTERVAL_S)
+    sys.setswitchinterval(SERVING_SWITCH_INTERVAL_S if switch_interval is None else switch_interval)
 
 
 def run(args) -> int:
@@ -835,7 +890,10 @@ def run(args) -> int:
         def factory(n):
             return CountPolicy(n, gamma=args.gamma, known_after=args.known_after, buffer_size=args.buffer,
                                seed=args.seed, observe_chunk=args.observe_chunk)
-    tune_for_serving()
+    if args.switch_interval is not None and not 0 < args.switch_interval <= 1:
+        log.error("--switch-interval must be in (0, 1] seconds, got %r", args.switch_interval)
+        return 2
+    tune_for_serving(args.switch_interval)
     session = open_session(args.connect)
     try:
         service = PolicyService(

@@ -69,9 +69,12 @@ def test_act_waits_for_the_batch_being_learned(map_service, max_wait):
                             act_max_wait=max_wait)
     worker = MapClient(session, "pace", f"w{int(max_wait)}", act_timeout_s=90.0, liveliness=False)
     try:
-        wait_until(lambda: service.policy is not None, 60, "the policy service's policy")
+        wait_until(service.idle, 60, "the policy service idle")
         rng = np.random.default_rng(0)
         s = rng.uniform(-1, 1, (64, 4))
+        # idle, a thread-safe policy that plans as it observes is answered in the callback
+        assert worker.act(s[:4]).shape == (4,)
+        assert service.acts_inline == 1 and service.act_waits == 0
         worker.send(s, rng.integers(0, 8, 64), s, np.zeros(64), np.zeros(64, bool))
         assert policy.entered.wait(60), "the policy never started learning from the batch"
         answered = {}
@@ -94,10 +97,12 @@ def test_act_waits_for_the_batch_being_learned(map_service, max_wait):
         assert answered["actions"] is not None and answered["actions"].shape == (4,)
         assert answered["gate_open"] is (max_wait > 0)
         assert service.act_waits == (1 if max_wait > 0 else 0)
+        # while it learns: waited for in the act thread, or (max_wait 0: no waiting) in the callback
+        assert service.acts_inline == (1 if max_wait > 0 else 2)
         wait_until(lambda: policy.observed == 64, 30, "the batch learned")
     finally:
         policy.gate.set()
-        service.stop.set()
+        service.close()  # (its act queryable would answer the next test's queries)
         worker.close()
     with pytest.raises(ValueError, match="act_max_wait"):
         PolicyService(session, "pace", name="bad", act_max_wait=-1.0)
@@ -165,11 +170,18 @@ def test_a_policy_that_is_not_thread_safe_is_answered_in_the_callback_only_when_
     service = PolicyService(session, "pace", name="locked", policy_factory=lambda n: policy, act_max_wait=60.0)
     worker = MapClient(session, "pace", "locked", act_timeout_s=90.0, liveliness=False)
     try:
-        wait_until(lambda: service.policy is not None, 60, "the policy service's policy")
         rng = np.random.default_rng(2)
         s = rng.uniform(-1, 1, (64, 4))
-        assert worker.act(s[:4]).shape == (4,)
-        assert service.acts_inline == 1 and service.act_waits == 0
+        # Idle (no replica being installed, nothing learned, the lock free), its act is answered in the
+        # callback. The plan thread takes the lock a moment every 0.2 s, so an act may still find it
+        # held: asked again (each time once the service is idle) until one is answered in the callback;
+        # one that is not goes to the act thread (answered there at once: nothing to wait for).
+        for asked in range(1, 11):
+            wait_until(service.idle, 60, "the policy service idle")
+            assert worker.act(s[:4]).shape == (4,)
+            if service.acts_inline:
+                break
+        assert service.acts_inline == 1 and service.act_waits == 0 and service.acts == asked
         worker.send(s, rng.integers(0, 8, 64), s, np.zeros(64), np.zeros(64, bool))
         assert policy.entered.wait(60), "the policy never started learning from the batch"
         answered = {}
@@ -186,7 +198,7 @@ def test_a_policy_that_is_not_thread_safe_is_answered_in_the_callback_only_when_
         asker.join(60)
         assert not asker.is_alive() and answered["gate_open"] is True
         assert answered["actions"].shape == (4,)
-        assert service.acts_inline == 1 and service.act_waits == 1
+        assert service.acts_inline == 1 and service.act_waits == 1 and service.acts == asked + 1
     finally:
         policy.gate.set()
         service.close()  # (its act queryable would answer the next test's queries)
