@@ -29,9 +29,11 @@ is compressed into the store in chunks, and PCD runs in ``refit()`` (every
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import struct
 import threading
+import time
 from collections import deque
 from dataclasses import dataclass
 
@@ -57,6 +59,26 @@ _LN2 = np.log(2.0)
 _LOOKUP_CHUNK_ELEMENTS = 1 << 18  # pieces x states x features per lookup pass
 _QUADRATIC_MAX_FEATURES = 64  # lookups by one GEMM of quadratic features up to here (see _build_lookup_tables)
 _EXP_FLOOR = -700.0  # shifted log densities below this add nothing to a log-sum-exp (see _collection_log_densities)
+
+
+_BLAS_CHECK = threading.local()  # when this thread last found BLAS at one thread (time.monotonic)
+_BLAS_CHECK_EVERY_S = 1.0
+_NO_CONTEXT = contextlib.nullcontext()
+
+
+def _one_blas_thread():
+    """`single_threaded_blas()` for a lookup, or a no-op context where this thread found BLAS at one
+    thread already within the last second (a serving process sets it once at start): that check,
+    two look-ups through threadpoolctl, was ~18 us of a 94 us one-state lookup on the 16-core host.
+    A count raised meanwhile is seen within a second (until then lookups run on it: slower, the
+    same values)."""
+    now = time.monotonic()
+    if now - getattr(_BLAS_CHECK, "single_at", -_BLAS_CHECK_EVERY_S) < _BLAS_CHECK_EVERY_S:
+        return _NO_CONTEXT
+    ctx = single_threaded_blas()
+    if isinstance(ctx, contextlib.nullcontext):
+        _BLAS_CHECK.single_at = now
+    return ctx
 
 
 @dataclass(frozen=True)
@@ -890,7 +912,7 @@ class ContextMap:
         """(b, A) best context and (b, A) margin in bits (best against runner-up) of phi rows."""
         # one BLAS thread: the GEMMs are small, and a multi-threaded OpenBLAS on a busy 2-core
         # machine made a 64-state lookup 3-6x slower than one thread
-        with single_threaded_blas():
+        with _one_blas_thread():
             coll = self._collection_log_densities(self._log_densities(phi))  # (C, b)
         b = len(phi)
         A, c_max = self._lk_grid
