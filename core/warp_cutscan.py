@@ -138,13 +138,8 @@ def _keys_kernel(Y: wp.array2d(dtype=wp.float64), k0: int, n: int,
     vals[t] = t
 
 
-@wp.kernel
-def _segkey_kernel(vals: wp.array(dtype=wp.int32), offsets: wp.array(dtype=wp.int32), n_seg: int, n: int,
-                   keys: wp.array(dtype=wp.int32)):
-    r = wp.tid()
-    v = vals[r]
-    a = v // n
-    i = v - a * n
+@wp.func
+def _segment_of(offsets: wp.array(dtype=wp.int32), n_seg: int, i: int):
     lo = int(0)
     hi = n_seg
     while hi - lo > 1:  # last segment whose start is <= i (empty segments repeat offsets)
@@ -153,7 +148,16 @@ def _segkey_kernel(vals: wp.array(dtype=wp.int32), offsets: wp.array(dtype=wp.in
             lo = mid
         else:
             hi = mid
-    keys[r] = a * n_seg + lo
+    return lo
+
+
+@wp.kernel
+def _segkey_kernel(vals: wp.array(dtype=wp.int32), offsets: wp.array(dtype=wp.int32), n_seg: int, n: int,
+                   keys: wp.array(dtype=wp.int32)):
+    r = wp.tid()
+    v = vals[r]
+    a = v // n
+    keys[r] = a * n_seg + _segment_of(offsets, n_seg, v - a * n)
 
 
 @wp.kernel
@@ -182,16 +186,7 @@ def _segkey_pos_kernel(vals: wp.array(dtype=wp.int32), offsets: wp.array(dtype=w
     r = wp.tid()
     v = vals[r]
     a = v // n
-    i = v - a * n
-    lo = int(0)
-    hi = n_seg
-    while hi - lo > 1:  # last segment whose start is <= i (empty segments repeat offsets)
-        mid = (lo + hi) // 2
-        if offsets[mid] <= i:
-            lo = mid
-        else:
-            hi = mid
-    keys[r] = a * n_seg + lo
+    keys[r] = a * n_seg + _segment_of(offsets, n_seg, v - a * n)
     rows[r] = v
     vals[r] = r
 
