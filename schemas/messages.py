@@ -402,14 +402,14 @@ _ACT_REQUEST_KEYS = frozenset({"kind", "schema_version", "states", "mode", "work
 _ACT_MODES = ("explore", "exploit")
 
 
-def decode_act_request(data: Any) -> "ActRequest":
-    """``decode(data, ActRequest)``: the same requests accepted, as the same model, and the same
-    reasons for the rest. A well-formed request (the fields of an ActRequest and nothing else,
-    every check of its validation passed here: the states an array of the wire layout or numbers
-    that `array_from_wire` takes, 2-D, non-empty, numeric, finite; a known mode; a valid worker
-    id or none) is built without pydantic's pass over it (``model_construct``); anything else
-    goes through `decode`, which says why it is refused. An act query's decode was ~30 us of the
-    policy's CPU (9 us on the 16-core host) for ~1 us of msgpack."""
+def decode_act_request(data: Any) -> tuple[np.ndarray, str, str | None]:
+    """``(states, mode, worker)`` of ``decode(data, ActRequest)``: the same requests accepted, with the
+    same values, and the same reasons (MessageError) for the rest. A well-formed request (the fields
+    of an ActRequest and nothing else, every check of its validation passed here: the states an array
+    of the wire layout or numbers that `array_from_wire` takes, 2-D, non-empty, numeric, finite; a
+    known mode; a valid worker id or none) is read without building a model (pydantic's pass and
+    ``model_construct`` were ~17 of an act query's ~32 us of decoding here); anything else goes
+    through `decode`, which says why it is refused."""
     raw = data.to_bytes() if hasattr(data, "to_bytes") else data
     if isinstance(raw, (bytes, bytearray, memoryview)):
         try:
@@ -426,9 +426,9 @@ def decode_act_request(data: Any) -> "ActRequest":
                 except (ValueError, TypeError):
                     states = None
                 if type(states) is np.ndarray:
-                    return ActRequest.model_construct(schema_version=SCHEMA_VERSION, states=states, mode=mode,
-                                                      worker=worker)
-    return decode(raw, ActRequest)
+                    return states, mode, worker
+    req = decode(raw, ActRequest)
+    return req.states, req.mode, req.worker
 
 
 def _valid_name(value) -> bool:

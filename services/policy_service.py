@@ -701,12 +701,12 @@ class PolicyService:
 
         from .common import query_payload
 
-        req = decode_act_request(query_payload(query))
+        states, mode, _ = decode_act_request(query_payload(query))
         policy = self.policy
         if policy is None:
             raise ValueError("the policy has no map yet (no space declared)")
-        if req.states.shape[1] != len(self.space.dims):
-            raise ValueError(f"states have {req.states.shape[1]} dimensions, the map declares "
+        if states.shape[1] != len(self.space.dims):
+            raise ValueError(f"states have {states.shape[1]} dimensions, the map declares "
                              f"{len(self.space.dims)}")
         if may_wait and self.act_max_wait > 0 and getattr(policy, "plans_on_observe", False):
             with self._learning:
@@ -720,7 +720,7 @@ class PolicyService:
                     finally:
                         self.waiting_acts -= 1
         with self._guard(policy):
-            actions = policy.act(req.states, req.mode)
+            actions = policy.act(states, mode)
         self.acts += 1
         return encode_act_reply(np.asarray(actions, np.int64), self.map_version,
                                 getattr(policy, "name", type(policy).__name__))

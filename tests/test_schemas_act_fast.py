@@ -40,18 +40,23 @@ CASES = [
 
 def outcome(fn, data):
     try:
-        msg = fn(data)
+        states, mode, worker = fn(data)
     except MessageError as exc:
         return ("refused", exc.reason)
-    assert type(msg) is ActRequest
-    return ("accepted", msg.schema_version, msg.states.dtype.str, msg.states.shape, msg.states.tobytes(), msg.mode,
-            msg.worker)
+    assert type(states) is np.ndarray
+    return ("accepted", states.dtype.str, states.shape, states.tobytes(), mode, worker)
+
+
+def model_fields(data):
+    msg = decode(data, ActRequest)
+    assert type(msg) is ActRequest and msg.schema_version == SCHEMA_VERSION
+    return msg.states, msg.mode, msg.worker
 
 
 @pytest.mark.parametrize("i", range(len(CASES)))
 def test_decode_act_request_accepts_and_refuses_as_decode(i):
     data = msgpack.packb(CASES[i], use_bin_type=True)
-    assert outcome(decode_act_request, data) == outcome(lambda d: decode(d, ActRequest), data)
+    assert outcome(decode_act_request, data) == outcome(model_fields, data)
 
 
 def test_decode_act_request_refuses_what_is_not_a_request():
