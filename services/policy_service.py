@@ -391,6 +391,12 @@ class CountPolicy:
         signatures = model.signatures(states)
         q_table = model.q_explore if mode == "explore" else model.q_exploit
         n_sa = model.n_sa  # observe may swap in a longer one meanwhile: rows are checked against this one
+        if n == 1:  # one state (a robot's step): the same draws and sums as below, in fewer numpy calls
+            row = model.index.get(int(signatures[0]), -1)
+            score = 1e-9 * self.rng.random((1, self.n_actions))
+            if 0 <= row < min(len(q_table), len(n_sa)):
+                score += q_table[row] - 1e-6 * n_sa[row]
+            return score.argmax(1).astype(np.int64)
         if n <= 256:  # an act's few states: dict look-ups, no sort
             index = model.index
             rows = np.fromiter((index.get(sig, -1) for sig in signatures.tolist()), np.int64, n)
