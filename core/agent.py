@@ -79,7 +79,7 @@ ROBOT_POSE_SETTINGS = {"state_dims": [0, 1, 2, 3], "cut_dims": "all", "planner_m
                        "novelty": 1.0, "support": 0.0, "prefer_moving": False, "reward_model": "context",
                        "stay_pays": True, "surprise": 0.0, "reward_prior": 0.0,
                        "greedy_reward": "plan", "greedy_fallback": False, "cut_ties": "gap", "explore_bonus": False,
-                       "exploit_warm": True}
+                       "exploit_warm": True, "reward_bonus": False, "successors": 1}
 POSE_DIM_NAMES = ("x", "y", "cos_theta", "sin_theta")
 
 
@@ -476,6 +476,14 @@ class ClassAgent:
     exploit_warm: whether the plans of known ways (training's "exploit", the greedy "safe") start from the previous
     plan's values (True: ROBOT_POSE_SETTINGS, as measured there) or from zero (default): warm-started, values that
     no way supports any more linger below the sweeps' tolerance, and training took them for a known way.
+    reward_bonus: reward mode's optimistic plan as goal-less exploration's: the visit bonus on top of the rewards,
+    unsure only where the action is untried in its context (default off: measured no better on PointMaze,
+    bench/RESULTS_learning.md session 9); the known-way plans are unchanged.
+    successors: how many representatives a predicted next state leads to (its nearest, weighted by a Gaussian of
+    their distance over half a typical step; default 4): 1 (the nearest alone, ROBOT_POSE_SETTINGS) snaps every
+    prediction, so that where a step moves less than a representative's cell (from rest) the plan's ways are made
+    of snapping errors (PointMaze Medium seed 3, session 9: predicted moves of 0.03 m snapped 0.4-0.7 typical steps
+    off, and training's "known way" from the start room, worth gamma^86, wiggled there).
     planner_metric: how the planner measures distances between states: "spread" (each dim over its
     spread, the default) or "step" (the slow dims in units of their own typical move: for a robot whose
     heading turns by a fixed angle while it moves a fixed distance).
@@ -496,7 +504,7 @@ class ClassAgent:
                  safe_greedy: bool = False, surprise: float = 0.5, surprise_replan_every: int = 5,
                  reward_prior: float = 0.0, greedy_reward: str = "local", greedy_prior: float = 1.0,
                  greedy_fallback: bool = True, explore_bonus: bool = True, explore_power: float = 0.5,
-                 exploit_warm: bool = False, state_dims=None, planner_metric: str = "spread", seed: int = 0):
+                 exploit_warm: bool = False, reward_bonus: bool = False, successors: int = 4, state_dims=None, planner_metric: str = "spread", seed: int = 0):
         lo, hi, d_obs = _finite_box(observation_space)
         if state_dims is None:
             keep = np.arange(d_obs)
@@ -615,6 +623,10 @@ class ClassAgent:
             raise ValueError(f"explore_power must be finite and > 0, got {explore_power!r}")
         self.explore_power = float(explore_power)
         self.exploit_warm = bool(exploit_warm)
+        self.reward_bonus = bool(reward_bonus)
+        if isinstance(successors, bool) or int(successors) != successors or successors < 1:
+            raise ValueError(f"successors must be an int >= 1, got {successors!r}")
+        self.successors = int(successors)
         if planner_metric not in ("spread", "step"):
             raise ValueError(f'planner_metric must be "spread" or "step", got {planner_metric!r}')
         self.planner_metric = planner_metric
@@ -851,7 +863,7 @@ class ClassAgent:
         if self.reward_model == "arrival" or self.greedy_reward == "arrival":  # where each transition arrived (slow dims), with its reward and end
             arrival = (cKDTree((self._S2[:n] * metric)[:, slow]), self._R[:n].copy(), self._D[:n].astype(float))
         # goal-less: where the kept states are (slow dims), for how often a predicted next state was visited
-        kd_visits = cKDTree((S * metric)[:, slow]) if self._bonus_on() else None
+        kd_visits = cKDTree((S * metric)[:, slow]) if self._bonus_on() or self._reward_bonus_on() else None
         self._planner = {"reps": reps, "terminal": terminal, "metric": metric, "kd": kd, "slow": slow,
                          "reach": reach, "local": local, "kd_slow": kd_slow, "kd_event": kd_event,
                          "arrival": arrival, "kd_visits": kd_visits}
@@ -941,9 +953,20 @@ class ClassAgent:
         if greedy and self.greedy_reward == "arrival":
             rew, done = self._arrival_rewards(nxt, self.greedy_prior)
         flat = nxt.reshape(-1, self.dim) * pl["metric"]
-        snap, j = pl["kd"].query(flat)
-        gap, _ = pl["kd_slow"].query(flat[:, pl["slow"]])
         shape = (len(X), self.n_actions)
+        K = min(self.successors, len(pl["reps"]))
+        snap, j = pl["kd"].query(flat, k=K)
+        snap, j = snap.reshape(-1, K), j.reshape(shape + (K,))
+        if K == 1:
+            w = np.ones(j.shape)
+        else:
+            # successors > 1: the predicted next state leads to its K nearest representatives, weighted by a
+            # Gaussian of their distance over the representatives' cell (half a typical step): the value of
+            # a prediction is interpolated, not the value of whichever representative is nearest.
+            w = np.exp(-0.5 * (snap / (0.5 * pl["reach"])) ** 2 + 0.5 * (snap[:, :1] / (0.5 * pl["reach"])) ** 2)
+            w = (w / w.sum(1, keepdims=True)).reshape(j.shape)
+        snap = snap[:, 0]
+        gap, _ = pl["kd_slow"].query(flat[:, pl["slow"]])
         if self._bonus_on():
             rew = self._visit_bonus(flat[:, pl["slow"]]).reshape(shape)
         novel = (gap > self.novelty * pl["reach"]).reshape(shape)
@@ -982,14 +1005,21 @@ class ClassAgent:
         # How far each action is predicted to move the state (slow dims, in typical steps): ~0 where
         # it pushes against a wall.
         move = np.linalg.norm(((nxt - X[:, None, :]) * pl["metric"])[..., pl["slow"]], axis=2) / pl["reach"]
-        return j.reshape(shape), unsure, unsure_greedy, rew, done, move
+        extra = None
+        if self._reward_bonus_on():
+            # reward_bonus: the optimistic plan's own frontier and bonus, as goal-less exploration's (the
+            # known-way plans keep the support rule above): unsure only where the action is untried in its
+            # context, and each pair is worth the visit bonus of its predicted next state on top of its reward.
+            extra = (self._visit_bonus(flat[:, pl["slow"]]).reshape(shape),
+                     ~local_known & (self._tries[leaves] < self.known_after))
+        return (j, w), unsure, unsure_greedy, rew, done, move, extra
 
     def _plan(self, previous=None, sweeps: int = 400, tol: float = 1e-4) -> None:
         """Value iteration; warm-started from the previous plan's values (at the nearest old state)."""
         pl = self._planner
         reps = pl["reps"]
         leaves = self.tree.apply(reps)
-        j, unsure_opt, unsure_greedy, rew, done, _ = self._successors(reps, leaves)
+        j, unsure_opt, unsure_greedy, rew, done, _, extra = self._successors(reps, leaves)
         tries = self._tries[leaves]
         reward = self.mode == "reward"
         if reward:
@@ -1006,7 +1036,7 @@ class ClassAgent:
         # where a reward comes only some of the times (PointMaze's goal moves from episode to episode,
         # unseen), value iteration counted pushing into a corner where it once paid as a retry every step
         # (p / (1 - gamma (1 - p)): 0.93 for p = 0.3), and greedy episodes pushed there to the horizon.
-        cont = np.ones(j.shape) if self.stay_pays else (j != np.arange(len(reps))[:, None]).astype(float)
+        cont = self._cont(j, np.arange(len(reps)))
         values = {}
         # Three plans: "explore" (optimistic), "exploit" (what training follows where it knows a way: a
         # context's model is trusted near the action's tries, and the outcomes it meets correct it) and
@@ -1034,7 +1064,11 @@ class ClassAgent:
             if near is not None and (optimistic or self.exploit_warm):
                 old = previous.get("v_" + kind, previous["v_exploit"])
                 v = np.where(pl["terminal"], 0.0, old[near])
-            values[kind] = self._iterate(v, j, unsure_kind, rew, done, cont, tries, live, optimistic, v_max, sweeps, tol)
+            rew_kind, v_max_kind = rew, v_max
+            if optimistic and extra is not None:  # reward_bonus: the visit bonus, untried pairs as the frontier
+                rew_kind, unsure_kind, v_max_kind = rew + extra[0], extra[1], self._bonus_v_max(v_max)
+            values[kind] = self._iterate(v, j, unsure_kind, rew_kind, done, cont, tries, live, optimistic, v_max_kind,
+                                         sweeps, tol)
         values.setdefault("safe", values["exploit"])
         pl["v_explore"], pl["v_exploit"], pl["v_safe"] = values["explore"], values["exploit"], values["safe"]
         pl["v_max"] = v_max
@@ -1045,7 +1079,7 @@ class ClassAgent:
         """Value iteration from values v over the representatives (successors j, rewards, ends); trust: the
         greedy plan trusts the contexts' models of unsure pairs as without a support radius."""
         for _ in range(sweeps):
-            q = rew + self.gamma * (1.0 - done) * cont * v[j]
+            q = rew + self.gamma * (1.0 - done) * (cont * v[j[0]]).sum(-1)
             # unsure pairs: worth v_max to the optimistic plan; with a support radius, nothing to the
             # greedy one (a way to the reward is known only where every step of it is). Without one
             # (support 0: the robot), the greedy plan trusts the contexts' models as before: there the
@@ -1065,6 +1099,26 @@ class ClassAgent:
     def _bonus_on(self) -> bool:
         """Whether the goal-less plan values pairs by how often they were tried near (explore_bonus)."""
         return self.mode == "explore" and self.explore_bonus
+
+    def _cont(self, j, own) -> np.ndarray:
+        """(n, A, K) weight of each successor's value in a pair's: its interpolation weight, and with stay_pays
+        off none for a successor that is the state's own representative own (n,) (the pair is worth its reward)."""
+        idx, w = j
+        if self.stay_pays or own is None:
+            return w
+        # (The own representative's share counts as a stay, worth nothing. Measured against deciding the stay by
+        # the nearest successor alone and sharing the own one's weight out among the others, session 9: PointMaze
+        # Medium seeds 0-4 15.2k env steps to 80% instead of 11.5k, UMaze greedy lower.) One effect: a step that
+        # moves one representative's spacing leaves about a tenth of its value to that share, a stronger discount.
+        return w * (idx != np.asarray(own)[:, None, None])
+
+    def _reward_bonus_on(self) -> bool:
+        """Whether reward mode's optimistic plan is goal-less exploration's bonus plus the rewards (reward_bonus)."""
+        return self.mode == "reward" and self.reward_bonus
+
+    def _bonus_v_max(self, v_max: float) -> float:
+        """With reward_bonus, an untried pair is worth the bonus ever after on top of the optimistic reward."""
+        return v_max + self.optimism / (1.0 - self.gamma)
 
     def _visit_bonus(self, flat_slow) -> np.ndarray:
         """Goal-less reward of arriving at each of these (metric, slow dims) predicted next states:
@@ -1089,9 +1143,9 @@ class ClassAgent:
         if v is None:
             reps = pl["reps"]
             leaves = self.tree.apply(reps)
-            j, unsure_opt, unsure_greedy, rew, done, _ = self._successors(reps, leaves, greedy=self._greedy_arrival())
+            j, unsure_opt, unsure_greedy, rew, done, _, _ = self._successors(reps, leaves, greedy=self._greedy_arrival())
             rew = np.clip(rew, *pl["r_clip"])
-            cont = np.ones(j.shape) if self.stay_pays else (j != np.arange(len(reps))[:, None]).astype(float)
+            cont = self._cont(j, np.arange(len(reps)))
             v = self._iterate(np.zeros(len(reps)), j, unsure_greedy if self.safe_greedy else unsure_opt, rew, done,
                               cont, self._tries[leaves], ~pl["terminal"], False, pl["v_max"], 400, 1e-4,
                               trust=kind == "lenient")
@@ -1119,26 +1173,31 @@ class ClassAgent:
 
     def _q_from(self, step, kind: str) -> np.ndarray:
         """q-values of one plan: "explore" (optimistic), "exploit" (training's known ways) or "safe" (greedy)."""
-        X, leaves, j, unsure_opt, unsure_greedy, rew, done, _ = step
+        X, leaves, j, unsure_opt, unsure_greedy, rew, done, _, extra = step
         pl = self._planner
         tries = self._tries[leaves]
+        v_max = pl["v_max"]
         if self.mode == "reward":
             rew = np.clip(rew, *pl["r_clip"])
+            if kind == "explore" and extra is not None:  # reward_bonus
+                rew, unsure_opt, v_max = rew + extra[0], extra[1], self._bonus_v_max(v_max)
         else:
             rew, done = np.zeros_like(rew), np.zeros_like(done)
             if kind == "explore" and self._bonus_on():
                 rew = step[5]  # _successors' visit bonus
         v = self._greedy_values(kind) if kind in ("greedy", "lenient") else pl["v_" + kind]
-        q = rew + self.gamma * (1.0 - done) * v[j]
-        if not self.stay_pays:
+        if self.stay_pays:
+            cont = self._cont(j, None)
+        else:
             _, own = pl["kd"].query((X * pl["metric"]))
-            q = np.where(j == own[:, None], rew, q)
+            cont = self._cont(j, own)
+        q = rew + self.gamma * (1.0 - done) * (cont * v[j[0]]).sum(-1)
         if kind != "explore":
             if kind == "lenient":
                 return np.where(tries == 0, -1.0, q)
             unsure = unsure_greedy if kind in ("safe", "greedy") and self.safe_greedy else unsure_opt
             return np.where(tries == 0, -1.0, np.where(unsure, 0.0, q) if self.support > 0 else q)
-        return np.where(unsure_opt, pl["v_max"], q)
+        return np.where(unsure_opt, v_max, q)
 
     # -- acting and learning ------------------------------------------------------------------
     def act(self, observation, greedy: bool = False):
@@ -1157,7 +1216,7 @@ class ClassAgent:
             arrival = greedy and self._greedy_arrival()
             step = self._step(X, greedy=arrival)
             leaves = step[1]
-            moving = step[-1] >= 0.25
+            moving = step[7] >= 0.25
             q = self._q_from(step, ("greedy" if arrival else "safe") if greedy else "explore")
             if greedy and self._greedy_falls_back():
                 # Where the greedy plan knows no way (no step of a way to the reward known from here), the
@@ -1275,7 +1334,7 @@ class ClassAgent:
                "fast_weight", "optimism", "local_neighbours", "novelty", "support", "cut_rule", "cut_ties", "prefer_moving", "reward_model",
                "stay_pays", "frontier", "safe_greedy", "surprise", "surprise_replan_every", "reward_prior",
                "greedy_reward", "greedy_prior", "greedy_fallback", "explore_bonus", "explore_power",
-               "exploit_warm", "state_dims", "planner_metric", "seed")
+               "exploit_warm", "reward_bonus", "successors", "state_dims", "planner_metric", "seed")
 
     def snapshot(self) -> bytes:
         """Bytes (msgpack, format tag + sha256) holding the parameters, the kept transitions, the
@@ -1336,6 +1395,8 @@ class ClassAgent:
         body["params"].setdefault("cut_ties", "gap")
         body["params"].setdefault("explore_bonus", False)
         body["params"].setdefault("exploit_warm", True)  # snapshots from before: every plan warm-started
+        body["params"].setdefault("reward_bonus", False)
+        body["params"].setdefault("successors", 1)
         agent = cls(spaces.Box(arr(body["low"]), arr(body["high"]), dtype=np.float64),
                     spaces.Discrete(body["n_actions"]), epsilon=arr(body["epsilon"]), **body["params"])
         tr = {k: arr(v) for k, v in body["transitions"].items()}

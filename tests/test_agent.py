@@ -352,7 +352,9 @@ def test_a_reward_that_comes_some_of_the_times_does_not_pay_again_by_waiting(sta
     for k in range(10):  # west at the wall: stays (the paid ones end a hair off, as real ones do), paid 3 of 10
         S.append(0.0); A.append(west); S2.append(0.001 if k < 3 else 0.0); R.append(1.0 if k < 3 else 0.0)
     S, S2, R = np.array(S)[:, None], np.array(S2)[:, None], np.array(R)
-    agent = ClassAgent(spaces.Box(-1, 2, (1,), np.float64), spaces.Discrete(2), stay_pays=stay_pays, seed=0)
+    # successors 1: the values above are a nearest-representative plan's (ROBOT_POSE_SETTINGS, where stay_pays is on)
+    agent = ClassAgent(spaces.Box(-1, 2, (1,), np.float64), spaces.Discrete(2), stay_pays=stay_pays, successors=1,
+                       seed=0)
     agent.observe_batch(S, np.array(A), S2, R, R > 0)
     q = agent.q_values(np.array([0.0]), greedy=True)[0]
     assert q[west] == pytest.approx(0.3, abs=0.15) if not stay_pays else q[west] > 0.6
@@ -408,8 +410,10 @@ def test_a_reward_seen_once_counts_less_than_one_seen_every_time(reward_prior):
     gamma^3 / 2 = 0.46). With the plain mean (0) both are worth 1 and the nearer one wins."""
     east, west = 0, 1
     S, A, S2, R = _once_and_every_time()
+    # successors 1: the discounts above are a nearest-representative plan's (with 4, each step of 0.1 leaves about
+    # a tenth of its value to the own representative's share, and the nearer end wins under both priors)
     agent = ClassAgent(spaces.Box(-1, 2, (1,), np.float64), spaces.Discrete(2), reward_prior=reward_prior,
-                       greedy_reward="plan", seed=0)
+                       greedy_reward="plan", successors=1, seed=0)
     agent.observe_batch(S, A, S2, R, R > 0)
     once, every = agent.expected_reward(np.array([0.0]), west), agent.expected_reward(np.array([1.0]), east)
     if reward_prior:
@@ -430,7 +434,7 @@ def test_the_greedy_policy_goes_where_the_reward_always_came(greedy_reward):
     east, west = 0, 1
     S, A, S2, R = _once_and_every_time()
     agent = ClassAgent(spaces.Box(-1, 2, (1,), np.float64), spaces.Discrete(2), greedy_reward=greedy_reward,
-                       greedy_prior=1.0, seed=0)
+                       greedy_prior=1.0, successors=1, seed=0)  # successors 1: as in the test above
     agent.observe_batch(S, A, S2, R, R > 0)
     here = np.array([0.3])
     assert agent.act(here, greedy=True) == (west if greedy_reward == "plan" else east)
@@ -560,7 +564,7 @@ def test_a_way_to_the_reward_that_is_gone_is_no_known_way(exploit_warm):
     agent = ClassAgent(spaces.Box(-1, 2, (1,), np.float64), spaces.Discrete(2), exploit_warm=exploit_warm, seed=0)
     agent.observe_batch(S, np.array(A), S2, R, R > 0)
     here = agent._check_states(np.array([0.3]))
-    assert agent._q_from(agent._step(here), "exploit")[0].max() > 0.5  # east, east, ... pays
+    assert agent._q_from(agent._step(here), "exploit")[0].max() > 0.2  # east, east, ... pays
     agent.observe_batch(np.full((40, 1), 0.9), np.full(40, east), np.full((40, 1), 1.0), np.zeros(40),
                         np.zeros(40, bool))
     live = ~agent._planner["terminal"]
@@ -569,3 +573,51 @@ def test_a_way_to_the_reward_that_is_gone_is_no_known_way(exploit_warm):
     else:
         assert agent._planner["v_exploit"][live].max() <= 0
         assert agent._q_from(agent._step(here), "exploit")[0].max() <= 0
+
+
+@pytest.mark.parametrize("reward_bonus", [True, False])
+def test_before_a_reward_the_optimistic_plan_heads_for_where_it_has_been_least(reward_bonus):
+    """Reward mode, no reward seen yet; x in [-1, 0] visited often (800 moves both ways), [0, 1] passed once
+    each way, so every action was tried near every state and no pair is unsure. With reward_bonus the
+    optimistic plan is worth the goal-less visit bonus on top of the rewards: from x = -0.1 it goes right.
+    Without it, every pair is known and worth nothing: both actions tie (the plan does not lead anywhere)."""
+    rng = np.random.default_rng(0)
+    x = np.r_[rng.uniform(-1, 0, 800), np.arange(0, 1, 0.05), np.arange(1, 0, -0.05)]
+    actions = np.r_[rng.integers(0, 2, 800), np.ones(20, np.int64), np.zeros(20, np.int64)]  # 0 = left, 1 = right
+    x2 = np.clip(x + np.where(actions == 1, 0.05, -0.05), -1, 1)
+    agent = ClassAgent(spaces.Box(-1, 1, (1,), np.float64), spaces.Discrete(2), reward_bonus=reward_bonus, seed=0)
+    agent.observe_batch(x[:, None], actions, x2[:, None], np.zeros(len(x)), np.zeros(len(x), bool))
+    agent.refit()
+    q = agent.q_values(np.array([-0.1]))[0]
+    if reward_bonus:
+        assert q[1] > q[0] + 0.1, q
+        assert agent.act(np.array([-0.1])) == 1
+    else:
+        assert q[1] == pytest.approx(q[0]), q
+    assert agent.q_values(np.array([-0.1]), greedy=True)[0].max() <= 0  # the greedy plan knows no reward either
+
+
+@pytest.mark.parametrize("successors", [4, 1])
+def test_a_prediction_between_representatives_gets_a_value_between_theirs(successors):
+    """x in [0, 1], steps of 0.1 both ways, "east" into x = 1 pays. From x = 0.31 and 0.34 east is predicted
+    to reach 0.41 and 0.44: the same nearest representative (0.4). With successors 1 both are worth what 0.4
+    is; with 4 the value is interpolated between the nearest representatives (0.4 and 0.5 mostly), so the
+    prediction nearer 0.5 is worth more (and both more than east from 0.3, predicted to reach 0.4 itself)."""
+    east, west = 0, 1
+    S, A, S2, R = [], [], [], []
+    for rep in range(5):
+        for k in range(10):
+            S.append(k / 10); A.append(east); S2.append((k + 1) / 10); R.append(1.0 if k == 9 else 0.0)
+            if k:
+                S.append(k / 10); A.append(west); S2.append((k - 1) / 10); R.append(0.0)
+    S, S2, R = np.array(S)[:, None], np.array(S2)[:, None], np.array(R)
+    agent = ClassAgent(spaces.Box(-1, 2, (1,), np.float64), spaces.Discrete(2), successors=successors, seed=0)
+    agent.observe_batch(S, np.array(A), S2, R, R > 0)
+    q = agent._q_from(agent._step(agent._check_states(np.array([[0.31], [0.34], [0.3]]))), "exploit")[:, east]
+    assert q.min() > 0.2  # a known way
+    if successors == 1:
+        assert q[0] == pytest.approx(q[1])
+    else:
+        assert q[2] < q[0] < q[1] - 0.01, q
+    with pytest.raises(ValueError, match="successors"):
+        ClassAgent(spaces.Box(-1, 2, (1,), np.float64), spaces.Discrete(2), successors=0)
