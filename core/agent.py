@@ -483,7 +483,8 @@ class ClassAgent:
     their distance over half a typical step; default 4): 1 (the nearest alone, ROBOT_POSE_SETTINGS) snaps every
     prediction, so that where a step moves less than a representative's cell (from rest) the plan's ways are made
     of snapping errors (PointMaze Medium seed 3, session 9: predicted moves of 0.03 m snapped 0.4-0.7 typical steps
-    off, and training's "known way" from the start room, worth gamma^86, wiggled there).
+    off, and training's "known way" from the start room, worth gamma^86, wiggled there). Reward mode only: the
+    goal-less plan keeps the nearest (measured worse with 4).
     planner_metric: how the planner measures distances between states: "spread" (each dim over its
     spread, the default) or "step" (the slow dims in units of their own typical move: for a robot whose
     heading turns by a fixed angle while it moves a fixed distance).
@@ -954,7 +955,9 @@ class ClassAgent:
             rew, done = self._arrival_rewards(nxt, self.greedy_prior)
         flat = nxt.reshape(-1, self.dim) * pl["metric"]
         shape = (len(X), self.n_actions)
-        K = min(self.successors, len(pl["reps"]))
+        # goal-less mode keeps the nearest alone: with 4, one life on the 13 x 13 corridor visited 38, 71, 36 cells
+        # (seeds 0-2) against 71, 65, 71 (session 9)
+        K = min(self.successors if self.mode == "reward" else 1, len(pl["reps"]))
         snap, j = pl["kd"].query(flat, k=K)
         snap, j = snap.reshape(-1, K), j.reshape(shape + (K,))
         if K == 1:
