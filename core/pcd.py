@@ -538,6 +538,21 @@ class PCD:
         # the first call (unweighted, finite, same width) and the parameters that
         # only the decomposition uses are checked when it runs.
         st = self.__dict__.get("_stream")
+        if (st is not None and sample_weight is None and type(X) is np.ndarray and X.dtype is _FLOAT64
+                and X.shape == (1, st["d"])):
+            # one float64 row (a robot's step): its values wait as a Python row, which is also the copy the
+            # buffer needs; consecutive rows share one list, made an array when the buffer is compressed
+            row = X.ravel().tolist()
+            if all(map(math.isfinite, row)):
+                buf = st["buffer"]
+                if buf and type(buf[-1][0]) is list:
+                    buf[-1][0].append(row)
+                else:
+                    buf.append(([row], None))
+                st["n_buffered"] += 1
+                if st["n_buffered"] >= STREAM_BUFFER:
+                    self._stream_compress(everything=False)
+                return self._stream_pending(st)
         Xc = _unit_weight_rows(X, st["d"]) if (sample_weight is None and st is not None) else None
         if Xc is None:
             if st is None:
@@ -562,6 +577,9 @@ class PCD:
             self._stream_compress(everything=False)
         else:  # held past this call: a copy (the caller may reuse its array)
             st["buffer"][-1] = (X.copy(), None if w is None else w.copy())
+        return self._stream_pending(st)
+
+    def _stream_pending(self, st):
         # Lazy: the decomposition is brought up to date when a fitted attribute
         # (labels_, predict, ...) is next read, as one update for every batch
         # since the last read (the same schedule, so a reader after every batch
@@ -586,6 +604,8 @@ class PCD:
         st = self._stream
         if not st["buffer"]:
             return
+        # runs of one-row batches wait as lists of rows (partial_fit's lean path)
+        st["buffer"] = [(np.array(x, dtype=np.float64), None) if type(x) is list else (x, w) for x, w in st["buffer"]]
         if len(st["buffer"]) == 1:
             X, w = st["buffer"][0]
         else:

@@ -200,6 +200,28 @@ def test_one_point_at_a_time_is_compressed_like_batches_of_64():
     assert m.total_weight_ == pytest.approx(644)
 
 
+def test_mixed_batch_sizes_and_a_rejected_row_compress_like_batches_of_64():
+    # one-row batches wait as rows of a list between array batches; a NaN row among them is refused
+    # and loses nothing else
+    X = np.random.default_rng(10).normal(size=(700, 3)) * [2.0, 1.0, 0.5]
+    m = PCD(max_points=90)
+    sizes = [1, 1, 1, 5, 1, 1, 64, 1, 2, 1, 1, 1, 30]
+    s, k = 0, 0
+    while s < len(X):
+        b = sizes[k % len(sizes)]
+        m.partial_fit(X[s:s + b])
+        s, k = s + b, k + 1
+        if k == 20:
+            with pytest.raises(ValueError, match="NaN"):
+                m.partial_fit(np.array([[0.0, np.nan, 1.0]]))
+            with pytest.raises(ValueError, match="features"):
+                m.partial_fit(np.zeros((1, 2)))
+    ref = stream(PCD(max_points=90), X, 64)
+    np.testing.assert_array_equal(m.labels_, ref.labels_)
+    np.testing.assert_array_equal(m.piece_means_, ref.piece_means_)
+    assert m.total_weight_ == ref.total_weight_ == 700
+
+
 def test_buffered_points_are_copies():
     # one point at a time through one reused array (a common loop): the points
     # waiting in the buffer must keep their values
