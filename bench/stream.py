@@ -27,7 +27,7 @@ past its cap with a reader every 64 batches.
     python -m classmap.bench.stream [--data DIR] [--sets sipu/jain,...] [--groups nonconvex,...]
         [--orders 3] [--no-batch1] [--eager] [--no-river] [--no-memory] [--memory-points 100000]
         [--results bench/RESULTS_stream.md]
-    python -m classmap.bench.stream --ingest-only [--orders 3] [--sets ...]   # rates alone, minutes
+    python -m classmap.bench.stream --ingest-only [--orders 3] [--no-batch1] [--sets ...]   # rates alone, minutes
     python -m classmap.bench.stream --denstream-grid
 """
 from __future__ import annotations
@@ -194,12 +194,15 @@ def memory_run(sampler, M, n_points=100_000, batch=64, read_every=64, samples=20
             "refits": m.n_refits_}
 
 
-def ingest_only(data, catalogue, n_orders, rivers=("denstream", "dbstream")) -> list[str]:
+def ingest_only(data, catalogue, n_orders, rivers=("denstream", "dbstream"), batch1=False) -> list[str]:
     """Ingest rates alone (no labels, no batch fits, no ARI): a minute where the full run
     takes an hour on a loaded box. CPU-time points/s of PCD's partial_fit (M = n/4, n/10,
-    batches of 64) and river's learn_one, the same shuffled streams, each set's median
-    over orders, then the median over sets (as the full run's "points/s CPU")."""
-    cols = ["pcd M=n/4 b=64", "pcd M=n/10 b=64"] + list(rivers)
+    batches of 64, and with ``batch1`` batches of 1) and river's learn_one, the same shuffled
+    streams, each set's median over orders, then the median over sets (as the full run's
+    "points/s CPU")."""
+    sizes = (64, 1) if batch1 else (64,)
+    pcd_cols = [f"pcd M=n/{f} b={b}" for b in sizes for f in (4, 10)]
+    cols = pcd_cols + list(rivers)
     rate = {c: [] for c in cols}
     dims = []
     lines = []
@@ -211,9 +214,10 @@ def ingest_only(data, catalogue, n_orders, rivers=("denstream", "dbstream")) -> 
         per = {c: [] for c in cols}
         for seed in range(n_orders):
             order = np.random.default_rng(seed).permutation(len(X))
-            for f in (4, 10):
-                _, r, _, _ = run_pcd_stream(X, order, max(len(X) // f, 2), 64, labels=False)
-                per[f"pcd M=n/{f} b=64"].append(r[1])
+            for b in sizes:
+                for f in (4, 10):
+                    _, r, _, _ = run_pcd_stream(X, order, max(len(X) // f, 2), b, labels=False)
+                    per[f"pcd M=n/{f} b={b}"].append(r[1])
             for rv in rivers:
                 _, r, _ = run_river(river_model(rv, k_true), rows, order, labels=False)
                 per[rv].append(r[1])
@@ -230,13 +234,14 @@ def ingest_only(data, catalogue, n_orders, rivers=("denstream", "dbstream")) -> 
     tail = ["| **median over sets** | " + " | ".join(f"**{med[c]:,.0f}**" for c in cols) + " |",
             f"| **median, d ≤ 16 ({len(low)} sets)** | " + " | ".join(f"**{med16[c]:,.0f}**" for c in cols) + " |",
             ""]
-    for c in cols[:2]:
+    for c in pcd_cols:
         beats = sum(r > max(rate[rv][i] for rv in rivers) for i, r in enumerate(rate[c]))
         tail.append(f"- {c}: " + ", ".join(f"{med[c] / med[rv]:.2f}x {rv}" for rv in rivers)
                     + f" (medians); faster than every river clusterer here on {beats} of {len(rate[c])} sets; "
                     + f"d ≤ 16: {med16[c]:,.0f} points/s, "
                     + ", ".join(f"{med16[c] / med16[rv]:.2f}x {rv}" for rv in rivers)
-                    + f"; ingest target (>= 50k points/s, d ≤ 16) {'met' if med16[c] >= 50_000 else 'missed'}")
+                    + (f"; ingest target (>= 50k points/s, d ≤ 16) {'met' if med16[c] >= 50_000 else 'missed'}"
+                       if c.endswith("b=64") else ""))
     return head + lines + tail
 
 
@@ -254,7 +259,7 @@ def main(argv=None) -> int:
     ap.add_argument("--memory-points", type=int, default=100_000)
     ap.add_argument("--denstream-grid", action="store_true", help="only run DenStream's settings grid")
     ap.add_argument("--ingest-only", action="store_true",
-                    help="only the ingest rates (PCD b=64 at n/4 and n/10 against DenStream and DBSTREAM)")
+                    help="only the ingest rates (PCD b=64 and, unless --no-batch1, b=1, at n/4 and n/10, against DenStream and DBSTREAM)")
     ap.add_argument("--results", default=str(Path(__file__).with_name("RESULTS_stream.md")))
     args = ap.parse_args(argv)
     if args.orders < 1:
@@ -282,7 +287,7 @@ def main(argv=None) -> int:
         keep = set(args.groups.split(","))
         catalogue = [c for c in catalogue if c[1] in keep]
     if args.ingest_only:
-        lines = ingest_only(data, catalogue, args.orders)
+        lines = ingest_only(data, catalogue, args.orders, batch1=not args.no_batch1)
         with open(args.results, "a") as fh:
             fh.write(f"\n### Streaming ingest only, {time.strftime('%Y-%m-%d %H:%M')}, {machine()}\n\n"
                      f"Command: `{command}`.\n\n" + "\n".join(lines) + "\n")
