@@ -74,9 +74,12 @@ def run_pcd_stream(X, order, M, batch, eager=False, labels=True):
     from classmap.core import PCD
 
     m = PCD(max_points=M)
+    # the batches are cut before the clock starts, as river's rows are made before its clock: the
+    # rates are of partial_fit / learn_one, not of the benchmark's gathers (3 us a one-point gather here)
+    batches = [X[order[s:s + batch]] for s in range(0, len(order), batch)]
     c0, t0 = time.process_time(), time.perf_counter()
-    for s in range(0, len(order), batch):
-        m.partial_fit(X[order[s:s + batch]])
+    for B in batches:
+        m.partial_fit(B)
         if eager and m.n_stored_points_ >= 2:
             getattr(m, "labels_", None)  # absent while too little has been seen
     # ingest ends when every point is in the store: partial_fit buffers up to 255

@@ -542,7 +542,7 @@ class PCD:
                 and X.shape == (1, st["d"])):
             # one float64 row (a robot's step): its values wait as a Python row, which is also the copy the
             # buffer needs; consecutive rows share one list, made an array when the buffer is compressed
-            row = X.ravel().tolist()
+            row = X.tolist()[0]
             if all(map(math.isfinite, row)):
                 buf = st["buffer"]
                 if buf and type(buf[-1][0]) is list:
