@@ -136,8 +136,7 @@ def main(argv=None):
     if args.mempool_hold is not None and dev.is_cuda:
         from classmap.core import backend
 
-        wp.set_mempool_release_threshold(dev, args.mempool_hold)
-        backend.CUDA_MEMPOOL_HOLD = None  # the library leaves the device as set here (0: CUDA's default)
+        backend.hold_cuda_memory(dev, args.mempool_hold)  # the library leaves it so (0: CUDA's default)
     card = dev.name
     mem = f"{dev.total_memory / 2**30:.0f} GiB" if dev.is_cuda else "host memory"
     lines = [f"# GPU cut scan benchmark\n",

@@ -498,8 +498,7 @@ def main(argv=None) -> int:
         wp = backend.import_warp()
         if not wp.is_cuda_available():
             raise SystemExit("--mempool-hold needs a CUDA device")
-        wp.set_mempool_release_threshold("cuda:0", args.mempool_hold)
-        backend.CUDA_MEMPOOL_HOLD = None  # the library leaves the device as set here (0: CUDA's default)
+        backend.hold_cuda_memory(wp.get_device("cuda:0"), args.mempool_hold)  # the library leaves it so
         print(f"mempool release threshold of cuda:0: {args.mempool_hold:g} of its memory", flush=True)
 
     def echo(line):

@@ -90,12 +90,20 @@ def resolve_device(device: str = "auto") -> str:
     return "cuda" if cuda_available() else "cpu"
 
 
-def hold_cuda_memory(dev):
+def hold_cuda_memory(dev, fraction: float | None = None):
     """Apply ``CUDA_MEMPOOL_HOLD`` to the warp device ``dev`` (once; a no-op for the CPU, for a device whose
-    pool already has a nonzero threshold, or without mempool support). Returns ``dev``."""
-    if CUDA_MEMPOOL_HOLD is None or not getattr(dev, "is_cuda", False) or str(dev) in _HELD_DEVICES:
+    pool already has a nonzero threshold, or without mempool support). ``fraction``: set that threshold
+    instead, whatever the pool had (0: CUDA's default), and leave the device so from then on (the
+    benchmarks' ``--mempool-hold``). Returns ``dev``."""
+    if not getattr(dev, "is_cuda", False):
         return dev
     wp = import_warp()
+    if fraction is not None:
+        wp.set_mempool_release_threshold(dev, float(fraction))
+        _HELD_DEVICES.add(str(dev))
+        return dev
+    if CUDA_MEMPOOL_HOLD is None or str(dev) in _HELD_DEVICES:
+        return dev
     _HELD_DEVICES.add(str(dev))
     if wp.is_mempool_supported(dev) and wp.get_mempool_release_threshold(dev) == 0:
         wp.set_mempool_release_threshold(dev, float(CUDA_MEMPOOL_HOLD))
@@ -103,10 +111,11 @@ def hold_cuda_memory(dev):
 
 
 def warp_device(device: str = "auto"):
-    """The ``warp.Device`` for a device choice (``"cpu"`` is warp's CPU device here)."""
+    """The ``warp.Device`` for a device choice (``"cpu"`` is warp's CPU device here); a CUDA device
+    keeps freed memory mapped (`hold_cuda_memory`)."""
     wp = import_warp()
     resolved = resolve_device(device)
-    return wp.get_device("cuda:0" if resolved == "cuda" else "cpu")
+    return hold_cuda_memory(wp.get_device("cuda:0" if resolved == "cuda" else "cpu"))
 
 
 def single_threaded_blas():

@@ -378,9 +378,9 @@ def _shape(dp: int):
 
 
 def _warp_search(Z, k, target, workers):
-    from .backend import hold_cuda_memory, import_warp
+    from .backend import import_warp, warp_device
     wp = import_warp()
-    device = hold_cuda_memory(wp.get_device("cuda:0" if target == "cuda" else "cpu"))
+    device = warp_device(target)
     n, d = Z.shape
     dp = _padded_dim(d)
     Zp = np.zeros((n, dp))

@@ -56,7 +56,7 @@ import threading
 
 import numpy as np
 
-from .backend import hold_cuda_memory, import_warp, resolve_device
+from .backend import import_warp, warp_device
 from .cutscan import CutScanResult
 from .dl import LOG2_2PIE, VAR_FLOOR
 
@@ -1031,7 +1031,7 @@ def warp_cut_scan(Y, weights, offsets, n_total: float, min_weight: float, scatte
     ``scatter_diag`` (n, d) may be numpy arrays or float64 warp arrays already
     on the device. Returns numpy arrays of shape (n_collections, d).
     """
-    dev = _device(device)
+    dev = warp_device(device)
     shp = _shape_of(Y, "Y")
     if len(shp) != 2:
         raise ValueError(f"Y must be 2-D (n points, d axes), got shape {shp}")
@@ -1053,7 +1053,7 @@ def warp_project_and_scan(X, weights, offsets, means, eigvecs, n_total: float, m
     point's own scatter matrix, projected here. With ``return_projection`` the
     projected points (a numpy (n, K) array) come back too, to split by the cut.
     """
-    dev = _device(device)
+    dev = warp_device(device)
     shp = _shape_of(X, "X")
     if len(shp) != 2:
         raise ValueError(f"X must be 2-D (n points, D dimensions), got shape {shp}")
@@ -1230,7 +1230,7 @@ def warp_level_scan(X, rows, offsets, means, eigvecs, weights, n_total: float, m
     Returns a :class:`DeviceLevel` whose ``result`` is what ``cut_scan`` returns for the
     projected rows.
     """
-    dev = _device(device)
+    dev = warp_device(device)
     shp = _shape_of(X, "X")
     if len(shp) != 2:
         raise ValueError(f"X must be 2-D (N points, D dimensions), got shape {shp}")
@@ -1286,9 +1286,6 @@ def warp_level_scan(X, rows, offsets, means, eigvecs, weights, n_total: float, m
                        points=(Xd, wd, S_keep, rows_d))
 
 
-def _device(device):
-    resolved = resolve_device(device)
-    return hold_cuda_memory(wp.get_device("cuda:0" if resolved == "cuda" else "cpu"))
 
 
 

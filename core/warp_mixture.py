@@ -27,7 +27,7 @@ import math
 
 import numpy as np
 
-from .backend import hold_cuda_memory, import_warp, resolve_device
+from .backend import import_warp, warp_device
 
 wp = import_warp()
 wp.set_module_options({"enable_backward": False})
@@ -206,9 +206,6 @@ def _placeholder(dev, ndim):
     return _PLACEHOLDERS[key]
 
 
-def _device(device):
-    resolved = resolve_device(device)
-    return hold_cuda_memory(wp.get_device("cuda:0" if resolved == "cuda" else "cpu"))
 
 
 def _float_array(x, name, shape=None):
@@ -264,7 +261,7 @@ def resident_points(Z, weights, scatter=None, device: str = "auto"):
     set from the old one; arrays changed in place under the same ``Z`` are not noticed."""
     import weakref  # noqa: PLC0415
 
-    dev = _device(device)
+    dev = warp_device(device)
     slot = _RESIDENT[0]
     if slot is not None:
         refs, arrays, slot_dev = slot
@@ -312,7 +309,7 @@ def mixture_code_sums(Z, weights, means, rotations, variances, code_offsets, sca
     skips the finiteness checks of numpy point arrays too (callers that validated
     their points); shapes and indices are always checked.
     """
-    dev = _device(device)
+    dev = warp_device(device)
     Z = _point_array(Z, "Z", dev, check)
     if Z.ndim != 2:
         raise ValueError(f"Z must be 2-D (n points, d dimensions), got shape {tuple(Z.shape)}")
@@ -464,7 +461,7 @@ def shortest_codes(Z, weights, means, rotations, variances, code_offsets, candid
     kernel's codes equal numpy's to ~1e-15 relative, so two pieces closer than that may be
     ordered differently.
     """
-    dev = _device(device)
+    dev = warp_device(device)
     Z = _point_array(Z, "Z", dev, check)
     if Z.ndim != 2:
         raise ValueError(f"Z must be 2-D (n points, d dimensions), got shape {tuple(Z.shape)}")

@@ -309,6 +309,10 @@ def test_a_device_scan_keeps_freed_memory_mapped_unless_the_process_chose(monkey
         monkeypatch.setattr(backend, "_HELD_DEVICES", set())
         warp_cut_scan(Y, w, off, 200.0, 2.0, device="cuda")
         assert wp.get_mempool_release_threshold(dev) == 12345
+        monkeypatch.setattr(backend, "_HELD_DEVICES", set())
+        backend.hold_cuda_memory(dev, 0)  # a benchmark's --mempool-hold 0: CUDA's default, and it stays
+        warp_cut_scan(Y, w, off, 200.0, 2.0, device="cuda")
+        assert wp.get_mempool_release_threshold(dev) == 0
     finally:
         wp.set_mempool_release_threshold(dev, before)
 
