@@ -574,16 +574,10 @@ class PointStore:
         cost[i == j] = np.inf
         return cost
 
-    def _absorb(self, X: np.ndarray, w: np.ndarray, S: np.ndarray | None, equal: bool | None = None,
-                unit: bool = False) -> np.ndarray:
-        """``_absorb_chunk``'s mask of absorbed points."""
-        return self._absorb_chunk(X, w, S, equal, unit)[0]
-
     def _absorb_chunk(self, X: np.ndarray, w: np.ndarray, S: np.ndarray | None, equal: bool | None = None,
                       unit: bool = False):
         """Merge every new point whose Ward-cheapest stored partner costs no more than
-        every known stored pair straight into that partner; returns the mask of
-        absorbed points.
+        every known stored pair straight into that partner.
 
         For one point this is sequential Ward's choice (a tie with the cheapest
         stored pair is an equally greedy choice); for a chunk it is the
@@ -725,8 +719,7 @@ class PointStore:
             if n_taken == len(X):
                 return
             if n_taken:
-                keep = ~take
-                keep = keep.nonzero()[0]
+                keep = (~take).nonzero()[0]
                 X, w, pos, sq = X.take(keep, axis=0), w[keep], pos.take(keep, axis=0), sq[keep]
                 S = None if S is None else S.take(keep, axis=0)
         b = len(X)

@@ -23,7 +23,7 @@ def test_exact_repeats_of_stored_points_are_absorbed():
     store, base = _store_full_of_duplicates()
     assert store.n_points == store.max_points
     before_w, before_mean = store.total_weight(), store.total_mean()
-    take = store._absorb(base.copy(), np.ones(len(base)), None)
+    take = store._absorb_chunk(base.copy(), np.ones(len(base)), None)[0]
     assert take.all(), f"{int((~take).sum())} of {len(take)} exact repeats missed absorption"
     # each repeat went into a stored point at its own location: totals stay exact
     assert store.total_weight() == before_w + len(base)
