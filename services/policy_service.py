@@ -778,11 +778,7 @@ class PolicyService:
             # does: its acts wait for the batch being learned, none now)
             if self.act_max_wait > 0 and self._learning_busy:
                 return False
-            from .common import answer_query
-
-            self.acts_inline += 1  # (counted before the reply leaves: whoever got it sees the count)
-            answer_query(query, self.keys.act, lambda q: self._on_act(q, may_wait=False))
-            return True
+            return self._answer_inline(query)
         lock = self._policy_lock
         if not lock.acquire(blocking=False):
             return False
@@ -791,13 +787,18 @@ class PolicyService:
                 return False
             # (if a batch comes meanwhile, its learning waits for this lock: this act, asked before it
             # began, is answered from the plan before it)
-            from .common import answer_query
-
-            self.acts_inline += 1  # (counted before the reply leaves: whoever got it sees the count)
-            answer_query(query, self.keys.act, lambda q: self._on_act(q, may_wait=False))
-            return True
+            return self._answer_inline(query)
         finally:
             lock.release()
+
+    def _answer_inline(self, query) -> bool:
+        """Answer an act query in zenoh's callback, never waiting (``_answered_if_free`` checked that
+        nothing needs waiting for); True."""
+        from .common import answer_query
+
+        self.acts_inline += 1  # (counted before the reply leaves: whoever got it sees the count)
+        answer_query(query, self.keys.act, lambda q: self._on_act(q, may_wait=False))
+        return True
 
     def _answer_act(self, query) -> None:
         """Reply to one act query: the actions, or an error reply with the reason; never raises."""
