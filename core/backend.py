@@ -8,6 +8,7 @@ than the work.
 """
 from __future__ import annotations
 
+import math
 from contextlib import nullcontext
 
 try:  # optional: keep OpenBLAS from spawning threads for small products
@@ -99,15 +100,27 @@ def hold_cuda_memory(dev, fraction: float | None = None):
         return dev
     wp = import_warp()
     if fraction is not None:
-        wp.set_mempool_release_threshold(dev, float(fraction))
+        wp.set_mempool_release_threshold(dev, release_threshold_bytes(fraction, dev.total_memory))
         _HELD_DEVICES.add(str(dev))
         return dev
     if CUDA_MEMPOOL_HOLD is None or str(dev) in _HELD_DEVICES:
         return dev
     _HELD_DEVICES.add(str(dev))
     if wp.is_mempool_supported(dev) and wp.get_mempool_release_threshold(dev) == 0:
-        wp.set_mempool_release_threshold(dev, float(CUDA_MEMPOOL_HOLD))
+        wp.set_mempool_release_threshold(dev, release_threshold_bytes(CUDA_MEMPOOL_HOLD, dev.total_memory))
     return dev
+
+
+def release_threshold_bytes(threshold, total_memory: int) -> int:
+    """A mempool release threshold in bytes: ``threshold`` in (0, 1] is that fraction of
+    ``total_memory``, a larger one a number of bytes, 0 or less CUDA's default 0. (warp converts
+    fractions itself but hands 0.0 to its C call as a float, which ctypes refuses.)"""
+    threshold = float(threshold)
+    if not math.isfinite(threshold):
+        raise ValueError(f"a mempool release threshold must be finite, got {threshold}")
+    if threshold <= 0:
+        return 0
+    return int(threshold * total_memory) if threshold <= 1 else int(threshold)
 
 
 def warp_device(device: str = "auto"):

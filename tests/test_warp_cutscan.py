@@ -292,6 +292,22 @@ def test_hold_cuda_memory_leaves_the_cpu_device_alone():
     assert "cpu" not in backend._HELD_DEVICES
 
 
+def test_release_threshold_bytes():
+    # warp turns a fraction into bytes but hands 0.0 to ctypes as a float, which it refuses:
+    # the benchmarks' --mempool-hold 0 crashed so on the GPU host
+    gib = 1 << 30
+    assert backend.release_threshold_bytes(0, 80 * gib) == 0
+    assert backend.release_threshold_bytes(0.0, 80 * gib) == 0
+    assert backend.release_threshold_bytes(-1, 80 * gib) == 0
+    assert backend.release_threshold_bytes(0.25, 80 * gib) == 20 * gib
+    assert backend.release_threshold_bytes(1, 80 * gib) == 80 * gib
+    assert backend.release_threshold_bytes(12345, 80 * gib) == 12345
+    assert all(isinstance(backend.release_threshold_bytes(t, 80 * gib), int) for t in (0, 0.5, 7.0))
+    with pytest.raises(ValueError, match="finite"):
+        backend.release_threshold_bytes(float("nan"), 80 * gib)
+
+
+@pytest.mark.gpu
 @needs_cuda
 def test_a_device_scan_keeps_freed_memory_mapped_unless_the_process_chose(monkeypatch):
     wp = wp_cutscan.wp
