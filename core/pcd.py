@@ -37,6 +37,7 @@ import heapq
 import inspect
 import itertools
 import math
+import os
 from contextlib import nullcontext
 from dataclasses import dataclass, field
 
@@ -72,6 +73,9 @@ DEPTH_FACTOR = 6.0  # CHOP grows at most DEPTH_FACTOR * log2(N / min_piece_size)
 SLIVER_RATIO = 16  # a cut's smaller side is a sliver when it has 1/SLIVER_RATIO of the points or fewer
 # Nodes below this many points code their soft split on one BLAS thread (small GEMMs).
 SMALL_GEMM_ROWS = 32768
+# On a warp device, reassignment sums its pieces' statistics there from this many points up
+# (below it the host's gathers are cheaper than the launches).
+MIN_DEVICE_STATS_ROWS = 50_000
 
 
 # --------------------------------------------------------------------------- input checks
@@ -189,12 +193,25 @@ def default_epsilon(X: np.ndarray) -> np.ndarray:
     for continuous data it is the typical spacing of the sample, far below any
     cluster's spread. A constant dimension gets 1.
     """
-    eps = np.ones(X.shape[1])
-    for j in range(X.shape[1]):
-        u = np.unique(X[:, j])
-        if len(u) > 1:
-            eps[j] = float(np.median(np.diff(u)))
-    return eps
+    n, d = X.shape
+    workers = min(d, os.cpu_count() or 1) if n >= EPSILON_THREAD_ROWS else 1
+    if workers > 1:
+        # one sort per column, and numpy's sorts release the GIL: the columns in threads
+        # (a 1M x 16 fit spent 0.74 s here on one of the GPU host's 16 cores)
+        from concurrent.futures import ThreadPoolExecutor  # noqa: PLC0415
+        with ThreadPoolExecutor(workers) as pool:
+            return np.array(list(pool.map(_column_epsilon, X.T)))
+    return np.array([_column_epsilon(X[:, j]) for j in range(d)])
+
+
+# default_epsilon sorts the columns in threads from this many rows up
+EPSILON_THREAD_ROWS = 100_000
+
+
+def _column_epsilon(col: np.ndarray) -> float:
+    """One column's `default_epsilon`: the median gap between consecutive distinct values, or 1."""
+    u = np.unique(col)
+    return float(np.median(np.diff(u))) if len(u) > 1 else 1.0
 
 
 # Fitted attributes that partial_fit leaves to be computed when first read.
@@ -487,7 +504,11 @@ class PCD:
 
     def _pieces_for(self, Z, w, S, N, m_min, history):
         """CHOP, hard reassignment and fragment repair of one point set."""
-        piece_of = self._chop(Z, w, S, N, m_min, history)
+        # On a device the host's share of CHOP is many small eigen-decompositions and products
+        # per node, which a multi-threaded BLAS slows: a 1M x 16 fit's CHOP on the 16-core
+        # H200 host took 6.56 s, 3.92 s with OPENBLAS_NUM_THREADS=1 (session 10).
+        with single_threaded_blas() if self._warp_target() is not None else nullcontext():
+            piece_of = self._chop(Z, w, S, N, m_min, history)
         neighbors, _ = self._knn(Z, w)
         piece_of, pieces = self._reassign(Z, w, S, N, m_min, piece_of, neighbors, history)
         return self._repair(Z, w, S, N, piece_of, pieces, neighbors, history)
@@ -1132,6 +1153,9 @@ class PCD:
         # them (the same sums), from one sort instead of K passes over every point
         by_label = np.argsort(piece_of, kind="stable")
         bounds = np.searchsorted(piece_of[by_label], np.arange(K + 1))
+        target = self._warp_target()
+        if target is not None and len(Z) >= MIN_DEVICE_STATS_ROWS:
+            return self._fit_pieces_on_device(Z, w, S, N, by_label, np.diff(bounds), target)
         for p in range(K):
             idx = by_label[bounds[p]:bounds[p + 1]]
             if len(idx) == 0 or w[idx].sum() <= 0:
@@ -1140,6 +1164,27 @@ class PCD:
             W, mean, cov = weighted_stats(Z[idx], w[idx], None if S is None else S[idx])
             _, family = best_family(W, cov, N, families, None)
             pieces.append(Piece(W, mean, cov, family, None))
+        return pieces
+
+    def _fit_pieces_on_device(self, Z, w, S, N, by_label, sizes, target):
+        """`_fit_pieces` with every label's weight, mean and covariance summed on the device
+        (`warp_cutscan.segment_stats` over the points it keeps): only the row order goes up and
+        K (d + d^2) numbers come down, instead of K gathers of rows and products on the host
+        (2.9 s of a 1M x 16 fit on the GPU host, session 10). The sums are in another order
+        than `weighted_stats`' (to ~1e-15 relative)."""
+        from . import warp_mixture
+        from .backend import warp_device
+        from .warp_cutscan import segment_stats
+        points = warp_mixture.resident_points(Z, w, S, device=target)
+        weight, mean, cov = segment_stats(points[0], points[1], points[2], by_label, sizes, warp_device(target))
+        families = tuple(self.families)
+        pieces = []
+        for p in range(len(sizes)):
+            if sizes[p] == 0 or weight[p] <= 0:
+                pieces.append(None)
+                continue
+            _, family = best_family(float(weight[p]), cov[p], N, families, None)
+            pieces.append(Piece(float(weight[p]), mean[p], cov[p], family, None))
         return pieces
 
     def _warp_target(self, device=None):

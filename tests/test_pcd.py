@@ -259,3 +259,23 @@ def test_codes_of_several_pieces_at_once_match_one_by_one():
     for max_temp in (1, 2 * 3000 * 5, 1 << 22):
         grouped = PCD._codes_of_parts(Z, w, S, parts, 3000.0, max_temp=max_temp)
         assert np.allclose(grouped, one_by_one, rtol=1e-12, atol=0.0)
+
+
+def test_default_epsilon_in_threads_is_the_serial_one(monkeypatch):
+    """Columns sorted in threads (large inputs) give the one-column-at-a-time resolution bit for
+    bit: quantised, continuous, constant and two-valued columns."""
+    import classmap.core.pcd as pcd_module
+
+    rng = np.random.default_rng(5)
+    X = rng.normal(size=(3000, 6))
+    X[:, 1] = np.round(X[:, 1], 2)
+    X[:, 2] = 7.0
+    X[:, 3] = rng.integers(0, 2, 3000) * 0.5
+    X[:, 5] = np.round(X[:, 5] * 100) / 3
+    monkeypatch.setattr(pcd_module, "EPSILON_THREAD_ROWS", 10**12)
+    serial = pcd_module.default_epsilon(X)
+    monkeypatch.setattr(pcd_module, "EPSILON_THREAD_ROWS", 0)
+    monkeypatch.setattr(pcd_module.os, "cpu_count", lambda: 4)
+    threaded = pcd_module.default_epsilon(X)
+    assert threaded.tobytes() == serial.tobytes()
+    assert serial[2] == 1.0 and serial[3] == 0.5 and serial[1] == pytest.approx(0.01)

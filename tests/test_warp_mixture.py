@@ -268,7 +268,10 @@ def test_small_nodes_stay_on_numpy(monkeypatch):
 @pytest.mark.gpu
 @needs_cuda
 def test_cuda_fit_matches_numpy(monkeypatch):
+    import classmap.core.pcd as pcd_module
+
     monkeypatch.setattr(wm, "MIN_DEVICE_CODES", 0)
+    monkeypatch.setattr(pcd_module, "MIN_DEVICE_STATS_ROWS", 0)  # piece statistics on the card too
     rng = np.random.default_rng(41)
     X, w, S = compressed_blobs(rng, 10_000, 6, "diag")
     ref = PCD().fit(X, sample_weight=w, point_scatter=S)
@@ -409,3 +412,43 @@ def test_labels_are_numbered_by_first_point():
     perm = rng.permutation(model.n_clusters_)
     again = PCD._canonical_collections(perm[model.piece_collection_], model.piece_labels_)
     np.testing.assert_array_equal(again[model.piece_labels_], labels)
+
+
+@pytest.mark.parametrize("layout", [None, "full", "diag"])
+def test_piece_statistics_on_the_device_match_the_host(monkeypatch, layout):
+    """Reassignment's piece statistics summed on the device (segment_stats over the resident
+    points) equal weighted_stats' to rounding, with empty and zero-weight labels as None; and a
+    whole fit with them gives numpy's labels and DL."""
+    import classmap.core.pcd as pcd_module
+
+    rng = np.random.default_rng(45)
+    X, w, S = compressed_blobs(rng, 2000, 3, layout or "full")
+    S = None if layout is None else S
+    w = w.copy()
+    piece_of = rng.integers(0, 9, len(X))
+    piece_of[piece_of == 4] = 5  # label 4 empty
+    w[piece_of == 7] = 0.0  # label 7 weightless
+    model = PCD(device="warp-cpu")
+    model.families = ("full", "diag", "spherical")
+    host = PCD(device="cpu")
+    host.families = model.families
+    monkeypatch.setattr(pcd_module, "MIN_DEVICE_STATS_ROWS", 0)
+    wm.release_resident()
+    got = model._fit_pieces(X, w, S, 2000.0, piece_of)
+    ref = host._fit_pieces(X, w, S, 2000.0, piece_of)
+    assert wm._RESIDENT[0] is not None  # the device path ran
+    assert [p is None for p in got] == [p is None for p in ref] == [k in (4, 7) for k in range(9)]
+    for a, b in zip(got, ref):
+        if a is None:
+            continue
+        assert a.weight == pytest.approx(b.weight, rel=1e-12)
+        np.testing.assert_allclose(a.mean, b.mean, rtol=1e-11, atol=1e-12)
+        np.testing.assert_allclose(a.cov, b.cov, rtol=1e-10, atol=1e-12 * np.abs(b.cov).max())
+        assert a.family == b.family
+    X2, w2, S2 = compressed_blobs(np.random.default_rng(46), 3000, 4, layout or "full")
+    kw = dict(sample_weight=w2) if layout is None else dict(sample_weight=w2, point_scatter=S2)
+    ref_fit = PCD().fit(X2, **kw)
+    dev_fit = PCD(device="warp-cpu").fit(X2, **kw)
+    assert np.array_equal(ref_fit.labels_, dev_fit.labels_)
+    assert dev_fit.description_length_ == pytest.approx(ref_fit.description_length_, rel=1e-9)
+    wm.release_resident()
