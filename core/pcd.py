@@ -924,11 +924,14 @@ class PCD:
                 nd.leaf_dl = self._node_exact_dl(nd, Z, w, S, N)
                 nd.best_dl = nd.leaf_dl
                 nd.decided = True
-                # Decide every ancestor whose subtree is now complete.
-                up = parent_of.get(id(nd))
-                while up is not None and up.children[0].decided and up.children[1].decided:
-                    self._decide_split(up, Z, w, S, N, parent_of)
-                    up = parent_of.get(id(up))
+            # Decide every ancestor whose subtree is now complete, a generation at a time: the
+            # nodes of one wave have disjoint subtrees, so their soft splits go to the device
+            # together (each decision depends on its own subtree alone: the same tree as one
+            # node at a time).
+            wave = self._ready_parents(finished, parent_of)
+            while wave:
+                self._decide_splits(wave, Z, w, S, N, parent_of)
+                wave = self._ready_parents(wave, parent_of)
             frontier = next_frontier
             level += 1
         piece_of = np.full(n, -1, dtype=np.int64)
@@ -1028,27 +1031,40 @@ class PCD:
                 kid.parent_basis = None
         nd.V = None
 
-    def _decide_split(self, nd, Z, w, S, N, parent_of):
+    @staticmethod
+    def _ready_parents(nodes, parent_of):
+        """The parents of ``nodes`` whose two children are decided (each once, in order)."""
+        ready = {}
+        for nd in nodes:
+            up = parent_of.get(id(nd))
+            if up is not None and id(up) not in ready and up.children[0].decided and up.children[1].decided:
+                ready[id(up)] = up
+        return list(ready.values())
+
+    def _decide_splits(self, nodes, Z, w, S, N, parent_of):
         """Keep a split only where its leaves code shorter than the node (bottom-up: both
         children are decided). What the decision makes unneeded is freed: an unkept split's
         subtree (the node becomes a piece), and a kept split's children's covariances where
         they are kept splits too (only pieces are coded by the ancestors' soft splits)."""
-        split_dl = nd.children[0].best_dl + nd.children[1].best_dl
+        split_dl = [nd.children[0].best_dl + nd.children[1].best_dl for nd in nodes]
         # A split is also kept where the two children, as a mixture, code
         # the node's points shorter than one Gaussian: overlapping
         # Gaussians (or a uniform-looking region) are not one Gaussian
         # even where no hard cut pays its membership bits (pcd.md §4).
-        nd.keep_split = split_dl < nd.leaf_dl or self._soft_split_gain(nd, Z, w, S, N) > 0
-        nd.best_dl = min(split_dl, nd.leaf_dl)
-        nd.decided = True
-        for kid in nd.children:
-            del parent_of[id(kid)]
-        if nd.keep_split:
+        unsure = [nd for nd, dl in zip(nodes, split_dl) if not dl < nd.leaf_dl]
+        gains = dict(zip(map(id, unsure), self._soft_split_gains(unsure, Z, w, S, N)))
+        for nd, dl in zip(nodes, split_dl):
+            nd.keep_split = dl < nd.leaf_dl or gains[id(nd)] > 0
+            nd.best_dl = min(dl, nd.leaf_dl)
+            nd.decided = True
             for kid in nd.children:
-                if kid.children is not None:
-                    kid.cov = None
-        else:
-            nd.children = None
+                del parent_of[id(kid)]
+            if nd.keep_split:
+                for kid in nd.children:
+                    if kid.children is not None:
+                        kid.cov = None
+            else:
+                nd.children = None
 
     @staticmethod
     def _kept_leaves(nd, limit):
@@ -1064,29 +1080,41 @@ class PCD:
                     return None
         return out
 
-    def _soft_split_gain(self, nd, Z, w, S, N, limit=64):
-        """Bits saved by coding a node's points with the leaves below it as a mixture
+    def _soft_split_gains(self, nodes, Z, w, S, N, limit=64):
+        """Bits saved by coding each node's points with the leaves below it as a mixture
         (its two children alone when the subtree has more than ``limit`` leaves)."""
-        idx = nd.idx
-        leaves = self._kept_leaves(nd, limit) or list(nd.children)
-        # The node's own closed-form code summed over its points (from its moments, when it was split).
-        one = nd.closed_dl
-        parts = [self._as_piece(x) for x in leaves]
-        if self._warp_target() is not None:
-            from .warp_mixture import MIN_DEVICE_CODES
-            if len(idx) * len(parts) >= MIN_DEVICE_CODES:
-                # the node as row indices into the decomposition's points, which the device keeps:
-                # no host gather and upload of its rows (smaller nodes: numpy, below)
-                return one - self._mixture_dl(Z, w, S, parts, N, rows=idx)
-        Zs, ws = Z[idx], w[idx]
-        Ss = None if S is None else S[idx]
-        if len(idx) >= SMALL_GEMM_ROWS:
-            return one - self._mixture_dl(Zs, ws, Ss, parts, N)
-        # Most nodes are small: their (rows x d) @ (d x pieces) products are over before a
-        # multi-threaded BLAS has woken its threads (the soft splits of a 50k x 16 fit on the
-        # loaded 2-core box: 4.39 -> 3.89 s).
-        with single_threaded_blas():
-            return one - self._mixture_dl(Zs, ws, Ss, parts, N)
+        gains = [0.0] * len(nodes)
+        on_device = []
+        target = self._warp_target()
+        for i, nd in enumerate(nodes):
+            idx = nd.idx
+            leaves = self._kept_leaves(nd, limit) or list(nd.children)
+            parts = [self._as_piece(x) for x in leaves]
+            # nd.closed_dl: the node's own closed-form code summed over its points (from its moments)
+            if target is not None:
+                from .warp_mixture import MIN_DEVICE_CODES
+                if len(idx) * len(parts) >= MIN_DEVICE_CODES:
+                    # the node as row indices into the decomposition's points, which the device keeps:
+                    # no host gather and upload of its rows (smaller nodes: numpy, below)
+                    on_device.append((i, idx, parts))
+                    continue
+            Zs, ws = Z[idx], w[idx]
+            Ss = None if S is None else S[idx]
+            if len(idx) >= SMALL_GEMM_ROWS:
+                gains[i] = nd.closed_dl - self._mixture_dl(Zs, ws, Ss, parts, N)
+                continue
+            # Most nodes are small: their (rows x d) @ (d x pieces) products are over before a
+            # multi-threaded BLAS has woken its threads (the soft splits of a 50k x 16 fit on the
+            # loaded 2-core box: 4.39 -> 3.89 s).
+            with single_threaded_blas():
+                gains[i] = nd.closed_dl - self._mixture_dl(Zs, ws, Ss, parts, N)
+        if on_device:
+            from . import warp_mixture
+            points = warp_mixture.resident_points(Z, w, S, device=target)
+            dls = self._mixture_dls_on_device(points, [(idx, parts) for _, idx, parts in on_device], N, target)
+            for (i, _, _), dl in zip(on_device, dls):
+                gains[i] = nodes[i].closed_dl - dl
+        return gains
 
     def _mixture_dl(self, Zs, ws, Ss, parts, N, device=None, rows=None):
         """DL of points coded by a mixture of pieces (soft membership), plus the pieces' models.
@@ -1102,27 +1130,51 @@ class PCD:
         if target is not None:
             from . import warp_mixture
             if (len(Zs) if rows is None else len(rows)) * len(parts) >= warp_mixture.MIN_DEVICE_CODES:
-                params = [None] * len(parts)
-                full = [i for i, p in enumerate(parts) if p.family == "full"]
-                if full:  # one batched eigendecomposition for the full-family pieces, not one call each
-                    lam, V = np.linalg.eigh(np.array([parts[i].cov for i in full]))
-                    for i, lam_i, V_i in zip(full, floored(lam), V):
-                        params[i] = (V_i, lam_i)
-                params = [p.code_params() if q is None else q for p, q in zip(parts, params)]
-                lam = np.array([lam_p for _, lam_p in params])
-                offsets = [self._code_offset(p.weight, lam_p, N) for p, lam_p in zip(parts, lam)]
                 points = ((Zs, ws, Ss) if rows is None
                           else warp_mixture.resident_points(Zs, ws, Ss, device=target))
-                data = warp_mixture.mixture_code_sums(
-                    points[0], points[1], np.array([p.mean for p in parts]), np.array([V_p for V_p, _ in params]),
-                    lam, offsets, points[2], rows=rows, device=target, check=False)[0]
-                return float(data + sum(float(model_dl(p.weight, N, d, p.family)) for p in parts))
+                return self._mixture_dls_on_device(points, [(rows, parts)], N, target)[0]
         if rows is not None:
             Zs, ws, Ss = Zs[rows], ws[rows], None if Ss is None else Ss[rows]
         codes = self._codes_of_parts(Zs, ws, Ss, parts, N)
         lo = codes.min(axis=1)
         soft = lo - np.log2(np.exp2(lo[:, None] - codes).sum(axis=1))
         return float((ws * soft).sum() + sum(float(model_dl(p.weight, N, d, p.family)) for p in parts))
+
+    def _mixture_dls_on_device(self, points, segments, N, target):
+        """`_mixture_dl` of several point sets in one kernel launch: ``points`` (Z, w, S), host
+        or device arrays; ``segments`` a list of (rows into them, or None for all; the pieces
+        coding them). One batched eigendecomposition for every full-family piece, the segments'
+        rows and pieces side by side (`warp_mixture.mixture_code_sums` sums each segment apart)."""
+        from . import warp_mixture
+        d = int(points[0].shape[1])
+        parts = [p for _, seg_parts in segments for p in seg_parts]
+        params = [None] * len(parts)
+        full = [i for i, p in enumerate(parts) if p.family == "full"]
+        if full:  # one batched eigendecomposition for the full-family pieces, not one call each
+            lam, V = np.linalg.eigh(np.array([parts[i].cov for i in full]))
+            for i, lam_i, V_i in zip(full, floored(lam), V):
+                params[i] = (V_i, lam_i)
+        params = [p.code_params() if q is None else q for p, q in zip(parts, params)]
+        lam = np.array([lam_p for _, lam_p in params])
+        code_offsets = [self._code_offset(p.weight, lam_p, N) for p, lam_p in zip(parts, lam)]
+        if len(segments) == 1:
+            rows, offsets, piece_offsets = segments[0][0], None, None
+        else:
+            n = int(points[0].shape[0])
+            rows_list = [np.arange(n) if r is None else np.asarray(r) for r, _ in segments]
+            rows = np.concatenate(rows_list)
+            offsets = np.concatenate(([0], np.cumsum([len(r) for r in rows_list])))
+            piece_offsets = np.concatenate(([0], np.cumsum([len(seg_parts) for _, seg_parts in segments])))
+        data = warp_mixture.mixture_code_sums(
+            points[0], points[1], np.array([p.mean for p in parts]), np.array([V_p for V_p, _ in params]),
+            lam, code_offsets, points[2], rows=rows, offsets=offsets, piece_offsets=piece_offsets,
+            device=target, check=False)
+        model_bits = [float(model_dl(p.weight, N, d, p.family)) for p in parts]
+        out, at = [], 0
+        for j, (_, seg_parts) in enumerate(segments):
+            out.append(float(data[j] + sum(model_bits[at:at + len(seg_parts)])))
+            at += len(seg_parts)
+        return out
 
     # ---------------------------------------------------------------- kNN graph
     def _workers(self):

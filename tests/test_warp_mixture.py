@@ -452,3 +452,37 @@ def test_piece_statistics_on_the_device_match_the_host(monkeypatch, layout):
     assert np.array_equal(ref_fit.labels_, dev_fit.labels_)
     assert dev_fit.description_length_ == pytest.approx(ref_fit.description_length_, rel=1e-9)
     wm.release_resident()
+
+
+def test_soft_splits_of_a_wave_go_to_the_device_together(monkeypatch):
+    """Nodes whose subtrees complete together have their soft splits coded in one launch (one
+    segment each): each segment's DL is the node's own, and the fit's tree, labels and DL are
+    numpy's."""
+    monkeypatch.setattr(wm, "MIN_DEVICE_CODES", 0)
+    rng = np.random.default_rng(47)
+    Z, w, S, parts = random_node(rng, 600, 3, 5, "diag")
+    model = PCD(device="warp-cpu")
+    segments = [(np.arange(0, 600, 2), parts[:2]), (rng.permutation(600)[:250], parts[1:5]), (None, parts[3:])]
+    points = wm.resident_points(Z, w, S, device="cpu")
+    together = model._mixture_dls_on_device(points, segments, 1e4, "cpu")
+    alone = [model._mixture_dls_on_device(points, [seg], 1e4, "cpu")[0] for seg in segments]
+    host = [model._mixture_dl(Z, w, S, seg_parts, 1e4, device="cpu", rows=rows) for rows, seg_parts in segments]
+    assert together == pytest.approx(alone, rel=1e-12) and together == pytest.approx(host, rel=1e-9)
+
+    launches = []
+    kernel = wm.mixture_code_sums
+
+    def counted(*args, offsets=None, **kwargs):
+        launches.append(1 if offsets is None else len(offsets) - 1)
+        return kernel(*args, offsets=offsets, **kwargs)
+
+    monkeypatch.setattr(wm, "mixture_code_sums", counted)
+    X, w2, _ = compressed_blobs(np.random.default_rng(48), 3000, 3, "full")
+    ref = PCD().fit(X, sample_weight=w2)
+    assert not launches
+    dev = PCD(device="warp-cpu").fit(X, sample_weight=w2)
+    assert max(launches) > 1  # some wave had several nodes' soft splits
+    assert dev.chop_tree_size_ == ref.chop_tree_size_
+    assert np.array_equal(ref.labels_, dev.labels_)
+    assert dev.description_length_ == pytest.approx(ref.description_length_, rel=1e-9)
+    wm.release_resident()
