@@ -76,6 +76,8 @@ SMALL_GEMM_ROWS = 32768
 # On a warp device, reassignment sums its pieces' statistics there from this many points up
 # (below it the host's gathers are cheaper than the launches).
 MIN_DEVICE_STATS_ROWS = 50_000
+# Fragment repair codes its candidate pairs on a device in launches of about this many rows.
+REPAIR_LAUNCH_ROWS = 1 << 23
 
 
 # --------------------------------------------------------------------------- input checks
@@ -296,6 +298,12 @@ class Piece:
             return V, floored(family_eigenvalues(self.cov, "diag", V))
         lam = family_eigenvalues(self.cov, "spherical")
         return np.eye(d), floored(lam)
+
+
+def _mixture_min_codes():
+    """``warp_mixture.MIN_DEVICE_CODES``, read when used (tests lower it)."""
+    from . import warp_mixture
+    return warp_mixture.MIN_DEVICE_CODES
 
 
 def best_family(W, cov, n_total, families, basis):
@@ -1412,7 +1420,10 @@ class PCD:
     def _repair(self, Z, w, S, N, piece_of, pieces, neighbors, history):
         pairs, _ = self._adjacent_pairs(piece_of, neighbors)
         alive = [p is not None for p in pieces]
-        members = {p: np.flatnonzero(piece_of == p) for p in range(len(pieces))}
+        # each piece's rows in increasing order, from one sort (not a pass over every point per piece)
+        by_piece = np.argsort(piece_of, kind="stable")
+        bounds = np.searchsorted(piece_of[by_piece], np.arange(len(pieces) + 1))
+        members = {p: by_piece[bounds[p]:bounds[p + 1]] for p in range(len(pieces))}
         version = [0] * len(pieces)
         adj: dict[int, set] = {i: set() for i in range(len(pieces))}
         for i, j in pairs:
@@ -1421,28 +1432,45 @@ class PCD:
         heap = []
         d = Z.shape[1]
 
-        def delta_of(i, j):
-            """Bits saved by one Gaussian for the union over the pair as a mixture."""
-            u = self._union(pieces[i], pieces[j], N)
-            idx = np.concatenate([members[i], members[j]])
-            Zs, ws = Z[idx], w[idx]
-            Ss = None if S is None else S[idx]
-            one = float((ws * self._codes(Zs, ws, Ss, u, N)).sum() + model_dl(u.weight, N, d, u.family))
-            return one - self._mixture_dl(Zs, ws, Ss, [pieces[i], pieces[j]], N), u
+        target = self._warp_target()
 
-        def push(i, j):
-            delta, _ = delta_of(i, j)
-            if delta < 0:
-                heapq.heappush(heap, (delta, i, j, version[i], version[j]))
+        def deltas_of(pair_list):
+            """Bits saved by one Gaussian for the union over each pair as a mixture, and the union.
+            On a warp device all pairs' codes in one launch, over the points it keeps (the union
+            as one piece is its own mixture: a segment of one piece sums the union's codes)."""
+            unions = [self._union(pieces[i], pieces[j], N) for i, j in pair_list]
+            rows = [np.concatenate([members[i], members[j]]) for i, j in pair_list]
+            if target is not None and sum(map(len, rows)) >= _mixture_min_codes():
+                from . import warp_mixture
+                points = warp_mixture.resident_points(Z, w, S, device=target)
+                dls, segments, held = [], [], 0
+                for q, ((i, j), u, idx) in enumerate(zip(pair_list, unions, rows)):
+                    segments += [(idx, [u]), (idx, [pieces[i], pieces[j]])]
+                    held += 2 * len(idx)
+                    if held >= REPAIR_LAUNCH_ROWS or q == len(pair_list) - 1:  # bounded index uploads
+                        dls += self._mixture_dls_on_device(points, segments, N, target)
+                        segments, held = [], 0
+                return [(dls[2 * q] - dls[2 * q + 1], u) for q, u in enumerate(unions)]
+            out = []
+            for (i, j), u, idx in zip(pair_list, unions, rows):
+                Zs, ws = Z[idx], w[idx]
+                Ss = None if S is None else S[idx]
+                one = float((ws * self._codes(Zs, ws, Ss, u, N)).sum() + model_dl(u.weight, N, d, u.family))
+                out.append((one - self._mixture_dl(Zs, ws, Ss, [pieces[i], pieces[j]], N), u))
+            return out
 
-        for i, j in pairs:
-            push(int(i), int(j))
+        def push(pair_list):
+            for (i, j), (delta, _) in zip(pair_list, deltas_of(pair_list)):
+                if delta < 0:
+                    heapq.heappush(heap, (delta, i, j, version[i], version[j]))
+
+        push([(int(i), int(j)) for i, j in pairs])
         parent = list(range(len(pieces)))
         while heap:
             delta, i, j, vi, vj = heapq.heappop(heap)
             if not (alive[i] and alive[j]) or vi != version[i] or vj != version[j]:
                 continue  # stale entry
-            _, u = delta_of(i, j)
+            u = self._union(pieces[i], pieces[j], N)
             # i absorbs j
             pieces[i] = u
             members[i] = np.concatenate([members[i], members[j]])
@@ -1457,9 +1485,7 @@ class PCD:
                     adj[k].add(i)
             adj[j] = set()
             history.append(Step("repair", {"a": i, "b": j, "dl_delta": float(delta)}))
-            for k in adj[i]:
-                if alive[k]:
-                    push(min(i, k), max(i, k))
+            push([(min(i, k), max(i, k)) for k in adj[i] if alive[k]])
 
         def find(x):
             while parent[x] != x:

@@ -456,8 +456,8 @@ def test_piece_statistics_on_the_device_match_the_host(monkeypatch, layout):
 
 def test_soft_splits_of_a_wave_go_to_the_device_together(monkeypatch):
     """Nodes whose subtrees complete together have their soft splits coded in one launch (one
-    segment each): each segment's DL is the node's own, and the fit's tree, labels and DL are
-    numpy's."""
+    segment each): each segment's DL is the node's own, and the fit's tree, repairs, labels and
+    DL are numpy's."""
     monkeypatch.setattr(wm, "MIN_DEVICE_CODES", 0)
     rng = np.random.default_rng(47)
     Z, w, S, parts = random_node(rng, 600, 3, 5, "diag")
@@ -483,6 +483,12 @@ def test_soft_splits_of_a_wave_go_to_the_device_together(monkeypatch):
     dev = PCD(device="warp-cpu").fit(X, sample_weight=w2)
     assert max(launches) > 1  # some wave had several nodes' soft splits
     assert dev.chop_tree_size_ == ref.chop_tree_size_
+    # fragment repair's pair codes went to the device too, all pairs of a round in one launch
+    repairs = [[(s.detail["a"], s.detail["b"], s.detail["dl_delta"]) for s in m.history_ if s.kind == "repair"]
+               for m in (ref, dev)]
+    assert len(repairs[0]) == len(repairs[1]) > 5
+    for (a, b, delta), (a2, b2, delta2) in zip(*repairs):
+        assert (a, b) == (a2, b2) and delta2 == pytest.approx(delta, rel=1e-9)
     assert np.array_equal(ref.labels_, dev.labels_)
     assert dev.description_length_ == pytest.approx(ref.description_length_, rel=1e-9)
     wm.release_resident()
