@@ -76,6 +76,8 @@ SMALL_GEMM_ROWS = 32768
 # On a warp device, reassignment sums its pieces' statistics there from this many points up
 # (below it the host's gathers are cheaper than the launches).
 MIN_DEVICE_STATS_ROWS = 50_000
+# On a warp device, `_connect` finds the kNN graph's components there from this many points up.
+MIN_DEVICE_GRAPH_ROWS = 50_000
 # Fragment repair codes its candidate pairs on a device in launches of about this many rows.
 REPAIR_LAUNCH_ROWS = 1 << 23
 
@@ -1552,13 +1554,20 @@ class PCD:
         n, k = neighbors.shape
         moved_total = 0
         indptr = np.zeros(n + 1, dtype=np.int64)
+        target = self._warp_target()
         for _ in range(rounds):
-            # the kNN rows are the graph's rows already: CSR straight from the mask (no COO sort; components
-            # are numbered by their first node either way)
-            inside = piece_of[:, None] == piece_of[neighbors]
-            np.cumsum(inside.sum(axis=1), out=indptr[1:])
-            G = csr_matrix((np.ones(int(indptr[-1]), dtype=np.int8), neighbors[inside], indptr), shape=(n, n))
-            n_comp, comp = connected_components(G, directed=True, connection="weak")
+            if target is not None and n >= MIN_DEVICE_GRAPH_ROWS:
+                # union-find over the edges on the device (scipy: a float64 copy of the graph, its
+                # transpose and a traversal on one core; the same numbering)
+                from .warp_graph import piece_components
+                n_comp, comp = piece_components(neighbors, piece_of, device=target)
+            else:
+                # the kNN rows are the graph's rows already: CSR straight from the mask (no COO sort;
+                # components are numbered by their first node either way)
+                inside = piece_of[:, None] == piece_of[neighbors]
+                np.cumsum(inside.sum(axis=1), out=indptr[1:])
+                G = csr_matrix((np.ones(int(indptr[-1]), dtype=np.int8), neighbors[inside], indptr), shape=(n, n))
+                n_comp, comp = connected_components(G, directed=True, connection="weak")
             if n_comp == len(pieces):
                 break  # one component per piece
             # the heaviest component of each piece stays; the others are strays
