@@ -302,6 +302,13 @@ class Piece:
         return np.eye(d), floored(lam)
 
 
+def _rows_by_label(labels, K):
+    """(order, bounds): label p's rows, increasing as np.flatnonzero(labels == p) gives them, are
+    ``order[bounds[p]:bounds[p + 1]]``; from one sort instead of K passes over every row."""
+    order = np.argsort(labels, kind="stable")
+    return order, np.searchsorted(labels[order], np.arange(K + 1))
+
+
 def _mixture_min_codes():
     """``warp_mixture.MIN_DEVICE_CODES``, read when used (tests lower it)."""
     from . import warp_mixture
@@ -1211,10 +1218,8 @@ class PCD:
         families = tuple(self.families)
         K = int(piece_of.max()) + 1
         pieces = []
-        # each label's rows in increasing order, as np.flatnonzero(piece_of == p) would give
-        # them (the same sums), from one sort instead of K passes over every point
-        by_label = np.argsort(piece_of, kind="stable")
-        bounds = np.searchsorted(piece_of[by_label], np.arange(K + 1))
+        # each label's rows in increasing order (the same sums as np.flatnonzero(piece_of == p))
+        by_label, bounds = _rows_by_label(piece_of, K)
         target = self._warp_target()
         if target is not None and len(Z) >= MIN_DEVICE_STATS_ROWS:
             return self._fit_pieces_on_device(Z, w, S, N, by_label, np.diff(bounds), target)
@@ -1422,9 +1427,7 @@ class PCD:
     def _repair(self, Z, w, S, N, piece_of, pieces, neighbors, history):
         pairs, _ = self._adjacent_pairs(piece_of, neighbors)
         alive = [p is not None for p in pieces]
-        # each piece's rows in increasing order, from one sort (not a pass over every point per piece)
-        by_piece = np.argsort(piece_of, kind="stable")
-        bounds = np.searchsorted(piece_of[by_piece], np.arange(len(pieces) + 1))
+        by_piece, bounds = _rows_by_label(piece_of, len(pieces))
         members = {p: by_piece[bounds[p]:bounds[p + 1]] for p in range(len(pieces))}
         version = [0] * len(pieces)
         adj: dict[int, set] = {i: set() for i in range(len(pieces))}
