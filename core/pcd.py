@@ -305,8 +305,12 @@ class Piece:
 def _rows_by_label(labels, K):
     """(order, bounds): label p's rows, increasing as np.flatnonzero(labels == p) gives them, are
     ``order[bounds[p]:bounds[p + 1]]``; from one sort instead of K passes over every row."""
-    order = np.argsort(labels, kind="stable")
-    return order, np.searchsorted(labels[order], np.arange(K + 1))
+    labels = np.asarray(labels)
+    # numpy sorts 16-bit integers stably by radix: the same order, ~3.5x faster than int64 at 1M rows
+    keys = labels.astype(np.int16) if K <= np.iinfo(np.int16).max and (len(labels) == 0 or labels.min() >= 0) \
+        else labels
+    order = np.argsort(keys, kind="stable")
+    return order, np.searchsorted(keys[order], np.arange(K + 1))
 
 
 def _mixture_min_codes():

@@ -279,3 +279,18 @@ def test_default_epsilon_in_threads_is_the_serial_one(monkeypatch):
     threaded = pcd_module.default_epsilon(X)
     assert threaded.tobytes() == serial.tobytes()
     assert serial[2] == 1.0 and serial[3] == 0.5 and serial[1] == pytest.approx(0.01)
+
+
+@pytest.mark.parametrize("K", [1, 7, 32767, 40000])
+def test_rows_by_label_gives_each_labels_rows_in_order(K):
+    """The one sort behind the piece statistics (16-bit radix keys where labels fit): label p's rows
+    are np.flatnonzero(labels == p), empty labels included."""
+    from classmap.core.pcd import _rows_by_label
+
+    labels = np.random.default_rng(K).integers(0, K, 30000)
+    labels[labels == K // 2] = 0  # an empty label in the middle (for K > 1)
+    order, bounds = _rows_by_label(labels, K)
+    assert len(bounds) == K + 1 and bounds[-1] == len(labels)
+    for p in {0, K // 2, K - 1}:
+        np.testing.assert_array_equal(order[bounds[p]:bounds[p + 1]], np.flatnonzero(labels == p))
+    np.testing.assert_array_equal(order, np.argsort(labels, kind="stable"))
