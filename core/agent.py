@@ -39,7 +39,8 @@ What it learns (../shared/design/learning.md), with no cell size or layout given
   representative is worth its reward alone (``stay_pays`` off): a reward that comes some of the
   times (a goal that moves between episodes) does not pay again by waiting. An outcome a typical
   step away from what the plan expected rebuilds the plan within ``surprise_replan_every``
-  transitions (``surprise``).
+  transitions (``surprise``). Within an episode, training expects no reward where a step of that episode
+  arrived without one (``episode_memory``): a goal that moves between episodes is not where this one passed.
 
 The contexts are refitted from all kept transitions when 10% more arrived (geometric schedule);
 the planner is rebuilt every ``replan_every`` transitions, warm-started. Numpy + scipy; no I/O.
@@ -79,7 +80,7 @@ ROBOT_POSE_SETTINGS = {"state_dims": [0, 1, 2, 3], "cut_dims": "all", "planner_m
                        "novelty": 1.0, "support": 0.0, "prefer_moving": False, "reward_model": "context",
                        "stay_pays": True, "surprise": 0.0, "reward_prior": 0.0,
                        "greedy_reward": "plan", "greedy_fallback": False, "cut_ties": "gap", "explore_bonus": False,
-                       "exploit_warm": True, "reward_bonus": False, "successors": 1}
+                       "exploit_warm": True, "reward_bonus": False, "successors": 1, "episode_memory": 0.0}
 POSE_DIM_NAMES = ("x", "y", "cos_theta", "sin_theta")
 
 
@@ -485,6 +486,16 @@ class ClassAgent:
     of snapping errors (PointMaze Medium seed 3, session 9: predicted moves of 0.03 m snapped 0.4-0.7 typical steps
     off, and training's "known way" from the start room, worth gamma^86, wiggled there). Reward mode only: the
     goal-less plan keeps the nearest (measured worse with 4).
+    train_known: which plan training follows where it knows a way to the reward: "exploit" (default: its own known-way
+    plan) or the greedy policy's, "greedy" (with its lenient fallback) or "greedy-strict" (without); measured no
+    better on PointMaze (bench/RESULTS_learning.md, session 10).
+    episode_memory: training's plans (optimistic and known-way) expect no reward and no end where a step of the current
+    episode arrived without one, within this many typical steps (slow dims; default 2, 0: off, as for the robot):
+    where the reward's place moves from episode to episode unseen (PointMaze's goal, +-0.25 m), a place passed by
+    without reward in this episode will not pay later in it, so the plan looks elsewhere (or explores) instead of
+    returning there. Single-stream observe() only (an episode ends at terminated or truncated, and the plan is
+    rebuilt then); a reward the plan expected and did not get rebuilds it like a surprise. The greedy policy, which
+    observes nothing, plans without it.
     planner_metric: how the planner measures distances between states: "spread" (each dim over its
     spread, the default) or "step" (the slow dims in units of their own typical move: for a robot whose
     heading turns by a fixed angle while it moves a fixed distance).
@@ -505,7 +516,9 @@ class ClassAgent:
                  safe_greedy: bool = False, surprise: float = 0.5, surprise_replan_every: int = 5,
                  reward_prior: float = 0.0, greedy_reward: str = "local", greedy_prior: float = 1.0,
                  greedy_fallback: bool = True, explore_bonus: bool = True, explore_power: float = 0.5,
-                 exploit_warm: bool = False, reward_bonus: bool = False, successors: int = 4, state_dims=None, planner_metric: str = "spread", seed: int = 0):
+                 exploit_warm: bool = False, reward_bonus: bool = False, successors: int = 4, train_known: str = "exploit",
+                 episode_memory: float = 2.0,
+                 state_dims=None, planner_metric: str = "spread", seed: int = 0):
         lo, hi, d_obs = _finite_box(observation_space)
         if state_dims is None:
             keep = np.arange(d_obs)
@@ -628,6 +641,12 @@ class ClassAgent:
         if isinstance(successors, bool) or int(successors) != successors or successors < 1:
             raise ValueError(f"successors must be an int >= 1, got {successors!r}")
         self.successors = int(successors)
+        if train_known not in ("exploit", "greedy", "greedy-strict"):
+            raise ValueError(f'train_known must be "exploit", "greedy" or "greedy-strict", got {train_known!r}')
+        self.train_known = train_known
+        if not (episode_memory >= 0 and math.isfinite(episode_memory)):
+            raise ValueError(f"episode_memory must be finite and >= 0 (0: off), got {episode_memory!r}")
+        self.episode_memory = float(episode_memory)
         if planner_metric not in ("spread", "step"):
             raise ValueError(f'planner_metric must be "spread" or "step", got {planner_metric!r}')
         self.planner_metric = planner_metric
@@ -649,6 +668,7 @@ class ClassAgent:
         self._slow = None
         self._last_action = -1
         self._last_greedy = -1
+        self._episode_start = 0  # first kept transition of the current episode (observe(); episode_memory)
 
     # -- public read-outs ---------------------------------------------------------------------
     @property
@@ -865,9 +885,16 @@ class ClassAgent:
             arrival = (cKDTree((self._S2[:n] * metric)[:, slow]), self._R[:n].copy(), self._D[:n].astype(float))
         # goal-less: where the kept states are (slow dims), for how often a predicted next state was visited
         kd_visits = cKDTree((S * metric)[:, slow]) if self._bonus_on() or self._reward_bonus_on() else None
+        kd_episode = None
+        if self.episode_memory > 0 and self.mode == "reward" and self._seen_reward and self._episode_start < n:
+            # episode_memory: where this episode's steps arrived without a reward or an end (slow dims)
+            ep = np.arange(self._episode_start, n)
+            ep = ep[(self._R[ep] == 0) & ~self._D[ep]]
+            if len(ep):
+                kd_episode = cKDTree((self._S2[ep] * metric)[:, slow])
         self._planner = {"reps": reps, "terminal": terminal, "metric": metric, "kd": kd, "slow": slow,
                          "reach": reach, "local": local, "kd_slow": kd_slow, "kd_event": kd_event,
-                         "arrival": arrival, "kd_visits": kd_visits}
+                         "arrival": arrival, "kd_visits": kd_visits, "kd_episode": kd_episode}
         self._planned_at = n
         if values is None:
             self._plan(previous)
@@ -942,7 +969,7 @@ class ClassAgent:
         shape = nxt.shape[:2]
         return (w * r_arr[nbk]).sum(1).reshape(shape), (w * d_arr[nbk]).sum(1).reshape(shape)
 
-    def _successors(self, X, leaves, greedy: bool = False):
+    def _successors(self, X, leaves, greedy: bool = False, episode: bool = False):
         """For states X and every action: the representative nearest the predicted next state, and
         whether the prediction is trusted. Where the action was tried known_after times within a
         typical step of the state, the prediction is the mean of those real outcomes (trusted);
@@ -972,6 +999,14 @@ class ClassAgent:
         gap, _ = pl["kd_slow"].query(flat[:, pl["slow"]])
         if self._bonus_on():
             rew = self._visit_bonus(flat[:, pl["slow"]]).reshape(shape)
+        if episode and pl.get("kd_episode") is not None:
+            # episode_memory: training's plans expect no reward (and no end) where a step of this episode arrived
+            # without one (within episode_memory typical steps): a reward that comes only some of the times
+            # (PointMaze's goal moves from episode to episode, unseen) is not where this episode passed it by.
+            gap_ep, _ = pl["kd_episode"].query(flat[:, pl["slow"]], distance_upper_bound=self.episode_memory * pl["reach"])
+            missed = np.isfinite(gap_ep).reshape(shape)
+            rew = np.where(missed, 0.0, rew)
+            done = np.where(missed, 0.0, done)
         novel = (gap > self.novelty * pl["reach"]).reshape(shape)
         # goal-less with a visit bonus, a novel prediction is paid by the bonus (nobody was there), not
         # by optimism: where a context's model predicted a way through a wall, the frontier stayed there
@@ -1022,7 +1057,7 @@ class ClassAgent:
         pl = self._planner
         reps = pl["reps"]
         leaves = self.tree.apply(reps)
-        j, unsure_opt, unsure_greedy, rew, done, _, extra = self._successors(reps, leaves)
+        j, unsure_opt, unsure_greedy, rew, done, _, extra = self._successors(reps, leaves, episode=True)
         tries = self._tries[leaves]
         reward = self.mode == "reward"
         if reward:
@@ -1168,11 +1203,11 @@ class ClassAgent:
             return self._q_from(self._step(X, greedy=True), "greedy")
         return self._q_from(self._step(X), "safe" if greedy else "explore")
 
-    def _step(self, X, greedy: bool = False):
+    def _step(self, X, greedy: bool = False, episode: bool = False):
         """One step of the local models from states X (validated): what both q-values need (greedy: with
-        the greedy plan's rewards, see greedy_reward)."""
+        the greedy plan's rewards, see greedy_reward; episode: training's, with episode_memory)."""
         leaves = self.tree.apply(X)
-        return (X, leaves) + self._successors(X, leaves, greedy=greedy)
+        return (X, leaves) + self._successors(X, leaves, greedy=greedy, episode=episode)
 
     def _q_from(self, step, kind: str) -> np.ndarray:
         """q-values of one plan: "explore" (optimistic), "exploit" (training's known ways) or "safe" (greedy)."""
@@ -1202,6 +1237,17 @@ class ClassAgent:
             return np.where(tries == 0, -1.0, np.where(unsure, 0.0, q) if self.support > 0 else q)
         return np.where(unsure_opt, v_max, q)
 
+    def _greedy_q(self, X, fallback: bool = True) -> np.ndarray:
+        """The greedy policy's q-values of states X (validated), with its lenient fallback where it knows no way."""
+        arrival = self._greedy_arrival()
+        step = self._step(X, greedy=arrival)
+        q = self._q_from(step, "greedy" if arrival else "safe")
+        if fallback and self._greedy_falls_back():
+            lost = q.max(1) <= 0
+            if lost.any():
+                q = np.where(lost[:, None], self._q_from(step, "lenient"), q)
+        return q
+
     # -- acting and learning ------------------------------------------------------------------
     def act(self, observation, greedy: bool = False):
         """Action for one state (int), or for a batch of states ((n,) int64). Among equally valued
@@ -1217,7 +1263,7 @@ class ClassAgent:
         else:
             # one step of the models (tree, neighbour queries) serves both values below
             arrival = greedy and self._greedy_arrival()
-            step = self._step(X, greedy=arrival)
+            step = self._step(X, greedy=arrival, episode=not greedy)
             leaves = step[1]
             moving = step[7] >= 0.25
             q = self._q_from(step, ("greedy" if arrival else "safe") if greedy else "explore")
@@ -1233,7 +1279,10 @@ class ClassAgent:
                 # Exploit where the model already knows a way to the reward from here; explore (the
                 # optimistic values) only where it knows none. Where the plan is wrong, the outcomes it
                 # meets replace the model's guesses (local outcomes win), and the plan changes.
-                q_exploit = self._q_from(step, "exploit")
+                if self.train_known == "exploit":
+                    q_exploit = self._q_from(step, "exploit")
+                else:
+                    q_exploit = self._greedy_q(X, self.train_known == "greedy")
                 use = q_exploit.max(1) > 0
                 q = np.where(use[:, None], q_exploit, q)
         tries = self._tries[leaves]
@@ -1273,14 +1322,24 @@ class ClassAgent:
             # is rebuilt at once instead of up to replan_every transitions later: a wrong "known way"
             # (the ball stopped by a wall the plan had it pass) was otherwise repeated up to 25 times.
             pl = self._planner
-            expected = self._predict_with_outcomes(s[None], self.tree.apply(s[None]))[0][0, a]
+            pred = self._predict_with_outcomes(s[None], self.tree.apply(s[None]))
+            expected = pred[0][0, a]
             miss = np.linalg.norm(((expected - s2) * pl["metric"])[pl["slow"]]) / pl["reach"]
             surprised = miss > self.surprise
+            # episode_memory: a reward expected here and missed rebuilds the plan soon too
+            surprised |= self.episode_memory > 0 and r == 0 and not terminated and float(pred[1][0, a]) > 0
         self._append(s, a, r, s2, bool(terminated))
-        if terminated or truncated:
+        ended = terminated or truncated
+        if ended:
             self._last_action = -1
         self._tries[self.tree.apply_one(s), a] += 1
+        remembered = self._planner is not None and self._planner.get("kd_episode") is not None
+        if ended:
+            self._episode_start = self._n
+        planned = self._planned_at
         self._after_new(r != 0, surprised)
+        if ended and remembered and self._planned_at == planned:
+            self._build_planner()  # the next episode's plans without this one's memory
 
     def _after_new(self, rewarded: bool, surprised: bool = False) -> None:
         first_reward = rewarded and not self._seen_reward and self.mode == "reward"
@@ -1299,6 +1358,7 @@ class ClassAgent:
                     arr[:len(keep)] = arr[keep]
                 self._n = len(keep)
                 self._fitted_at = min(self._fitted_at, self._n)
+                self._episode_start = self._n
             else:
                 grow = min(2 * len(self._A), self.max_transitions)
                 for name in ("_S", "_S2", "_A", "_R", "_D"):
@@ -1326,6 +1386,7 @@ class ClassAgent:
             raise ValueError("rewards must be finite")
         for i in range(n):
             self._append(S[i], int(A[i]), float(R[i]), S2[i], bool(D[i]))
+        self._episode_start = self._n  # batches (many streams): no episode memory
         if n:
             np.add.at(self._tries, (self.tree.apply(S), A.astype(np.int64)), 1.0)
             self._after_new(bool(np.any(R != 0)))
@@ -1337,7 +1398,7 @@ class ClassAgent:
                "fast_weight", "optimism", "local_neighbours", "novelty", "support", "cut_rule", "cut_ties", "prefer_moving", "reward_model",
                "stay_pays", "frontier", "safe_greedy", "surprise", "surprise_replan_every", "reward_prior",
                "greedy_reward", "greedy_prior", "greedy_fallback", "explore_bonus", "explore_power",
-               "exploit_warm", "reward_bonus", "successors", "state_dims", "planner_metric", "seed")
+               "exploit_warm", "reward_bonus", "successors", "train_known", "episode_memory", "state_dims", "planner_metric", "seed")
 
     def snapshot(self) -> bytes:
         """Bytes (msgpack, format tag + sha256) holding the parameters, the kept transitions, the
@@ -1356,7 +1417,7 @@ class ClassAgent:
             "low": arr(self.observation_low), "high": arr(self.observation_high), "n_actions": self.n_actions,
             "epsilon": arr(self.epsilon),
             "transitions": {k: arr(getattr(self, k)[:n]) for k in ("_S", "_S2", "_A", "_R", "_D")},
-            "fitted_at": self._fitted_at, "seen_reward": self._seen_reward,
+            "fitted_at": self._fitted_at, "seen_reward": self._seen_reward, "episode_start": self._episode_start,
             "tree": {k: arr(v) for k, v in tree.items()},
             "cut_dims_": self.tree.cut_dims_, "z_weight_": None if self.tree.z_weight_ is None else arr(self.tree.z_weight_),
             "slow": None if getattr(self, "_slow", None) is None else arr(self._slow),
@@ -1400,6 +1461,8 @@ class ClassAgent:
         body["params"].setdefault("exploit_warm", True)  # snapshots from before: every plan warm-started
         body["params"].setdefault("reward_bonus", False)
         body["params"].setdefault("successors", 1)
+        body["params"].setdefault("train_known", "exploit")
+        body["params"].setdefault("episode_memory", 0.0)
         agent = cls(spaces.Box(arr(body["low"]), arr(body["high"]), dtype=np.float64),
                     spaces.Discrete(body["n_actions"]), epsilon=arr(body["epsilon"]), **body["params"])
         tr = {k: arr(v) for k, v in body["transitions"].items()}
@@ -1411,6 +1474,7 @@ class ClassAgent:
             setattr(agent, name, full)
         agent._n = n
         agent._fitted_at = int(body["fitted_at"])
+        agent._episode_start = int(body.get("episode_start", n))
         agent._seen_reward = bool(body["seen_reward"])
         agent.tree = ContextTree.from_arrays({k: arr(v) for k, v in body["tree"].items()},
                                              n_actions=agent.n_actions, min_leaf=agent.min_context_size,

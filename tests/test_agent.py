@@ -621,3 +621,52 @@ def test_a_prediction_between_representatives_gets_a_value_between_theirs(succes
         assert q[2] < q[0] < q[1] - 0.01, q
     with pytest.raises(ValueError, match="successors"):
         ClassAgent(spaces.Box(-1, 2, (1,), np.float64), spaces.Discrete(2), successors=0)
+
+
+@pytest.mark.parametrize("episode_memory", [1.0, 0.0])
+def test_a_reward_missed_in_this_episode_is_not_expected_again_in_it(episode_memory):
+    """x in [0, 1], steps of 0.1 both ways; "east" from x = 0.9 paid (and ended) in 3 of 6 earlier tries: the
+    goal is there some of the times. This episode east from 0.9 paid nothing, then the agent shuttled back in
+    [0.5, 0.8]. With episode_memory, training's plan expects no reward where a step of this episode arrived
+    without one, so from 0.8 it knows no way for the rest of the episode; once the episode ends, the way is
+    known again. Without it, the way stays known within the episode (PointMaze UMaze, session 10: failed
+    training episodes rode the top wall past the goal's usual place again and again until the horizon)."""
+    east, west = 0, 1
+    S, A, S2, R = [], [], [], []
+    for rep in range(5):
+        for k in range(9):
+            S.append(k / 10); A.append(east); S2.append((k + 1) / 10); R.append(0.0)
+            S.append((k + 1) / 10); A.append(west); S2.append(k / 10); R.append(0.0)
+    for rep in range(6):
+        S.append(0.9); A.append(east); S2.append(1.0); R.append(1.0 if rep % 2 else 0.0)
+    S, S2, R = np.array(S)[:, None], np.array(S2)[:, None], np.array(R)
+    agent = ClassAgent(spaces.Box(-1, 2, (1,), np.float64), spaces.Discrete(2), episode_memory=episode_memory,
+                       seed=0)
+    agent.observe_batch(S, np.array(A), S2, R, R > 0)
+    here = agent._check_states(np.array([0.8]))
+
+    def known_way():
+        return agent._q_from(agent._step(here, episode=True), "exploit")[0].max()
+
+    assert known_way() > 0.2
+    x = 0.5
+    for _ in range(4):
+        agent.observe(np.array([x]), east, 0.0, np.array([x + 0.1]), False)
+        x = round(x + 0.1, 1)
+    agent.observe(np.array([0.9]), east, 0.0, np.array([1.0]), False)  # the goal is not there this time
+    agent.observe(np.array([1.0]), west, 0.0, np.array([0.9]), False)
+    agent.observe(np.array([0.9]), west, 0.0, np.array([0.8]), False)
+    x = 0.8
+    for k in range(30):  # back and forth in [0.5, 0.8]: the plan is rebuilt meanwhile
+        a = west if (k // 3) % 2 == 0 else east
+        x2 = round(x - 0.1 if a == west else x + 0.1, 1)
+        agent.observe(np.array([x]), a, 0.0, np.array([x2]), False)
+        x = x2
+    if episode_memory:
+        assert known_way() <= 0  # training explores (the optimistic plan) from here instead
+    else:
+        assert known_way() > 0.2
+    agent.observe(np.array([x]), east, 0.0, np.array([round(x + 0.1, 1)]), False, truncated=True)
+    assert known_way() > 0.2  # a new episode: the goal may be there again
+    blob = ClassAgent.restore(agent.snapshot())
+    assert blob.episode_memory == episode_memory
