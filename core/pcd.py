@@ -840,13 +840,14 @@ class PCD:
             node.V = V[:, ::-1]
         return node.V
 
-    def _node_exact_dl(self, node, Z, w, S, N):
+    def _node_exact_dl(self, node, Z, w, S, N, params=None):
         piece = Piece(node.W, node.mean, node.cov, node.family, node.parent_basis)
-        return self._exact_piece_dl(piece, Z, w, S, N, node.idx)
+        return self._exact_piece_dl(piece, Z, w, S, N, node.idx, params)
 
-    def _exact_piece_dl(self, piece, Z, w, S, N, idx=None):
-        """Exact DL of the piece coding its points (rows ``idx`` of Z, w, S; all rows if None)."""
-        V, lam = piece.code_params()
+    def _exact_piece_dl(self, piece, Z, w, S, N, idx=None, params=None):
+        """Exact DL of the piece coding its points (rows ``idx`` of Z, w, S; all rows if None);
+        ``params``: the piece's ``code_params()`` if already computed."""
+        V, lam = piece.code_params() if params is None else params
         if lam.min() >= MOMENT_CODE_MIN_VAR:
             # wide along every axis: the exact code follows from the piece's moments
             # (the piece's covariance already holds the points' own scatter); the
@@ -1041,8 +1042,8 @@ class PCD:
         cut's axis: compute them now and drop its (d, d) axes. (Its covariance stays while
         its parent is undecided: the parent's soft split may code with it.) A child of the
         diagonal family keeps the axes as its basis; the others drop their reference."""
-        nd.leaf_dl = self._node_exact_dl(nd, Z, w, S, N)
-        V, lam = self._as_piece(nd).code_params()
+        V, lam = params = self._as_piece(nd).code_params()  # one eigendecomposition for both codes
+        nd.leaf_dl = self._node_exact_dl(nd, Z, w, S, N, params)
         Q = nd.W * variances_along(nd.cov, V)
         nd.closed_dl = float(nd.W * self._code_offset(nd.W, lam, N) + 0.5 * LOG2E * (Q / lam).sum()
                              + model_dl(nd.W, N, Z.shape[1], nd.family))
