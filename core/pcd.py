@@ -319,6 +319,23 @@ def _mixture_min_codes():
     return warp_mixture.MIN_DEVICE_CODES
 
 
+def best_families(weights, covs, n_total, families, bases):
+    """`best_family` of m pieces at once: ``weights`` (m,), ``covs`` (m, d, d), ``bases`` (m, d, d)
+    (the diagonal family's axes; every piece has one). Returns the m family names. Each family's
+    eigenvalues come from one stacked call (LAPACK and BLAS per matrix, as one piece at a time: the
+    same numbers); the first cheapest family wins, as in `best_family`."""
+    weights = np.asarray(weights, dtype=np.float64)
+    m = len(weights)
+    if m == 0:
+        return []
+    d = covs.shape[-1]
+    costs = np.empty((len(families), m))
+    for f, family in enumerate(families):
+        lam = family_eigenvalues(covs, family, bases if family == "diag" else None)
+        costs[f] = gaussian_data_dl(weights, lam) + model_dl(weights, n_total, d, family)
+    return [families[f] for f in np.argmin(costs, axis=0)]
+
+
 def best_family(W, cov, n_total, families, basis):
     """Cheapest covariance family (closed form data + model) for one piece."""
     d = cov.shape[0]
@@ -1006,7 +1023,7 @@ class PCD:
         at = np.arange(len(splittable))
         cut = np.isfinite(cost[at, best])
         rows, n_low, weight, mean, cov = level.split(np.where(cut, best, -1), np.where(cut, threshold[at, best], 0.0))
-        made = 0
+        split_nodes = []
         for j, nd in enumerate(splittable):
             if not cut[j]:
                 nd.V = None  # a leaf: its axes are not needed again
@@ -1018,11 +1035,16 @@ class PCD:
             for c, part in ((2 * j, rows[lo:mid]), (2 * j + 1, rows[mid:hi])):
                 kid = _Node(idx=part, depth=nd.depth + 1, parent_basis=nd.V)
                 kid.W, kid.mean, kid.cov = float(weight[c]), mean[c], cov[c]
-                _, kid.family = best_family(kid.W, kid.cov, N, families, kid.parent_basis)
                 kids.append(kid)
-            made += 2
-            self._attach_children(nd, kids, parent_of, next_frontier, Z, w, S, N)
-        return made
+            split_nodes.append((j, nd, kids))
+        if split_nodes:  # every child's covariance family in one stacked call per family
+            children = [2 * j + side for j, _, _ in split_nodes for side in (0, 1)]
+            names = best_families(weight[children], cov[children], N, families,
+                                  np.array([nd.V for _, nd, _ in split_nodes for _ in (0, 1)]))
+            for q, (_, nd, kids) in enumerate(split_nodes):
+                kids[0].family, kids[1].family = names[2 * q], names[2 * q + 1]
+                self._attach_children(nd, kids, parent_of, next_frontier, Z, w, S, N)
+        return 2 * len(split_nodes)
 
     def _attach_children(self, nd, kids, parent_of, next_frontier, Z, w, S, N):
         """A split node's two children join the tree and the next level's frontier; the node

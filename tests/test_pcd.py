@@ -294,3 +294,25 @@ def test_rows_by_label_gives_each_labels_rows_in_order(K):
     for p in {0, K // 2, K - 1}:
         np.testing.assert_array_equal(order[bounds[p]:bounds[p + 1]], np.flatnonzero(labels == p))
     np.testing.assert_array_equal(order, np.argsort(labels, kind="stable"))
+
+
+@pytest.mark.parametrize("d", [1, 3, 16])
+def test_best_families_of_a_stack_are_best_family_of_each(d):
+    """A CHOP level's children get their covariance families in one stacked call: the family
+    best_family picks for each, with spherical, axis-aligned and rotated pieces among them."""
+    from classmap.core.pcd import best_families, best_family
+
+    rng = np.random.default_rng(d)
+    m, families = 200, ("full", "diag", "spherical")
+    A = rng.normal(size=(m, d, d))
+    covs = A @ A.transpose(0, 2, 1) / d + np.eye(d) * rng.uniform(1e-6, 1, (m, 1, 1))
+    covs[::7] = np.eye(d) * rng.uniform(0.1, 2)
+    covs[1::9] = np.stack([np.diag(rng.uniform(0.1, 3, d)) for _ in range(len(covs[1::9]))])
+    weights = rng.uniform(1, 5000, m)
+    bases = np.linalg.qr(rng.normal(size=(m, d, d)))[0]
+    bases[::5] = np.eye(d)
+    got = best_families(weights, covs, 1e5, families, bases)
+    assert got == [best_family(weights[i], covs[i], 1e5, families, bases[i])[1] for i in range(m)]
+    if d > 1:
+        assert set(got) == set(families)  # every family chosen somewhere: the comparison means something
+    assert best_families(np.zeros(0), np.zeros((0, d, d)), 1e5, families, np.zeros((0, d, d))) == []
