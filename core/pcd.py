@@ -336,6 +336,18 @@ def best_families(weights, covs, n_total, families, bases):
     return [families[f] for f in np.argmin(costs, axis=0)]
 
 
+def code_params_of(pieces):
+    """Each piece's ``code_params()``, the full-family ones' eigendecompositions in one stacked
+    call (LAPACK per matrix: the same numbers as one piece at a time)."""
+    params = [None] * len(pieces)
+    full = [i for i, p in enumerate(pieces) if p.family == "full"]
+    if full:
+        lam, V = np.linalg.eigh(np.array([pieces[i].cov for i in full]))
+        for i, lam_i, V_i in zip(full, floored(lam), V):
+            params[i] = (V_i, lam_i)
+    return [p.code_params() if q is None else q for p, q in zip(pieces, params)]
+
+
 def best_family(W, cov, n_total, families, basis):
     """Cheapest covariance family (closed form data + model) for one piece."""
     d = cov.shape[0]
@@ -1041,30 +1053,33 @@ class PCD:
             children = [2 * j + side for j, _, _ in split_nodes for side in (0, 1)]
             names = best_families(weight[children], cov[children], N, families,
                                   np.array([nd.V for _, nd, _ in split_nodes for _ in (0, 1)]))
+            params = code_params_of([self._as_piece(nd) for _, nd, _ in split_nodes])
             for q, (_, nd, kids) in enumerate(split_nodes):
                 kids[0].family, kids[1].family = names[2 * q], names[2 * q + 1]
-                self._attach_children(nd, kids, parent_of, next_frontier, Z, w, S, N)
+                self._attach_children(nd, kids, parent_of, next_frontier, Z, w, S, N, params[q])
         return 2 * len(split_nodes)
 
-    def _attach_children(self, nd, kids, parent_of, next_frontier, Z, w, S, N):
+    def _attach_children(self, nd, kids, parent_of, next_frontier, Z, w, S, N, params=None):
         """A split node's two children join the tree and the next level's frontier; the node
-        keeps only what its decision needs (`_close_split`)."""
+        keeps only what its decision needs (`_close_split`; ``params``: the node's
+        ``code_params()`` if already computed)."""
         nd.children = tuple(kids)
         for kid in kids:
             parent_of[id(kid)] = nd
         next_frontier.extend(kids)
-        self._close_split(nd, Z, w, S, N)
+        self._close_split(nd, Z, w, S, N, params)
 
     def _as_piece(self, nd):
         return Piece(nd.W, nd.mean, nd.cov, nd.family, nd.parent_basis)
 
-    def _close_split(self, nd, Z, w, S, N):
+    def _close_split(self, nd, Z, w, S, N, params=None):
         """Once a node is split and both children have their statistics, its decision needs
         two numbers of it (its exact code and its closed-form code) and the history the
         cut's axis: compute them now and drop its (d, d) axes. (Its covariance stays while
         its parent is undecided: the parent's soft split may code with it.) A child of the
         diagonal family keeps the axes as its basis; the others drop their reference."""
-        V, lam = params = self._as_piece(nd).code_params()  # one eigendecomposition for both codes
+        # one eigendecomposition for both codes
+        V, lam = params = self._as_piece(nd).code_params() if params is None else params
         nd.leaf_dl = self._node_exact_dl(nd, Z, w, S, N, params)
         Q = nd.W * variances_along(nd.cov, V)
         nd.closed_dl = float(nd.W * self._code_offset(nd.W, lam, N) + 0.5 * LOG2E * (Q / lam).sum()
@@ -1192,13 +1207,7 @@ class PCD:
         from . import warp_mixture
         d = int(points[0].shape[1])
         parts = [p for _, seg_parts in segments for p in seg_parts]
-        params = [None] * len(parts)
-        full = [i for i, p in enumerate(parts) if p.family == "full"]
-        if full:  # one batched eigendecomposition for the full-family pieces, not one call each
-            lam, V = np.linalg.eigh(np.array([parts[i].cov for i in full]))
-            for i, lam_i, V_i in zip(full, floored(lam), V):
-                params[i] = (V_i, lam_i)
-        params = [p.code_params() if q is None else q for p, q in zip(parts, params)]
+        params = code_params_of(parts)
         lam = np.array([lam_p for _, lam_p in params])
         code_offsets = [self._code_offset(p.weight, lam_p, N) for p, lam_p in zip(parts, lam)]
         if len(segments) == 1:

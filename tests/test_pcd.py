@@ -316,3 +316,20 @@ def test_best_families_of_a_stack_are_best_family_of_each(d):
     if d > 1:
         assert set(got) == set(families)  # every family chosen somewhere: the comparison means something
     assert best_families(np.zeros(0), np.zeros((0, d, d)), 1e5, families, np.zeros((0, d, d))) == []
+
+
+def test_code_params_of_a_list_are_each_pieces_own():
+    """The stacked eigendecomposition gives each piece's code_params() bit for bit, every family."""
+    from classmap.core.pcd import Piece, code_params_of
+
+    rng = np.random.default_rng(8)
+    pieces = []
+    for i in range(30):
+        A = rng.normal(size=(5, 5))
+        basis = np.linalg.qr(A)[0] if i % 2 else None
+        pieces.append(Piece(1.0 + i, rng.normal(size=5), A @ A.T + 1e-3 * np.eye(5), ("full", "diag", "spherical")[i % 3],
+                            basis))
+    for (V, lam), piece in zip(code_params_of(pieces), pieces):
+        V_ref, lam_ref = piece.code_params()
+        assert V.tobytes() == V_ref.tobytes() and lam.tobytes() == lam_ref.tobytes()
+    assert code_params_of([]) == []
