@@ -971,8 +971,9 @@ class PCD:
                     n_nodes += 2
                     self._attach_children(nd, kids, parent_of, next_frontier, Z, w, S, N)
                 del Ys, Y, res
-            for nd in finished:
-                nd.leaf_dl = self._node_exact_dl(nd, Z, w, S, N)
+            leaf_params = code_params_of([self._as_piece(nd) for nd in finished])  # one stacked eigh
+            for nd, params in zip(finished, leaf_params):
+                nd.leaf_dl = self._node_exact_dl(nd, Z, w, S, N, params)
                 nd.best_dl = nd.leaf_dl
                 nd.decided = True
             # Decide every ancestor whose subtree is now complete, a generation at a time: the
