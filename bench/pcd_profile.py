@@ -52,7 +52,7 @@ from classmap.core.pcd import PCD
 
 STAGES = ("_chop", "_knn", "_reassign", "_repair", "_dissolve_light", "_connect", "_link", "_store")
 # inside CHOP, timed without a line each: children's statistics, the prune's exact codes, soft splits
-SUBSTAGES = ("_node_stats", "_node_exact_dl", "_soft_split_gain")
+SUBSTAGES = ("_node_stats", "_node_exact_dl", "_soft_split_gains")
 
 
 def parse_size(text: str) -> int:
@@ -81,13 +81,13 @@ def blobs(n: int, d: int, seed: int = 0):
 
 
 class MixtureComparison:
-    """Wraps ``model._mixture_dl``: the fit's own path (the device kernel) timed, then the
-    numpy reference on the same inputs, timed apart; keeps the largest relative difference."""
+    """Wraps ``model._soft_split_gains``: the fit's own path (the device kernel, a wave of nodes per
+    launch) timed, then the numpy reference of every node of the wave on the same inputs, timed apart;
+    keeps the largest relative difference of the mixture DLs. A bucket is a wave's point-piece codes."""
 
     def __init__(self, model: PCD):
-        import inspect  # noqa: PLC0415
-        if "device" not in inspect.signature(model._mixture_dl).parameters:
-            raise SystemExit("--compare-soft-splits: this PCD._mixture_dl has no device kernel to compare")
+        if not hasattr(model, "_soft_split_gains") or not hasattr(model, "_mixture_dls_on_device"):
+            raise SystemExit("--compare-soft-splits: this PCD has no device soft splits to compare")
         from classmap.core import warp_mixture  # noqa: PLC0415
         # every node on the device (the fit's own threshold is left aside): the buckets below show
         # where the kernel starts to win, i.e. what MIN_DEVICE_CODES should be on this machine
@@ -96,27 +96,33 @@ class MixtureComparison:
         self.calls = self.rows = self.codes = 0
         self.device_s = self.numpy_s = self.max_rel = 0.0
         self.buckets: dict[int, list] = {}  # log4 of point-piece codes -> [calls, device s, numpy s]
-        own = model._mixture_dl
+        own = model._soft_split_gains
 
-        def compared(Zs, ws, Ss, parts, N, **kwargs):
+        def compared(nodes, Z, w, S, N, **kwargs):
+            if not nodes:  # a wave with no undecided split: nothing coded
+                return own(nodes, Z, w, S, N, **kwargs)
             t0 = time.perf_counter()
-            got = own(Zs, ws, Ss, parts, N, **kwargs)
+            got = own(nodes, Z, w, S, N, **kwargs)
             t1 = time.perf_counter()
-            ref = own(Zs, ws, Ss, parts, N, **{**kwargs, "device": "cpu"})
+            parts = [[model._as_piece(x) for x in (model._kept_leaves(nd, 64) or list(nd.children))] for nd in nodes]
+            ref = [model._mixture_dl(Z, w, S, p, N, device="cpu", rows=nd.idx) for nd, p in zip(nodes, parts)]
             t2 = time.perf_counter()
-            rows = len(Zs) if kwargs.get("rows") is None else len(kwargs["rows"])
+            rows = sum(len(nd.idx) for nd in nodes)
+            codes = sum(len(nd.idx) * len(p) for nd, p in zip(nodes, parts))
             self.device_s += t1 - t0
             self.numpy_s += t2 - t1
             self.calls += 1
             self.rows += rows
-            self.codes += rows * len(parts)
-            b = self.buckets.setdefault(int(math.log(max(rows * len(parts), 1), 4)), [0, 0.0, 0.0])
+            self.codes += codes
+            b = self.buckets.setdefault(int(math.log(max(codes, 1), 4)), [0, 0.0, 0.0])
             b[0] += 1
             b[1] += t1 - t0
             b[2] += t2 - t1
-            self.max_rel = max(self.max_rel, abs(got - ref) / max(abs(ref), 1e-300))
+            for nd, gain, dl in zip(nodes, got, ref):
+                mixture = nd.closed_dl - gain
+                self.max_rel = max(self.max_rel, abs(mixture - dl) / max(abs(dl), 1e-300))
             return got
-        model._mixture_dl = compared
+        model._soft_split_gains = compared
 
     def restore(self):
         from classmap.core import warp_mixture  # noqa: PLC0415
@@ -136,7 +142,7 @@ class MixtureComparison:
         return best
 
     def gather_seconds(self, d: int) -> float:
-        """What gathering the coded rows on the host costs (as _soft_split_gain does per node: Z[idx],
+        """What gathering the coded rows on the host costs (as _soft_split_gains does per host node: Z[idx],
         w[idx]), from one timed gather of 1M random rows of a 1M x d array."""
         rng = np.random.default_rng(0)
         Z, w = rng.normal(size=(1_000_000, d)), rng.normal(size=1_000_000)
@@ -545,12 +551,12 @@ def main(argv=None) -> int:
         if compare is not None:  # the reference's time is no part of the fit
             ref_s = compare.numpy_s
             total -= ref_s
-            for name in ("_chop", "_soft_split_gain"):
+            for name in ("_chop", "_soft_split_gains"):
                 timer.seconds[name] -= ref_s
             compare.restore()
             echo(compare.line())
-            echo(f"  soft splits without the kernel: {timer.seconds['_soft_split_gain'] + ref_s - compare.device_s:.2f}"
-                 f" s (with it {timer.seconds['_soft_split_gain']:.2f} s)")
+            echo(f"  soft splits without the kernel: {timer.seconds['_soft_split_gains'] + ref_s - compare.device_s:.2f}"
+                 f" s (with it {timer.seconds['_soft_split_gains']:.2f} s)")
             compare.gather_s = compare.gather_seconds(args.d)
             echo(f"  of which the host gathers of the nodes' rows (Z[idx], w[idx]; estimated from a timed gather): "
                  f"{compare.gather_s:.2f} s")
@@ -559,7 +565,7 @@ def main(argv=None) -> int:
         sec = timer.seconds
         echo(f"  inside CHOP: cut scans {timer.scan_seconds:.2f} s, child statistics "
              f"{sec.get('_node_stats', 0.0):.2f} s, prune codes {sec.get('_node_exact_dl', 0.0):.2f} s, "
-             f"soft splits {sec.get('_soft_split_gain', 0.0):.2f} s")
+             f"soft splits {sec.get('_soft_split_gains', 0.0):.2f} s")
         rows.append((n, total, dict(timer.seconds), timer.scan_seconds, timer.scan_rows / n,
                      model.n_clusters_, model.n_pieces_, compare))
     knn_by = knn.knn_path(10, args.knn_device or args.device)
@@ -574,7 +580,7 @@ def main(argv=None) -> int:
         grow = f"{np.log(total / prev[1]) / np.log(n / prev[0]):.2f}" if prev else ""
         lines.append(f"| {n:,} | {total:.2f} | {sec.get('_chop', 0.0):.2f} | {scan:.2f} | "
                      f"{sec.get('_node_stats', 0.0):.2f} | {sec.get('_node_exact_dl', 0.0):.2f} | "
-                     f"{sec.get('_soft_split_gain', 0.0):.2f} | "
+                     f"{sec.get('_soft_split_gains', 0.0):.2f} | "
                      f"{sec.get('_knn', 0.0):.2f} | {sec.get('_reassign', 0.0):.2f} | {sec.get('_repair', 0.0):.2f} | "
                      f"{link:.2f} | {sec.get('_store', 0.0):.2f} | {rows_per:.1f} | {k} | {K} | {grow} |")
         prev = (n, total)
@@ -586,12 +592,12 @@ def main(argv=None) -> int:
                   "| host gathers in them, est. (s) | largest rel. difference |",
                   "|---|---|---|---|---|---|---|---|---|---|---|"]
         for n, total, sec, *_, c in rows:
-            soft = sec.get("_soft_split_gain", 0.0)
+            soft = sec.get("_soft_split_gains", 0.0)
             lines.append(f"| {n:,} | {c.calls} | {c.rows / 1e6:.2f} | {c.codes / 1e6:.1f} | {c.device_s:.2f} | "
                          f"{c.numpy_s:.2f} | {c.numpy_s / max(c.device_s, 1e-12):.1f}x | {soft:.2f} | "
                          f"{soft - c.device_s + c.numpy_s:.2f} | {c.gather_s:.2f} | {c.max_rel:.1e} |")
-        lines += ["", "By node size (point-piece codes = rows x pieces; every node timed both ways):", "",
-                  "| n | codes per node | calls | device (s) | numpy (s) | device per call (us) | numpy per call (us) |",
+        lines += ["", "By wave size (point-piece codes = rows x pieces of the nodes coded in one launch; every wave timed both ways):", "",
+                  "| n | codes per wave | calls | device (s) | numpy (s) | device per call (us) | numpy per call (us) |",
                   "|---|---|---|---|---|---|---|"]
         for n, total, sec, *_, c in rows:
             for k in sorted(c.buckets):
