@@ -321,7 +321,8 @@ def _mixture_min_codes():
 
 def best_families(weights, covs, n_total, families, bases):
     """`best_family` of m pieces at once: ``weights`` (m,), ``covs`` (m, d, d), ``bases`` (m, d, d)
-    (the diagonal family's axes; every piece has one). Returns the m family names. Each family's
+    (the diagonal family's axes), or None (every piece's diagonal family on the coordinate axes).
+    Returns the m family names. Each family's
     eigenvalues come from one stacked call (LAPACK and BLAS per matrix, as one piece at a time: the
     same numbers); the first cheapest family wins, as in `best_family`."""
     weights = np.asarray(weights, dtype=np.float64)
@@ -1146,27 +1147,23 @@ class PCD:
         gains = [0.0] * len(nodes)
         on_device = []
         target = self._warp_target()
+        min_device_codes = _mixture_min_codes() if target is not None else math.inf
         for i, nd in enumerate(nodes):
             idx = nd.idx
             leaves = self._kept_leaves(nd, limit) or list(nd.children)
             parts = [self._as_piece(x) for x in leaves]
             # nd.closed_dl: the node's own closed-form code summed over its points (from its moments)
-            if target is not None:
-                from .warp_mixture import MIN_DEVICE_CODES
-                if len(idx) * len(parts) >= MIN_DEVICE_CODES:
-                    # the node as row indices into the decomposition's points, which the device keeps:
-                    # no host gather and upload of its rows (smaller nodes: numpy, below)
-                    on_device.append((i, idx, parts))
-                    continue
+            if len(idx) * len(parts) >= min_device_codes:
+                # the node as row indices into the decomposition's points, which the device keeps:
+                # no host gather and upload of its rows (smaller nodes: numpy, below)
+                on_device.append((i, idx, parts))
+                continue
             Zs, ws = Z[idx], w[idx]
             Ss = None if S is None else S[idx]
-            if len(idx) >= SMALL_GEMM_ROWS:
-                gains[i] = nd.closed_dl - self._mixture_dl(Zs, ws, Ss, parts, N)
-                continue
             # Most nodes are small: their (rows x d) @ (d x pieces) products are over before a
             # multi-threaded BLAS has woken its threads (the soft splits of a 50k x 16 fit on the
             # loaded 2-core box: 4.39 -> 3.89 s).
-            with single_threaded_blas():
+            with single_threaded_blas() if len(idx) < SMALL_GEMM_ROWS else nullcontext():
                 gains[i] = nd.closed_dl - self._mixture_dl(Zs, ws, Ss, parts, N)
         if on_device:
             from . import warp_mixture
@@ -1281,14 +1278,10 @@ class PCD:
         from .warp_cutscan import segment_stats
         points = warp_mixture.resident_points(Z, w, S, device=target)
         weight, mean, cov = segment_stats(points[0], points[1], points[2], by_label, sizes, warp_device(target))
-        families = tuple(self.families)
-        pieces = []
-        for p in range(len(sizes)):
-            if sizes[p] == 0 or weight[p] <= 0:
-                pieces.append(None)
-                continue
-            _, family = best_family(float(weight[p]), cov[p], N, families, None)
-            pieces.append(Piece(float(weight[p]), mean[p], cov[p], family, None))
+        live = np.flatnonzero((sizes > 0) & (weight > 0))
+        pieces = [None] * len(sizes)
+        for p, family in zip(live, best_families(weight[live], cov[live], N, tuple(self.families), None)):
+            pieces[p] = Piece(float(weight[p]), mean[p], cov[p], family, None)
         return pieces
 
     def _warp_target(self, device=None):

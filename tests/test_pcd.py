@@ -316,6 +316,9 @@ def test_best_families_of_a_stack_are_best_family_of_each(d):
     if d > 1:
         assert set(got) == set(families)  # every family chosen somewhere: the comparison means something
     assert best_families(np.zeros(0), np.zeros((0, d, d)), 1e5, families, np.zeros((0, d, d))) == []
+    # no bases: the diagonal family on the coordinate axes, as best_family with basis None
+    assert best_families(weights, covs, 1e5, families, None) == [
+        best_family(weights[i], covs[i], 1e5, families, None)[1] for i in range(m)]
 
 
 def test_code_params_of_a_list_are_each_pieces_own():
