@@ -19,6 +19,17 @@ W, E = COMPASS_NAMES.index("W"), COMPASS_NAMES.index("E")
 TRAIN_ACTIONS = 2000  # 10k env steps: the fixed budget on the fixed seed
 
 
+def _unpaid_walks_on_a_line(east, west, reps=5):
+    """(states, actions, next states, rewards) as lists: ``reps`` times every step of 0.1 east from
+    x = 0, ..., 0.8 and back west, none paid: a 1-D line the agent knows both ways."""
+    S, A, S2, R = [], [], [], []
+    for _ in range(reps):
+        for k in range(9):
+            S.append(k / 10); A.append(east); S2.append((k + 1) / 10); R.append(0.0)
+            S.append((k + 1) / 10); A.append(west); S2.append(k / 10); R.append(0.0)
+    return S, A, S2, R
+
+
 def _train(env, agent, actions, seed):
     successes = []
     obs, _ = env.reset(seed=seed)
@@ -553,11 +564,7 @@ def test_a_way_to_the_reward_that_is_gone_is_no_known_way(exploit_warm):
     sweep until the sweeps stop (changes under their tolerance), and stays above 0: "a known way" from
     everywhere (PointMaze Medium seed 4, session 9: 99.7% of the states, median value 2e-12)."""
     east, west = 0, 1
-    S, A, S2, R = [], [], [], []
-    for rep in range(5):
-        for k in range(9):
-            S.append(k / 10); A.append(east); S2.append((k + 1) / 10); R.append(0.0)
-            S.append((k + 1) / 10); A.append(west); S2.append(k / 10); R.append(0.0)
+    S, A, S2, R = _unpaid_walks_on_a_line(east, west)
     for rep in range(3):
         S.append(0.905); A.append(east); S2.append(1.0); R.append(1.0)
     S, S2, R = np.array(S)[:, None], np.array(S2)[:, None], np.array(R)
@@ -632,11 +639,7 @@ def test_a_reward_missed_in_this_episode_is_not_expected_again_in_it(episode_mem
     known again. Without it, the way stays known within the episode (PointMaze UMaze, session 10: failed
     training episodes rode the top wall past the goal's usual place again and again until the horizon)."""
     east, west = 0, 1
-    S, A, S2, R = [], [], [], []
-    for rep in range(5):
-        for k in range(9):
-            S.append(k / 10); A.append(east); S2.append((k + 1) / 10); R.append(0.0)
-            S.append((k + 1) / 10); A.append(west); S2.append(k / 10); R.append(0.0)
+    S, A, S2, R = _unpaid_walks_on_a_line(east, west)
     for rep in range(6):
         S.append(0.9); A.append(east); S2.append(1.0); R.append(1.0 if rep % 2 else 0.0)
     S, S2, R = np.array(S)[:, None], np.array(S2)[:, None], np.array(R)
