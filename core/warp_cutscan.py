@@ -1286,9 +1286,6 @@ def warp_level_scan(X, rows, offsets, means, eigvecs, weights, n_total: float, m
                        points=(Xd, wd, S_keep, rows_d))
 
 
-
-
-
 _SCRATCH: dict = {}  # (device, name) -> flat warp array, kept between scans (see SCRATCH_BYTES)
 _SCRATCH_LOCK = threading.Lock()  # one scan at a time uses the kept buffers; a concurrent one allocates
 
@@ -1518,7 +1515,6 @@ def _scan_impl(Yd, wd, Sd, offsets, n_total, min_weight, dev, keys_mode, scratch
         return _scan(Yd, wd, Sd, off, n_total, min_weight, dev, keys_mode="f64")
     res = res[:-1].reshape(3, n_seg, d)
     return CutScanResult(res[0].copy(), res[1].copy(), res[2].copy())
-
 
 
 class _StageClock:

@@ -206,8 +206,6 @@ def _placeholder(dev, ndim):
     return _PLACEHOLDERS[key]
 
 
-
-
 def _float_array(x, name, shape=None):
     try:
         a = np.ascontiguousarray(x, dtype=np.float64)
