@@ -253,7 +253,8 @@ def rawreply_main(args) -> int:
     from classmap.schemas import ActReply, encode
     from classmap.schemas.client import open_session
 
-    session = open_session(args.connect)
+    session = (open_session(args.connect) if args.listen is None
+               else open_session(args.connect, mode="peer", listen=args.listen))
     reply = encode(ActReply(actions=np.zeros(args.n_actions, np.int64), map_version=1, policy="raw"))
     key = args.key
 
@@ -378,7 +379,8 @@ def run_bench(args) -> dict:
                                     *(args.argv or [])]),
                "python": platform.python_version(), "versions": _versions(),
                "started_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime()),
-               "publishers": list(args.publishers), "policy_args": args.policy_args, "endpoint": endpoint, "seconds": args.seconds,
+               "publishers": list(args.publishers), "policy_args": args.policy_args, "act_route": args.act_route,
+               "endpoint": endpoint, "seconds": args.seconds,
                "log": os.path.join(tmp, "services.log"), "load_average_start": os.getloadavg()}
     try:
         progress(f"router on {endpoint}, map service (log: {results['log']})")
@@ -477,10 +479,14 @@ def run_bench(args) -> dict:
             return results  # the finally below stops the services
 
         # -- act latency and visibility while one publisher ingests
-        progress("act: policy service (counts policy) and a raw zenoh queryable")
+        progress(f"act: policy service (counts policy) and a raw zenoh queryable, queried "
+                 f"{'directly (zenoh peers)' if args.act_route == 'direct' else 'through the router'}")
+        # direct: the policy and the querier are zenoh peers linked to each other (`--listen`), as
+        # `classmap up` runs policy and workers; router: every query crosses the router both ways
+        peer_listen = ["--listen", "tcp/127.0.0.1:0"] if args.act_route == "direct" else []
         procs["policy"] = subprocess.Popen(service_command("policy", "--connect", endpoint, "--map", "bench",
                                                            "--name", "policy", "--policy", "counts",
-                                                           *shlex.split(args.policy_args)),
+                                                           *peer_listen, *shlex.split(args.policy_args)),
                                            stdout=log, stderr=log, start_new_session=True)
         querier_states = np.random.default_rng(5).normal(size=(64, DIMS))
 
@@ -500,21 +506,27 @@ def run_bench(args) -> dict:
                 time.sleep(0.2)
         import zenoh
 
-        act_q = session.declare_querier(keys.act, consolidation=zenoh.ConsolidationMode.NONE, timeout=2.0)
+        act_session = session if args.act_route == "router" else open_session(
+            endpoint, mode="peer", listen="tcp/127.0.0.1:0")
+        act_q = act_session.declare_querier(keys.act, consolidation=zenoh.ConsolidationMode.NONE, timeout=2.0)
         # the same gets to a bare callback queryable (the zenoh floor), interleaved with the policy's
         raw_key = "bench/rawact"
         ready = os.path.join(tmp, "ready-rawact")
         procs["rawreply"] = subprocess.Popen(_module_cmd("rawreply", "--connect", endpoint, "--key", raw_key,
-                                                         "--ready", ready, "--n-actions", "1"),
+                                                         "--ready", ready, "--n-actions", "1", *peer_listen),
                                              stdout=log, stderr=log, start_new_session=True)
         deadline = time.monotonic() + 60
         while not os.path.exists(ready) and time.monotonic() < deadline:
             time.sleep(0.05)
-        raw_q = session.declare_querier(raw_key, consolidation=zenoh.ConsolidationMode.NONE, timeout=2.0)
+        raw_q = act_session.declare_querier(raw_key, consolidation=zenoh.ConsolidationMode.NONE, timeout=2.0)
+        # the bare queryable through the router too (the bench's own session is a client), for scale
+        routed_raw_q = (None if act_session is session else
+                        session.declare_querier(raw_key, consolidation=zenoh.ConsolidationMode.NONE, timeout=2.0))
 
         def act_latencies(n_states: int, seconds: float, rate: float = 1000.0, querier=None, name: str = ""):
             # the CPU of the process that answers: the policy's, or the raw queryable's (zenoh's own share)
-            server = procs["rawreply" if querier is raw_q else "policy"]
+            server = procs["rawreply" if querier is raw_q or querier is routed_raw_q and querier is not None
+                           else "policy"]
             querier = querier or act_q
             spies = []
             if args.spy and name:  # the answering process, and the policy's beside the raw queryable's runs
@@ -558,7 +570,9 @@ def run_bench(args) -> dict:
 
         time.sleep(3.0)  # let the policy fetch its replica and plan before timing it
         progress("act, idle: raw queryable, single state, 64 states (2 s each, 1k queries/s)")
-        act = {"raw_idle_single": act_latencies(1, 2.0, querier=raw_q, name="raw_idle_single"),
+        act = {} if routed_raw_q is None else {
+            "raw_routed_idle_single": act_latencies(1, 2.0, querier=routed_raw_q, name="raw_routed_idle_single")}
+        act |= {"raw_idle_single": act_latencies(1, 2.0, querier=raw_q, name="raw_idle_single"),
                "idle_single": act_latencies(1, 2.0, name="idle_single"),
                "idle_batch64": act_latencies(64, 2.0, name="idle_batch64")}
         load_seconds = 4 * args.act_seconds + 10
@@ -636,6 +650,8 @@ def run_bench(args) -> dict:
         results["map_final"] = _map_final(stats())
         probe.close()
         setup.close()
+        if act_session is not session:
+            act_session.close()
         session.close()
     finally:
         progress("stopping the services")
@@ -688,12 +704,16 @@ def table(results: dict) -> str:
         return "\n".join(lines + _map_lines(results))
     lines += ["", "| act query | p50 ms | p99 ms | achieved q/s | failures | answering process CPU us / query "
                   "| policy process CPU s/s |", "|---|---|---|---|---|---|---|"]
-    for k in ("raw_idle_single", "idle_single", "idle_batch64", "raw_ingest_single", "ingest_single",
-              "ingest_batch64"):
+    route = results.get("act_route", "router")
+    for k in ("raw_routed_idle_single", "raw_idle_single", "idle_single", "idle_batch64", "raw_ingest_single",
+              "ingest_single", "ingest_batch64"):
         v = a.get(k)
         if v is None:
             continue
-        name = k.replace("raw_", "raw zenoh queryable, ").replace("_", ", ")
+        name = (k.replace("raw_routed_", "raw zenoh queryable through the router, ")
+                .replace("raw_", "raw zenoh queryable, ").replace("_", ", "))
+        if k != "raw_routed_idle_single":
+            name += f" ({route})"
         cpu = f"{v.get('policy_cpu_us_per_query', float('nan')):,.0f}"
         lines.append(f"| {name} | {v['p50_ms']:.3f} | {v['p99_ms']:.3f} | "
                      f"{v['achieved_qps']:,.0f} | {v['failures']} | {cpu} | {v.get('policy_cpu_per_s', float('nan')):.2f} |")
@@ -743,6 +763,7 @@ def main(argv=None) -> int:
     rr.add_argument("--key", required=True)
     rr.add_argument("--ready", required=True)
     rr.add_argument("--n-actions", type=int, default=1)
+    rr.add_argument("--listen", default=None, help="run as a peer accepting direct links here")
     ro = sub.add_parser("router")
     ro.add_argument("--listen", required=True)
     rs = sub.add_parser("rawsub")
@@ -763,6 +784,10 @@ def main(argv=None) -> int:
                              "(0: half the 1-publisher rate of this run)")
     parser.add_argument("--act-only", action="store_true",
                         help="no ingest runs: one publisher for --seconds, the first refit, then act and visibility")
+    parser.add_argument("--act-route", choices=["direct", "router"], default="direct",
+                        help="direct: the policy, the raw queryable and the act querier are zenoh peers linked "
+                             "to each other (as `classmap up` runs policy and workers), plus one raw run "
+                             "through the router for scale; router: all act queries through the router")
     parser.add_argument("--policy-args", default="", metavar="ARGS",
                         help="extra options of the policy service, e.g. '--observe-max-rate 10000 --observe-chunk 16'")
     parser.add_argument("--spy", default=None, metavar="DIR",

@@ -89,7 +89,7 @@ def zenoh_config(
     without them they come from CLASSMAP_ZENOH_USER, CLASSMAP_ZENOH_PASSWORD (or
     CLASSMAP_ZENOH_PASSWORD_FILE) and CLASSMAP_ZENOH_ROOT_CA.
     """
-    if mode == "client" and user is None and password is None:
+    if mode in ("client", "peer") and user is None and password is None:
         user, password, env_ca = credentials_from_env()
         tls_root_ca = tls_root_ca or env_ca
     conf = zenoh.Config()
@@ -124,6 +124,13 @@ def open_session(connect: str | Sequence[str] | None = None, mode: str = "client
                  listen: str | Sequence[str] | None = None,
                  connect_timeout_s: float | None = None) -> zenoh.Session:
     """A zenoh session; raises zenoh.ZError if `connect_timeout_s` passes with no router.
+
+    ``mode="peer"`` with a ``listen`` endpoint: other peers of the same router connect to
+    this session directly (the router tells them where), so queries between two peers skip
+    the router's two hops (a bare act query on loopback: p50 0.56 -> 0.28 ms on the 2-core
+    box, bench/RESULTS_services.md "Session 11"). Such direct links bypass the router's
+    access-control rules: keep clients (the default) where the router enforces any. A peer
+    opened before its router returns at once and connects when the router comes.
 
     zenoh's own errors (a link closed because a peer stopped reading, ...) go to
     stderr; RUST_LOG overrides the level.

@@ -31,6 +31,11 @@ log = logging.getLogger("classmap.policy")
 def add_arguments(p) -> None:
     p.add_argument("--connect", required=True, help="router endpoint, e.g. tcp/127.0.0.1:7447")
     p.add_argument("--map", default="default", help="name of the shared map")
+    p.add_argument("--listen", default=None, metavar="ENDPOINT",
+                   help="also accept direct links here, e.g. tcp/127.0.0.1:0, as a zenoh peer: act queries "
+                        "from peers (`classmap worker --listen`) then skip the router's hops (about half "
+                        "of a bare query's latency on loopback). Direct links bypass the router's "
+                        "access-control rules; leave it off where the router enforces any")
     p.add_argument("--name", default=None, help="replica name for health (default: policy-<pid>)")
     p.add_argument("--policy", choices=["counts", "class"], default="class",
                    help="class: classmap.core.agent.ClassPolicy (learns UMaze in `classmap up`); "
@@ -901,7 +906,8 @@ def run(args) -> int:
         log.error("--switch-interval must be in (0, 1] seconds, got %r", args.switch_interval)
         return 2
     tune_for_serving(args.switch_interval)
-    session = open_session(args.connect)
+    session = (open_session(args.connect) if args.listen is None
+               else open_session(args.connect, mode="peer", listen=args.listen))
     try:
         service = PolicyService(
             session, args.map, name=args.name, observe_max_rate=args.observe_max_rate, seed=args.seed,

@@ -56,6 +56,17 @@ def free_endpoint() -> str:
         return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
+def peer_listen(router_endpoint: str) -> list[str]:
+    """`--listen` for the policy and the workers that `up` starts beside a tcp router: zenoh peers
+    on the router's host and a free port, linked to each other directly (an act query then skips
+    the router's two hops); [] (clients) for any other router endpoint (tls/, with its rules)."""
+    proto, _, address = router_endpoint.partition("/")
+    host = address.rpartition(":")[0]
+    if proto != "tcp" or not host:
+        return []
+    return ["--listen", f"tcp/{host}:0"]
+
+
 def policy_params(args) -> list[str]:
     """The user's --class-param options, for the policy service (which picks a robot's pose settings
     from the declared space by itself: core.agent.settings_for_dims)."""
@@ -265,7 +276,7 @@ def run(args) -> int:
                                            "--seed", str(args.seed)))
         fleet.start("policy", service_command("policy", "--connect", endpoint, "--map", args.map,
                                               "--name", "policy", "--seed", str(args.seed),
-                                              "--policy", args.policy,
+                                              "--policy", args.policy, *peer_listen(endpoint),
                                               "--checkpoint", ckpt, *policy_params(args)))
         if not wait_for_health(session, keys, "map", 60.0, [fleet.procs["map"]]):
             print(f"error: the map service did not come up (see {fleet.log_dir}/map.log)", file=sys.stderr)
@@ -279,7 +290,7 @@ def run(args) -> int:
             summaries[name] = os.path.join(report_dir, f"{name}.json")
             fleet.start(name, service_command(
                 "worker", "--connect", endpoint, "--map", args.map, "--env", args.env,
-                "--envs", str(args.envs), "--id", name, "--seed", str(args.seed + 1000 * i),
+                "--envs", str(args.envs), "--id", name, "--seed", str(args.seed + 1000 * i), *peer_listen(endpoint),
                 "--summary", summaries[name], "--drain-timeout", str(args.drain_timeout)))
         print(f"classmap up: router {endpoint}, map '{args.map}', {args.workers} workers on {args.env}; "
               f"report in {report_dir}", flush=True)

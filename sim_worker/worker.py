@@ -25,6 +25,9 @@ def add_arguments(p) -> None:
     p.add_argument("--env", default="classmap/ColorMaze-v0", help="environment id")
     p.add_argument("--envs", type=int, default=4, help="environments stepped in this process")
     p.add_argument("--map", default="default", help="name of the shared map")
+    p.add_argument("--listen", default=None, metavar="ENDPOINT",
+                   help="run as a zenoh peer accepting direct links here, e.g. tcp/127.0.0.1:0: its act "
+                        "queries reach a policy started with --listen without the router's hops")
     p.add_argument("--id", default=None, help="worker id (default: host-pid)")
     p.add_argument("--batch", type=int, default=256, help="transitions per published batch")
     p.add_argument("--seed", type=int, default=None)
@@ -117,7 +120,9 @@ def run_worker(args, stop: threading.Event) -> dict:
         map=args.map, sender=worker_id,
         dims=[DimensionSpec(**d) for d in space_dict["dims"]], actions=list(space_dict["actions"]))
     rng = np.random.default_rng(args.seed)
-    session = open_session(args.connect)  # waits for the router if it is not up yet
+    # a client waits for the router if it is not up yet; a peer connects when it comes (declare_space retries)
+    session = (open_session(args.connect) if args.listen is None
+               else open_session(args.connect, mode="peer", listen=args.listen))
     client = MapClient(session, args.map, worker_id, act_timeout_s=args.act_timeout, stop_event=stop)
     summary = {"worker": worker_id, "env": args.env}
     try:

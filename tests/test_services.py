@@ -308,12 +308,14 @@ def test_map_restart_from_checkpoint_loses_nothing(cluster, tmp_path):
     assert final.missing_batches == 0
 
 
-def test_worker_started_before_its_router_waits_and_connects(tmp_path):
+@pytest.mark.parametrize("as_peer", [False, True], ids=["client", "peer"])
+def test_worker_started_before_its_router_waits_and_connects(tmp_path, as_peer):
     logs = str(tmp_path)
     endpoint = free_endpoint()
     keys = MapKeys("early")
     worker = start("worker", "--connect", endpoint, "--map", "early", "--env", ENV, "--envs", "2",
                    "--id", "early-bird", "--batch", "32", "--max-transitions", "256",
+                   *(["--listen", "tcp/127.0.0.1:0"] if as_peer else []),
                    "--summary", str(tmp_path / "w.json"), log_dir=logs)
     procs = []
     try:
@@ -334,6 +336,53 @@ def test_worker_started_before_its_router_waits_and_connects(tmp_path):
         stop(worker, signal.SIGKILL)
         for p in reversed(procs):
             stop(p)
+
+
+def test_a_listening_policy_answers_peers_directly_even_with_the_router_gone(tmp_path):
+    """`classmap policy --listen`: a peer session's act queries take the direct link (what
+    `classmap up` runs), so they are still answered after the router is killed, while a
+    client's, which all cross the router, are not."""
+    logs = str(tmp_path)
+    endpoint = free_endpoint()
+    keys = MapKeys("direct")
+    router = start("router", "--listen", endpoint, "--map", "direct", log_dir=logs)
+    session = open_session(endpoint)
+    peer = None
+    procs = []
+    try:
+        wait_until(lambda: healthy(session, keys, "router"), 30, "router")
+        procs.append(start("map", "--connect", endpoint, "--map", "direct", "--refit-in", "off", log_dir=logs))
+        procs.append(start("policy", "--connect", endpoint, "--map", "direct", "--name", "policy",
+                           "--policy", "counts", "--listen", "tcp/127.0.0.1:0", log_dir=logs))
+        wait_until(lambda: healthy(session, keys, "map"), 60, "map service")
+        declarer = MapClient(session, "direct", "fixture", liveliness=False)
+        declarer.declare_space(worker_space("direct", "fixture"), timeout=30)
+        declarer.close()
+        wait_until(lambda: healthy(session, keys, "policy"), 60, "the policy service to hold the map")
+        peer = open_session(endpoint, mode="peer", listen="tcp/127.0.0.1:0")
+        states = np.zeros((3, 4))
+        wait_until(lambda: _act(peer, keys, states) is not None, 30, "an act answered to the peer")
+        assert _act(session, keys, states) is not None  # and through the router
+        stop(router, signal.SIGKILL)
+        time.sleep(0.5)
+        assert _act(session, keys, states) is None  # the client's only way went with the router
+        replies = [_act(peer, keys, states) for _ in range(5)]
+        assert all(r is not None and r.actions.shape == (3,) for r in replies)
+    finally:
+        if peer is not None:
+            peer.close()
+        session.close()
+        stop(router, signal.SIGKILL)
+        for p in reversed(procs):
+            stop(p)
+
+
+def test_up_links_policy_and_workers_to_each_other_on_the_routers_host():
+    from classmap.services.up import peer_listen
+
+    assert peer_listen("tcp/127.0.0.1:7447") == ["--listen", "tcp/127.0.0.1:0"]
+    assert peer_listen("tcp/[::1]:7447") == ["--listen", "tcp/[::1]:0"]
+    assert peer_listen("tls/example.org:7447") == []  # an access-controlled router: clients only
 
 
 def test_a_restarted_worker_with_the_same_id_is_not_taken_for_duplicates(cluster):
