@@ -1155,7 +1155,8 @@ class DeviceLevel:
         new_rows, n_low = host[:m], host[m:].astype(np.int64)
         n_low[np.diff(self._off) == 0] = 0  # empty collections: nothing was written for them
         sizes = np.stack([n_low, np.diff(self._off) - n_low], axis=1).ravel()  # children, low then high
-        weight, mean, cov = segment_stats(X, w, S, new_rows, sizes, dev)
+        # the children's rows are already on the device (packed's first m entries): not uploaded again
+        weight, mean, cov = segment_stats(X, w, S, packed[:m] if m else new_rows, sizes, dev)
         return new_rows.astype(np.int64), n_low, weight, mean, cov
 
     def projection(self) -> np.ndarray:
@@ -1169,11 +1170,15 @@ def segment_stats(X, w, S, rows, sizes, dev):
     (n, D, D), (n, D) or None), segment g being the next ``sizes[g]`` rows: as
     ``pcd.weighted_stats`` gives them, to summation order (chunks of rows summed in order, then the
     chunks in order: deterministic). An empty segment has weight, mean and covariance 0. Only the
-    row indices go up and O(segments D^2) numbers come down."""
+    row indices go up (none where ``rows`` is an int32 warp array on ``dev`` already) and
+    O(segments D^2) numbers come down."""
     sizes = np.asarray(sizes, dtype=np.int64)
     n_child = len(sizes)
     D = int(X.shape[1])
-    new_rows = np.asarray(rows, dtype=np.int32)
+    on_device = isinstance(rows, wp.array)
+    if on_device and (rows.dtype != wp.int32 or rows.ndim != 1):
+        raise ValueError(f"device rows must be a 1-D int32 warp array, got {rows.dtype} with {rows.ndim} dims")
+    new_rows = rows if on_device else np.asarray(rows, dtype=np.int32)
     cstart = np.concatenate(([0], np.cumsum(sizes)[:-1])).astype(np.int64)
     chunk = 1024 if dev.is_cuda else 4096
     counts = -(-sizes // chunk)
@@ -1186,7 +1191,7 @@ def segment_stats(X, w, S, rows, sizes, dev):
     if n_chunks and D:
         ch = wp.array(np.stack([start, end, child_of]).astype(np.int32), dtype=wp.int32, device=dev)
         red = wp.array(np.stack([first, counts]).astype(np.int32), dtype=wp.int32, device=dev)
-        rows_new = wp.array(new_rows, dtype=wp.int32, device=dev)
+        rows_new = new_rows if on_device else wp.array(new_rows, dtype=wp.int32, device=dev)
         part = wp.empty((n_chunks, D + 1), dtype=wp.float64, device=dev)
         wp.launch(_child_sums_kernel, dim=(n_chunks, D + 1), inputs=[X, w, rows_new, ch, D, part], device=dev)
         sums = wp.empty((n_child, D + 1), dtype=wp.float64, device=dev)

@@ -567,3 +567,24 @@ def test_level_split_gives_the_children_and_their_statistics(layout):
             assert weight[g] == pytest.approx(W, rel=1e-12)
             np.testing.assert_allclose(mean[g], mu, rtol=1e-12, atol=0)
             np.testing.assert_allclose(cov[g], C, rtol=1e-9, atol=1e-9 * np.abs(C).max())
+
+
+def test_segment_stats_takes_rows_already_on_the_device():
+    """The rows a level's split leaves on the device give the very sums of the same rows from the host."""
+    import warp as wp
+
+    rng = np.random.default_rng(81)
+    N, D = 3000, 5
+    X = rng.normal(size=(N, D)) * 4.0 + 50.0
+    w = rng.uniform(0.5, 2.0, size=N)
+    rows = rng.permutation(N)[:2200].astype(np.int32)
+    sizes = np.array([700, 0, 1, 1499])
+    dev = wp.get_device("cpu")
+    Xd = wp.array(X, dtype=wp.float64, device=dev)
+    wd = wp.array(w, dtype=wp.float64, device=dev)
+    host = wp_cutscan.segment_stats(Xd, wd, None, rows, sizes, dev)
+    on_device = wp_cutscan.segment_stats(Xd, wd, None, wp.array(rows, dtype=wp.int32, device=dev), sizes, dev)
+    for a, b in zip(host, on_device):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError, match="int32"):
+        wp_cutscan.segment_stats(Xd, wd, None, wp.array(rows.astype(np.int64), dtype=wp.int64, device=dev), sizes, dev)
