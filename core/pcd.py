@@ -1294,10 +1294,13 @@ class PCD:
         from .backend import resolve_device
         return "cuda" if resolve_device(device) == "cuda" else None  # "auto" without a GPU: numpy
 
-    def _shortest_code(self, Z, w, S, N, rows, cand, pieces, usable):
+    def _shortest_code(self, Z, w, S, N, rows, cand, pieces, usable, labels=None, neighbors=None):
         """For each point of ``rows``, the piece among its candidates (the row of
         ``cand``) that codes it in the fewest bits; returns (piece, bits), with
-        piece -1 and bits inf where no candidate is ``usable``.
+        piece -1 and bits inf where no candidate is ``usable``. ``cand`` None: a
+        point's candidates are its own label and its neighbours' (``labels`` (n,),
+        ``neighbors`` (n, k)), gathered on the device in a device fit
+        (``warp_mixture.neighbor_candidates``: no (rows x k + 1) host array per call).
 
         On a warp device one kernel codes every row against its candidates
         (``warp_mixture.shortest_codes``: the same choices, bits to ~1e-15 relative)
@@ -1306,7 +1309,8 @@ class PCD:
         target = self._warp_target()
         if target is not None and usable.any():
             from . import warp_mixture
-            if cand.size >= warp_mixture.MIN_DEVICE_CODES:
+            n_codes = len(rows) * (neighbors.shape[1] + 1) if cand is None else cand.size
+            if n_codes >= warp_mixture.MIN_DEVICE_CODES:
                 stand_in = pieces[int(np.flatnonzero(usable)[0])]  # for empty labels: never usable
                 live = [stand_in if p is None else p for p in pieces]
                 params = [p.code_params() for p in live]
@@ -1314,10 +1318,15 @@ class PCD:
                 offsets = np.array([self._code_offset(p.weight, lam_p, N) for p, lam_p in zip(live, lam)])
                 points = warp_mixture.resident_points(Z, w, S, device=target)
                 everyone = len(rows) == len(Z) and (len(rows) == 0 or (rows[0] == 0 and rows[-1] == len(Z) - 1))
+                if cand is None:
+                    cand = warp_mixture.neighbor_candidates(labels, neighbors, rows=None if everyone else rows,
+                                                            device=target)
                 return warp_mixture.shortest_codes(
                     points[0], points[1], np.array([p.mean for p in live]), np.array([V for V, _ in params]),
-                    lam, offsets, np.asarray(cand), points[2], usable=np.asarray(usable, bool),
+                    lam, offsets, cand, points[2], usable=np.asarray(usable, bool),
                     rows=None if everyone else np.asarray(rows), device=target, check=False)
+        if cand is None:
+            cand = np.concatenate([labels[rows, None], labels[neighbors[rows]]], axis=1)
         best = np.full(len(rows), np.inf)
         choice = np.full(len(rows), -1, dtype=np.int64)
         for p in np.unique(cand):
@@ -1384,16 +1393,17 @@ class PCD:
         everyone = np.arange(len(Z))
         for it in range(int(self.n_reassign)):
             self._report("reassign", it, int(self.n_reassign))
-            cand = np.concatenate([piece_of[:, None], piece_of[neighbors]], axis=1)
+            # each point's candidates: its piece and its neighbours' (built where the codes are computed)
             usable = np.array([p is not None for p in pieces])
-            new, _ = self._shortest_code(Z, w, S, N, everyone, cand, pieces, usable)
+            new, _ = self._shortest_code(Z, w, S, N, everyone, None, pieces, usable, piece_of, neighbors)
             # Pieces left lighter than the minimum dissolve into their neighbours.
             weight = np.bincount(new, weights=w, minlength=len(pieces))
             light = (weight > 0) & (weight < m_min)
             changed = int((new != piece_of).sum())
             if light.any():
                 rows = np.flatnonzero(light[new])
-                moved, bits = self._shortest_code(Z, w, S, N, rows, cand[rows], pieces, usable & ~light)
+                moved, bits = self._shortest_code(Z, w, S, N, rows, None, pieces, usable & ~light, piece_of,
+                                                  neighbors)
                 # where no neighbouring piece survived, the point keeps its old piece
                 new[rows] = np.where(np.isfinite(bits), moved, piece_of[rows])
             piece_of = self._relabel(new)

@@ -274,8 +274,72 @@ def resident_points(Z, weights, scatter=None, device: str = "auto"):
 
 
 def release_resident():
-    """Free the device copies held by :func:`resident_points`."""
+    """Free the device copies held by :func:`resident_points` and :func:`resident_neighbors`."""
     _RESIDENT[0] = None
+    _RESIDENT_NEIGHBORS[0] = None
+
+
+_RESIDENT_NEIGHBORS: list = [None]  # one slot: (weak ref to the host array, its int32 device copy, the device)
+
+
+def resident_neighbors(neighbors, device: str = "auto"):
+    """An int32 device copy of a k-NN graph's (n, k) neighbour indices, uploaded at the first call and
+    reused while the same host array comes back (every reassignment round asks for it), as
+    :func:`resident_points` keeps the points."""
+    import weakref  # noqa: PLC0415
+
+    dev = warp_device(device)
+    slot = _RESIDENT_NEIGHBORS[0]
+    if slot is not None and slot[2] == dev and slot[0]() is neighbors:
+        return slot[1]
+    nb = np.asarray(neighbors)
+    if nb.ndim != 2 or not np.issubdtype(nb.dtype, np.integer):
+        raise ValueError(f"neighbors must be a 2-D integer array (n, k), got {nb.dtype} {nb.shape}")
+    if nb.shape[0] >= 2**31:
+        raise ValueError(f"at most {2**31 - 1} points, got {nb.shape[0]}")
+    arr = wp.array(np.ascontiguousarray(nb, dtype=np.int32), dtype=wp.int32, device=dev)
+    _RESIDENT_NEIGHBORS[0] = (weakref.ref(neighbors), arr, dev)
+    return arr
+
+
+@wp.kernel
+def _neighbor_candidates_kernel(labels: wp.array(dtype=wp.int32), nbrs: wp.array2d(dtype=wp.int32),
+                                rows: wp.array(dtype=wp.int32), has_rows: int, cand: wp.array2d(dtype=wp.int32)):
+    r, q = wp.tid()
+    i = r
+    if has_rows != 0:
+        i = rows[r]
+    if q == 0:
+        cand[r, q] = labels[i]
+    else:
+        cand[r, q] = labels[nbrs[i, q - 1]]
+
+
+def neighbor_candidates(labels, neighbors, rows=None, device: str = "auto"):
+    """On the device, each row's candidate pieces for a reassignment: its own label, then its
+    neighbours' (``labels`` (n,) ints, ``neighbors`` (n, k), host or int32 device arrays; ``rows``
+    optional point indices): the (m, k + 1) int32 warp array that
+    ``np.concatenate([labels[rows, None], labels[neighbors[rows]]], axis=1)`` holds, built without
+    a host gather of m x k labels nor its upload, for :func:`shortest_codes`."""
+    dev = warp_device(device)
+    nb = neighbors if isinstance(neighbors, wp.array) else resident_neighbors(neighbors, device)
+    n, k = int(nb.shape[0]), int(nb.shape[1])
+    lab = np.asarray(labels)
+    if lab.shape != (n,) or not np.issubdtype(lab.dtype, np.integer):
+        raise ValueError(f"labels must be {n} integers (one per point of the graph), got {lab.dtype} {lab.shape}")
+    if rows is not None:
+        rows = np.asarray(rows)
+        if rows.ndim != 1 or (rows.size and (rows.min() < 0 or rows.max() >= n)):
+            raise ValueError(f"rows must be indices of the {n} points")
+    m = n if rows is None else len(rows)
+    cand = wp.empty((m, k + 1), dtype=wp.int32, device=dev)
+    if m:
+        rows_d = (wp.zeros(1, dtype=wp.int32, device=dev) if rows is None
+                  else wp.array(rows.astype(np.int32), dtype=wp.int32, device=dev))
+        wp.launch(_neighbor_candidates_kernel, dim=(m, k + 1),
+                  inputs=[wp.array(lab.astype(np.int32), dtype=wp.int32, device=dev), nb, rows_d,
+                          int(rows is not None), cand], device=dev)
+    return cand
 
 
 def piece_arrays(means, rotations, variances):
@@ -453,7 +517,8 @@ def shortest_codes(Z, weights, means, rotations, variances, code_offsets, candid
 
     Points and pieces as for :func:`mixture_code_sums` (``rows`` (m,) optional indices into
     Z; ``Z``, ``weights``, ``scatter`` may be device-resident warp arrays). ``candidates``
-    (m, k) piece indices per row (repeats allowed, -1 for none); ``usable`` (L,) bool, pieces
+    (m, k) piece indices per row (repeats allowed, -1 for none; an int32 warp array on the device,
+    as :func:`neighbor_candidates` makes, passes unchecked); ``usable`` (L,) bool, pieces
     that may be chosen (default all). Returns ``choice`` (m,) int64, -1 where no candidate is
     usable, and ``bits`` (m,) float64, inf there. Ties go to the lower piece index; the
     kernel's codes equal numpy's to ~1e-15 relative, so two pieces closer than that may be
@@ -488,11 +553,17 @@ def shortest_codes(Z, weights, means, rotations, variances, code_offsets, candid
         if rows.size and (rows.min() < 0 or rows.max() >= n):
             raise ValueError(f"rows must index the {n} points of Z (0 ... {n - 1})")
     m = n if rows is None else len(rows)
-    cand = np.asarray(candidates)
-    if cand.ndim != 2 or cand.shape[0] != m or not (np.issubdtype(cand.dtype, np.integer) or cand.size == 0):
-        raise ValueError(f"candidates must be an integer array of shape ({m}, k), got {cand.dtype} {cand.shape}")
-    if cand.size and (cand.min() < -1 or cand.max() >= L):
-        raise ValueError(f"candidates must be piece indices 0 ... {L - 1} (or -1 for none)")
+    if isinstance(candidates, wp.array):  # built on the device (neighbor_candidates): shape and type only
+        cand = candidates
+        if cand.dtype != wp.int32 or cand.ndim != 2 or int(cand.shape[0]) != m:
+            raise ValueError(f"device candidates must be an int32 warp array of shape ({m}, k), "
+                             f"got {cand.dtype} {tuple(cand.shape)}")
+    else:
+        cand = np.asarray(candidates)
+        if cand.ndim != 2 or cand.shape[0] != m or not (np.issubdtype(cand.dtype, np.integer) or cand.size == 0):
+            raise ValueError(f"candidates must be an integer array of shape ({m}, k), got {cand.dtype} {cand.shape}")
+        if cand.size and (cand.min() < -1 or cand.max() >= L):
+            raise ValueError(f"candidates must be piece indices 0 ... {L - 1} (or -1 for none)")
     ok = np.ones(L, dtype=bool) if usable is None else np.asarray(usable)
     if ok.shape != (L,) or ok.dtype != bool:
         raise ValueError(f"usable must be a boolean array of shape ({L},), got {ok.dtype} {ok.shape}")
@@ -529,7 +600,8 @@ def shortest_codes(Z, weights, means, rotations, variances, code_offsets, candid
     wp.launch(_shortest_code_kernel, dim=m,
               inputs=[up(Z), up(w), up(S) if s_mode == SCATTER_DIAG else _placeholder(dev, 2),
                       up(S) if s_mode == SCATTER_FULL else _placeholder(dev, 3), s_mode, up(P), at_axes, at_prec,
-                      at_off, rows_d, int(rows is not None), up(np.ascontiguousarray(cand, dtype=np.int32), wp.int32),
+                      at_off, rows_d, int(rows is not None),
+                      cand if isinstance(cand, wp.array) else up(np.ascontiguousarray(cand, dtype=np.int32), wp.int32),
                       up(ok.astype(np.int32), wp.int32), d, choice, bits],
               block_dim=BLOCK, device=dev)  # the module's one block size: another would build it again
     return choice.numpy().astype(np.int64), bits.numpy()

@@ -492,3 +492,33 @@ def test_soft_splits_of_a_wave_go_to_the_device_together(monkeypatch):
     assert np.array_equal(ref.labels_, dev.labels_)
     assert dev.description_length_ == pytest.approx(ref.description_length_, rel=1e-9)
     wm.release_resident()
+
+
+def test_neighbor_candidates_are_built_on_the_device_as_numpy_builds_them():
+    """Each row's own label then its neighbours' labels, for all rows or some, from a graph kept on the
+    device across calls (one upload per graph); device candidates go to shortest_codes unconverted."""
+    rng = np.random.default_rng(12)
+    n, k = 900, 6
+    labels = rng.integers(0, 7, size=n)
+    neighbors = rng.integers(0, n, size=(n, k))
+    expect = np.concatenate([labels[:, None], labels[neighbors]], axis=1)
+    got = wm.neighbor_candidates(labels, neighbors, device="cpu")
+    np.testing.assert_array_equal(got.numpy(), expect)
+    assert wm.resident_neighbors(neighbors, device="cpu") is wm.resident_neighbors(neighbors, device="cpu")
+    rows = np.sort(rng.choice(n, 300, replace=False))
+    np.testing.assert_array_equal(wm.neighbor_candidates(labels, neighbors, rows=rows, device="cpu").numpy(),
+                                  expect[rows])
+    Z, w, S, parts = random_node(rng, n, 3, 7, None)
+    ref = wm.shortest_codes(Z, w, *piece_inputs(parts, 1e4), expect, device="cpu")
+    dev = wm.shortest_codes(Z, w, *piece_inputs(parts, 1e4), got, device="cpu")
+    np.testing.assert_array_equal(ref[0], dev[0])
+    np.testing.assert_array_equal(ref[1], dev[1])
+    with pytest.raises(ValueError, match="labels must be"):
+        wm.neighbor_candidates(labels[:-1], neighbors, device="cpu")
+    with pytest.raises(ValueError, match="rows must be"):
+        wm.neighbor_candidates(labels, neighbors, rows=np.array([n]), device="cpu")
+    with pytest.raises(ValueError, match="device candidates"):
+        wm.shortest_codes(Z, w, *piece_inputs(parts, 1e4),
+                          wm.neighbor_candidates(labels, neighbors, rows=rows, device="cpu"), device="cpu")
+    wm.release_resident()
+    assert wm._RESIDENT_NEIGHBORS[0] is None
