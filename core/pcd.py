@@ -1000,7 +1000,7 @@ class PCD:
                     "normal": axis / self.epsilon_,
                     "offset": float(nd.cut[1] + nd.mean @ axis + (self.center_ / self.epsilon_) @ axis),
                     "dl_before": nd.leaf_dl, "dl_after": nd.best_dl,
-                    "members": nd.idx,
+                    "members": nd.idx.astype(np.int64, copy=False),  # (a device level's rows are int32)
                 }))
                 stack.extend(nd.children[::-1])
             else:

@@ -1129,7 +1129,7 @@ class DeviceLevel:
 
     def split(self, axis, threshold):
         """Cut every collection (``axis[s]`` < 0: not cut, all its rows on the high side) and compute the
-        children's statistics on the device. Returns ``(rows, n_low, weight, mean, cov)``: ``rows`` (m,)
+        children's statistics on the device. Returns ``(rows, n_low, weight, mean, cov)``: ``rows`` (m,) int32,
         the level's point indices with each collection's low side first, then its high side (stable);
         ``n_low`` (n_seg,); per child, low then high of each collection (2 n_seg of them), its weight,
         mean (D,) and covariance (D, D) with the points' own scatter, as ``pcd.weighted_stats`` gives
@@ -1157,7 +1157,9 @@ class DeviceLevel:
         sizes = np.stack([n_low, np.diff(self._off) - n_low], axis=1).ravel()  # children, low then high
         # the children's rows are already on the device (packed's first m entries): not uploaded again
         weight, mean, cov = segment_stats(X, w, S, packed[:m] if m else new_rows, sizes, dev)
-        return new_rows.astype(np.int64), n_low, weight, mean, cov
+        # int32 as they came down: CHOP's nodes keep slices of it, and the next level's rows go up as int32
+        # without a conversion (1M rows: an 8 MB copy each way per level fewer)
+        return new_rows, n_low, weight, mean, cov
 
     def projection(self) -> np.ndarray:
         """The projected rows (m, K) as a numpy array (a download of m x K float64: for tests)."""
@@ -1264,7 +1266,7 @@ def warp_level_scan(X, rows, offsets, means, eigvecs, weights, n_total: float, m
             raise ValueError(f"{name} contains NaN or infinity")
     Yd = wp.empty((m, K), dtype=wp.float64, device=dev)
     wl = wp.empty(m, dtype=wp.float64, device=dev)
-    rows_d = wp.array(r.astype(np.int32), dtype=wp.int32, device=dev)
+    rows_d = wp.array(r if r.dtype == np.int32 else r.astype(np.int32), dtype=wp.int32, device=dev)
     off32 = wp.array(off.astype(np.int32), dtype=wp.int32, device=dev)
     if m and K:
         wp.launch(_project_rows_kernel, dim=(m, K), inputs=[Xd, rows_d, Md, Vd, off32, n_seg, D, wd, Yd, wl],

@@ -552,6 +552,7 @@ def test_level_split_gives_the_children_and_their_statistics(layout):
     thr = res.threshold[np.arange(len(axis)), np.maximum(axis, 0)]
     low = level.low_side(axis, thr)
     new_rows, n_low, weight, mean, cov = level.split(axis, thr)
+    assert new_rows.dtype == np.int32  # as the next level sends them up: no conversion either way
     assert n_low[4] == 0 and n_low[1] == 0
     for s, (a, b) in enumerate(zip(off[:-1], off[1:])):
         seg = rows[a:b]

@@ -393,6 +393,7 @@ def test_chop_levels_on_the_device_grow_the_numpy_tree(monkeypatch, layout):
     for a, b in zip(*chops):
         assert (a["depth"], a["axis"]) == (b["depth"], b["axis"])
         np.testing.assert_array_equal(a["members"], b["members"])
+        assert a["members"].dtype == b["members"].dtype == np.int64
         assert b["offset"] == pytest.approx(a["offset"], rel=1e-9, abs=1e-9)
     assert np.array_equal(ref.labels_, dev.labels_)
     assert dev.description_length_ == pytest.approx(ref.description_length_, rel=1e-9)
