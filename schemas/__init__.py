@@ -28,6 +28,7 @@ from .messages import (
     decode_act_request,
     encode,
     encode_act_reply,
+    peek_transition_count,
 )
 
 __all__ = [
@@ -36,5 +37,5 @@ __all__ = [
     "LookupReply", "LookupRequest", "MapVersion", "Message", "MessageError", "SnapshotReply",
     "SpaceDeclaration", "Stats", "TransitionBatch", "WorkerIngest",
     "array_from_wire", "array_to_wire", "arrays_checksum", "decode", "decode_act_request", "encode",
-    "encode_act_reply",
+    "encode_act_reply", "peek_transition_count",
 ]

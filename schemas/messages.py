@@ -450,6 +450,27 @@ def encode_act_reply(actions: np.ndarray, map_version: int, policy: str) -> byte
     return encode(ActReply(actions=actions, map_version=map_version, policy=policy))
 
 
+def peek_transition_count(data: Any) -> int | None:
+    """The number of transitions a TransitionBatch's bytes say they hold, from the msgpack alone
+    (its ``actions`` array's shape), without the validation ``decode`` does (~10 of ~110 us for a
+    batch of 256 16-dim transitions); None where the bytes do not look like a batch. For a
+    consumer that skips batches past a rate limit: it counts what it skips without decoding it.
+    A number here says nothing about the batch being valid."""
+    if hasattr(data, "to_bytes"):  # zenoh.ZBytes
+        data = data.to_bytes()
+    try:
+        body = msgpack.unpackb(data, raw=False, strict_map_key=True)
+    except Exception:  # noqa: BLE001 - msgpack raises several unrelated types: not a batch
+        return None
+    if not isinstance(body, dict) or body.get("kind") != TransitionBatch.KIND:
+        return None
+    actions = body.get("actions")
+    if (isinstance(actions, (list, tuple)) and len(actions) == 3 and isinstance(actions[1], (list, tuple))
+            and len(actions[1]) == 1 and type(actions[1][0]) is int and actions[1][0] >= 0):
+        return actions[1][0]
+    return None
+
+
 def decode(data: Any, expected: type[Message] | tuple[type[Message], ...] | None = None) -> Message:
     """msgpack bytes -> model; raises MessageError(reason) for anything invalid."""
     if hasattr(data, "to_bytes"):  # zenoh.ZBytes

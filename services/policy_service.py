@@ -626,7 +626,7 @@ class PolicyService:
         return True
 
     def _observe_loop(self) -> None:
-        from classmap.schemas import MessageError, TransitionBatch, decode
+        from classmap.schemas import MessageError, TransitionBatch, decode, peek_transition_count
 
         budget_t = time.monotonic()
         budget = 0.0
@@ -644,6 +644,15 @@ class PolicyService:
             now = time.monotonic()
             budget = min(self.observe_max_rate, budget + (now - budget_t) * self.observe_max_rate)
             budget_t = now
+            # A batch past the rate or CPU limit is counted from its msgpack alone, not validated: under
+            # heavy ingest most batches are skipped, and validating each (~100 us of the GIL per 256
+            # transitions) was time taken from act queries. (The map counts bad batches per sender.)
+            peeked = peek_transition_count(sample.payload)
+            if peeked is not None and (budget < peeked or now < resume_at):
+                self.skipped += peeked
+                if budget >= peeked:
+                    self.skipped_for_cpu += peeked
+                continue
             try:
                 batch = decode(sample.payload, TransitionBatch)
                 if batch.states.shape[1] != len(self.space.dims) or batch.actions.max() >= policy.n_actions:

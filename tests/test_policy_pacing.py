@@ -123,9 +123,21 @@ class BusyPolicy(GatedPolicy):
         self.observed += len(actions)
 
 
-def test_observing_takes_at_most_its_share_of_a_core(map_service):
+def test_observing_takes_at_most_its_share_of_a_core(map_service, monkeypatch):
     """observe_max_cpu 0.01: after a batch that took 20 ms of CPU the next ~2 s of batches are skipped
-    (and counted as skipped), so the act queries keep the GIL 99 % of the time."""
+    (and counted as skipped, from their msgpack alone: never validated), so the act queries keep the
+    GIL 99 % of the time."""
+    import classmap.schemas as schemas
+
+    validated = []
+    real_decode = schemas.decode
+
+    def counting_decode(data, expected=None):
+        if expected is schemas.TransitionBatch:
+            validated.append(1)
+        return real_decode(data, expected)
+
+    monkeypatch.setattr(schemas, "decode", counting_decode)  # what the observe loop imports
     session = map_service
     policy = BusyPolicy()
     service = PolicyService(session, "pace", name="cpu-share", policy_factory=lambda n: policy,
@@ -146,6 +158,7 @@ def test_observing_takes_at_most_its_share_of_a_core(map_service):
         assert policy.observed >= 64
         assert service.skipped_for_cpu >= 64 and service.skipped_for_cpu == service.skipped
         assert policy.observed + service.skipped == 6 * 64
+        assert len(validated) == policy.observed // 64  # only the batches learned from were decoded
     finally:
         policy.gate.set()
         service.close()  # (its act queryable would answer the next test's queries)

@@ -156,3 +156,15 @@ def test_checksum_covers_the_array_bytes_a_sender_computes():
     assert "damaged on the way" in _reason(msgpack.packb(body, use_bin_type=True), TransitionBatch)
     # big-endian input checks against the little-endian wire bytes
     assert arrays_checksum(b.states.astype(">f8")) == arrays_checksum(b.states)
+
+
+def test_a_batchs_transition_count_is_read_from_its_msgpack_alone():
+    from classmap.schemas import peek_transition_count
+
+    assert peek_transition_count(encode(batch(n=37))) == 37
+    assert peek_transition_count(encode(batch(n=1))) == 1
+    body = raw(batch(n=5))
+    body["actions"] = array_to_wire(np.zeros((5, 2), np.int64))  # a 2-D actions array: not a count
+    for data in (b"\xc1", b"not msgpack at all", msgpack.packb([1, 2]), encode(ActRequest(states=np.zeros((2, 3)))),
+                 msgpack.packb(body, use_bin_type=True), encode(space())):
+        assert peek_transition_count(data) is None
