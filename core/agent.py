@@ -43,7 +43,7 @@ What it learns (../shared/design/learning.md), with no cell size or layout given
   arrived without one (``episode_memory``): a goal that moves between episodes is not where this one passed.
 
 The contexts are refitted from all kept transitions when 10% more arrived (geometric schedule);
-the planner is rebuilt every ``replan_every`` transitions, warm-started. Numpy + scipy; no I/O.
+the planner is rebuilt every ``replan_every`` (10) transitions, warm-started. Numpy + scipy; no I/O.
 
     agent = ClassAgent(env.observation_space, env.action_space, seed=0)
     a = agent.act(obs)                      # int (or an array of ints for a batch of states)
@@ -80,7 +80,8 @@ ROBOT_POSE_SETTINGS = {"state_dims": [0, 1, 2, 3], "cut_dims": "all", "planner_m
                        "novelty": 1.0, "support": 0.0, "prefer_moving": False, "reward_model": "context",
                        "stay_pays": True, "surprise": 0.0, "reward_prior": 0.0,
                        "greedy_reward": "plan", "greedy_fallback": False, "cut_ties": "gap", "explore_bonus": False,
-                       "exploit_warm": True, "reward_bonus": False, "successors": 1, "episode_memory": 0.0}
+                       "exploit_warm": True, "reward_bonus": False, "successors": 1, "episode_memory": 0.0,
+                       "replan_every": 25}
 POSE_DIM_NAMES = ("x", "y", "cos_theta", "sin_theta")
 
 
@@ -444,6 +445,10 @@ class ClassAgent:
     "gap" (default: values closer than epsilon to their sorted neighbour, which leaves few places to cut
     once the states are dense) or "bins" (values in one cell of the resolution epsilon; measured worse on
     PointMaze UMaze, bench/RESULTS_learning.md session 8).
+    replan_every: transitions between rebuilds of the plan on the same contexts (default 10; ROBOT_POSE_SETTINGS 25, as
+    measured there): what the plan knows of the newest outcomes, e.g. that a press at rest against a wall did
+    nothing, is at most this old (PointMaze UMaze seeds 0-9, bench/RESULTS_learning.md session 11: 4.3k env steps to
+    80% against 4.8k with 25).
     slow_rule, slow_explained: see slow_dims. prefer_moving: among equally valued actions, those
     predicted to move the state come first (default; off for the robot, where it slowed learning).
     reward_model: where rewards and ends are predicted from: "near" (default: real outcomes of the
@@ -507,7 +512,7 @@ class ClassAgent:
     def __init__(self, observation_space, action_space, mode: str = "reward", gamma: float = 0.97,
                  known_after: int = 1, epsilon=None, reward_epsilon: float = 0.01,
                  max_contexts: int = 128, min_context_size: int | None = None, min_gain: float = 0.25,
-                 refit_growth: float = 0.1, refit_min: int = 40, replan_every: int = 25, max_states: int = 8000,
+                 refit_growth: float = 0.1, refit_min: int = 40, replan_every: int = 10, max_states: int = 8000,
                  max_transitions: int = 200_000, cut_dims="slow", slow_factor: float = 2.0,
                  slow_rule: str = "explained", slow_explained: float = 0.5,
                  fast_weight: float = 0.5, optimism: float = 1.0, local_neighbours: int = 8, novelty: float = 2.0,

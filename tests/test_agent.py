@@ -643,8 +643,12 @@ def test_a_reward_missed_in_this_episode_is_not_expected_again_in_it(episode_mem
     for rep in range(6):
         S.append(0.9); A.append(east); S2.append(1.0); R.append(1.0 if rep % 2 else 0.0)
     S, S2, R = np.array(S)[:, None], np.array(S2)[:, None], np.array(R)
+    # replan_every 25: the plan moments this test was written with. (With 10, the last plan comes at a transition
+    # where the context's model of east from x = 1.0, never tried there, predicts x = 1.1 at exactly one typical
+    # step from this episode's unpaid arrival at 1.0, the edge of episode_memory 1's radius: it falls outside, and
+    # that model's reward is a known way of 0.11 from 0.8.)
     agent = ClassAgent(spaces.Box(-1, 2, (1,), np.float64), spaces.Discrete(2), episode_memory=episode_memory,
-                       seed=0)
+                       replan_every=25, seed=0)
     agent.observe_batch(S, np.array(A), S2, R, R > 0)
     here = agent._check_states(np.array([0.8]))
 
@@ -673,3 +677,26 @@ def test_a_reward_missed_in_this_episode_is_not_expected_again_in_it(episode_mem
     assert known_way() > 0.2  # a new episode: the goal may be there again
     blob = ClassAgent.restore(agent.snapshot())
     assert blob.episode_memory == episode_memory
+
+
+@pytest.mark.parametrize("replan_every", [10, 25])
+def test_an_expected_outcome_enters_the_plan_within_replan_every(replan_every):
+    """x in [0, 1]: "east" moved +0.05 everywhere, 200 times; then 10 tries of east at x = 1.5, beyond the states
+    seen, that move as the model predicts (no surprise). Until the plan is rebuilt the pair is unsure there (worth
+    v_max to the optimistic plan); with the default replan_every (10) the tenth try rebuilds it, with 25 not yet."""
+    rng = np.random.default_rng(0)
+    x = rng.uniform(0, 1, 200)
+    actions = np.arange(200) % 2  # 0 = east, 1 = west
+    nxt = x + np.where(actions == 0, 0.05, -0.05)
+    kwargs = {} if replan_every == 10 else {"replan_every": replan_every}
+    agent = ClassAgent(spaces.Box(-1, 3, (1,), np.float64), spaces.Discrete(2), seed=0, **kwargs)
+    assert agent.replan_every == replan_every
+    agent.observe_batch(x[:, None], actions, nxt[:, None], np.zeros(200), np.zeros(200, bool))
+    there = np.array([1.5])
+    assert agent.q_values(there)[0, 0] == pytest.approx(1.0)  # unsure: optimism's v_max
+    for _ in range(10):
+        agent.observe(there, 0, 0.0, there + 0.05, False)
+    if replan_every == 10:
+        assert agent.q_values(there)[0, 0] < 0.99  # known now: what east leads to, no reward seen anywhere
+    else:
+        assert agent.q_values(there)[0, 0] == pytest.approx(1.0)
