@@ -253,8 +253,7 @@ def rawreply_main(args) -> int:
     from classmap.schemas import ActReply, encode
     from classmap.schemas.client import open_session
 
-    session = (open_session(args.connect) if args.listen is None
-               else open_session(args.connect, mode="peer", listen=args.listen))
+    session = open_session(args.connect, listen=args.listen)
     reply = encode(ActReply(actions=np.zeros(args.n_actions, np.int64), map_version=1, policy="raw"))
     key = args.key
 
@@ -506,8 +505,7 @@ def run_bench(args) -> dict:
                 time.sleep(0.2)
         import zenoh
 
-        act_session = session if args.act_route == "router" else open_session(
-            endpoint, mode="peer", listen="tcp/127.0.0.1:0")
+        act_session = session if args.act_route == "router" else open_session(endpoint, listen="tcp/127.0.0.1:0")
         act_q = act_session.declare_querier(keys.act, consolidation=zenoh.ConsolidationMode.NONE, timeout=2.0)
         # the same gets to a bare callback queryable (the zenoh floor), interleaved with the policy's
         raw_key = "bench/rawact"
@@ -525,8 +523,8 @@ def run_bench(args) -> dict:
 
         def act_latencies(n_states: int, seconds: float, rate: float = 1000.0, querier=None, name: str = ""):
             # the CPU of the process that answers: the policy's, or the raw queryable's (zenoh's own share)
-            server = procs["rawreply" if querier is raw_q or querier is routed_raw_q and querier is not None
-                           else "policy"]
+            raw = any(querier is q for q in (raw_q, routed_raw_q) if q is not None)
+            server = procs["rawreply" if raw else "policy"]
             querier = querier or act_q
             spies = []
             if args.spy and name:  # the answering process, and the policy's beside the raw queryable's runs

@@ -120,12 +120,12 @@ def _init_zenoh_log() -> None:
         _zenoh_log_on = True
 
 
-def open_session(connect: str | Sequence[str] | None = None, mode: str = "client",
+def open_session(connect: str | Sequence[str] | None = None, mode: str | None = None,
                  listen: str | Sequence[str] | None = None,
                  connect_timeout_s: float | None = None) -> zenoh.Session:
     """A zenoh session; raises zenoh.ZError if `connect_timeout_s` passes with no router.
 
-    ``mode="peer"`` with a ``listen`` endpoint: other peers of the same router connect to
+    ``mode`` None: a client, or a peer where ``listen`` is given. A peer with a ``listen`` endpoint: other peers of the same router connect to
     this session directly (the router tells them where), so queries between two peers skip
     the router's two hops (a bare act query on loopback: p50 0.56 -> 0.28 ms on the 2-core
     box, bench/RESULTS_services.md "Session 11"). Such direct links bypass the router's
@@ -136,6 +136,8 @@ def open_session(connect: str | Sequence[str] | None = None, mode: str = "client
     stderr; RUST_LOG overrides the level.
     """
     _init_zenoh_log()
+    if mode is None:
+        mode = "client" if not listen else "peer"
     return zenoh.open(zenoh_config(mode=mode, connect=connect, listen=listen,
                                    connect_timeout_s=connect_timeout_s))
 

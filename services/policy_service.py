@@ -915,8 +915,7 @@ def run(args) -> int:
         log.error("--switch-interval must be in (0, 1] seconds, got %r", args.switch_interval)
         return 2
     tune_for_serving(args.switch_interval)
-    session = (open_session(args.connect) if args.listen is None
-               else open_session(args.connect, mode="peer", listen=args.listen))
+    session = open_session(args.connect, listen=args.listen)
     try:
         service = PolicyService(
             session, args.map, name=args.name, observe_max_rate=args.observe_max_rate, seed=args.seed,

@@ -121,8 +121,7 @@ def run_worker(args, stop: threading.Event) -> dict:
         dims=[DimensionSpec(**d) for d in space_dict["dims"]], actions=list(space_dict["actions"]))
     rng = np.random.default_rng(args.seed)
     # a client waits for the router if it is not up yet; a peer connects when it comes (declare_space retries)
-    session = (open_session(args.connect) if args.listen is None
-               else open_session(args.connect, mode="peer", listen=args.listen))
+    session = open_session(args.connect, listen=args.listen)
     client = MapClient(session, args.map, worker_id, act_timeout_s=args.act_timeout, stop_event=stop)
     summary = {"worker": worker_id, "env": args.env}
     try:

@@ -359,7 +359,7 @@ def test_a_listening_policy_answers_peers_directly_even_with_the_router_gone(tmp
         declarer.declare_space(worker_space("direct", "fixture"), timeout=30)
         declarer.close()
         wait_until(lambda: healthy(session, keys, "policy"), 60, "the policy service to hold the map")
-        peer = open_session(endpoint, mode="peer", listen="tcp/127.0.0.1:0")
+        peer = open_session(endpoint, listen="tcp/127.0.0.1:0")  # listening: a peer
         states = np.zeros((3, 4))
         wait_until(lambda: _act(peer, keys, states) is not None, 30, "an act answered to the peer")
         assert _act(session, keys, states) is not None  # and through the router
