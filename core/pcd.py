@@ -69,7 +69,7 @@ __all__ = ["PCD", "default_epsilon", "validate_points", "select_collections"]
 # all (bench/RESULTS.md); none is tuned per data set.
 LIGHT_FRACTION = 0.6  # pieces lighter than this times the median piece dissolve before linking
 BRIDGE_WEIGHT = 3.0  # weight that must cross between two pieces for their boundary density to count
-DEPTH_FACTOR = 6.0  # CHOP grows at most DEPTH_FACTOR * log2(N / min_piece_size) + 4 levels
+DEPTH_FACTOR = 4.0  # CHOP grows at most DEPTH_FACTOR * log2(N / min_piece_size) + 4 levels
 SLIVER_RATIO = 16  # a cut's smaller side is a sliver when it has 1/SLIVER_RATIO of the points or fewer
 # Nodes below this many points code their soft split on one BLAS thread (small GEMMs).
 SMALL_GEMM_ROWS = 32768
