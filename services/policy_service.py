@@ -76,6 +76,12 @@ OBSERVE_CHUNK = 64
 # average: observing costs two lookups a transition (~25-80 us), so a map ingesting 100k+
 # transitions/s would keep it busy all the time, and act queries wait for the GIL it holds.
 OBSERVE_MAX_CPU = 0.5
+# The plan thread replans (the count policy's value iteration) every PLAN_EVERY_S at most, and
+# spends at most PLAN_MAX_CPU of one core on it on average: under ingest a replan of thousands of
+# signatures (200 sweeps, twice) took ~37% of a core replanning every 0.2 s on the 2-core box,
+# GIL that act queries waited for. Each plan is the same; only how often it runs adapts.
+PLAN_EVERY_S = 0.2
+PLAN_MAX_CPU = 0.2
 # Between two observe chunks the count policy waits (at most this long) while act queries run.
 ACT_FIRST_MAX_WAIT_S = 0.005
 # The file around any policy's state: format tag + sha256 (services.common.seal_checkpoint).
@@ -693,11 +699,17 @@ class PolicyService:
 
     def _plan_loop(self) -> None:
         last_ckpt = time.monotonic()
-        while not self.stop.wait(0.2):
+        pause = PLAN_EVERY_S
+        while not self.stop.wait(pause):
+            pause = PLAN_EVERY_S
             policy = self.policy
             if policy is not None and hasattr(policy, "replan"):
+                cpu0 = time.thread_time()
                 with self._guard(policy):
                     policy.replan()
+                # a replan that took c seconds of this thread's CPU is followed by c (1/share - 1)
+                # seconds without one: planning takes at most PLAN_MAX_CPU of a core on average
+                pause = max(PLAN_EVERY_S, (time.thread_time() - cpu0) * (1 / PLAN_MAX_CPU - 1))
             if self.checkpoint_path and time.monotonic() - last_ckpt >= self.checkpoint_every:
                 self.write_checkpoint()
                 last_ckpt = time.monotonic()

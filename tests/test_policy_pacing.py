@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from classmap.schemas import MapKeys
-from classmap.services.policy_service import PolicyService
+from classmap.services.policy_service import PLAN_MAX_CPU, PolicyService
 from classmap.services.up import free_endpoint
 from classmap.sim_worker.client import MapClient, open_session
 from test_services import healthy, start, stop, worker_space
@@ -166,6 +166,38 @@ def test_observing_takes_at_most_its_share_of_a_core(map_service, monkeypatch):
     for bad in (0.0, 1.5, -1):
         with pytest.raises(ValueError, match="observe_max_cpu"):
             PolicyService(session, "pace", name="bad", observe_max_cpu=bad)
+
+
+class BusyPlanner(GatedPolicy):
+    """Each replan spends 0.1 s of its thread's CPU (a count policy's value iteration over many
+    signatures, which the plan thread runs on its timer)."""
+
+    plans_on_observe = False
+
+    def __init__(self):
+        super().__init__()
+        self.replans = []  # (monotonic time at its start, thread CPU it took)
+
+    def replan(self):
+        t0, c0 = time.monotonic(), time.thread_time()
+        while time.thread_time() - c0 < 0.1:
+            pass
+        self.replans.append((t0, time.thread_time() - c0))
+
+
+def test_planning_takes_at_most_its_share_of_a_core(map_service):
+    """A replan that took c seconds of CPU is followed by c (1/PLAN_MAX_CPU - 1) seconds without one,
+    so two replans start at least c / PLAN_MAX_CPU apart (0.5 s here; without the share, 0.2 s plus the
+    replan's own time). Only a lower bound: a slow machine makes the gaps longer, never shorter."""
+    policy = BusyPlanner()
+    service = PolicyService(map_service, "pace", name="plan-share", policy_factory=lambda n: policy)
+    try:
+        wait_until(lambda: len(policy.replans) >= 4, 60, "four replans")
+    finally:
+        service.close()
+    starts = policy.replans[:4]
+    for (t0, cpu), (t1, _) in zip(starts, starts[1:]):
+        assert t1 - t0 >= cpu / PLAN_MAX_CPU - 1e-3
 
 
 class LockedGatedPolicy(GatedPolicy):
