@@ -139,6 +139,9 @@ class _ClassHarness:
     def observe(self, obs, action, reward, next_obs, terminated, truncated) -> None:
         self.agent.observe(obs, action, reward, next_obs, terminated, truncated=truncated)
 
+    def observe_greedy(self, obs, action, reward, next_obs, terminated, truncated) -> None:
+        self.agent.observe_greedy(obs, action, reward, next_obs, terminated, truncated=truncated)
+
     def memory(self) -> int:
         return int(self.agent.n_contexts)
 
@@ -146,12 +149,18 @@ class _ClassHarness:
         return {"n_contexts": int(self.agent.n_contexts), "n_signatures": int(self.agent.n_signatures)}
 
 
-def greedy_success(env, act, episodes: int, seed: int) -> float:
+def greedy_success(env, act, episodes: int, seed: int, observe=None) -> float:
+    """Success of the greedy policy act(obs) over fresh episodes; observe(obs, a, r, next_obs, terminated,
+    truncated), where the agent has one (CLASS's observe_greedy), is told each step for its episode memory alone."""
     wins = 0
     for k in range(episodes):
         obs, _ = env.reset(seed=seed + k)
         while True:
-            obs, r, term, trunc, info = env.step(act(obs))
+            a = act(obs)
+            nxt, r, term, trunc, info = env.step(a)
+            if observe is not None:
+                observe(obs, a, r, nxt, term, trunc)
+            obs = nxt
             if term or trunc:
                 wins += bool(info.get("is_success", False))
                 break
@@ -189,7 +198,8 @@ def run_one(env_name: str, agent_name: str, seed: int, budget: int, eval_episode
             obs, _ = env.reset()
     train_s = time.perf_counter() - t0
     eval_env = make_env(env_name)
-    greedy = greedy_success(eval_env, lambda o: agent.act(o, greedy=True), eval_episodes, 10_000 + 1000 * seed)
+    greedy = greedy_success(eval_env, lambda o: agent.act(o, greedy=True), eval_episodes, 10_000 + 1000 * seed,
+                            observe=getattr(agent, "observe_greedy", None))
     out = {"env": env_name, "agent": agent_name, "seed": seed, "steps_to_80": reached, "episodes": episodes,
            "env_steps": steps, "greedy_success": greedy, "memory": agent.memory(), "train_s": train_s,
            "curve": curve}

@@ -40,7 +40,8 @@ What it learns (../shared/design/learning.md), with no cell size or layout given
   times (a goal that moves between episodes) does not pay again by waiting. An outcome a typical
   step away from what the plan expected rebuilds the plan within ``surprise_replan_every``
   transitions (``surprise``). Within an episode, training expects no reward where a step of that episode
-  arrived without one (``episode_memory``): a goal that moves between episodes is not where this one passed.
+  arrived without one (``episode_memory``): a goal that moves between episodes is not where this one passed; the
+greedy policy, told its own steps (``observe_greedy``), keeps the same memory of its episode (``greedy_memory``).
 
 The contexts are refitted from all kept transitions when 10% more arrived (geometric schedule);
 the planner is rebuilt every ``replan_every`` (10) transitions, warm-started. Numpy + scipy; no I/O.
@@ -80,7 +81,7 @@ ROBOT_POSE_SETTINGS = {"state_dims": [0, 1, 2, 3], "cut_dims": "all", "planner_m
                        "novelty": 1.0, "support": 0.0, "prefer_moving": False, "reward_model": "context",
                        "stay_pays": True, "surprise": 0.0, "reward_prior": 0.0,
                        "greedy_reward": "plan", "greedy_fallback": False, "cut_ties": "gap", "explore_bonus": False,
-                       "exploit_warm": True, "reward_bonus": False, "successors": 1, "episode_memory": 0.0,
+                       "exploit_warm": True, "reward_bonus": False, "successors": 1, "episode_memory": 0.0, "greedy_memory": 0.0,
                        "replan_every": 25}
 POSE_DIM_NAMES = ("x", "y", "cos_theta", "sin_theta")
 
@@ -499,8 +500,14 @@ class ClassAgent:
     where the reward's place moves from episode to episode unseen (PointMaze's goal, +-0.25 m), a place passed by
     without reward in this episode will not pay later in it, so the plan looks elsewhere (or explores) instead of
     returning there. Single-stream observe() only (an episode ends at terminated or truncated, and the plan is
-    rebuilt then); a reward the plan expected and did not get rebuilds it like a surprise. The greedy policy, which
-    observes nothing, plans without it.
+    rebuilt then); a reward the plan expected and did not get rebuilds it like a surprise. The greedy policy learns
+    nothing from its steps; it keeps a memory of its own episode only where told them (greedy_memory).
+    greedy_memory: the same memory for the greedy policy, within this many typical steps (default 2; 0: off, as for the
+    robot), where it is told its own steps (observe_greedy; the benchmark's greedy episodes): within a greedy episode it
+    expects no reward where a step of this episode arrived without one (its values recomputed where a reward it expected
+    did not come, and every surprise_replan_every steps near where rewards were seen), and an action it already took
+    from about this state in this episode comes after the others. Nothing is learnt; the episode's end forgets it.
+    PointMaze Medium held-out seed 5 (bench/RESULTS_learning.md session 12): greedy success 0.26 -> 0.9+.
     planner_metric: how the planner measures distances between states: "spread" (each dim over its
     spread, the default) or "step" (the slow dims in units of their own typical move: for a robot whose
     heading turns by a fixed angle while it moves a fixed distance).
@@ -522,7 +529,7 @@ class ClassAgent:
                  reward_prior: float = 0.0, greedy_reward: str = "local", greedy_prior: float = 1.0,
                  greedy_fallback: bool = True, explore_bonus: bool = True, explore_power: float = 0.5,
                  exploit_warm: bool = False, reward_bonus: bool = False, successors: int = 4, train_known: str = "exploit",
-                 episode_memory: float = 2.0,
+                 episode_memory: float = 2.0, greedy_memory: float = 2.0,
                  state_dims=None, planner_metric: str = "spread", seed: int = 0):
         lo, hi, d_obs = _finite_box(observation_space)
         if state_dims is None:
@@ -652,6 +659,9 @@ class ClassAgent:
         if not (episode_memory >= 0 and math.isfinite(episode_memory)):
             raise ValueError(f"episode_memory must be finite and >= 0 (0: off), got {episode_memory!r}")
         self.episode_memory = float(episode_memory)
+        if not (greedy_memory >= 0 and math.isfinite(greedy_memory)):
+            raise ValueError(f"greedy_memory must be finite and >= 0 (0: off), got {greedy_memory!r}")
+        self.greedy_memory = float(greedy_memory)
         if planner_metric not in ("spread", "step"):
             raise ValueError(f'planner_metric must be "spread" or "step", got {planner_metric!r}')
         self.planner_metric = planner_metric
@@ -674,6 +684,15 @@ class ClassAgent:
         self._last_action = -1
         self._last_greedy = -1
         self._episode_start = 0  # first kept transition of the current episode (observe(); episode_memory)
+        # greedy_memory: the greedy episode's own arrivals without reward (observe_greedy), how many rewards it
+        # expected and missed (its values are recomputed with the memory at each miss), the reward it expects now
+        self._greedy_arrivals: list = []
+        self._greedy_misses = 0
+        self._greedy_kd = None
+        self._greedy_expected = 0.0
+        self._greedy_values_kd = None
+        self._greedy_since = 0
+        self._greedy_taken: list = []  # (state, action) of the greedy episode's steps (greedy_memory)
 
     # -- public read-outs ---------------------------------------------------------------------
     @property
@@ -974,7 +993,7 @@ class ClassAgent:
         shape = nxt.shape[:2]
         return (w * r_arr[nbk]).sum(1).reshape(shape), (w * d_arr[nbk]).sum(1).reshape(shape)
 
-    def _successors(self, X, leaves, greedy: bool = False, episode: bool = False):
+    def _successors(self, X, leaves, greedy: bool = False, episode: bool = False, memory=None):
         """For states X and every action: the representative nearest the predicted next state, and
         whether the prediction is trusted. Where the action was tried known_after times within a
         typical step of the state, the prediction is the mean of those real outcomes (trusted);
@@ -1004,11 +1023,14 @@ class ClassAgent:
         gap, _ = pl["kd_slow"].query(flat[:, pl["slow"]])
         if self._bonus_on():
             rew = self._visit_bonus(flat[:, pl["slow"]]).reshape(shape)
-        if episode and pl.get("kd_episode") is not None:
+        kd_ep, radius = (memory, self.greedy_memory) if memory is not None else \
+            (pl.get("kd_episode") if episode else None, self.episode_memory)
+        if kd_ep is not None:
             # episode_memory: training's plans expect no reward (and no end) where a step of this episode arrived
             # without one (within episode_memory typical steps): a reward that comes only some of the times
             # (PointMaze's goal moves from episode to episode, unseen) is not where this episode passed it by.
-            gap_ep, _ = pl["kd_episode"].query(flat[:, pl["slow"]], distance_upper_bound=self.episode_memory * pl["reach"])
+            # memory: the greedy episode's own arrivals (greedy_memory, observe_greedy), the same rule.
+            gap_ep, _ = kd_ep.query(flat[:, pl["slow"]], distance_upper_bound=radius * pl["reach"])
             missed = np.isfinite(gap_ep).reshape(shape)
             rew = np.where(missed, 0.0, rew)
             done = np.where(missed, 0.0, done)
@@ -1176,23 +1198,29 @@ class ClassAgent:
         return self.greedy_reward != "plan" and self.mode == "reward" and pl is not None \
             and (self.greedy_reward == "local" or pl.get("arrival") is not None)
 
-    def _greedy_values(self, kind: str = "greedy") -> np.ndarray:
+    def _greedy_values(self, kind: str = "greedy", memory=None) -> np.ndarray:
         """The greedy policy's own values: "greedy" (greedy_reward "arrival": the exploit plan's rules,
         rewards and ends of where each step arrives) or "lenient" (greedy_fallback: the contexts' models
         trusted where no try is near, as without a support radius). Computed at the first greedy act on a
-        plan (training never needs them), from zero (so a restored agent gets the same values)."""
+        plan (training never needs them), from zero (so a restored agent gets the same values). memory: (a tree of
+        the greedy episode's arrivals without reward, its version): the values with greedy_memory, cached per version."""
         pl = self._planner
-        v = pl.get("v_" + kind)
+        key = "v_" + kind if memory is None else ("v_" + kind + "_memory", memory[1])
+        v = pl.get(key)
         if v is None:
             reps = pl["reps"]
             leaves = self.tree.apply(reps)
-            j, unsure_opt, unsure_greedy, rew, done, _, _ = self._successors(reps, leaves, greedy=self._greedy_arrival())
+            j, unsure_opt, unsure_greedy, rew, done, _, _ = self._successors(
+                reps, leaves, greedy=self._greedy_arrival(), memory=None if memory is None else memory[0])
             rew = np.clip(rew, *pl["r_clip"])
             cont = self._cont(j, np.arange(len(reps)))
             v = self._iterate(np.zeros(len(reps)), j, unsure_greedy if self.safe_greedy else unsure_opt, rew, done,
                               cont, self._tries[leaves], ~pl["terminal"], False, pl["v_max"], 400, 1e-4,
                               trust=kind == "lenient")
-            pl["v_" + kind] = v
+            if memory is not None:
+                pl.pop(pl.get("memory_key_" + kind), None)  # one memory version kept per kind
+                pl["memory_key_" + kind] = key
+            pl[key] = v
         return v
 
     def _greedy_falls_back(self) -> bool:
@@ -1205,16 +1233,18 @@ class ClassAgent:
         if self._planner is None:
             return np.zeros((len(X), self.n_actions))
         if greedy and self._greedy_arrival():
-            return self._q_from(self._step(X, greedy=True), "greedy")
+            memory_step, memory_values = self._greedy_memory_now() if np.ndim(states) == 1 else (None, None)
+            return self._q_from(self._step(X, greedy=True, memory=memory_step), "greedy", memory_values)
         return self._q_from(self._step(X), "safe" if greedy else "explore")
 
-    def _step(self, X, greedy: bool = False, episode: bool = False):
+    def _step(self, X, greedy: bool = False, episode: bool = False, memory=None):
         """One step of the local models from states X (validated): what both q-values need (greedy: with
-        the greedy plan's rewards, see greedy_reward; episode: training's, with episode_memory)."""
+        the greedy plan's rewards, see greedy_reward; episode: training's, with episode_memory; memory: a tree of
+        the greedy episode's arrivals without reward, greedy_memory)."""
         leaves = self.tree.apply(X)
-        return (X, leaves) + self._successors(X, leaves, greedy=greedy, episode=episode)
+        return (X, leaves) + self._successors(X, leaves, greedy=greedy, episode=episode, memory=memory)
 
-    def _q_from(self, step, kind: str) -> np.ndarray:
+    def _q_from(self, step, kind: str, memory=None) -> np.ndarray:
         """q-values of one plan: "explore" (optimistic), "exploit" (training's known ways) or "safe" (greedy)."""
         X, leaves, j, unsure_opt, unsure_greedy, rew, done, _, extra = step
         pl = self._planner
@@ -1228,7 +1258,7 @@ class ClassAgent:
             rew, done = np.zeros_like(rew), np.zeros_like(done)
             if kind == "explore" and self._bonus_on():
                 rew = step[5]  # _successors' visit bonus
-        v = self._greedy_values(kind) if kind in ("greedy", "lenient") else pl["v_" + kind]
+        v = self._greedy_values(kind, memory) if kind in ("greedy", "lenient") else pl["v_" + kind]
         if self.stay_pays:
             cont = self._cont(j, None)
         else:
@@ -1268,10 +1298,12 @@ class ClassAgent:
         else:
             # one step of the models (tree, neighbour queries) serves both values below
             arrival = greedy and self._greedy_arrival()
-            step = self._step(X, greedy=arrival, episode=not greedy)
+            memory_step, memory_values = self._greedy_memory_now() if arrival and np.ndim(observation) == 1 \
+                else (None, None)
+            step = self._step(X, greedy=arrival, episode=not greedy, memory=memory_step)
             leaves = step[1]
             moving = step[7] >= 0.25
-            q = self._q_from(step, ("greedy" if arrival else "safe") if greedy else "explore")
+            q = self._q_from(step, ("greedy" if arrival else "safe") if greedy else "explore", memory_values)
             if greedy and self._greedy_falls_back():
                 # Where the greedy plan knows no way (no step of a way to the reward known from here), the
                 # lenient plan's: the contexts' models trusted away from their tries. With the strict plan
@@ -1279,7 +1311,7 @@ class ClassAgent:
                 # (PointMaze UMaze seed 3, session 7: along the top wall, all values 0 or -1).
                 lost = q.max(1) <= 0
                 if lost.any():
-                    q = np.where(lost[:, None], self._q_from(step, "lenient"), q)
+                    q = np.where(lost[:, None], self._q_from(step, "lenient", memory_values), q)
             if not greedy and self.mode == "reward" and self._seen_reward:
                 # Exploit where the model already knows a way to the reward from here; explore (the
                 # optimistic values) only where it knows none. Where the plan is wrong, the outcomes it
@@ -1291,6 +1323,17 @@ class ClassAgent:
                 use = q_exploit.max(1) > 0
                 q = np.where(use[:, None], q_exploit, q)
         tries = self._tries[leaves]
+        if greedy and self._greedy_taken and np.ndim(observation) == 1 and self._planner is not None:
+            # greedy_memory: an action this greedy episode already took from about this state (within half a typical
+            # step, fast dims included: a revisit, not the next press of a ball speeding up) comes after every action
+            # it did not: the greedy policy learns nothing, so the same choice there repeats the same loop (PointMaze
+            # Medium seed 7, session 12: greedy episodes pushed at rest into a corner to the horizon, where the lenient
+            # plan's model went through the wall; seed 5: a cycle of 6 actions at rest against a wall by the goal).
+            pl = self._planner
+            taken = np.asarray([t[0] for t in self._greedy_taken])
+            acts = np.asarray([t[1] for t in self._greedy_taken])
+            near = np.linalg.norm((taken - X[0]) * pl["metric"], axis=1) <= 0.5 * pl["reach"]
+            q = q - 3.0 * np.bincount(acts[near], minlength=self.n_actions)[None]
         best = q >= q.max(1, keepdims=True) - 1e-9
         preferred = best & moving if self.prefer_moving else best
         best = np.where(preferred.any(1, keepdims=True), preferred, best)
@@ -1300,14 +1343,78 @@ class ClassAgent:
         best, tries = np.flatnonzero(best[0]), tries[0]
         last = self._last_greedy if greedy else self._last_action
         if last in best:
-            return int(last)
-        least = best[tries[best] == tries[best].min()]
-        choice = int(least[0]) if greedy else int(least[self.rng.integers(len(least))])
+            choice = int(last)
+        else:
+            least = best[tries[best] == tries[best].min()]
+            choice = int(least[0]) if greedy else int(least[self.rng.integers(len(least))])
         if greedy:
             self._last_greedy = choice  # the greedy policy's own memory: evaluating it leaves training as it was
+            # the reward this step is expected to bring (greedy_memory: a miss recomputes the greedy values)
+            self._greedy_expected = float(step[5][0, choice]) if self._planner is not None else 0.0
         else:
             self._last_action = choice
         return choice
+
+    def observe_greedy(self, observation, action, reward, next_observation, terminated, truncated: bool = False) -> None:
+        """What a step of the greedy policy (act(greedy=True)) brought, for its episode memory alone (greedy_memory;
+        nothing is learnt, the contexts and plans stay as they are). Within a greedy episode, the greedy policy then
+        expects no reward (and no end) where a step of this episode arrived without one (within greedy_memory typical
+        steps), as training does with episode_memory; where a step it expected a reward of paid nothing, its values are
+        recomputed with that memory, so that it does not come back to the same place and the same choice (PointMaze
+        Medium seed 5, session 11: greedy episodes cycled at rest against a wall next to the goal to the horizon,
+        where nearby outcomes had paid). And an action it already took from about this state in this episode (within
+        half a typical step, fast dims included) comes after every action it did not take there, so that a loop at
+        rest is left (Medium seed 7: pushes into a corner to the horizon). The episode's end (terminated or truncated)
+        forgets it. Single stream only: an agent that is never told its greedy steps (the services) acts as without it."""
+        if np.ndim(next_observation) != 1:
+            raise ValueError(f"next_observation must be one state of {self.observation_dim} dimensions, "
+                             f"got shape {np.shape(next_observation)}")
+        s2 = self._check_states(next_observation)[0]
+        self._check_action(action)
+        r = float(reward)
+        if not math.isfinite(r):
+            raise ValueError(f"reward must be finite, got {reward!r}")
+        if terminated or truncated:
+            self._greedy_arrivals, self._greedy_misses, self._greedy_kd, self._greedy_taken = [], 0, None, []
+            self._greedy_values_kd, self._greedy_expected, self._last_greedy = None, 0.0, -1
+            self._greedy_since = 0
+            return
+        if self.greedy_memory <= 0 or self._planner is None:
+            return
+        self._greedy_taken.append((self._check_states(observation)[0], int(action)))
+        if r != 0:
+            return
+        pl = self._planner
+        self._greedy_arrivals.append(s2)
+        self._greedy_kd = None
+        self._greedy_since += 1
+        # The values are recomputed with the memory where a reward expected of this step did not come (at once), and
+        # every surprise_replan_every steps while the episode passes where rewards or ends were seen (the values
+        # that lead there may lead to a place this episode already passed without one).
+        near = False
+        if pl.get("kd_event") is not None:
+            gap, _ = pl["kd_event"].query((s2 * pl["metric"])[pl["slow"]], distance_upper_bound=self.greedy_memory * pl["reach"])
+            near = bool(np.isfinite(gap))
+        if self._greedy_expected > 0 or (near and self._greedy_since >= self.surprise_replan_every):
+            self._greedy_misses += 1
+            self._greedy_since = 0
+            self._greedy_values_kd = self._greedy_memory_now()[0]
+
+    def _greedy_memory_now(self):
+        """(tree of the greedy episode's arrivals without reward (metric, slow dims), (the tree at its last missed
+        reward, the number of misses) for its values), each None where there is none (greedy_memory)."""
+        if self.greedy_memory <= 0 or not self._greedy_arrivals or self._planner is None:
+            return None, None
+        from scipy.spatial import cKDTree
+
+        pl = self._planner
+        if self._greedy_kd is None or self._greedy_kd[0] is not pl:
+            pts = (np.asarray(self._greedy_arrivals) * pl["metric"])[:, pl["slow"]]
+            self._greedy_kd = (pl, cKDTree(pts))
+        values = None
+        if self._greedy_misses and self._greedy_values_kd is not None:
+            values = (self._greedy_values_kd, self._greedy_misses)
+        return self._greedy_kd[1], values
 
     def observe(self, observation, action, reward, next_observation, terminated, truncated: bool = False) -> None:
         """Learn from one transition (validated first; a bad one raises ValueError and changes nothing)."""
@@ -1403,7 +1510,7 @@ class ClassAgent:
                "fast_weight", "optimism", "local_neighbours", "novelty", "support", "cut_rule", "cut_ties", "prefer_moving", "reward_model",
                "stay_pays", "frontier", "safe_greedy", "surprise", "surprise_replan_every", "reward_prior",
                "greedy_reward", "greedy_prior", "greedy_fallback", "explore_bonus", "explore_power",
-               "exploit_warm", "reward_bonus", "successors", "train_known", "episode_memory", "state_dims", "planner_metric", "seed")
+               "exploit_warm", "reward_bonus", "successors", "train_known", "episode_memory", "greedy_memory", "state_dims", "planner_metric", "seed")
 
     def snapshot(self) -> bytes:
         """Bytes (msgpack, format tag + sha256) holding the parameters, the kept transitions, the
@@ -1468,6 +1575,7 @@ class ClassAgent:
         body["params"].setdefault("successors", 1)
         body["params"].setdefault("train_known", "exploit")
         body["params"].setdefault("episode_memory", 0.0)
+        body["params"].setdefault("greedy_memory", 0.0)
         agent = cls(spaces.Box(arr(body["low"]), arr(body["high"]), dtype=np.float64),
                     spaces.Discrete(body["n_actions"]), epsilon=arr(body["epsilon"]), **body["params"])
         tr = {k: arr(v) for k, v in body["transitions"].items()}

@@ -700,3 +700,64 @@ def test_an_expected_outcome_enters_the_plan_within_replan_every(replan_every):
         assert agent.q_values(there)[0, 0] < 0.99  # known now: what east leads to, no reward seen anywhere
     else:
         assert agent.q_values(there)[0, 0] == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("greedy_memory", [0.5, 0.0])
+def test_the_greedy_policy_does_not_come_back_for_a_reward_missed_in_its_episode(greedy_memory):
+    """x in [0, 1], steps of 0.1 both ways; "east" from x = 0.9 paid (and ended) in 3 of 6 earlier tries. The
+    greedy policy knows the way east from 0.8. In this greedy episode (told its steps through observe_greedy,
+    nothing learnt) east from 0.9 paid nothing: with greedy_memory its values are recomputed with the episode's
+    arrivals, so from 0.8 the way east is no longer worth a reward in this episode, and again once the episode
+    ends. Without it the greedy policy goes back east for the same reward (PointMaze Medium seed 5, session 11:
+    greedy episodes cycled at rest against a wall next to the goal to the horizon). Radius 0.5 typical steps: the
+    arrivals before 1.0 lie a whole step from it (the default 2 would forget the reward at 1.0 once at 0.9)."""
+    east, west = 0, 1
+    S, A, S2, R = _unpaid_walks_on_a_line(east, west)
+    for rep in range(6):
+        S.append(0.9); A.append(east); S2.append(1.0); R.append(1.0 if rep % 2 else 0.0)
+    S, S2, R = np.array(S)[:, None], np.array(S2)[:, None], np.array(R)
+    agent = ClassAgent(spaces.Box(-1, 2, (1,), np.float64), spaces.Discrete(2), greedy_memory=greedy_memory, seed=0)
+    agent.observe_batch(S, np.array(A), S2, R, R > 0)
+    here = np.array([0.8])
+    before = agent.q_values(here, greedy=True)[0]
+    assert before[east] > 0.2 and agent.act(here, greedy=True) == east
+    n, tries = agent.n_transitions, agent._tries.copy()
+    x = 0.5
+    while x < 0.95:  # this greedy episode: east from 0.5 to 1.0, the last step expected to pay and paying nothing
+        a = agent.act(np.array([x]), greedy=True)
+        assert a == east
+        agent.observe_greedy(np.array([x]), a, 0.0, np.array([round(x + 0.1, 1)]), False)
+        x = round(x + 0.1, 1)
+    agent.observe_greedy(np.array([1.0]), west, 0.0, np.array([0.9]), False)
+    assert agent.n_transitions == n and np.array_equal(agent._tries, tries)  # nothing learnt
+    after = agent.q_values(here, greedy=True)[0]
+    if greedy_memory:
+        assert after[east] < 0.5 * before[east], (before, after)
+    else:
+        np.testing.assert_allclose(after, before)
+    agent.observe_greedy(np.array([0.9]), west, 0.0, np.array([0.8]), False, truncated=True)
+    np.testing.assert_allclose(agent.q_values(here, greedy=True)[0], before)  # a new episode: it may pay again
+    assert ClassAgent.restore(agent.snapshot()).greedy_memory == greedy_memory
+    with pytest.raises(ValueError, match="greedy_memory"):
+        ClassAgent(spaces.Box(-1, 2, (1,), np.float64), spaces.Discrete(2), greedy_memory=-1)
+
+
+@pytest.mark.parametrize("greedy_memory", [2.0, 0.0])
+def test_the_greedy_policy_leaves_a_press_that_did_nothing(greedy_memory):
+    """x in [0, 1], steps of 0.1 both ways, "east" from 0.9 paid: from 0.8 the greedy policy goes east. Told that
+    in this greedy episode east from 0.8 stayed at 0.8 (a press against something it has not learnt), with
+    greedy_memory it takes the other action there next (the same choice would repeat the same loop to the horizon);
+    without, east again. A new episode forgets it."""
+    east, west = 0, 1
+    S, A, S2, R = _unpaid_walks_on_a_line(east, west)
+    for _ in range(6):
+        S.append(0.9); A.append(east); S2.append(1.0); R.append(1.0)
+    S, S2, R = np.array(S)[:, None], np.array(S2)[:, None], np.array(R)
+    agent = ClassAgent(spaces.Box(-1, 2, (1,), np.float64), spaces.Discrete(2), greedy_memory=greedy_memory, seed=0)
+    agent.observe_batch(S, np.array(A), S2, R, R > 0)
+    here = np.array([0.8])
+    assert agent.act(here, greedy=True) == east
+    agent.observe_greedy(here, east, 0.0, here.copy(), False)
+    assert agent.act(here, greedy=True) == (west if greedy_memory else east)
+    agent.observe_greedy(here, west, 0.0, here.copy(), False, truncated=True)
+    assert agent.act(here, greedy=True) == east
