@@ -82,6 +82,11 @@ OBSERVE_MAX_CPU = 0.5
 # GIL that act queries waited for. Each plan is the same; only how often it runs adapts.
 PLAN_EVERY_S = 0.2
 PLAN_MAX_CPU = 0.2
+# A count policy relabels its kept transitions on each new map version (2 x buffer_size lookups, then
+# a plan) spending at most this share of one core on average: under ingest, with a refit every 2 s,
+# relabelling at full speed kept the replica thread busy ~47% of the time (py-spy, 16-core host), GIL
+# that act queries waited for. Acts meanwhile answer from the previous version's model.
+RELABEL_MAX_CPU = 0.25
 # Between two observe chunks the count policy waits (at most this long) while act queries run.
 ACT_FIRST_MAX_WAIT_S = 0.005
 # The file around any policy's state: format tag + sha256 (services.common.seal_checkpoint).
@@ -200,6 +205,25 @@ class _Model:
                 self.q_exploit = q
 
 
+class CpuPacer:
+    """Called after each step of a long job, sleeps so that the job takes at most ``share`` of one
+    core on average: a step that took c seconds of this thread's CPU is followed by c (1/share - 1)
+    seconds of sleep. ``share`` 1: never sleeps."""
+
+    def __init__(self, share: float):
+        self.share = share
+        self.cpu_seconds = 0.0  # what the steps took, in all
+        self._t = time.thread_time()
+
+    def __call__(self) -> None:
+        now = time.thread_time()
+        step, self._t = now - self._t, now
+        self.cpu_seconds += step
+        if self.share < 1:
+            time.sleep(step * (1 / self.share - 1))
+            self._t = time.thread_time()
+
+
 class TransitionRing:
     """The last ``capacity`` transitions, in arrays allocated (and written, so resident) at the first
     batch: the policy's largest holding has its full size from the start instead of growing as it
@@ -266,9 +290,14 @@ class CountPolicy:
     thread_safe = True  # act reads a published model; writers take their own lock
 
     def __init__(self, n_actions: int, gamma: float = 0.97, known_after: int = 3,
-                 buffer_size: int = 50000, seed: int = 0, observe_chunk: int | None = None):
+                 buffer_size: int = 50000, seed: int = 0, observe_chunk: int | None = None,
+                 relabel_max_cpu: float = RELABEL_MAX_CPU):
         if n_actions < 1:
             raise ValueError("n_actions must be >= 1")
+        if isinstance(relabel_max_cpu, bool) or not 0 < relabel_max_cpu <= 1:
+            raise ValueError(f"relabel_max_cpu must be in (0, 1] (a share of one core), got {relabel_max_cpu!r}")
+        self.relabel_max_cpu = float(relabel_max_cpu)
+        self.relabel_cpu_seconds = 0.0  # what relabelling for new map versions took, in all
         observe_chunk = OBSERVE_CHUNK if observe_chunk is None else observe_chunk
         if isinstance(observe_chunk, bool) or not isinstance(observe_chunk, int) or observe_chunk < 1:
             raise ValueError(f"observe_chunk must be a positive int, got {observe_chunk!r}")
@@ -295,6 +324,7 @@ class CountPolicy:
     def set_map(self, context_map) -> None:
         """New map version: relabel the kept transitions with its signatures, replan, publish."""
         model = _Model(context_map, self.n_actions)
+        pace = CpuPacer(self.relabel_max_cpu)
         with self._lock:
             start, end = self._kept.span()  # what is kept now; later batches count into the old model
         step = TransitionRing.RELABEL_CHUNK
@@ -309,9 +339,17 @@ class CountPolicy:
             for lo in range(0, len(cols[1]) if cols else 0, step_count):
                 model.count(*(c[lo:lo + step_count] for c in cols))
                 self._yield_to_acts()
+                pace()
             start = stop
             time.sleep(0)
-        model.plan(self.gamma, self.known_after, between_sweeps=self._acts_go_first)
+
+        def between_sweeps():
+            self._acts_go_first()
+            pace()
+
+        model.plan(self.gamma, self.known_after, between_sweeps=between_sweeps)
+        pace()
+        self.relabel_cpu_seconds += pace.cpu_seconds
         with self._lock:
             self._model = model
             self._dirty = False

@@ -91,3 +91,30 @@ def test_kept_transitions_of_another_shape_are_refused_before_counting():
     assert policy.observed == 5
     with pytest.raises(ValueError, match="buffer_size"):
         CountPolicy(3, buffer_size=0)
+
+
+def test_relabelling_takes_at_most_its_share_of_a_core():
+    """relabel_max_cpu 0.1: a new map version's relabelling (and plan) sleeps 9 s for each second of
+    CPU it takes, so set_map lasts at least 10x its CPU (only a lower bound: a slow machine makes it
+    longer, never shorter); it counts exactly what a policy relabelling at full speed counts."""
+    import time
+
+    cmap, cols = fitted_map(n=900)
+    paced = CountPolicy(3, seed=0, relabel_max_cpu=0.1)
+    full = CountPolicy(3, seed=0, relabel_max_cpu=1.0)
+    for policy in (paced, full):
+        policy.set_map(cmap)
+        policy.observe(*cols)
+    cpu_before = paced.relabel_cpu_seconds
+    t0 = time.monotonic()
+    paced.set_map(cmap)
+    wall = time.monotonic() - t0
+    cpu = paced.relabel_cpu_seconds - cpu_before
+    assert cpu > 0 and wall >= cpu / 0.1 - 1e-3
+    full.set_map(cmap)
+    assert by_signature(paced._model) == by_signature(full._model)
+    probe = cols[0][:50]
+    np.testing.assert_array_equal(paced.act(probe, "exploit"), full.act(probe, "exploit"))
+    for bad in (0.0, 1.5, -1, True):
+        with pytest.raises(ValueError, match="relabel_max_cpu"):
+            CountPolicy(3, relabel_max_cpu=bad)
