@@ -54,6 +54,10 @@ _MAX_UNROLL = 64  # unroll the loops over columns and kept candidates (registers
 CUDA_BLOCK_DIM = 128  # threads per block of the search kernel (~180 registers each at qpt 2)
 SHAPE: tuple | None = None  # (queries per thread, points per step[, partial sums]): overrides _shape
 TILE: int | None = 128  # points per tile of the pruned search; None or 0: the full brute force
+# tiles per group of the pruned search: a query tests a group's box before its tiles' boxes, so far
+# groups cost one box test instead of GROUP (at 1M points, 7,813 tiles: box tests were most of the
+# work of a query whose neighbours lie in a few tiles); None or 0: every tile's box is tested
+GROUP: int | None = 32
 
 
 def _bound_rel(d: int) -> float:
@@ -394,9 +398,13 @@ def _warp_search(Z, k, target, workers):
         pos[order] = np.arange(n)
         Zs = Zp[order]
         lo, hi = _tile_boxes(Zs, tile)
+        group = int(GROUP) if GROUP else len(lo)  # (one group of every tile: the single-level search)
+        glo, ghi = _tile_boxes(lo, group)[0], _tile_boxes(hi, group)[1]
         Xs = wp.array(Zs, dtype=wp.float64, device=device)
         LO = wp.array(lo, dtype=wp.float64, device=device)
         HI = wp.array(hi, dtype=wp.float64, device=device)
+        GLO = wp.array(glo, dtype=wp.float64, device=device)
+        GHI = wp.array(ghi, dtype=wp.float64, device=device)
         ORDER = wp.array(order.astype(np.int32), dtype=wp.int32, device=device)
         del Zs
     nb_out = np.empty((n, k), dtype=np.int64)
@@ -422,7 +430,8 @@ def _warp_search(Z, k, target, workers):
             if tile:
                 search, to_original = _tiled_kernel(dp, kp, tile)
                 rows_s = wp.array(pos[batch].astype(np.int32), dtype=wp.int32, device=device)
-                wp.launch(search, dim=m, inputs=[Xs, LO, HI, rows_s, n, len(lo), shrink, out_d2, out_nb],
+                wp.launch(search, dim=m, inputs=[Xs, LO, HI, GLO, GHI, rows_s, n, len(lo), group, len(glo), shrink,
+                                                 out_d2, out_nb],
                           device=device, block_dim=CUDA_BLOCK_DIM if target == "cuda" else 256)
                 wp.launch(to_original, dim=(m, kp), inputs=[ORDER, out_nb], device=device)
             else:
@@ -488,7 +497,8 @@ def locality_order(Z: np.ndarray) -> np.ndarray:
 
 def _tiled_kernel(dp: int, kp: int, tile: int):
     """Top-``kp`` search of one query per thread over tiles of ``tile`` consecutive points
-    (in locality order): the query's own tile first, then outward in both directions; a tile
+    (in locality order), taken in groups of ``group`` consecutive tiles: the query's own group
+    first (from its own tile on), then the others outward in both directions. A group or tile
     whose bounding box is farther than the query's current ``kp``-th candidate is skipped
     (none of its points could enter). Skipped points are farther than the search's bound, so
     the exact finish proves rows as it does after the full brute force."""
@@ -507,8 +517,9 @@ def _tiled_kernel(dp: int, kp: int, tile: int):
 
     @wp.kernel(enable_backward=False, module="unique", module_options={"max_unroll": _MAX_UNROLL})
     def tiled_knn(X: wp.array2d(dtype=f64), lo: wp.array2d(dtype=f64), hi: wp.array2d(dtype=f64),
-                  rows: wp.array(dtype=wp.int32), n_ref: int, n_tiles: int, shrink: f64,
-                  out_d2: wp.array2d(dtype=f64), out_nb: wp.array2d(dtype=wp.int32)):
+                  glo: wp.array2d(dtype=f64), ghi: wp.array2d(dtype=f64),
+                  rows: wp.array(dtype=wp.int32), n_ref: int, n_tiles: int, group: int, n_groups: int,
+                  shrink: f64, out_d2: wp.array2d(dtype=f64), out_nb: wp.array2d(dtype=wp.int32)):
         i = wp.tid()
         me = rows[i]
         q = qvec()
@@ -520,49 +531,65 @@ def _tiled_kernel(dp: int, kp: int, tile: int):
             best[s] = inf
             who[s] = -1
         t0 = me // T
-        for step in range(2 * n_tiles):
-            half = (step + 1) // 2
-            if t0 - half < 0 and t0 + half >= n_tiles:
+        g0 = t0 // group
+        # groups outward from the query's own, both directions in turn; within a group its tiles
+        # in order, the own group's from the query's own tile on (the bound shrinks soonest)
+        for gstep in range(2 * n_groups):
+            ghalf = (gstep + 1) // 2
+            if g0 - ghalf < 0 and g0 + ghalf >= n_groups:
                 break
-            tl = t0 - half
-            if step % 2 == 1:
-                tl = t0 + half
-            if tl < 0 or tl >= n_tiles:
+            gl = g0 - ghalf
+            if gstep % 2 == 1:
+                gl = g0 + ghalf
+            if gl < 0 or gl >= n_groups:
                 continue
-            # squared distance from the query to the tile's box: no point inside is nearer
-            lb = f64(0.0)
+            # squared distance from the query to the group's box: no point of its tiles is nearer
+            glb = f64(0.0)
             for j in range(wp.static(dp)):
-                g = wp.max(f64(0.0), wp.max(lo[tl, j] - q[j], q[j] - hi[tl, j]))
-                lb = lb + g * g
-            if lb * shrink > best[kp - 1]:
+                g = wp.max(f64(0.0), wp.max(glo[gl, j] - q[j], q[j] - ghi[gl, j]))
+                glb = glb + g * g
+            if glb * shrink > best[kp - 1]:
                 continue
-            end = wp.min(tl * T + T, n_ref)
-            for r in range(tl * T, end):
-                s0 = f64(0.0)
-                s1 = f64(0.0)
-                s2 = f64(0.0)
-                s3 = f64(0.0)
-                for u in range(wp.static(quads)):
-                    e0 = q[4 * u] - X[r, 4 * u]
-                    e1 = q[4 * u + 1] - X[r, 4 * u + 1]
-                    e2 = q[4 * u + 2] - X[r, 4 * u + 2]
-                    e3 = q[4 * u + 3] - X[r, 4 * u + 3]
-                    s0 = s0 + e0 * e0
-                    s1 = s1 + e1 * e1
-                    s2 = s2 + e2 * e2
-                    s3 = s3 + e3 * e3
-                acc = (s0 + s1) + (s2 + s3)
-                if acc < best[kp - 1] and r != me:
-                    carry_d = acc
-                    carry_i = r
-                    for s in range(wp.static(kp)):
-                        take = carry_d < best[s]
-                        old_d = best[s]
-                        old_i = who[s]
-                        best[s] = wp.where(take, carry_d, old_d)
-                        who[s] = wp.where(take, carry_i, old_i)
-                        carry_d = wp.where(take, old_d, carry_d)
-                        carry_i = wp.where(take, old_i, carry_i)
+            t_lo = gl * group
+            size = wp.min(t_lo + group, n_tiles) - t_lo
+            offset = 0
+            if gl == g0:
+                offset = t0 - t_lo
+            for tt in range(size):
+                tl = t_lo + (tt + offset) % size
+                lb = f64(0.0)
+                for j in range(wp.static(dp)):
+                    g = wp.max(f64(0.0), wp.max(lo[tl, j] - q[j], q[j] - hi[tl, j]))
+                    lb = lb + g * g
+                if lb * shrink > best[kp - 1]:
+                    continue
+                end = wp.min(tl * T + T, n_ref)
+                for r in range(tl * T, end):
+                    s0 = f64(0.0)
+                    s1 = f64(0.0)
+                    s2 = f64(0.0)
+                    s3 = f64(0.0)
+                    for u in range(wp.static(quads)):
+                        e0 = q[4 * u] - X[r, 4 * u]
+                        e1 = q[4 * u + 1] - X[r, 4 * u + 1]
+                        e2 = q[4 * u + 2] - X[r, 4 * u + 2]
+                        e3 = q[4 * u + 3] - X[r, 4 * u + 3]
+                        s0 = s0 + e0 * e0
+                        s1 = s1 + e1 * e1
+                        s2 = s2 + e2 * e2
+                        s3 = s3 + e3 * e3
+                    acc = (s0 + s1) + (s2 + s3)
+                    if acc < best[kp - 1] and r != me:
+                        carry_d = acc
+                        carry_i = r
+                        for s in range(wp.static(kp)):
+                            take = carry_d < best[s]
+                            old_d = best[s]
+                            old_i = who[s]
+                            best[s] = wp.where(take, carry_d, old_d)
+                            who[s] = wp.where(take, carry_i, old_i)
+                            carry_d = wp.where(take, old_d, carry_d)
+                            carry_i = wp.where(take, old_i, carry_i)
         for s in range(wp.static(kp)):
             out_d2[i, s] = best[s]
             out_nb[i, s] = who[s]

@@ -124,6 +124,17 @@ def test_tiled_search_gives_the_exact_answer(tile, name, monkeypatch):
     assert_exact(_hard_sets()[name], 10)
 
 
+@pytest.mark.parametrize("group", [None, 1, 3, 32])
+@pytest.mark.parametrize("name", ["blobs", "lattice", "dup", "wide"])
+def test_grouped_tiles_give_the_exact_answer(group, name, monkeypatch):
+    # groups of 1-32 tiles of 5 points (a ragged last group and tile; None: one group of all),
+    # against the exact reference: a group skipped wrongly would drop a true neighbour
+    from classmap.core import knn
+    monkeypatch.setattr(knn, "TILE", 5)
+    monkeypatch.setattr(knn, "GROUP", group)
+    assert_exact(_hard_sets()[name], 10)
+
+
 def test_locality_order_is_a_permutation_that_groups_near_points():
     from classmap.core.knn import locality_order
     rng = np.random.default_rng(2)
