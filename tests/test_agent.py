@@ -709,8 +709,8 @@ def test_the_greedy_policy_does_not_come_back_for_a_reward_missed_in_its_episode
     nothing learnt) east from 0.9 paid nothing: with greedy_memory its values are recomputed with the episode's
     arrivals, so from 0.8 the way east is no longer worth a reward in this episode, and again once the episode
     ends. Without it the greedy policy goes back east for the same reward (PointMaze Medium seed 5, session 11:
-    greedy episodes cycled at rest against a wall next to the goal to the horizon). Radius 0.5 typical steps: the
-    arrivals before 1.0 lie a whole step from it (the default 2 would forget the reward at 1.0 once at 0.9)."""
+    greedy episodes cycled at rest against a wall next to the goal to the horizon). Radius 0.5 typical steps (the
+    default): the arrivals before 1.0 lie a whole step from it (2 would forget the reward at 1.0 once at 0.9)."""
     east, west = 0, 1
     S, A, S2, R = _unpaid_walks_on_a_line(east, west)
     for rep in range(6):
@@ -742,7 +742,7 @@ def test_the_greedy_policy_does_not_come_back_for_a_reward_missed_in_its_episode
         ClassAgent(spaces.Box(-1, 2, (1,), np.float64), spaces.Discrete(2), greedy_memory=-1)
 
 
-@pytest.mark.parametrize("greedy_memory", [2.0, 0.0])
+@pytest.mark.parametrize("greedy_memory", [0.5, 0.0])
 def test_the_greedy_policy_leaves_a_press_that_did_nothing(greedy_memory):
     """x in [0, 1], steps of 0.1 both ways, "east" from 0.9 paid: from 0.8 the greedy policy goes east. Told that
     in this greedy episode east from 0.8 stayed at 0.8 (a press against something it has not learnt), with
