@@ -205,6 +205,12 @@ class _Model:
                 self.q_exploit = q
 
 
+def rest_after(cpu_seconds: float, share: float) -> float:
+    """Seconds to rest after work that took ``cpu_seconds`` of a thread's CPU, so that the work takes
+    at most ``share`` of one core on average: c (1/share - 1)."""
+    return cpu_seconds * (1 / share - 1)
+
+
 class CpuPacer:
     """Called after each step of a long job, sleeps so that the job takes at most ``share`` of one
     core on average: a step that took c seconds of this thread's CPU is followed by c (1/share - 1)
@@ -220,7 +226,7 @@ class CpuPacer:
         step, self._t = now - self._t, now
         self.cpu_seconds += step
         if self.share < 1:
-            time.sleep(step * (1 / self.share - 1))
+            time.sleep(rest_after(step, self.share))
             self._t = time.thread_time()
 
 
@@ -723,7 +729,7 @@ class PolicyService:
             finally:
                 share = self.observe_max_cpu_for(policy)
                 if share < 1:
-                    resume_at = time.monotonic() + (time.thread_time() - cpu0) * (1 / share - 1)
+                    resume_at = time.monotonic() + rest_after(time.thread_time() - cpu0, share)
                 with self._learning:
                     self._learning_busy = False
                     self._learned_batches += 1
@@ -747,7 +753,7 @@ class PolicyService:
                     policy.replan()
                 # a replan that took c seconds of this thread's CPU is followed by c (1/share - 1)
                 # seconds without one: planning takes at most PLAN_MAX_CPU of a core on average
-                pause = max(PLAN_EVERY_S, (time.thread_time() - cpu0) * (1 / PLAN_MAX_CPU - 1))
+                pause = max(PLAN_EVERY_S, rest_after(time.thread_time() - cpu0, PLAN_MAX_CPU))
             if self.checkpoint_path and time.monotonic() - last_ckpt >= self.checkpoint_every:
                 self.write_checkpoint()
                 last_ckpt = time.monotonic()
