@@ -515,6 +515,15 @@ def _tiled_kernel(dp: int, kp: int, tile: int):
     quads = dp // 4
     T = wp.constant(tile)
 
+    @wp.func
+    def box_d2(lo: wp.array2d(dtype=f64), hi: wp.array2d(dtype=f64), b: int, q: qvec) -> f64:
+        # squared distance from the query to box b (componentwise lo[b] .. hi[b])
+        d2 = f64(0.0)
+        for j in range(wp.static(dp)):
+            g = wp.max(f64(0.0), wp.max(lo[b, j] - q[j], q[j] - hi[b, j]))
+            d2 = d2 + g * g
+        return d2
+
     @wp.kernel(enable_backward=False, module="unique", module_options={"max_unroll": _MAX_UNROLL})
     def tiled_knn(X: wp.array2d(dtype=f64), lo: wp.array2d(dtype=f64), hi: wp.array2d(dtype=f64),
                   glo: wp.array2d(dtype=f64), ghi: wp.array2d(dtype=f64),
@@ -543,12 +552,8 @@ def _tiled_kernel(dp: int, kp: int, tile: int):
                 gl = g0 + ghalf
             if gl < 0 or gl >= n_groups:
                 continue
-            # squared distance from the query to the group's box: no point of its tiles is nearer
-            glb = f64(0.0)
-            for j in range(wp.static(dp)):
-                g = wp.max(f64(0.0), wp.max(glo[gl, j] - q[j], q[j] - ghi[gl, j]))
-                glb = glb + g * g
-            if glb * shrink > best[kp - 1]:
+            # no point of the group's tiles is nearer than its box
+            if box_d2(glo, ghi, gl, q) * shrink > best[kp - 1]:
                 continue
             t_lo = gl * group
             size = wp.min(t_lo + group, n_tiles) - t_lo
@@ -557,11 +562,7 @@ def _tiled_kernel(dp: int, kp: int, tile: int):
                 offset = t0 - t_lo
             for tt in range(size):
                 tl = t_lo + (tt + offset) % size
-                lb = f64(0.0)
-                for j in range(wp.static(dp)):
-                    g = wp.max(f64(0.0), wp.max(lo[tl, j] - q[j], q[j] - hi[tl, j]))
-                    lb = lb + g * g
-                if lb * shrink > best[kp - 1]:
+                if box_d2(lo, hi, tl, q) * shrink > best[kp - 1]:
                     continue
                 end = wp.min(tl * T + T, n_ref)
                 for r in range(tl * T, end):
