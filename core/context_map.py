@@ -868,6 +868,7 @@ class ContextMap:
         self._lk_grid_fill = np.full(A * c_max, -np.inf)
         self._lk_grid_fill[[a * c_max for a in range(A) if self._models[a] is None]] = 0.0
         self._lk_grid_rows = (np.arange(A) * c_max)[:, None]  # first grid row of each action
+        self._lk_actions = np.arange(A)
         # phi(s) = s when every dimension is continuous: no per-dimension feature loop per lookup
         self._lk_phi_is_state = all(d.kind == "continuous" for d in self.space.dims)
 
@@ -910,6 +911,8 @@ class ContextMap:
 
     def _best_contexts(self, phi: np.ndarray):
         """(b, A) best context and (b, A) margin in bits (best against runner-up) of phi rows."""
+        if len(phi) == 1:
+            return self._best_contexts_of_one(phi)
         # one BLAS thread: the GEMMs are small, and a multi-threaded OpenBLAS on a busy 2-core
         # machine made a 64-state lookup 3-6x slower than one thread
         with _one_blas_thread():
@@ -927,6 +930,23 @@ class ContextMap:
         grid.reshape(-1)[(self._lk_grid_rows + best) * b + np.arange(b)] = -np.inf
         margins = (top - grid.max(axis=1)) / _LN2
         return best.T, margins.T
+
+    def _best_contexts_of_one(self, phi: np.ndarray):
+        """`_best_contexts` of one row (an act query's state): the same products and sums (the same
+        values), on 1-D arrays, with about a third fewer numpy calls (each a few us)."""
+        with _one_blas_thread():
+            log_p = self._log_densities(phi)[:, 0]
+        coll = self._collection_log_densities(log_p)  # (C,)
+        A, c_max = self._lk_grid
+        grid = self._lk_grid_fill.copy()
+        grid[self._lk_grid_pos] = coll
+        grid = grid.reshape(A, c_max)
+        best = grid.argmax(axis=1)  # (A,)
+        at = self._lk_actions
+        top = grid[at, best]
+        grid[at, best] = -np.inf  # (a copy: the fill table stays as it was)
+        margins = (top - grid.max(axis=1)) / _LN2
+        return best[None, :], margins[None, :]
 
     def _log_densities(self, phi: np.ndarray) -> np.ndarray:
         """(K, b) log of each piece's weighted s-marginal density at each phi row."""

@@ -123,6 +123,7 @@ def test_wide_lookup_matches_a_direct_evaluation(wide_map):
         one = wide_map.lookup(probe[i:i + 1])
         assert one.signatures[0] == res.signatures[i]
         np.testing.assert_array_equal(one.contexts[0], res.contexts[i])
+        np.testing.assert_allclose(one.margins[0], res.margins[i], rtol=1e-12, atol=1e-9)  # BLAS blocking
     batch = wide_map.lookup(probe[:64])
     np.testing.assert_array_equal(batch.signatures, res.signatures[:64])
     np.testing.assert_allclose(batch.margins, res.margins[:64], rtol=1e-12, atol=1e-9)  # BLAS blocking
@@ -134,6 +135,10 @@ def test_mixed_lookup_matches_a_direct_evaluation(mixed_map):
     res = assert_matches_direct(mixed_map, probe)
     # the action never taken: context 0 everywhere, infinitely sure
     assert np.all(res.contexts[:, 2] == 0) and np.all(np.isinf(res.margins[:, 2]))
+    for i in range(0, len(probe), 23):  # one state at a time (an act query): the same answers
+        one = mixed_map.lookup(probe[i:i + 1])
+        np.testing.assert_array_equal(one.contexts[0], res.contexts[i])
+        np.testing.assert_allclose(one.margins[0], res.margins[i], rtol=1e-12, atol=1e-9)
 
 
 def test_chunked_lookup_matches_a_direct_evaluation(wide_map, monkeypatch):
