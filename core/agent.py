@@ -529,7 +529,7 @@ class ClassAgent:
                  reward_prior: float = 0.0, greedy_reward: str = "local", greedy_prior: float = 1.0,
                  greedy_fallback: bool = True, explore_bonus: bool = True, explore_power: float = 0.5,
                  exploit_warm: bool = False, reward_bonus: bool = False, successors: int = 4, train_known: str = "exploit",
-                 episode_memory: float = 2.0, greedy_memory: float = 0.5, episode_ties: bool = False,
+                 episode_memory: float = 2.0, greedy_memory: float = 0.5,
                  state_dims=None, planner_metric: str = "spread", seed: int = 0):
         lo, hi, d_obs = _finite_box(observation_space)
         if state_dims is None:
@@ -662,7 +662,6 @@ class ClassAgent:
         if not (greedy_memory >= 0 and math.isfinite(greedy_memory)):
             raise ValueError(f"greedy_memory must be finite and >= 0 (0: off), got {greedy_memory!r}")
         self.greedy_memory = float(greedy_memory)
-        self.episode_ties = bool(episode_ties)
         if planner_metric not in ("spread", "step"):
             raise ValueError(f'planner_metric must be "spread" or "step", got {planner_metric!r}')
         self.planner_metric = planner_metric
@@ -1338,18 +1337,6 @@ class ClassAgent:
         best = q >= q.max(1, keepdims=True) - 1e-9
         preferred = best & moving if self.prefer_moving else best
         best = np.where(preferred.any(1, keepdims=True), preferred, best)
-        if not greedy and self.episode_ties and self.mode == "reward" and np.ndim(observation) == 1 \
-                and self._planner is not None and self._episode_start < self._n:
-            # episode_ties: among equally valued actions, those this episode took least from about this state (within
-            # half a typical step, fast dims included) come first: a press at rest into a wall, tied at v_max with
-            # every unsure action, is not repeated until the next plan knows it did nothing
-            pl = self._planner
-            ep = slice(self._episode_start, self._n)
-            near = np.linalg.norm((self._S[ep] - X[0]) * pl["metric"], axis=1) <= 0.5 * pl["reach"]
-            if near.any():
-                count = np.bincount(self._A[ep][near], minlength=self.n_actions)[None]
-                count = np.where(best, count, np.inf)
-                best = best & (count == count.min(1, keepdims=True))
         if np.ndim(observation) == 2:
             noise = 0.0 if greedy else 1e-9 * self.rng.random(q.shape)
             return np.where(best, -1e-6 * tries + noise, -np.inf).argmax(1).astype(np.int64)
@@ -1523,7 +1510,7 @@ class ClassAgent:
                "fast_weight", "optimism", "local_neighbours", "novelty", "support", "cut_rule", "cut_ties", "prefer_moving", "reward_model",
                "stay_pays", "frontier", "safe_greedy", "surprise", "surprise_replan_every", "reward_prior",
                "greedy_reward", "greedy_prior", "greedy_fallback", "explore_bonus", "explore_power",
-               "exploit_warm", "reward_bonus", "successors", "train_known", "episode_memory", "greedy_memory", "episode_ties", "state_dims", "planner_metric", "seed")
+               "exploit_warm", "reward_bonus", "successors", "train_known", "episode_memory", "greedy_memory", "state_dims", "planner_metric", "seed")
 
     def snapshot(self) -> bytes:
         """Bytes (msgpack, format tag + sha256) holding the parameters, the kept transitions, the
@@ -1589,7 +1576,6 @@ class ClassAgent:
         body["params"].setdefault("train_known", "exploit")
         body["params"].setdefault("episode_memory", 0.0)
         body["params"].setdefault("greedy_memory", 0.0)
-        body["params"].setdefault("episode_ties", False)
         agent = cls(spaces.Box(arr(body["low"]), arr(body["high"]), dtype=np.float64),
                     spaces.Discrete(body["n_actions"]), epsilon=arr(body["epsilon"]), **body["params"])
         tr = {k: arr(v) for k, v in body["transitions"].items()}
