@@ -839,7 +839,9 @@ class ContextMap:
         self._lk_quad = None
         if K and F <= _QUADRATIC_MAX_FEATURES:
             L = self._lk_chol
-            P = np.einsum("kji,kjl->kil", L, L)
+            # P = L'L per piece: a batched matmul, 5x the speed of einsum "kji,kjl->kil" (0.4 vs 2.2 ms at
+            # K 261, F 16), in every refit and every replica a policy installs
+            P = np.matmul(L.transpose(0, 2, 1), L)
             iu = np.triu_indices(F)
             # About the pieces' common centre, not the origin: the expanded form cancels
             # x'Px against mu'Pmu, so it must not be taken far from where the pieces are.
