@@ -30,6 +30,18 @@ def _unpaid_walks_on_a_line(east, west, reps=5):
     return S, A, S2, R
 
 
+def _agent_on_a_line(east, west, paid, **params):
+    """A ClassAgent on x in [-1, 2] with two actions that has observed `_unpaid_walks_on_a_line` and then
+    the ``paid`` (state, action, next state, reward) steps, where a rewarded step ends its episode."""
+    S, A, S2, R = _unpaid_walks_on_a_line(east, west)
+    for s, a, s2, r in paid:
+        S.append(s); A.append(a); S2.append(s2); R.append(r)
+    R = np.array(R)
+    agent = ClassAgent(spaces.Box(-1, 2, (1,), np.float64), spaces.Discrete(2), seed=0, **params)
+    agent.observe_batch(np.array(S)[:, None], np.array(A), np.array(S2)[:, None], R, R > 0)
+    return agent
+
+
 def _train(env, agent, actions, seed):
     successes = []
     obs, _ = env.reset(seed=seed)
@@ -564,12 +576,7 @@ def test_a_way_to_the_reward_that_is_gone_is_no_known_way(exploit_warm):
     sweep until the sweeps stop (changes under their tolerance), and stays above 0: "a known way" from
     everywhere (PointMaze Medium seed 4, session 9: 99.7% of the states, median value 2e-12)."""
     east, west = 0, 1
-    S, A, S2, R = _unpaid_walks_on_a_line(east, west)
-    for rep in range(3):
-        S.append(0.905); A.append(east); S2.append(1.0); R.append(1.0)
-    S, S2, R = np.array(S)[:, None], np.array(S2)[:, None], np.array(R)
-    agent = ClassAgent(spaces.Box(-1, 2, (1,), np.float64), spaces.Discrete(2), exploit_warm=exploit_warm, seed=0)
-    agent.observe_batch(S, np.array(A), S2, R, R > 0)
+    agent = _agent_on_a_line(east, west, [(0.905, east, 1.0, 1.0)] * 3, exploit_warm=exploit_warm)
     here = agent._check_states(np.array([0.3]))
     assert agent._q_from(agent._step(here), "exploit")[0].max() > 0.2  # east, east, ... pays
     agent.observe_batch(np.full((40, 1), 0.9), np.full(40, east), np.full((40, 1), 1.0), np.zeros(40),
@@ -639,17 +646,12 @@ def test_a_reward_missed_in_this_episode_is_not_expected_again_in_it(episode_mem
     known again. Without it, the way stays known within the episode (PointMaze UMaze, session 10: failed
     training episodes rode the top wall past the goal's usual place again and again until the horizon)."""
     east, west = 0, 1
-    S, A, S2, R = _unpaid_walks_on_a_line(east, west)
-    for rep in range(6):
-        S.append(0.9); A.append(east); S2.append(1.0); R.append(1.0 if rep % 2 else 0.0)
-    S, S2, R = np.array(S)[:, None], np.array(S2)[:, None], np.array(R)
     # replan_every 25: the plan moments this test was written with. (With 10, the last plan comes at a transition
     # where the context's model of east from x = 1.0, never tried there, predicts x = 1.1 at exactly one typical
     # step from this episode's unpaid arrival at 1.0, the edge of episode_memory 1's radius: it falls outside, and
     # that model's reward is a known way of 0.11 from 0.8.)
-    agent = ClassAgent(spaces.Box(-1, 2, (1,), np.float64), spaces.Discrete(2), episode_memory=episode_memory,
-                       replan_every=25, seed=0)
-    agent.observe_batch(S, np.array(A), S2, R, R > 0)
+    agent = _agent_on_a_line(east, west, [(0.9, east, 1.0, 1.0 if rep % 2 else 0.0) for rep in range(6)],
+                             episode_memory=episode_memory, replan_every=25)
     here = agent._check_states(np.array([0.8]))
 
     def known_way():
@@ -712,12 +714,8 @@ def test_the_greedy_policy_does_not_come_back_for_a_reward_missed_in_its_episode
     greedy episodes cycled at rest against a wall next to the goal to the horizon). Radius 0.5 typical steps (the
     default): the arrivals before 1.0 lie a whole step from it (2 would forget the reward at 1.0 once at 0.9)."""
     east, west = 0, 1
-    S, A, S2, R = _unpaid_walks_on_a_line(east, west)
-    for rep in range(6):
-        S.append(0.9); A.append(east); S2.append(1.0); R.append(1.0 if rep % 2 else 0.0)
-    S, S2, R = np.array(S)[:, None], np.array(S2)[:, None], np.array(R)
-    agent = ClassAgent(spaces.Box(-1, 2, (1,), np.float64), spaces.Discrete(2), greedy_memory=greedy_memory, seed=0)
-    agent.observe_batch(S, np.array(A), S2, R, R > 0)
+    agent = _agent_on_a_line(east, west, [(0.9, east, 1.0, 1.0 if rep % 2 else 0.0) for rep in range(6)],
+                             greedy_memory=greedy_memory)
     here = np.array([0.8])
     before = agent.q_values(here, greedy=True)[0]
     assert before[east] > 0.2 and agent.act(here, greedy=True) == east
@@ -749,12 +747,7 @@ def test_the_greedy_policy_leaves_a_press_that_did_nothing(greedy_memory):
     greedy_memory it takes the other action there next (the same choice would repeat the same loop to the horizon);
     without, east again. A new episode forgets it."""
     east, west = 0, 1
-    S, A, S2, R = _unpaid_walks_on_a_line(east, west)
-    for _ in range(6):
-        S.append(0.9); A.append(east); S2.append(1.0); R.append(1.0)
-    S, S2, R = np.array(S)[:, None], np.array(S2)[:, None], np.array(R)
-    agent = ClassAgent(spaces.Box(-1, 2, (1,), np.float64), spaces.Discrete(2), greedy_memory=greedy_memory, seed=0)
-    agent.observe_batch(S, np.array(A), S2, R, R > 0)
+    agent = _agent_on_a_line(east, west, [(0.9, east, 1.0, 1.0)] * 6, greedy_memory=greedy_memory)
     here = np.array([0.8])
     assert agent.act(here, greedy=True) == east
     agent.observe_greedy(here, east, 0.0, here.copy(), False)
