@@ -684,15 +684,7 @@ class ClassAgent:
         self._last_action = -1
         self._last_greedy = -1
         self._episode_start = 0  # first kept transition of the current episode (observe(); episode_memory)
-        # greedy_memory: the greedy episode's own arrivals without reward (observe_greedy), how many rewards it
-        # expected and missed (its values are recomputed with the memory at each miss), the reward it expects now
-        self._greedy_arrivals: list = []
-        self._greedy_misses = 0
-        self._greedy_kd = None
-        self._greedy_expected = 0.0
-        self._greedy_values_kd = None
-        self._greedy_since = 0
-        self._greedy_taken: list = []  # (state, action) of the greedy episode's steps (greedy_memory)
+        self._forget_greedy_episode()
 
     # -- public read-outs ---------------------------------------------------------------------
     @property
@@ -1375,9 +1367,8 @@ class ClassAgent:
         if not math.isfinite(r):
             raise ValueError(f"reward must be finite, got {reward!r}")
         if terminated or truncated:
-            self._greedy_arrivals, self._greedy_misses, self._greedy_kd, self._greedy_taken = [], 0, None, []
-            self._greedy_values_kd, self._greedy_expected, self._last_greedy = None, 0.0, -1
-            self._greedy_since = 0
+            self._forget_greedy_episode()
+            self._last_greedy = -1
             return
         if self.greedy_memory <= 0 or self._planner is None:
             return
@@ -1399,6 +1390,19 @@ class ClassAgent:
             self._greedy_misses += 1
             self._greedy_since = 0
             self._greedy_values_kd = self._greedy_memory_now()[0]
+
+    def _forget_greedy_episode(self) -> None:
+        """greedy_memory's state, as at a greedy episode's start: the episode's arrivals without reward
+        (observe_greedy) and their tree, how many rewards it expected and missed (its values are recomputed
+        with the memory at each miss) and the tree they were computed with, steps since, the reward it
+        expects now, and the (state, action) of its steps."""
+        self._greedy_arrivals: list = []
+        self._greedy_misses = 0
+        self._greedy_kd = None
+        self._greedy_expected = 0.0
+        self._greedy_values_kd = None
+        self._greedy_since = 0
+        self._greedy_taken: list = []
 
     def _greedy_memory_now(self):
         """(tree of the greedy episode's arrivals without reward (metric, slow dims), (the tree at its last missed
