@@ -398,7 +398,7 @@ def _warp_search(Z, k, target, workers):
         pos[order] = np.arange(n)
         Zs = Zp[order]
         lo, hi = _tile_boxes(Zs, tile)
-        group = int(GROUP) if GROUP else len(lo)  # (one group of every tile: the single-level search)
+        group = int(GROUP) if GROUP else len(lo)  # (GROUP None: one group of all tiles; only tile boxes prune)
         glo, ghi = _tile_boxes(lo, group)[0], _tile_boxes(hi, group)[1]
         Xs = wp.array(Zs, dtype=wp.float64, device=device)
         LO = wp.array(lo, dtype=wp.float64, device=device)
