@@ -58,6 +58,7 @@ TILE: int | None = 128  # points per tile of the pruned search; None or 0: the f
 # groups cost one box test instead of GROUP (at 1M points, 7,813 tiles: box tests were most of the
 # work of a query whose neighbours lie in a few tiles); None or 0: every tile's box is tested
 GROUP: int | None = 32
+TILED_QPT: int | None = None  # queries per thread of the tiled search; None: _tiled_queries_per_thread's choice
 
 
 def _bound_rel(d: int) -> float:
@@ -381,44 +382,48 @@ def _shape(dp: int):
     return (2, 1, 1) if dp <= 16 else (1, 1, 1)
 
 
+def _tiled_queries_per_thread(dp: int, kp: int) -> int:
+    """Queries per thread of the tiled search (``TILED_QPT`` overrides)."""
+    if TILED_QPT:
+        return int(TILED_QPT)
+    return 2 if dp <= 16 and kp <= 16 else 1
+
+
 def _warp_search(Z, k, target, workers):
     from .backend import import_warp, warp_device
     wp = import_warp()
     device = warp_device(target)
     n, d = Z.shape
     dp = _padded_dim(d)
-    Zp = np.zeros((n, dp))
-    Zp[:, :d] = Z
+    if dp == d:
+        Zp = Z
+    else:
+        Zp = np.zeros((n, dp))
+        Zp[:, :d] = Z
     X = wp.array(Zp, dtype=wp.float64, device=device)
     tile = int(TILE) if TILE else 0
     if tile:
-        # the search runs on the points in locality order; the finish, on the original rows
-        order = locality_order(Z)
+        # the search runs on the points in locality order (built on the device: at 1M x 16 the
+        # host's order, gather and boxes took longer than the search); the finish, on the original rows
+        group = int(GROUP) if GROUP else -(-n // tile)  # (GROUP None: one group of all tiles)
+        ORDER, Xs, LO, HI, GLO, GHI = _device_tiles(Z, X, tile, group, device)
+        order = ORDER.numpy().astype(np.int64)
         pos = np.empty(n, dtype=np.int64)
         pos[order] = np.arange(n)
-        Zs = Zp[order]
-        lo, hi = _tile_boxes(Zs, tile)
-        group = int(GROUP) if GROUP else len(lo)  # (GROUP None: one group of all tiles; only tile boxes prune)
-        glo, ghi = _tile_boxes(lo, group)[0], _tile_boxes(hi, group)[1]
-        Xs = wp.array(Zs, dtype=wp.float64, device=device)
-        LO = wp.array(lo, dtype=wp.float64, device=device)
-        HI = wp.array(hi, dtype=wp.float64, device=device)
-        GLO = wp.array(glo, dtype=wp.float64, device=device)
-        GHI = wp.array(ghi, dtype=wp.float64, device=device)
-        ORDER = wp.array(order.astype(np.int32), dtype=wp.int32, device=device)
-        del Zs
-    nb_out = np.empty((n, k), dtype=np.int64)
-    d2_out = np.empty((n, k))
+    # every row's answer lands in place on the device; rows not proven exact are searched again
+    NB = wp.empty((n, k), dtype=wp.int32, device=device)
+    D2 = wp.empty((n, k), dtype=wp.float64, device=device)
     # Queries in locality order: the 32 threads of a warp then share a tile and need
     # nearly the same tiles (in input order a warp's union of needed tiles was most of them,
     # and on a GPU the tiled search ran slower than the full brute force).
-    todo = order.astype(np.int64) if tile else np.arange(n, dtype=np.int64)
+    todo = order if tile else np.arange(n, dtype=np.int64)
     kp = 4 * math.ceil((k + 1) / 4)
     qpt, rpt, sums = _shape(dp)
     rel = _bound_rel(d)
     # a tile is skipped only when even its box, shrunk by the rounding of both
     # arithmetics (each within (d + 4) u of exact), is beyond the kp-th candidate
     shrink = 1.0 - 2.0 * rel
+    place = _place_kernel(k)
     while len(todo):
         left = []
         for lo_q in range(0, len(todo), _QUERY_BATCH):
@@ -428,10 +433,11 @@ def _warp_search(Z, k, target, workers):
             out_d2 = wp.empty((m, kp), dtype=wp.float64, device=device)
             out_nb = wp.empty((m, kp), dtype=wp.int32, device=device)
             if tile:
-                search, to_original = _tiled_kernel(dp, kp, tile)
+                tq = _tiled_queries_per_thread(dp, kp)
+                search, to_original = _tiled_kernel(dp, kp, tile, tq)
                 rows_s = wp.array(pos[batch].astype(np.int32), dtype=wp.int32, device=device)
-                wp.launch(search, dim=m, inputs=[Xs, LO, HI, GLO, GHI, rows_s, n, len(lo), group, len(glo), shrink,
-                                                 out_d2, out_nb],
+                wp.launch(search, dim=(m + tq - 1) // tq, inputs=[Xs, LO, HI, GLO, GHI, rows_s, n, LO.shape[0], group,
+                                                                  GLO.shape[0], shrink, out_d2, out_nb],
                           device=device, block_dim=CUDA_BLOCK_DIM if target == "cuda" else 256)
                 wp.launch(to_original, dim=(m, kp), inputs=[ORDER, out_nb], device=device)
             else:
@@ -443,10 +449,8 @@ def _warp_search(Z, k, target, workers):
             fin_ok = wp.empty(m, dtype=wp.int32, device=device)
             wp.launch(_finish_kernel(dp, k), dim=m, device=device,
                       inputs=[X, rows, out_nb, out_d2, kp, rel, fin_nb, fin_d2, fin_ok])
-            exact = fin_ok.numpy().astype(bool)
-            nb_out[batch[exact]] = fin_nb.numpy()[exact]
-            d2_out[batch[exact]] = fin_d2.numpy()[exact]
-            left.append(batch[~exact])
+            wp.launch(place, dim=m, inputs=[rows, fin_nb, fin_d2, fin_ok, NB, D2], device=device)
+            left.append(batch[fin_ok.numpy() == 0])
         todo = np.concatenate(left)
         if tile:
             todo = todo[np.argsort(pos[todo], kind="stable")]
@@ -454,95 +458,205 @@ def _warp_search(Z, k, target, workers):
             break
         # the rows left have ties at their boundary: search them again keeping more candidates
         kp, qpt, rpt, sums = min(2 * kp, _MAX_KP), 1, 1, 1
+    nb_out = NB.numpy().astype(np.int64)
+    d2_out = D2.numpy()
     if len(todo):  # more than _MAX_KP points tie at these rows' boundary: the tree finds them all
         nb, d2 = _tree_search(Z, k, workers, rows=todo)
         nb_out[todo], d2_out[todo] = nb[todo], d2[todo]
     return nb_out, d2_out
 
 
+def _place_kernel(k: int):
+    """Copies each proven row's answer to its place (its original row) in the (n, k) results."""
+    key = ("place", k)
+    if key in _kernels:
+        return _kernels[key]
+    from .backend import import_warp
+    wp = import_warp()
+    f64 = wp.float64
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def place(rows: wp.array(dtype=wp.int32), nb: wp.array2d(dtype=wp.int32), d2: wp.array2d(dtype=f64),
+              ok: wp.array(dtype=wp.int32), NB: wp.array2d(dtype=wp.int32), D2: wp.array2d(dtype=f64)):
+        i = wp.tid()
+        if ok[i] != 0:
+            r = rows[i]
+            for s in range(wp.static(k)):
+                NB[r, s] = nb[i, s]
+                D2[r, s] = d2[i, s]
+
+    _kernels[key] = place
+    return place
+
+
 # ---------------------------------------------------------------- warp tiled search (pruned brute force)
-def locality_order(Z: np.ndarray) -> np.ndarray:
-    """A permutation that puts near points next to each other: the Morton (Z-order) code of
-    each point's coordinates on the data's top three principal axes. Tiles of consecutive
-    points in this order are compact, so their bounding boxes let the search skip most of
-    them; the order only decides what is skipped, never the answer."""
+_ORDER_SAMPLE = 65536  # rows of the subsample that picks the device locality order's axes and range
+
+
+def _device_tiles(Z, X, tile: int, group: int, device):
+    """The tiled search's inputs, built on the device from the uploaded points ``X``: the
+    locality order (the Morton code of each point's coordinates on the data's top three principal
+    axes, which puts near points next to each other; the axes and the code's range come from a
+    subsample of ``Z``: the order only decides what is skipped, never the answer), the points in
+    that order, and the bounding boxes of their tiles and of groups of tiles."""
+    from .backend import import_warp
+    wp = import_warp()
     n, d = Z.shape
-    if n < 2:
-        return np.arange(n, dtype=np.int64)
+    dp = X.shape[1]
     m = min(d, 3)
-    if d > m:
-        mean = Z.mean(axis=0)
-        _, vecs = np.linalg.eigh(np.cov(Z, rowvar=False))
-        axes = np.ascontiguousarray(vecs[:, ::-1][:, :m])
-        P = Z @ axes - mean @ axes  # no centred copy of Z
-    else:
-        P = Z
     bits = 30 // m
+    S = Z[::max(1, n // _ORDER_SAMPLE)]
+    mean, axes = np.zeros(dp), np.zeros((dp, m))
+    if d > m and len(S) > 1:
+        mean[:d] = S.mean(axis=0)
+        _, vecs = np.linalg.eigh(np.cov(S, rowvar=False))
+        axes[:d] = vecs[:, ::-1][:, :m]
+    else:
+        axes[:m] = np.eye(m)
+    P = (S - mean[:d]) @ axes[:d]
     lo, span = P.min(axis=0), np.ptp(P, axis=0)
-    span[span <= 0] = 1.0
-    cells = np.minimum(((P - lo) / span * (1 << bits)).astype(np.int64), (1 << bits) - 1)
-    if m == 1:
-        return np.argsort(cells[:, 0])
-    # bit b of axis c goes to bit m * b + (m - 1 - c): one table lookup per axis (a table of
-    # 2^15 entries at most, m >= 2)
-    values = np.arange(1 << bits, dtype=np.int64)
-    spread = np.zeros(1 << bits, dtype=np.int64)
-    for b in range(bits):
-        spread |= ((values >> b) & 1) << (m * b)
-    code = np.zeros(n, dtype=np.int64)
-    for c in range(m):
-        code |= spread[cells[:, c]] << (m - 1 - c)
-    return np.argsort(code)  # the order of equal codes does not matter (deterministic all the same)
+    # the subsample's range, widened a little: the points beyond it fall into the edge cells
+    lo, span = lo - 0.05 * span, 1.1 * span
+    with np.errstate(divide="ignore", over="ignore"):
+        scale = (1 << bits) / span
+    scale[~np.isfinite(scale) | (span <= 0)] = 1.0
+    kern = _tile_prep_kernels()
+    keys = wp.empty(2 * n, dtype=wp.int32, device=device)
+    vals = wp.empty(2 * n, dtype=wp.int32, device=device)
+    arr = lambda a: wp.array(np.ascontiguousarray(a, dtype=np.float64), dtype=wp.float64, device=device)
+    wp.launch(kern["morton"], dim=n, inputs=[X, arr(mean), arr(axes), arr(lo), arr(scale), m, bits,
+                                             float((1 << bits) - 1), keys, vals], device=device)
+    wp.utils.radix_sort_pairs(keys, vals, n, 0, m * bits)
+    order = vals[:n]
+    Xs = wp.empty((n, dp), dtype=wp.float64, device=device)
+    wp.launch(kern["gather"], dim=(n, dp), inputs=[X, order, Xs], device=device)
+    n_tiles = -(-n // tile)
+    n_groups = -(-n_tiles // group)
+    LO = wp.empty((n_tiles, dp), dtype=wp.float64, device=device)
+    HI = wp.empty((n_tiles, dp), dtype=wp.float64, device=device)
+    wp.launch(kern["boxes"], dim=(n_tiles, dp), inputs=[Xs, Xs, n, tile, LO, HI], device=device)
+    GLO = wp.empty((n_groups, dp), dtype=wp.float64, device=device)
+    GHI = wp.empty((n_groups, dp), dtype=wp.float64, device=device)
+    wp.launch(kern["boxes"], dim=(n_groups, dp), inputs=[LO, HI, n_tiles, group, GLO, GHI], device=device)
+    return order, Xs, LO, HI, GLO, GHI
 
 
-def _tiled_kernel(dp: int, kp: int, tile: int):
-    """Top-``kp`` search of one query per thread over tiles of ``tile`` consecutive points
-    (in locality order), taken in groups of ``group`` consecutive tiles: the query's own group
-    first (from its own tile on), then the others outward in both directions. A group or tile
-    whose bounding box is farther than the query's current ``kp``-th candidate is skipped
-    (none of its points could enter). Skipped points are farther than the search's bound, so
-    the exact finish proves rows as it does after the full brute force."""
-    key = ("tiled", dp, kp, tile)
+def _tile_prep_kernels():
+    if "tile_prep" in _kernels:
+        return _kernels["tile_prep"]
+    from .backend import import_warp
+    wp = import_warp()
+    f64 = wp.float64
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def morton(X: wp.array2d(dtype=f64), mean: wp.array(dtype=f64), axes: wp.array2d(dtype=f64),
+               lo: wp.array(dtype=f64), scale: wp.array(dtype=f64), m: int, bits: int, top: f64,
+               keys: wp.array(dtype=wp.int32), vals: wp.array(dtype=wp.int32)):
+        # the Morton code of point i's cells on the m axes: bit b of axis c at bit m b + (m - 1 - c)
+        i = wp.tid()
+        code = int(0)
+        for c in range(m):
+            p = f64(0.0)
+            for j in range(X.shape[1]):
+                p = p + (X[i, j] - mean[j]) * axes[j, c]
+            f = (p - lo[c]) * scale[c]
+            if not (f >= f64(0.0)):
+                f = f64(0.0)
+            cell = int(wp.min(f, top))
+            for b in range(bits):
+                code = code | (((cell >> b) & 1) << (m * b + (m - 1 - c)))
+        keys[i] = code
+        vals[i] = i
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def gather(X: wp.array2d(dtype=f64), order: wp.array(dtype=wp.int32), Xs: wp.array2d(dtype=f64)):
+        i, j = wp.tid()
+        Xs[i, j] = X[order[i], j]
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def boxes(A_lo: wp.array2d(dtype=f64), A_hi: wp.array2d(dtype=f64), n_rows: int, size: int,
+              lo: wp.array2d(dtype=f64), hi: wp.array2d(dtype=f64)):
+        # box b: the componentwise min of A_lo and max of A_hi over rows b size .. (b + 1) size
+        b, j = wp.tid()
+        start = b * size
+        a = A_lo[start, j]
+        z = A_hi[start, j]
+        for r in range(start + 1, wp.min(start + size, n_rows)):
+            a = wp.min(a, A_lo[r, j])
+            z = wp.max(z, A_hi[r, j])
+        lo[b, j] = a
+        hi[b, j] = z
+
+    _kernels["tile_prep"] = {"morton": morton, "gather": gather, "boxes": boxes}
+    return _kernels["tile_prep"]
+
+
+def _tiled_kernel(dp: int, kp: int, tile: int, qpt: int = 1):
+    """Top-``kp`` search of ``qpt`` consecutive queries (in locality order) per thread over
+    tiles of ``tile`` consecutive points (in locality order), taken in groups of ``group``
+    consecutive tiles: the first query's own group first (from its own tile on), then the
+    others outward in both directions. A group or tile whose bounding box is farther than
+    every query's current ``kp``-th candidate is skipped (none of its points could enter
+    any of them). Skipped points are farther than each query's bound, so the exact finish
+    proves rows as it does after the full brute force. A thread's queries share each point
+    they load (consecutive queries in locality order need nearly the same tiles)."""
+    key = ("tiled", dp, kp, tile, qpt)
     if key in _kernels:
         return _kernels[key]
     from .backend import import_warp
     wp = import_warp()
     f64 = wp.float64
     qvec = wp.types.vector(length=dp, dtype=f64)
-    dvec = wp.types.vector(length=kp, dtype=f64)
-    ivec = wp.types.vector(length=kp, dtype=wp.int32)
+    qmat = wp.types.matrix(shape=(qpt, dp), dtype=f64)
+    dmat = wp.types.matrix(shape=(qpt, kp), dtype=f64)
+    imat = wp.types.matrix(shape=(qpt, kp), dtype=wp.int32)
+    ivec = wp.types.vector(length=qpt, dtype=wp.int32)
     inf = wp.constant(f64(math.inf))
     quads = dp // 4
     T = wp.constant(tile)
 
     @wp.func
-    def box_d2(lo: wp.array2d(dtype=f64), hi: wp.array2d(dtype=f64), b: int, q: qvec) -> f64:
-        # squared distance from the query to box b (componentwise lo[b] .. hi[b])
+    def box_d2(lo: wp.array2d(dtype=f64), hi: wp.array2d(dtype=f64), b: int, q: qmat, a: int) -> f64:
+        # squared distance from query a to box b (componentwise lo[b] .. hi[b])
         d2 = f64(0.0)
         for j in range(wp.static(dp)):
-            g = wp.max(f64(0.0), wp.max(lo[b, j] - q[j], q[j] - hi[b, j]))
+            g = wp.max(f64(0.0), wp.max(lo[b, j] - q[a, j], q[a, j] - hi[b, j]))
             d2 = d2 + g * g
         return d2
+
+    @wp.func
+    def beyond(lo: wp.array2d(dtype=f64), hi: wp.array2d(dtype=f64), b: int, q: qmat, best: dmat,
+               shrink: f64) -> bool:
+        # box b is farther than every query's kp-th candidate
+        far = True
+        for a in range(wp.static(qpt)):
+            if box_d2(lo, hi, b, q, a) * shrink <= best[a, kp - 1]:
+                far = False
+        return far
 
     @wp.kernel(enable_backward=False, module="unique", module_options={"max_unroll": _MAX_UNROLL})
     def tiled_knn(X: wp.array2d(dtype=f64), lo: wp.array2d(dtype=f64), hi: wp.array2d(dtype=f64),
                   glo: wp.array2d(dtype=f64), ghi: wp.array2d(dtype=f64),
                   rows: wp.array(dtype=wp.int32), n_ref: int, n_tiles: int, group: int, n_groups: int,
                   shrink: f64, out_d2: wp.array2d(dtype=f64), out_nb: wp.array2d(dtype=wp.int32)):
-        i = wp.tid()
-        me = rows[i]
-        q = qvec()
-        for j in range(wp.static(dp)):
-            q[j] = X[me, j]
-        best = dvec()
-        who = ivec()
-        for s in range(wp.static(kp)):
-            best[s] = inf
-            who[s] = -1
-        t0 = me // T
+        t = wp.tid()
+        m = rows.shape[0]
+        q = qmat()
+        me = ivec()
+        best = dmat()
+        who = imat()
+        for a in range(wp.static(qpt)):
+            slot = wp.min(t * qpt + a, m - 1)  # a short last thread repeats its last query
+            me[a] = rows[slot]
+            for j in range(wp.static(dp)):
+                q[a, j] = X[me[a], j]
+            for s in range(wp.static(kp)):
+                best[a, s] = inf
+                who[a, s] = -1
+        t0 = me[0] // T
         g0 = t0 // group
-        # groups outward from the query's own, both directions in turn; within a group its tiles
-        # in order, the own group's from the query's own tile on (the bound shrinks soonest)
+        # groups outward from the first query's own, both directions in turn; within a group its
+        # tiles in order, the own group's from the query's own tile on (the bound shrinks soonest)
         for gstep in range(2 * n_groups):
             ghalf = (gstep + 1) // 2
             if g0 - ghalf < 0 and g0 + ghalf >= n_groups:
@@ -553,7 +667,7 @@ def _tiled_kernel(dp: int, kp: int, tile: int):
             if gl < 0 or gl >= n_groups:
                 continue
             # no point of the group's tiles is nearer than its box
-            if box_d2(glo, ghi, gl, q) * shrink > best[kp - 1]:
+            if beyond(glo, ghi, gl, q, best, shrink):
                 continue
             t_lo = gl * group
             size = wp.min(t_lo + group, n_tiles) - t_lo
@@ -562,38 +676,45 @@ def _tiled_kernel(dp: int, kp: int, tile: int):
                 offset = t0 - t_lo
             for tt in range(size):
                 tl = t_lo + (tt + offset) % size
-                if box_d2(lo, hi, tl, q) * shrink > best[kp - 1]:
+                if beyond(lo, hi, tl, q, best, shrink):
                     continue
                 end = wp.min(tl * T + T, n_ref)
                 for r in range(tl * T, end):
-                    s0 = f64(0.0)
-                    s1 = f64(0.0)
-                    s2 = f64(0.0)
-                    s3 = f64(0.0)
-                    for u in range(wp.static(quads)):
-                        e0 = q[4 * u] - X[r, 4 * u]
-                        e1 = q[4 * u + 1] - X[r, 4 * u + 1]
-                        e2 = q[4 * u + 2] - X[r, 4 * u + 2]
-                        e3 = q[4 * u + 3] - X[r, 4 * u + 3]
-                        s0 = s0 + e0 * e0
-                        s1 = s1 + e1 * e1
-                        s2 = s2 + e2 * e2
-                        s3 = s3 + e3 * e3
-                    acc = (s0 + s1) + (s2 + s3)
-                    if acc < best[kp - 1] and r != me:
-                        carry_d = acc
-                        carry_i = r
-                        for s in range(wp.static(kp)):
-                            take = carry_d < best[s]
-                            old_d = best[s]
-                            old_i = who[s]
-                            best[s] = wp.where(take, carry_d, old_d)
-                            who[s] = wp.where(take, carry_i, old_i)
-                            carry_d = wp.where(take, old_d, carry_d)
-                            carry_i = wp.where(take, old_i, carry_i)
-        for s in range(wp.static(kp)):
-            out_d2[i, s] = best[s]
-            out_nb[i, s] = who[s]
+                    x = qvec()
+                    for j in range(wp.static(dp)):
+                        x[j] = X[r, j]
+                    for a in range(wp.static(qpt)):
+                        s0 = f64(0.0)
+                        s1 = f64(0.0)
+                        s2 = f64(0.0)
+                        s3 = f64(0.0)
+                        for u in range(wp.static(quads)):
+                            e0 = q[a, 4 * u] - x[4 * u]
+                            e1 = q[a, 4 * u + 1] - x[4 * u + 1]
+                            e2 = q[a, 4 * u + 2] - x[4 * u + 2]
+                            e3 = q[a, 4 * u + 3] - x[4 * u + 3]
+                            s0 = s0 + e0 * e0
+                            s1 = s1 + e1 * e1
+                            s2 = s2 + e2 * e2
+                            s3 = s3 + e3 * e3
+                        acc = (s0 + s1) + (s2 + s3)
+                        if acc < best[a, kp - 1] and r != me[a]:
+                            carry_d = acc
+                            carry_i = r
+                            for s in range(wp.static(kp)):
+                                take = carry_d < best[a, s]
+                                old_d = best[a, s]
+                                old_i = who[a, s]
+                                best[a, s] = wp.where(take, carry_d, old_d)
+                                who[a, s] = wp.where(take, carry_i, old_i)
+                                carry_d = wp.where(take, old_d, carry_d)
+                                carry_i = wp.where(take, old_i, carry_i)
+        for a in range(wp.static(qpt)):
+            slot = t * qpt + a
+            if slot < m:
+                for s in range(wp.static(kp)):
+                    out_d2[slot, s] = best[a, s]
+                    out_nb[slot, s] = who[a, s]
 
     @wp.kernel(enable_backward=False, module="unique")
     def to_original(order: wp.array(dtype=wp.int32), cand: wp.array2d(dtype=wp.int32)):
@@ -604,19 +725,3 @@ def _tiled_kernel(dp: int, kp: int, tile: int):
 
     _kernels[key] = (tiled_knn, to_original)
     return _kernels[key]
-
-
-def _tile_boxes(Xs: np.ndarray, tile: int):
-    """Per tile of ``tile`` consecutive rows of ``Xs``: the componentwise min and max."""
-    n, dp = Xs.shape
-    full = n // tile
-    # whole tiles as one (tiles, tile, dp) view: a contiguous reduction (reduceat along rows
-    # strides through memory and took 0.4 s at 1M x 16); the ragged last tile apart
-    lo = np.empty((full + (n % tile > 0), dp))
-    hi = np.empty_like(lo)
-    body = Xs[:full * tile].reshape(full, tile, dp)
-    np.min(body, axis=1, out=lo[:full])
-    np.max(body, axis=1, out=hi[:full])
-    if n % tile:
-        lo[full], hi[full] = Xs[full * tile:].min(axis=0), Xs[full * tile:].max(axis=0)
-    return lo, hi

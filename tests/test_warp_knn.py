@@ -135,17 +135,46 @@ def test_grouped_tiles_give_the_exact_answer(group, name, monkeypatch):
     assert_exact(_hard_sets()[name], 10)
 
 
-def test_locality_order_is_a_permutation_that_groups_near_points():
-    from classmap.core.knn import locality_order
+@pytest.mark.parametrize("qpt", [1, 2, 3])
+@pytest.mark.parametrize("name", ["blobs", "lattice", "dup", "far", "wide"])
+def test_tiled_queries_per_thread_give_the_exact_answer(qpt, name, monkeypatch):
+    # 1-3 queries per thread share a traversal (3 does not divide n: a short last thread); a
+    # tile skipped for one query on the other's bound would drop a true neighbour
+    from classmap.core import knn
+    monkeypatch.setattr(knn, "TILE", 5)
+    monkeypatch.setattr(knn, "GROUP", 3)
+    monkeypatch.setattr(knn, "TILED_QPT", qpt)
+    assert_exact(_hard_sets()[name], 10)
+
+
+def test_device_locality_order_groups_near_points_and_boxes_hold_their_tiles():
+    import warp as wp
+    from classmap.core.knn import _device_tiles
     rng = np.random.default_rng(2)
     centres = rng.normal(0, 20, (8, 6))
     label = rng.integers(0, 8, 4000)
     Z = centres[label] + rng.normal(size=(4000, 6))
-    order = locality_order(Z)
+    Zp = np.zeros((4000, 8))
+    Zp[:, :6] = Z
+    X = wp.array(Zp, dtype=wp.float64, device="cpu")
+    order, Xs, lo, hi, glo, ghi = (a.numpy() for a in _device_tiles(Z, X, 7, 3, "cpu"))
     assert np.array_equal(np.sort(order), np.arange(4000))
     # consecutive points in the order mostly share a blob (a random order: 1 in 8)
     assert (label[order][1:] == label[order][:-1]).mean() > 0.9
-    assert np.array_equal(locality_order(Z[:1]), [0])
+    np.testing.assert_array_equal(Xs, Zp[order])
+    tiles = -(-4000 // 7)
+    assert lo.shape == hi.shape == (tiles, 8) and glo.shape == (-(-tiles // 3), 8)
+    for t in (0, 5, tiles - 1):  # the ragged last tile too
+        np.testing.assert_array_equal(lo[t], Xs[7 * t:7 * t + 7].min(axis=0))
+        np.testing.assert_array_equal(hi[t], Xs[7 * t:7 * t + 7].max(axis=0))
+    np.testing.assert_array_equal(glo[-1], lo[3 * (len(glo) - 1):].min(axis=0))
+    np.testing.assert_array_equal(ghi[1], hi[3:6].max(axis=0))
+    # one point, and points on a line (one axis): still a permutation
+    for W in (Z[:1], np.outer(np.arange(50.0), np.ones(6))):
+        Wp = np.zeros((len(W), 8))
+        Wp[:, :6] = W
+        got = _device_tiles(W, wp.array(Wp, dtype=wp.float64, device="cpu"), 7, 3, "cpu")[0].numpy()
+        assert np.array_equal(np.sort(got), np.arange(len(W)))
 
 
 @pytest.mark.parametrize("device", ["cpu", "warp-cpu"])
