@@ -266,14 +266,28 @@ def _stream_epsilon(X: np.ndarray) -> np.ndarray:
     return np.where(count > 0, med, eps)
 
 
+def _members_of(piece_of, K):
+    """Each piece's rows (ascending), for pieces 0 .. K - 1 of ``piece_of``: one stable sort
+    instead of K passes over every row."""
+    order = np.argsort(piece_of, kind="stable")
+    bounds = np.searchsorted(piece_of[order], np.arange(K + 1))
+    return [order[bounds[p]:bounds[p + 1]] for p in range(K)]
+
+
 # --------------------------------------------------------------------------- statistics
+
+_STATS_CHUNK = 8192  # rows per block of weighted_stats' scatter: its temporaries stay in cache
+
 
 def weighted_stats(Z, w, S=None):
     """Weight, mean and covariance (with the points' own scatter) of a point set."""
     W = float(w.sum())
     mean = (w @ Z) / W
-    D = Z - mean
-    M = (D * w[:, None]).T @ D
+    # centred blocks (a 1M x 16 set's three full-size temporaries took 0.2 s on a 16-core host)
+    M = np.zeros((Z.shape[1], Z.shape[1]))
+    for lo in range(0, len(Z), _STATS_CHUNK):
+        D = Z[lo:lo + _STATS_CHUNK] - mean
+        M += (D * w[lo:lo + _STATS_CHUNK, None]).T @ D
     if S is not None:
         M = M + scatter_sum(S)
     return W, mean, M / W
@@ -846,7 +860,10 @@ class PCD:
     def _node_stats(self, node, Z, w, S, families, N, parent=None, sibling=None):
         idx = node.idx
         if parent is None:
-            node.W, node.mean, node.cov = weighted_stats(Z[idx], w[idx], None if S is None else S[idx])
+            if len(idx) == len(Z):  # the root of a set with no zero weights: every row, no gathered copy
+                node.W, node.mean, node.cov = weighted_stats(Z, w, S)
+            else:
+                node.W, node.mean, node.cov = weighted_stats(Z[idx], w[idx], None if S is None else S[idx])
         else:
             # parallel-axis theorem about the parent's mean: M_parent = M_node + W_node δ_node δ_nodeᵀ
             # + M_sibling + W_sibling δ_sibling δ_siblingᵀ, with δ = mean − parent mean
@@ -1444,11 +1461,13 @@ class PCD:
         a = np.repeat(piece_of, neighbors.shape[1])
         b = piece_of[neighbors.ravel()]
         m = a != b
-        pairs = np.stack([np.minimum(a[m], b[m]), np.maximum(a[m], b[m])], axis=1)
-        if len(pairs) == 0:
+        lo, hi = np.minimum(a[m], b[m]), np.maximum(a[m], b[m])
+        if len(lo) == 0:
             return np.zeros((0, 2), dtype=np.int64), np.zeros(0, dtype=np.int64)
-        uniq, counts = np.unique(pairs, axis=0, return_counts=True)
-        return uniq, counts
+        # one int64 key per pair, in (lo, hi) order (np.unique of rows sorts structured views, slower)
+        K = int(hi.max()) + 1
+        keys, counts = np.unique(lo.astype(np.int64) * K + hi, return_counts=True)
+        return np.stack([keys // K, keys % K], axis=1), counts
 
     def _piece_cost(self, piece, N):
         d = len(piece.mean)
@@ -1661,15 +1680,21 @@ class PCD:
         # bench/RESULTS.md, streaming section). Batch fits, weighted or not, keep k
         # (the context map's refits of its stores too: its wall-world test fails
         # with the stream's rule).
-        cum = w[:, None] + np.cumsum(w[neighbors], axis=1)
         target = float(k)
         if self._stream_decomposition:
             target = k * max(1.0, float(w.sum()) / len(w)) ** 0.5
-        reach = np.argmax(cum >= min(target, cum[:, -1].min()), axis=1)
-        core = distances[np.arange(len(Z)), reach]
+        if len(w) and w.min() == w.max():
+            # equal weights: every row's cumulative weight is the same row (the same sums)
+            cum = w[:1, None] + np.cumsum(np.full((1, k), w[0]), axis=1)
+            reach = int(np.argmax(cum[0] >= min(target, cum[0, -1])))
+            core = distances[:, reach].copy()
+        else:
+            cum = w[:, None] + np.cumsum(w[neighbors], axis=1)
+            reach = np.argmax(cum >= min(target, cum[:, -1].min()), axis=1)
+            core = distances[np.arange(len(Z)), reach]
         # Each piece's own density scale: the weighted median core distance of its points.
         ref = np.empty(K)
-        members = [np.flatnonzero(piece_of == p) for p in range(K)]
+        members = _members_of(piece_of, K)
         for p, idx in enumerate(members):
             c = core[idx]
             o = np.argsort(c)
@@ -1685,11 +1710,11 @@ class PCD:
         positive = ref[ref > 0]
         scale = float(positive.min()) if len(positive) else 1.0
         # Mutual reachability of every kNN edge that crosses between two pieces.
-        a = np.repeat(np.arange(len(Z)), k)
         b = neighbors.ravel()
-        pa, pb = piece_of[a], piece_of[b]
-        cross = pa != pb
-        a, b, pa, pb = a[cross], b[cross], pa[cross], pb[cross]
+        pb = piece_of[b]
+        cross = np.flatnonzero(np.repeat(piece_of, k) != pb)  # (edge positions, row-major)
+        a, b, pb = cross // k, b[cross], pb[cross]
+        pa = piece_of[a]
         mrd = np.maximum(np.maximum(core[a], core[b]), distances.ravel()[cross])
         lo, hi = np.minimum(pa, pb), np.maximum(pa, pb)
         strength = {}
