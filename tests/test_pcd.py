@@ -336,3 +336,24 @@ def test_code_params_of_a_list_are_each_pieces_own():
         V_ref, lam_ref = piece.code_params()
         assert V.tobytes() == V_ref.tobytes() and lam.tobytes() == lam_ref.tobytes()
     assert code_params_of([]) == []
+
+
+def test_piece_members_and_adjacent_pairs_match_their_direct_definitions():
+    # the one-sort members and the int64-keyed pair count against the definitions they replace
+    from classmap.core.pcd import _members_of
+    rng = np.random.default_rng(4)
+    piece_of = rng.integers(0, 7, 500)
+    piece_of[piece_of == 3] = 2  # a piece with no rows
+    members = _members_of(piece_of, 7)
+    for p in range(7):
+        np.testing.assert_array_equal(members[p], np.flatnonzero(piece_of == p))
+    neighbors = rng.integers(0, 500, (500, 6))
+    pairs, counts = PCD()._adjacent_pairs(piece_of, neighbors)
+    a, b = np.repeat(piece_of, 6), piece_of[neighbors.ravel()]
+    m = a != b
+    want, want_counts = np.unique(np.stack([np.minimum(a[m], b[m]), np.maximum(a[m], b[m])], axis=1), axis=0,
+                                  return_counts=True)
+    np.testing.assert_array_equal(pairs, want)
+    np.testing.assert_array_equal(counts, want_counts)
+    none, none_counts = PCD()._adjacent_pairs(np.zeros(500, dtype=np.int64), neighbors)
+    assert none.shape == (0, 2) and none_counts.shape == (0,)
