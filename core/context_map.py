@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import math
 import struct
 import threading
 import time
@@ -58,6 +59,14 @@ _NDARRAY_EXT = 1
 _LN2 = np.log(2.0)
 _LOOKUP_CHUNK_ELEMENTS = 1 << 18  # pieces x states x features per lookup pass
 _QUADRATIC_MAX_FEATURES = 64  # lookups by one GEMM of quadratic features up to here (see _build_lookup_tables)
+
+
+def lse_cut(most_terms: int) -> float:
+    """The shifted log term below which a log-sum-exp of at most ``most_terms`` terms, one of them
+    exp(0) = 1, leaves a term out: all such terms together are below 2^-54, half an ulp of 1."""
+    return -54.0 * math.log(2.0) - math.log(max(1, most_terms))
+
+
 _EXP_FLOOR = -700.0  # shifted log densities below this add nothing to a log-sum-exp (see _collection_log_densities)
 
 
@@ -836,6 +845,7 @@ class ContextMap:
         K = len(self._lk_const)
         # collection of every piece: the max-shift of each collection's log-sum-exp
         self._lk_piece_coll = np.repeat(np.arange(len(self._lk_seg)), np.diff(np.r_[self._lk_seg, K]))
+        self._lk_lse_cut = lse_cut(int(np.diff(np.r_[self._lk_seg, K]).max()) if K else 1)
         self._lk_quad = None
         if K and F <= _QUADRATIC_MAX_FEATURES:
             L = self._lk_chol
@@ -972,10 +982,17 @@ class ContextMap:
         seg = self._lk_seg
         top = np.maximum.reduceat(log_p, seg, axis=0)
         shifted = np.subtract(log_p, top[self._lk_piece_coll], out=log_p)
-        # Floored at -700 (exp 1e-304, nothing next to the collection's own exp(0) = 1: the same sums):
-        # exp of far-below-range values takes numpy's slow path, 10x the time of the whole exp.
-        np.maximum(shifted, _EXP_FLOOR, out=shifted)
-        return top + np.log(np.add.reduceat(np.exp(shifted, out=shifted), seg, axis=0))
+        # Only the pieces within _lk_lse_cut of their collection's best add to its sum: together the
+        # others are below half an ulp of the best's own exp(0) = 1 (the sums as before, to one ulp).
+        # numpy's exp without AVX-512 takes 12-25 ns a value, most of a 64-state lookup on such a CPU.
+        near = shifted > self._lk_lse_cut
+        if np.count_nonzero(near) * 4 < near.size:
+            terms = np.zeros_like(shifted)
+            terms[near] = np.exp(shifted[near])
+        else:
+            # Floored at -700 (exp 1e-304): exp of far-below-range values takes numpy's slow path.
+            terms = np.exp(np.maximum(shifted, _EXP_FLOOR, out=shifted), out=shifted)
+        return top + np.log(np.add.reduceat(terms, seg, axis=0))
 
     def _signature_ids(self, contexts: np.ndarray):
         n, A = contexts.shape

@@ -185,3 +185,29 @@ def test_snapshot_later_packs_the_map_as_it_was_when_called(mixed_map):
     assert cm.snapshot() != expected
     assert pack() == expected
     assert ContextMap.restore(pack()).n_transitions == mixed_map.n_transitions
+
+
+def test_collection_sums_leave_out_only_what_cannot_count():
+    # the log-sum-exp of each collection skips terms below lse_cut (together < 2^-54 of the best's
+    # own 1): against every term summed, the same to rounding, sparse and dense alike. Collections
+    # of 1-60 pieces; the table's own cut for its largest
+    from types import SimpleNamespace
+
+    from classmap.core.context_map import lse_cut
+    rng = np.random.default_rng(11)
+    sizes = np.array([1, 60, 7, 33, 2, 60])
+    seg = np.r_[0, np.cumsum(sizes)[:-1]]
+    tables = SimpleNamespace(_lk_seg=seg, _lk_piece_coll=np.repeat(np.arange(len(sizes)), sizes),
+                             _lk_lse_cut=lse_cut(int(sizes.max())))
+    K = int(sizes.sum())
+    for spread in (1.0, 20.0, 5000.0):  # nearly every term near its best, many, almost none
+        log_p = rng.normal(size=(K, 64)) * spread - 300.0
+        # the worst case for the cut: the terms just below it, as many as a collection holds
+        log_p[seg[1]] = log_p[seg[1]:seg[1] + 60].max(axis=0) + 1.0
+        log_p[seg[1] + 1:seg[1] + 60] = log_p[seg[1]] + tables._lk_lse_cut - 1e-9
+        top = np.maximum.reduceat(log_p, seg, axis=0)
+        want = top + np.log(np.add.reduceat(np.exp(log_p - top[tables._lk_piece_coll]), seg, axis=0))
+        got = ContextMap._collection_log_densities(tables, log_p.copy())
+        np.testing.assert_allclose(got, want, rtol=4e-16, atol=0)
+        np.testing.assert_allclose(ContextMap._collection_log_densities(tables, log_p[:, 0].copy()), want[:, 0],
+                                   rtol=4e-16)
