@@ -496,14 +496,16 @@ class ClassAgent:
     plan) or the greedy policy's, "greedy" (with its lenient fallback) or "greedy-strict" (without); measured no
     better on PointMaze (bench/RESULTS_learning.md, session 10).
     episode_memory: training's plans (optimistic and known-way) expect no reward and no end where a step of the current
-    episode arrived without one, within this many typical steps (slow dims; default 2, 0: off, as for the robot):
+    episode arrived without one, within this many typical steps (slow dims; default 1, 0: off, as for the robot; 2, the
+    default until session 13, forgot more of the goal's cell: PointMaze UMaze seeds 0-4 3.78k env steps to 80% against
+    3.89k, seeds 0-19 4.42k against 4.50k, Medium seeds 0-4 7.9k against 8.0k, bench/RESULTS_learning.md session 13):
     where the reward's place moves from episode to episode unseen (PointMaze's goal, +-0.25 m), a place passed by
     without reward in this episode will not pay later in it, so the plan looks elsewhere (or explores) instead of
     returning there. Single-stream observe() only (an episode ends at terminated or truncated, and the plan is
     rebuilt then); a reward the plan expected and did not get rebuilds it like a surprise. The greedy policy learns
     nothing from its steps; it keeps a memory of its own episode only where told them (greedy_memory).
     greedy_memory: the same memory for the greedy policy, within this many typical steps (default 0.5; 0: off, as for the
-    robot; 2, training's radius, measured worse: a pass along the wall beside the goal forgot the goal's whole cell), where it is told its own steps (observe_greedy; the benchmark's greedy episodes): within a greedy episode it
+    robot; 2, training's radius then, measured worse: a pass along the wall beside the goal forgot the goal's whole cell), where it is told its own steps (observe_greedy; the benchmark's greedy episodes): within a greedy episode it
     expects no reward where a step of this episode arrived without one (its values recomputed where a reward it expected
     did not come, and every surprise_replan_every steps near where rewards were seen), and an action it already took
     from about this state in this episode comes after the others. Nothing is learnt; the episode's end forgets it.
@@ -529,7 +531,7 @@ class ClassAgent:
                  reward_prior: float = 0.0, greedy_reward: str = "local", greedy_prior: float = 1.0,
                  greedy_fallback: bool = True, explore_bonus: bool = True, explore_power: float = 0.5,
                  exploit_warm: bool = False, reward_bonus: bool = False, successors: int = 4, train_known: str = "exploit",
-                 episode_memory: float = 2.0, greedy_memory: float = 0.5,
+                 episode_memory: float = 1.0, greedy_memory: float = 0.5,
                  state_dims=None, planner_metric: str = "spread", seed: int = 0):
         lo, hi, d_obs = _finite_box(observation_space)
         if state_dims is None:

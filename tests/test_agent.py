@@ -681,6 +681,38 @@ def test_a_reward_missed_in_this_episode_is_not_expected_again_in_it(episode_mem
     assert blob.episode_memory == episode_memory
 
 
+@pytest.mark.parametrize("episode_memory", [None, 2.0])
+def test_episode_memory_forgets_a_reward_within_one_typical_step_by_default(episode_memory):
+    """x in [0, 1], steps of 0.1 both ways (the typical step); "east" from x = 0.9 paid (arriving at 1.0) in 3 of 6
+    earlier tries. This episode shuttles in [0.55, 0.85], half a step off the earlier states: its arrivals come 0.15
+    from where east from 0.9 arrives. The default radius (1 typical step, 0.1) leaves that reward expected in this
+    episode, and from 0.8 the way there is known; with 2 (0.2, the default until session 13) it is forgotten."""
+    east, west = 0, 1
+    params = {} if episode_memory is None else {"episode_memory": episode_memory}
+    agent = _agent_on_a_line(east, west, [(0.9, east, 1.0, 1.0 if rep % 2 else 0.0) for rep in range(6)], **params)
+    assert agent.episode_memory == (1.0 if episode_memory is None else episode_memory)
+    here = agent._check_states(np.array([0.8]))
+
+    def known_way():
+        return agent._q_from(agent._step(here, episode=True), "exploit")[0].max()
+
+    def expected_reward():  # of east from 0.9 in this episode (training's plans)
+        return agent._step(agent._check_states(np.array([0.9])), episode=True)[5][0, east]
+
+    assert known_way() > 0.2 and expected_reward() > 0.2
+    x = 0.55
+    for k in range(30):  # east to 0.85, west to 0.55, ...: three replans meanwhile
+        a = east if (k // 3) % 2 == 0 else west
+        x2 = round(x + 0.1 if a == east else x - 0.1, 2)
+        agent.observe(np.array([x]), a, 0.0, np.array([x2]), False)
+        x = x2
+    assert agent._planner.get("kd_episode") is not None  # the plan holds this episode's arrivals
+    if episode_memory is None:
+        assert expected_reward() > 0.2 and known_way() > 0.2
+    else:
+        assert expected_reward() == 0.0
+
+
 @pytest.mark.parametrize("replan_every", [10, 25])
 def test_an_expected_outcome_enters_the_plan_within_replan_every(replan_every):
     """x in [0, 1]: "east" moved +0.05 everywhere, 200 times; then 10 tries of east at x = 1.5, beyond the states
