@@ -269,8 +269,11 @@ def _stream_epsilon(X: np.ndarray) -> np.ndarray:
 def _members_of(piece_of, K):
     """Each piece's rows (ascending), for pieces 0 .. K - 1 of ``piece_of``: one stable sort
     instead of K passes over every row."""
-    order = np.argsort(piece_of, kind="stable")
-    bounds = np.searchsorted(piece_of[order], np.arange(K + 1))
+    # (in int16 below 2^15 pieces: numpy sorts 16-bit keys stably by radix, 2-3x faster than int64)
+    small = len(piece_of) and 0 <= piece_of.min() and piece_of.max() < 2 ** 15
+    keys = piece_of.astype(np.int16) if small else piece_of
+    order = np.argsort(keys, kind="stable")
+    bounds = np.searchsorted(keys[order], np.arange(K + 1))
     return [order[bounds[p]:bounds[p + 1]] for p in range(K)]
 
 
