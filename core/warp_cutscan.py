@@ -589,57 +589,44 @@ def _combine_kernel(sy: wp.array(dtype=wp.float64),
             ch_lw[c] = wp.float64(0.0)
 
 
+@wp.func
+def _exclusive_scan(src: wp.array2d(dtype=wp.float64), start: int, end: int, col: int,
+                    dst: wp.array2d(dtype=wp.float64)) -> wp.float64:
+    # dst[r, col] = src[start, col] + ... + src[r - 1, col] for r in start .. end - 1; returns the total
+    run = wp.float64(0.0)
+    c = start
+    while c + 4 <= end:  # four loads in flight before the dependent adds
+        v0 = src[c, col]
+        v1 = src[c + 1, col]
+        v2 = src[c + 2, col]
+        v3 = src[c + 3, col]
+        dst[c, col] = run
+        run = run + v0
+        dst[c + 1, col] = run
+        run = run + v1
+        dst[c + 2, col] = run
+        run = run + v2
+        dst[c + 3, col] = run
+        run = run + v3
+        c = c + 4
+    while c < end:
+        dst[c, col] = run
+        run = run + src[c, col]
+        c = c + 1
+    return run
+
+
 @wp.kernel
 def _block_scan_kernel(sums: wp.array2d(dtype=wp.float64), n_chunks: int, B: int,
                        excl: wp.array2d(dtype=wp.float64), btot: wp.array2d(dtype=wp.float64)):
     b, col = wp.tid()
-    run = wp.float64(0.0)
-    c = b * B
-    end = wp.min(b * B + B, n_chunks)
-    while c + 4 <= end:  # four loads in flight before the dependent adds
-        v0 = sums[c, col]
-        v1 = sums[c + 1, col]
-        v2 = sums[c + 2, col]
-        v3 = sums[c + 3, col]
-        excl[c, col] = run
-        run = run + v0
-        excl[c + 1, col] = run
-        run = run + v1
-        excl[c + 2, col] = run
-        run = run + v2
-        excl[c + 3, col] = run
-        run = run + v3
-        c = c + 4
-    while c < end:
-        excl[c, col] = run
-        run = run + sums[c, col]
-        c = c + 1
-    btot[b, col] = run
+    btot[b, col] = _exclusive_scan(sums, b * B, wp.min(b * B + B, n_chunks), col, excl)
 
 
 @wp.kernel
 def _block_carry_kernel(btot: wp.array2d(dtype=wp.float64), n_blocks: int, bx: wp.array2d(dtype=wp.float64)):
     col = wp.tid()
-    run = wp.float64(0.0)
-    b = int(0)
-    while b + 4 <= n_blocks:
-        v0 = btot[b, col]
-        v1 = btot[b + 1, col]
-        v2 = btot[b + 2, col]
-        v3 = btot[b + 3, col]
-        bx[b, col] = run
-        run = run + v0
-        bx[b + 1, col] = run
-        run = run + v1
-        bx[b + 2, col] = run
-        run = run + v2
-        bx[b + 3, col] = run
-        run = run + v3
-        b = b + 4
-    while b < n_blocks:
-        bx[b, col] = run
-        run = run + btot[b, col]
-        b = b + 1
+    _exclusive_scan(btot, 0, n_blocks, col, bx)
 
 
 @wp.kernel
