@@ -844,8 +844,9 @@ class ContextMap:
         # _QUADRATIC_MAX_FEATURES features (the table has F(F+1)/2 + F + 1 rows per piece).
         K = len(self._lk_const)
         # collection of every piece: the max-shift of each collection's log-sum-exp
-        self._lk_piece_coll = np.repeat(np.arange(len(self._lk_seg)), np.diff(np.r_[self._lk_seg, K]))
-        self._lk_lse_cut = lse_cut(int(np.diff(np.r_[self._lk_seg, K]).max()) if K else 1)
+        coll_sizes = np.diff(np.r_[self._lk_seg, K])
+        self._lk_piece_coll = np.repeat(np.arange(len(self._lk_seg)), coll_sizes)
+        self._lk_lse_cut = lse_cut(int(coll_sizes.max()) if K else 1)
         self._lk_quad = None
         if K and F <= _QUADRATIC_MAX_FEATURES:
             L = self._lk_chol

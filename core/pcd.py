@@ -266,17 +266,6 @@ def _stream_epsilon(X: np.ndarray) -> np.ndarray:
     return np.where(count > 0, med, eps)
 
 
-def _members_of(piece_of, K):
-    """Each piece's rows (ascending), for pieces 0 .. K - 1 of ``piece_of``: one stable sort
-    instead of K passes over every row."""
-    # (in int16 below 2^15 pieces: numpy sorts 16-bit keys stably by radix, 2-3x faster than int64)
-    small = len(piece_of) and 0 <= piece_of.min() and piece_of.max() < 2 ** 15
-    keys = piece_of.astype(np.int16) if small else piece_of
-    order = np.argsort(keys, kind="stable")
-    bounds = np.searchsorted(keys[order], np.arange(K + 1))
-    return [order[bounds[p]:bounds[p + 1]] for p in range(K)]
-
-
 # --------------------------------------------------------------------------- statistics
 
 _STATS_CHUNK = 8192  # rows per block of weighted_stats' scatter: its temporaries stay in cache
@@ -1697,7 +1686,8 @@ class PCD:
             core = distances[np.arange(len(Z)), reach]
         # Each piece's own density scale: the weighted median core distance of its points.
         ref = np.empty(K)
-        members = _members_of(piece_of, K)
+        by_piece, bounds = _rows_by_label(piece_of, K)
+        members = [by_piece[bounds[p]:bounds[p + 1]] for p in range(K)]
         for p, idx in enumerate(members):
             c = core[idx]
             o = np.argsort(c)

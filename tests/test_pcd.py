@@ -339,14 +339,15 @@ def test_code_params_of_a_list_are_each_pieces_own():
 
 
 def test_piece_members_and_adjacent_pairs_match_their_direct_definitions():
-    # the one-sort members and the int64-keyed pair count against the definitions they replace
-    from classmap.core.pcd import _members_of
+    # the one-sort members (as _link takes them) and the int64-keyed pair count against the definitions
+    # they replace
+    from classmap.core.pcd import _rows_by_label
     rng = np.random.default_rng(4)
     piece_of = rng.integers(0, 7, 500)
     piece_of[piece_of == 3] = 2  # a piece with no rows
-    members = _members_of(piece_of, 7)
+    by_piece, bounds = _rows_by_label(piece_of, 7)
     for p in range(7):
-        np.testing.assert_array_equal(members[p], np.flatnonzero(piece_of == p))
+        np.testing.assert_array_equal(by_piece[bounds[p]:bounds[p + 1]], np.flatnonzero(piece_of == p))
     neighbors = rng.integers(0, 500, (500, 6))
     pairs, counts = PCD()._adjacent_pairs(piece_of, neighbors)
     a, b = np.repeat(piece_of, 6), piece_of[neighbors.ravel()]
